@@ -1,0 +1,1 @@
+"""Drone side: simulated drones and cflib radio workers."""

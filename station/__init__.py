@@ -1,0 +1,3 @@
+"""Swarm ground station: flatness-based explicit MPC for Crazyflie fleets."""
+
+__version__ = "0.1.0"

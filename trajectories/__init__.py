@@ -1,0 +1,1 @@
+"""B-spline reference trajectories (pure numpy/scipy)."""

@@ -1,0 +1,159 @@
+"""Flat-output maps and constraint sets of the quadcopter's translational dynamics.
+
+Pure numpy/scipy. Spec: ``method.md`` sections 1 to 4. Every function works on a batch of
+drones: the leading axis of an array is the drone.
+
+u = [T, phi, theta]: normalized thrust (m/s^2), roll and pitch (rad).
+v = [v1, v2, v3]: the flat input, the acceleration of the flat output (m/s^2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import ConvexHull
+
+Array = npt.NDArray[np.float64]
+
+G_MPS2 = 9.81
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """The input set U (spec eq. 3): 0 <= T <= tmax_mps2, |phi|, |theta| <= eps_max_rad."""
+
+    tmax_mps2: float = 1.45 * G_MPS2
+    eps_max_rad: float = 0.1745
+    g_mps2: float = G_MPS2
+
+    @classmethod
+    def paper(cls) -> InputLimits:
+        """The parameters of the paper's study (spec section 8)."""
+        return cls()
+
+
+def input_map(u: npt.ArrayLike, yaw_rad: npt.ArrayLike) -> Array:
+    """The map v = h(u, psi) (spec eq. 2).
+
+    Parameters
+    ----------
+    u : (n, 3) thrust (m/s^2), roll (rad), pitch (rad).
+    yaw_rad : (n,) measured yaw.
+
+    Returns
+    -------
+    v : (n, 3) flat input (m/s^2).
+    """
+    u = np.atleast_2d(np.asarray(u, dtype=float))
+    psi = np.broadcast_to(np.asarray(yaw_rad, dtype=float), u.shape[:1])
+    t, phi, theta = u[:, 0], u[:, 1], u[:, 2]
+    v = np.empty_like(u)
+    v[:, 0] = t * (np.cos(phi) * np.sin(theta) * np.cos(psi) + np.sin(phi) * np.sin(psi))
+    v[:, 1] = t * (np.cos(phi) * np.sin(theta) * np.sin(psi) - np.sin(phi) * np.cos(psi))
+    v[:, 2] = -G_MPS2 + t * np.cos(phi) * np.cos(theta)
+    return v
+
+
+def inverse_map(v: npt.ArrayLike, yaw_rad: npt.ArrayLike, g_mps2: float = G_MPS2) -> Array:
+    """The map u = u(v, psi) (spec eq. 4), defined for v3 > -g.
+
+    Parameters
+    ----------
+    v : (n, 3) flat input (m/s^2).
+    yaw_rad : (n,) measured yaw.
+
+    Returns
+    -------
+    u : (n, 3) thrust (m/s^2), roll (rad), pitch (rad).
+    """
+    v = np.atleast_2d(np.asarray(v, dtype=float))
+    psi = np.broadcast_to(np.asarray(yaw_rad, dtype=float), v.shape[:1])
+    s, c = np.sin(psi), np.cos(psi)
+    vz = v[:, 2] + g_mps2
+    t = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2 + vz**2)
+    u = np.empty_like(v)
+    u[:, 0] = t
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u[:, 1] = np.arcsin(np.clip((v[:, 0] * s - v[:, 1] * c) / t, -1.0, 1.0))
+    u[:, 2] = np.arctan2(v[:, 0] * c + v[:, 1] * s, vz)
+    return u
+
+
+def in_U(u: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray[np.bool_]:
+    """Membership in U (spec eq. 3). u: (n, 3). Returns (n,) bool."""
+    u = np.atleast_2d(np.asarray(u, dtype=float))
+    return (
+        (u[:, 0] >= -tol)
+        & (u[:, 0] <= limits.tmax_mps2 + tol)
+        & (np.abs(u[:, 1]) <= limits.eps_max_rad + tol)
+        & (np.abs(u[:, 2]) <= limits.eps_max_rad + tol)
+    )
+
+
+def in_Vc(v: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray[np.bool_]:
+    """Membership in the convex inner set Vc (spec eq. 5). v: (n, 3). Returns (n,) bool."""
+    v = np.atleast_2d(np.asarray(v, dtype=float))
+    vz = v[:, 2] + limits.g_mps2
+    r2 = v[:, 0] ** 2 + v[:, 1] ** 2
+    return (
+        (r2 + vz**2 <= limits.tmax_mps2**2 + tol)
+        & (r2 <= vz**2 * np.tan(limits.eps_max_rad) ** 2 + tol)
+        & (vz >= -tol)
+    )
+
+
+def vc_tilde_vertices(limits: InputLimits, l1: int = 5, l2: int = 2) -> Array:
+    """Vertices of the polytope Vc~ (spec eq. 6), duplicates removed.
+
+    Returns
+    -------
+    (n, 3) points; every one lies in Vc, so their hull does (Vc is convex).
+    """
+    if l1 < 4 or l2 < 2:
+        raise ValueError(f"Vc~ needs l1 >= 4 and l2 >= 2 for a 3-D polytope, got l1={l1}, l2={l2}")
+    g, tmax, eps = limits.g_mps2, limits.tmax_mps2, limits.eps_max_rad
+    r_star = tmax * np.sin(eps)
+    v3_star = tmax * np.cos(eps) - g
+    a = np.linspace(0.0, 2.0 * np.pi, l1)
+    r = np.linspace(0.0, r_star, l2)
+    ring = np.column_stack([r_star * np.cos(a), r_star * np.sin(a), np.full(l1, v3_star)])
+    rr, aa = np.meshgrid(r, a, indexing="ij")
+    cap = np.column_stack(
+        [(rr * np.cos(aa)).ravel(), (rr * np.sin(aa)).ravel(), (np.sqrt(tmax**2 - rr**2) - g).ravel()]
+    )
+    pts = np.vstack([[[0.0, 0.0, -g]], ring, cap])
+    # linspace(0, 2 pi) repeats its first angle and r = 0 repeats the apex of the cap.
+    return np.unique(np.round(pts, 12), axis=0)
+
+
+def vc_tilde_halfspaces(limits: InputLimits, l1: int = 5, l2: int = 2) -> tuple[Array, Array]:
+    """Vc~ (spec eq. 6) as { v : A v <= b }, one row per facet (coplanar triangles merged).
+
+    Returns
+    -------
+    A : (m, 3) unit outward normals.  b : (m,) offsets (m/s^2).
+    """
+    hull = ConvexHull(vc_tilde_vertices(limits, l1, l2))
+    eq = hull.equations  # rows [n, d] with n . x + d <= 0 inside, n unit length
+    eq = np.unique(np.round(eq, 10), axis=0)
+    return eq[:, :3].copy(), -eq[:, 3].copy()
+
+
+def box_B(limits: InputLimits) -> Array:
+    """Half-widths vB of the maximum-volume box B = {|v_i| <= vB_i} inside Vc (spec eq. 7).
+
+    Returns
+    -------
+    (3,) half-widths (m/s^2): (vB_1, vB_2, vB_3) with vB_1 = vB_2.
+    """
+    g, tmax, tan_e = limits.g_mps2, limits.tmax_mps2, np.tan(limits.eps_max_rad)
+    c = (-2.0 * g + np.sqrt(g**2 + 3.0 * tmax**2)) / 3.0
+    if 2.0 * c * (g + c) - tan_e**2 * (c - g) ** 2 < 0.0:
+        v3 = c
+        v12 = np.sqrt(c * (c + g))
+    else:
+        v3 = g / 3.0
+        v12 = tan_e * np.sqrt(v3 * (g - v3))
+    return np.array([v12, v12, v3])

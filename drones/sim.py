@@ -1,0 +1,350 @@
+"""Vectorized simulator core for a fleet of Crazyflie-like quadcopters.
+
+Pure numpy: no I/O, no clock, no threads. One :class:`SimFleet` holds n drones as arrays and
+advances them all in one :meth:`SimFleet.step` call (no Python loop over drones).
+
+Model, per drone (z up, yaw about +z, angles in rad):
+
+* Attitude loop (on board): first-order response of roll and pitch to their commands with
+  time constant ``attitude_tau_s``; yaw integrates the commanded yaw rate.
+* Thrust: first-order response of the normalized thrust T (m/s^2) to its command, time
+  constant ``thrust_tau_s``; the command is clipped to [0, ``thrust_max_mps2``].
+* Translation, spec eq. (2): ``acc = h(u, yaw) + wind - drag * vel`` with u = [T, roll, pitch]
+  and h = :func:`station.flat.input_map`.
+* Ground: the plane z = 0. A drone on it whose net vertical acceleration is <= 0 rests
+  (acceleration and velocity zero: no sliding, no falling through); a drone that reaches it
+  from above stops there (inelastic touchdown, velocity zeroed).
+* Firmware watchdog (Crazyflie commander): a setpoint older than 0.5 s is replaced by a
+  levelling one (roll = pitch = 0, yaw rate 0, thrust kept); older than 2 s, thrust is cut
+  and locked. A locked drone ignores thrust until a setpoint with thrust exactly 0 arrives
+  (the firmware's unlock). A fresh fleet has never had a setpoint: it starts locked.
+
+Integration: ``step(dt_s)`` splits dt_s into equal substeps no longer than
+``max_substep_s`` (default 1 ms, i.e. 1 kHz). In a substep the commands are held (zero-order
+hold); the first-order lags are advanced with their exact exponential solution (stable for
+any substep), then the acceleration is evaluated once with the new attitude and thrust and
+position and velocity advance with the exact solution for constant acceleration
+(``p += v h + a h^2 / 2``, ``v += a h``). With 1 ms substeps against 50 ms lags the splitting
+error is far below any measurement noise; a constant setpoint reproduces eq. (2) exactly
+once the lags have settled.
+
+Measurements (:meth:`SimFleet.measure`) are what a motion-capture system would report: the
+true position, velocity and yaw delayed by ``latency_s`` (resolution ``record_dt_s``, from a
+ring buffer of past states) plus Gaussian position noise of std ``noise_pos_m``. The noise
+never touches the true state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from station.flat import G_MPS2, input_map
+
+Array = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+LEVEL_AFTER_S = 0.5
+"""Firmware watchdog: a setpoint older than this is replaced by a levelling one."""
+CUT_AFTER_S = 2.0
+"""Firmware watchdog: a setpoint older than this cuts the motors and locks thrust."""
+
+
+def _per_drone(value: npt.ArrayLike, n: int, name: str, width: int | None = None) -> Array:
+    """Broadcast a scalar or per-drone value to (n,) or (n, width), as a float copy."""
+    shape = (n,) if width is None else (n, width)
+    try:
+        arr = np.array(np.broadcast_to(np.asarray(value, dtype=float), shape))
+    except ValueError as exc:
+        raise ValueError(f"SimFleet: {name} must broadcast to {shape}, got {value!r}") from exc
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"SimFleet: {name} must be finite, got {value!r}")
+    return arr
+
+
+@dataclass
+class Commands:
+    """Setpoints delivered to the fleet at the start of a step.
+
+    Attributes
+    ----------
+    fresh : (n,) bool, True for drones that received a setpoint this step; the other rows
+        are ignored (those drones keep their previous setpoint, which keeps ageing).
+    thrust_mps2 : (n,) commanded normalized thrust (m/s^2). Exactly 0 unlocks thrust.
+    roll_rad, pitch_rad : (n,) commanded attitude (rad).
+    yawrate_rad_s : (n,) commanded yaw rate (rad/s), positive counter-clockwise seen from +z.
+    """
+
+    fresh: BoolArray
+    thrust_mps2: Array
+    roll_rad: Array
+    pitch_rad: Array
+    yawrate_rad_s: Array
+
+    @classmethod
+    def none(cls, n: int) -> Commands:
+        """No drone receives a setpoint."""
+        z = np.zeros(n)
+        return cls(np.zeros(n, dtype=bool), z, z.copy(), z.copy(), z.copy())
+
+    @classmethod
+    def every(
+        cls,
+        n: int,
+        thrust_mps2: npt.ArrayLike,
+        roll_rad: npt.ArrayLike = 0.0,
+        pitch_rad: npt.ArrayLike = 0.0,
+        yawrate_rad_s: npt.ArrayLike = 0.0,
+    ) -> Commands:
+        """Every drone receives the given setpoint (scalars broadcast to (n,))."""
+        b = [
+            np.array(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
+            for x in (thrust_mps2, roll_rad, pitch_rad, yawrate_rad_s)
+        ]
+        return cls(np.ones(n, dtype=bool), b[0], b[1], b[2], b[3])
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the fleet reports at time ``t_s`` (delayed by latency, position noisy).
+
+    Attributes
+    ----------
+    t_s : simulation time of the report (s).
+    pos_m : (n, 3) measured position (m).
+    vel_mps : (n, 3) measured velocity (m/s), delayed, no noise.
+    yaw_rad : (n,) measured yaw (rad) in [-pi, pi), delayed, no noise.
+    """
+
+    t_s: float
+    pos_m: Array
+    vel_mps: Array
+    yaw_rad: Array
+
+
+class SimFleet:
+    """n simulated quadcopters advanced as one batch.
+
+    Parameters
+    ----------
+    initial_pos_m : (n, 3) initial positions (m); z >= 0.
+    initial_yaw_rad : scalar or (n,) initial yaw (rad).
+    initial_thrust_mps2 : scalar or (n,) initial actual thrust (m/s^2); lets a test start a
+        drone already hovering. The drone still starts locked unless a setpoint follows.
+    thrust_max_mps2 : scalar or (n,) physical thrust limit (m/s^2), e.g.
+        ``ThrustModel.tmax_mps2``.
+    attitude_tau_s : scalar or (n,) time constant of the roll/pitch response (s), > 0.
+    thrust_tau_s : scalar or (n,) time constant of the thrust response (s), > 0.
+    wind_mps2 : (3,) or (n, 3) constant disturbance acceleration (m/s^2).
+    drag_per_s : scalar or (n,) linear drag coefficient (1/s), >= 0; 0 disables drag.
+    noise_pos_m : scalar or (n,) std of the position measurement noise (m), >= 0.
+    latency_s : scalar or (n,) measurement delay (s), >= 0.
+    max_substep_s : longest integration substep (s).
+    record_dt_s : period of the state history used for latency (s); the latency resolution.
+    seed : seed of the measurement-noise generator.
+    """
+
+    def __init__(
+        self,
+        initial_pos_m: npt.ArrayLike,
+        *,
+        initial_yaw_rad: npt.ArrayLike = 0.0,
+        initial_thrust_mps2: npt.ArrayLike = 0.0,
+        thrust_max_mps2: npt.ArrayLike = 1.45 * G_MPS2,
+        attitude_tau_s: npt.ArrayLike = 0.05,
+        thrust_tau_s: npt.ArrayLike = 0.02,
+        wind_mps2: npt.ArrayLike = 0.0,
+        drag_per_s: npt.ArrayLike = 0.0,
+        noise_pos_m: npt.ArrayLike = 0.0,
+        latency_s: npt.ArrayLike = 0.0,
+        max_substep_s: float = 1e-3,
+        record_dt_s: float = 1e-3,
+        seed: int | None = None,
+    ) -> None:
+        pos = np.array(np.atleast_2d(np.asarray(initial_pos_m, dtype=float)))
+        if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
+            raise ValueError(f"SimFleet: initial_pos_m must be (n, 3), got shape {pos.shape}")
+        if not np.all(np.isfinite(pos)) or np.any(pos[:, 2] < 0.0):
+            raise ValueError("SimFleet: initial_pos_m must be finite with z >= 0")
+        n = pos.shape[0]
+        self.n = n
+        self.t_s = 0.0
+        self.pos_m = pos
+        self.vel_mps = np.zeros((n, 3))
+        self.att_rad = np.zeros((n, 3))  # roll, pitch, yaw
+        self.att_rad[:, 2] = _wrap(_per_drone(initial_yaw_rad, n, "initial_yaw_rad"))
+        self.thrust_max_mps2 = _per_drone(thrust_max_mps2, n, "thrust_max_mps2")
+        self.thrust_mps2 = np.clip(
+            _per_drone(initial_thrust_mps2, n, "initial_thrust_mps2"), 0.0, self.thrust_max_mps2
+        )
+        self.attitude_tau_s = _per_drone(attitude_tau_s, n, "attitude_tau_s")
+        self.thrust_tau_s = _per_drone(thrust_tau_s, n, "thrust_tau_s")
+        self.wind_mps2 = _per_drone(wind_mps2, n, "wind_mps2", width=3)
+        self.drag_per_s = _per_drone(drag_per_s, n, "drag_per_s")
+        self.noise_pos_m = _per_drone(noise_pos_m, n, "noise_pos_m")
+        self.latency_s = _per_drone(latency_s, n, "latency_s")
+        for name, arr, strict in (
+            ("attitude_tau_s", self.attitude_tau_s, True),
+            ("thrust_tau_s", self.thrust_tau_s, True),
+            ("thrust_max_mps2", self.thrust_max_mps2, True),
+            ("drag_per_s", self.drag_per_s, False),
+            ("noise_pos_m", self.noise_pos_m, False),
+            ("latency_s", self.latency_s, False),
+        ):
+            if np.any(arr <= 0.0) if strict else np.any(arr < 0.0):
+                raise ValueError(f"SimFleet: {name} must be {'>' if strict else '>='} 0")
+        if not (max_substep_s > 0.0 and record_dt_s > 0.0):
+            raise ValueError("SimFleet: max_substep_s and record_dt_s must be > 0")
+        self.max_substep_s = float(max_substep_s)
+
+        # Held setpoint [thrust, roll, pitch, yawrate] and its age; a new fleet has none.
+        self.cmd = np.zeros((n, 4))
+        self.setpoint_age_s = np.full(n, np.inf)
+        self.locked = np.ones(n, dtype=bool)
+
+        self._rng = np.random.default_rng(seed)
+        self._record_dt_s = float(record_dt_s)
+        self._hist: Array | None = None
+        if np.any(self.latency_s > 0.0):
+            cap = math.ceil(float(self.latency_s.max()) / self._record_dt_s) + 3
+            self._hist = np.repeat(self._snapshot()[None], cap, axis=0)  # (cap, n, 7)
+            self._hist_t = np.full(cap, -np.inf)
+            self._hist_t[0] = self.t_s
+            self._hist_head = 1 % cap
+            self._next_record_t = self.t_s + self._record_dt_s
+
+    # -- state views ---------------------------------------------------------------------
+
+    @property
+    def leveling(self) -> BoolArray:
+        """(n,) True where the watchdog has replaced the attitude setpoint by level flight."""
+        return self.setpoint_age_s > LEVEL_AFTER_S
+
+    @property
+    def cut(self) -> BoolArray:
+        """(n,) True where the motors are off by the watchdog or the thrust lock."""
+        return (self.setpoint_age_s > CUT_AFTER_S) | self.locked
+
+    # -- dynamics ------------------------------------------------------------------------
+
+    def step(self, dt_s: float, commands: Commands | None = None) -> None:
+        """Advance every drone by dt_s seconds.
+
+        Parameters
+        ----------
+        dt_s : duration (s), > 0.
+        commands : setpoints arriving at the start of the step (rows with ``fresh`` False
+            are ignored); None means no drone receives one.
+        """
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"SimFleet.step: dt_s must be finite and > 0, got {dt_s}")
+        if commands is not None:
+            self.deliver(commands)
+        nsub = max(1, math.ceil(dt_s / self.max_substep_s - 1e-9))
+        h = dt_s / nsub
+        a_att = -np.expm1(-h / self.attitude_tau_s)
+        a_thr = -np.expm1(-h / self.thrust_tau_s)
+        for _ in range(nsub):
+            self._substep(h, a_att, a_thr)
+
+    def deliver(self, c: Commands) -> None:
+        """Setpoints arriving now, without advancing time (several packets in a row).
+
+        Raises ValueError when the arrays are not (n,) or a fresh row is not finite.
+        """
+        fresh = np.asarray(c.fresh, dtype=bool)
+        new = np.column_stack(
+            [
+                np.asarray(c.thrust_mps2, dtype=float),
+                np.asarray(c.roll_rad, dtype=float),
+                np.asarray(c.pitch_rad, dtype=float),
+                np.asarray(c.yawrate_rad_s, dtype=float),
+            ]
+        )
+        if fresh.shape != (self.n,) or new.shape != (self.n, 4):
+            raise ValueError(f"SimFleet.step: commands must hold (n,) = ({self.n},) arrays")
+        if not np.all(np.isfinite(new[fresh])):
+            raise ValueError("SimFleet.step: fresh commands must be finite")
+        self.cmd[fresh] = new[fresh]
+        self.setpoint_age_s[fresh] = 0.0
+        self.locked[fresh & (new[:, 0] == 0.0)] = False
+
+    def _substep(self, h: float, a_att: Array, a_thr: Array) -> None:
+        self.setpoint_age_s += h
+        level = self.setpoint_age_s > LEVEL_AFTER_S
+        expired = self.setpoint_age_s > CUT_AFTER_S
+        self.locked |= expired
+
+        roll_c = np.where(level, 0.0, self.cmd[:, 1])
+        pitch_c = np.where(level, 0.0, self.cmd[:, 2])
+        yawrate_c = np.where(level, 0.0, self.cmd[:, 3])
+        thrust_c = np.where(self.locked, 0.0, np.clip(self.cmd[:, 0], 0.0, self.thrust_max_mps2))
+
+        att = self.att_rad
+        att[:, 0] += (roll_c - att[:, 0]) * a_att
+        att[:, 1] += (pitch_c - att[:, 1]) * a_att
+        att[:, 2] = _wrap(att[:, 2] + yawrate_c * h)
+        self.thrust_mps2 += (thrust_c - self.thrust_mps2) * a_thr
+
+        u = np.column_stack([self.thrust_mps2, att[:, 0], att[:, 1]])
+        acc = input_map(u, att[:, 2])
+        acc += self.wind_mps2
+        acc -= self.drag_per_s[:, None] * self.vel_mps
+
+        resting = (self.pos_m[:, 2] <= 0.0) & (acc[:, 2] <= 0.0)
+        acc[resting] = 0.0
+        self.vel_mps[resting] = 0.0
+
+        self.pos_m += self.vel_mps * h + 0.5 * h * h * acc
+        self.vel_mps += acc * h
+        below = self.pos_m[:, 2] < 0.0
+        self.pos_m[below, 2] = 0.0
+        self.vel_mps[below] = 0.0
+
+        self.t_s += h
+        if self._hist is not None and self.t_s >= self._next_record_t - 1e-12:
+            self._record()
+
+    # -- measurement ---------------------------------------------------------------------
+
+    def _snapshot(self) -> Array:
+        """(n, 7) true [pos (3), vel (3), yaw] now."""
+        return np.column_stack([self.pos_m, self.vel_mps, self.att_rad[:, 2]])
+
+    def _record(self) -> None:
+        if self._hist is None:
+            return
+        self._hist[self._hist_head] = self._snapshot()
+        self._hist_t[self._hist_head] = self.t_s
+        self._hist_head = (self._hist_head + 1) % self._hist.shape[0]
+        self._next_record_t += self._record_dt_s
+        if self._next_record_t <= self.t_s:  # one step spanned several record periods
+            self._next_record_t = self.t_s + self._record_dt_s
+
+    def measure(self) -> Measurement:
+        """The fleet's measurement now: delayed by latency_s, position noise added.
+
+        Returns
+        -------
+        Measurement with arrays (n, 3), (n, 3), (n,). Each call draws fresh noise.
+        """
+        snap = self._snapshot()
+        if self._hist is not None:
+            order = np.argsort(self._hist_t, kind="stable")
+            times = self._hist_t[order]
+            target = self.t_s - self.latency_s + 1e-12
+            k = np.clip(np.searchsorted(times, target, side="right") - 1, 0, times.size - 1)
+            delayed = self._hist[order[k], np.arange(self.n)]
+            snap = np.where((self.latency_s > 0.0)[:, None], delayed, snap)
+        pos = snap[:, 0:3] + self._rng.standard_normal((self.n, 3)) * self.noise_pos_m[:, None]
+        return Measurement(
+            t_s=self.t_s, pos_m=pos, vel_mps=snap[:, 3:6].copy(), yaw_rad=snap[:, 6].copy()
+        )
+
+
+def _wrap(angle_rad: Array) -> Array:
+    """Wrap angles to [-pi, pi)."""
+    return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi

@@ -1,0 +1,369 @@
+"""Multi-parametric QP in a 2-D parameter: the explicit solution of the per-axis MPC.
+
+Pure numpy/scipy (daqp, a compiled QP solver, only to find the optimal active set at a few
+seed points). The method (spec section 9):
+
+* For an active set W with linearly independent rows (LICQ), the KKT conditions give the
+  optimizer z(xi) and the multipliers lambda(xi) as affine functions of xi. The critical
+  region is { xi : the inactive rows hold (primal), lambda(xi) >= 0 (dual) } inside the state
+  box. In 2-D it is a convex polygon, computed by clipping (``polygon.intersect_halfplanes``),
+  which drops redundant rows and labels every facet with the row that made it.
+* Exploration steps between adjacent active sets without solving a QP: across a primal facet
+  of row i the neighbour is W + {i}, across a dual facet it is W - {i} (Arnstrom and Axehill's
+  idea). The candidate is accepted only when its own region is full-dimensional and holds the
+  facet's midpoint from the far side: that is a certificate, since KKT then holds on it.
+* When that fails (degenerate facets: several rows at once, a weakly active row, LICQ lost),
+  a QP is solved at a point just across the facet, and the region is built from the optimal
+  active set there: first the strictly active rows; if that region does not hold the point,
+  all active rows; if those are dependent, the linearly independent support of a non-negative
+  least-squares multiplier (a basis in the sense of Tondel, Johansen and Bemporad 2003).
+* A pass over all facets then checks that every facet inside the feasible set is covered by
+  facets of neighbours (the adjacency); any uncovered piece seeds more exploration, so no
+  hole is left where a facet touches several neighbours.
+
+Several active sets can describe one region (weakly active rows): the first one found is
+kept and later candidates whose region is already covered are not added, so regions do not
+overlap. Slivers: a region is kept when its area exceeds ``MIN_AREA``; thinner pieces are
+left to their neighbours, whose laws agree with it on the shared facet (continuity), and
+point location treats regions as closed with a tolerance, so no state of the feasible set
+falls in a gap.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+import numpy.typing as npt
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.optimize import nnls
+
+from station.errors import SynthesisError
+from station.mpc import AxisProblem, CondensedQP
+from station.polygon import area, contains, edge_halfplanes, intersect_halfplanes, normalize_rows
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+#: regions with a smaller area (state units m * m/s) are treated as slivers and not kept
+MIN_AREA = 1e-12
+#: distance stepped across a facet for a QP seed (m or m/s): far above the clipping tolerance
+STEP = 1e-6
+#: a point counts as inside a region within this distance of it
+INSIDE_TOL = 1e-9
+#: smallest pivot ratio of the Cholesky factor of G_W H^-1 G_W' accepted as independent rows
+LICQ_TOL = 1e-7
+
+
+@dataclass
+class Region:
+    """One critical region: a convex polygon with the affine optimizer valid on it.
+
+    Attributes
+    ----------
+    active : the active set (row indices of G).
+    verts : (k, 2) counter-clockwise vertices.  A : (k, 2), b : (k,) its edges as A xi <= b.
+    labels : (k,) what made each edge: i < m primal row i, m <= c < 2m dual row c - m,
+        2m + j parameter bound j, negative: bounding box.
+    zF : (n, 2), zf : (n,) optimizer z = zF xi + zf (z[0] is the applied input).
+    """
+
+    active: tuple[int, ...]
+    verts: Array
+    A: Array
+    b: Array
+    labels: IntArray
+    zF: Array
+    zf: Array
+    area: float = 0.0
+    neighbours: set[int] = field(default_factory=set)
+
+
+class _Data:
+    """Precomputed products of the condensed QP (KKT in reduced form)."""
+
+    def __init__(self, qp: CondensedQP, box_lo: Array, box_hi: Array) -> None:
+        self.qp = qp
+        h_chol = cho_factor(qp.H)
+        self.HinvF = cho_solve(h_chol, qp.F)
+        self.HinvGt = cho_solve(h_chol, qp.G.T)
+        self.M = qp.G @ self.HinvGt
+        self.T = qp.G @ self.HinvF
+        self.m = len(qp.w)
+        self.lo = box_lo - 0.01 * (box_hi - box_lo)
+        self.hi = box_hi + 0.01 * (box_hi - box_lo)
+
+    def region(self, active: tuple[int, ...]) -> Region | None:
+        """The critical region of an active set, or None (LICQ fails, empty or flat)."""
+        qp, m = self.qp, self.m
+        w_idx = np.array(active, dtype=np.int64)
+        st = self.T + qp.S
+        if len(w_idx):
+            mww = self.M[np.ix_(w_idx, w_idx)]
+            try:
+                chol = cho_factor(mww)
+            except LinAlgError:
+                return None
+            d = np.abs(np.diag(chol[0]))
+            if d.min() < LICQ_TOL * d.max():
+                return None
+            rhs = np.column_stack([qp.w[w_idx], st[w_idx]])
+            lam = -cho_solve(chol, rhs)  # lambda(xi) = lam[:, 1:] xi + lam[:, 0]
+            mw = self.M[:, w_idx]
+            sl_lin = -st - mw @ lam[:, 1:]
+            sl_c = -qp.w - mw @ lam[:, 0]
+            zF = -(self.HinvF + self.HinvGt[:, w_idx] @ lam[:, 1:])
+            zf = -(self.HinvGt[:, w_idx] @ lam[:, 0])
+        else:
+            lam = np.empty((0, 3))
+            sl_lin, sl_c = -st, -qp.w.copy()
+            zF, zf = -self.HinvF, np.zeros(qp.H.shape[0])
+        inactive = np.setdiff1d(np.arange(m), w_idx)
+        rows = np.vstack([sl_lin[inactive], -lam[:, 1:], qp.D])
+        rhs = np.concatenate([-sl_c[inactive], lam[:, 0], qp.d])
+        labels = np.concatenate([inactive, m + w_idx, 2 * m + np.arange(len(qp.d))])
+        a_u, b_u, keep, feasible = normalize_rows(rows, rhs)
+        if not feasible:
+            return None
+        verts, elab = intersect_halfplanes(a_u, b_u, self.lo, self.hi, labels[keep])
+        ar = area(verts)
+        if ar <= MIN_AREA:
+            return None
+        a_e, b_e = edge_halfplanes(verts)
+        return Region(active, verts, a_e, b_e, elab, zF, zf, ar)
+
+    def solve(self, theta: Array) -> tuple[Array, Array] | None:
+        """Solve the QP at xi_0 = theta: (z, lambda), or None when infeasible."""
+        qp = self.qp
+        bu = qp.w + qp.S @ theta
+        z, _, flag, info = daqp.solve(qp.H, qp.F @ theta, qp.G, bu, np.full_like(bu, -1e30))
+        if flag != 1:
+            return None
+        return np.asarray(z), np.asarray(info["lam"])
+
+    def regions_at(self, theta: Array) -> list[Region]:
+        """Candidate regions from the optimal active set at theta (see the module docstring)."""
+        sol = self.solve(theta)
+        if sol is None:
+            return []
+        z, lam = sol
+        qp = self.qp
+        scale = max(1.0, float(np.abs(lam).max()))
+        strong = tuple(int(i) for i in np.flatnonzero(lam > 1e-9 * scale))
+        slack = qp.G @ z - qp.w - qp.S @ theta
+        weak = tuple(int(i) for i in np.flatnonzero(slack > -1e-9))
+        out = []
+        for cand in (strong, weak):
+            reg = self.region(cand)
+            if reg is not None and contains(reg.A, reg.b, theta[None], INSIDE_TOL)[0]:
+                return [reg]
+        # LICQ lost: the independent support of a non-negative multiplier.
+        if weak:
+            grad = qp.H @ z + qp.F @ theta
+            lam_w, _ = nnls(qp.G[list(weak)].T, -grad)
+            basis = tuple(w for w, lw in zip(weak, lam_w, strict=True) if lw > 1e-12)
+            reg = self.region(basis)
+            if reg is not None and contains(reg.A, reg.b, theta[None], INSIDE_TOL)[0]:
+                out.append(reg)
+        return out
+
+
+@dataclass
+class MPQPSolution:
+    """The regions of the explicit law and what the exploration did."""
+
+    regions: list[Region]
+    qp_solves: int
+    fast_steps: int
+    uncovered_repairs: int
+
+
+def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
+    """Compute every critical region of the per-axis MPC problem (8).
+
+    Returns
+    -------
+    MPQPSolution with the regions (adjacency in ``Region.neighbours``).
+
+    Raises
+    ------
+    SynthesisError when a seed inside the feasible set yields no region.
+    """
+    qp = problem.qp
+    data = _Data(qp, problem.box_lo, problem.box_hi)
+    fa, fb, fverts = problem.feasible_set
+    m = data.m
+    regions: list[Region] = []
+    known: set[tuple[int, ...]] = set()
+    bbox = np.empty((1 << 16, 4))
+    stats = {"qp": 0, "fast": 0}
+
+    def locate(p: Array) -> int:
+        bb = bbox[: len(regions)]
+        hit = np.flatnonzero(
+            (bb[:, 0] <= p[0] + INSIDE_TOL)
+            & (bb[:, 1] <= p[1] + INSIDE_TOL)
+            & (bb[:, 2] >= p[0] - INSIDE_TOL)
+            & (bb[:, 3] >= p[1] - INSIDE_TOL)
+        )
+        for j in hit:
+            r = regions[j]
+            if np.all(r.A @ p <= r.b + INSIDE_TOL):
+                return int(j)
+        return -1
+
+    def add(reg: Region) -> int:
+        regions.append(reg)
+        known.add(reg.active)
+        j = len(regions) - 1
+        if j >= len(bbox):
+            raise SynthesisError(f"axis {problem.axis}: more than {len(bbox)} regions")
+        bbox[j, :2] = reg.verts.min(axis=0)
+        bbox[j, 2:] = reg.verts.max(axis=0)
+        for e in range(len(reg.b)):
+            queue.append((j, e))
+        return j
+
+    def inside_feasible(p: Array) -> bool:
+        return bool(np.all(fa @ p <= fb - 1e-12))
+
+    queue: deque[tuple[int, int]] = deque()
+
+    def explore_from(theta: Array) -> None:
+        stats["qp"] += 1
+        cands = data.regions_at(theta)
+        if not cands:
+            raise SynthesisError(
+                f"axis {problem.axis}: no critical region found at xi = {theta.tolist()}"
+            )
+        if cands[0].active not in known:
+            add(cands[0])
+        drain()
+
+    def drain() -> None:
+        while queue:
+            j, e = queue.popleft()
+            src = regions[j]
+            lab = int(src.labels[e])
+            if lab < 0 or lab >= 2 * m:
+                continue  # the state box: boundary of the feasible set
+            p0, p1 = src.verts[e], src.verts[(e + 1) % len(src.verts)]
+            mid = 0.5 * (p0 + p1)
+            out = mid + STEP * src.A[e]
+            if not inside_feasible(out):
+                continue
+            k = locate(out)
+            if k >= 0:
+                src.neighbours.add(k)
+                regions[k].neighbours.add(j)
+                continue
+            cand = tuple(sorted(set(src.active) | {lab})) if lab < m else tuple(
+                i for i in src.active if i != lab - m
+            )
+            reg = None if cand in known else data.region(cand)
+            if reg is not None:
+                on_facet = contains(reg.A, reg.b, mid[None], INSIDE_TOL)[0]
+                far_side = src.A[e] @ reg.verts.mean(axis=0) > src.b[e]
+                if on_facet and far_side and contains(reg.A, reg.b, out[None], 10 * STEP)[0]:
+                    stats["fast"] += 1
+                    k = add(reg)
+                    src.neighbours.add(k)
+                    reg.neighbours.add(j)
+                    continue
+            stats["qp"] += 1
+            cands = data.regions_at(out)
+            if not cands:
+                raise SynthesisError(
+                    f"axis {problem.axis}: no critical region at xi = {out.tolist()} "
+                    "inside the feasible set"
+                )
+            reg = cands[0]
+            if reg.active in known:
+                continue
+            k = add(reg)
+            src.neighbours.add(k)
+            reg.neighbours.add(j)
+
+    start = fverts.mean(axis=0)
+    explore_from(start)
+    repairs = 0
+    for _ in range(20):
+        holes = uncovered_points(regions, fa, fb, m)
+        if not holes:
+            break
+        for p in holes:
+            if locate(p) < 0:
+                repairs += 1
+                explore_from(p)
+    return MPQPSolution(regions, stats["qp"], stats["fast"], repairs)
+
+
+def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> list[Array]:
+    """Points just across interior facets that no neighbour's facet covers.
+
+    For every edge of every region that is not on the boundary of the feasible set, the union
+    of the collinear, opposite edges of its neighbours must cover it; a gap means a region was
+    missed. Returns one point per gap, a small step across the facet.
+    """
+    if not regions:
+        return []
+    edges = []
+    for j, r in enumerate(regions):
+        k = len(r.verts)
+        for e in range(k):
+            edges.append((j, e, r.verts[e], r.verts[(e + 1) % k], r.A[e], r.b[e]))
+    holes: list[Array] = []
+    # Index edges by their line: canonical (angle, offset) sorted, neighbours grouped by tolerance.
+    normals = np.array([x[4] for x in edges])
+    offs = np.array([x[5] for x in edges])
+    ang = np.arctan2(normals[:, 1], normals[:, 0])
+    canon_ang = np.mod(ang, np.pi)
+    sign = np.where(np.abs(np.mod(ang, 2 * np.pi) - canon_ang) < 1e-9, 1.0, -1.0)
+    canon_off = offs * sign
+    order = np.lexsort((canon_off, np.round(canon_ang, 7)))
+    groups: list[list[int]] = []
+    cur: list[int] = []
+    for idx in order:
+        if cur:
+            prev = cur[-1]
+            same = abs(canon_ang[idx] - canon_ang[prev]) < 1e-7 and abs(
+                canon_off[idx] - canon_off[prev]
+            ) < 1e-7
+            if not same:
+                groups.append(cur)
+                cur = []
+        cur.append(int(idx))
+    if cur:
+        groups.append(cur)
+    for grp in groups:
+        for a_i in grp:
+            j, e, p0, p1, n, _ = edges[a_i]
+            mid = 0.5 * (p0 + p1)
+            if not np.all(fa @ (mid + STEP * n) <= fb - 1e-12):
+                continue
+            d = p1 - p0
+            length = float(np.hypot(*d))
+            if length < 1e-9:
+                continue
+            u = d / length
+            cover = []
+            for b_i in grp:
+                jj, _, q0, q1, nn, _ = edges[b_i]
+                if jj == j or n @ nn > -0.999:
+                    continue
+                s0, s1 = sorted(((q0 - p0) @ u, (q1 - p0) @ u))
+                if s1 > 1e-12 and s0 < length - 1e-12:
+                    cover.append((max(s0, 0.0), min(s1, length)))
+            cover.sort()
+            t = 0.0
+            for s0, s1 in cover:
+                if s0 > t + 1e-8:
+                    break
+                t = max(t, s1)
+            if t < length - 1e-8:
+                gap_end = min([s0 for s0, _ in cover if s0 > t + 1e-8] + [length])
+                s_gap = 0.5 * (t + gap_end)
+                holes.append(p0 + s_gap * u + STEP * n)
+    return holes

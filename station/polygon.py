@@ -1,0 +1,150 @@
+"""Convex polygons in the plane: the 2-D geometry behind the explicit laws.
+
+In a 2-D parameter space a critical region is a convex polygon, so its non-redundant facets,
+vertices and area follow from clipping rather than from one LP per constraint row (spec
+section 9). Pure numpy.
+
+A polygon is a (k, 2) array of vertices in counter-clockwise order; edge i joins vertex i to
+vertex i + 1 (mod k). Half-planes are rows ``a . x <= b``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+#: a vertex farther than this outside a half-plane counts as violating it (units of the state)
+CLIP_TOL = 1e-11
+
+
+def normalize_rows(a: Array, b: Array, zero_tol: float = 1e-12) -> tuple[Array, Array, IntArray, bool]:
+    """Scale each half-plane ``a . x <= b`` to a unit normal.
+
+    Parameters
+    ----------
+    a : (m, 2) normals.  b : (m,) offsets.
+
+    Returns
+    -------
+    a_unit : (m', 2), b_unit : (m',), keep : (m',) indices of the kept rows, feasible : bool
+        Rows with a zero normal are dropped; ``feasible`` is False when one of them reads
+        ``0 <= b`` with b < 0 (the set is empty).
+    """
+    norm = np.hypot(a[:, 0], a[:, 1])
+    zero = norm <= zero_tol
+    feasible = bool(np.all(b[zero] >= -1e-9))
+    keep = np.flatnonzero(~zero)
+    return a[keep] / norm[keep, None], b[keep] / norm[keep], keep, feasible
+
+
+def clip(verts: Array, labels: IntArray, a: Array, b: float, label: int) -> tuple[Array, IntArray]:
+    """Clip a convex polygon by one half-plane ``a . x <= b`` (Sutherland-Hodgman).
+
+    ``labels[i]`` names the constraint that generated edge i; the new edge gets ``label``.
+    Returns an empty (0, 2) polygon when nothing is left.
+    """
+    s = verts @ a - b
+    inside = s <= CLIP_TOL
+    if inside.all():
+        return verts, labels
+    if not inside.any():
+        return np.empty((0, 2)), np.empty(0, dtype=np.int64)
+    out_v: list[Array] = []
+    out_l: list[int] = []
+    k = len(verts)
+    for i in range(k):
+        j = (i + 1) % k
+        if inside[i]:
+            out_v.append(verts[i])
+            out_l.append(int(labels[i]))
+            if not inside[j]:
+                t = s[i] / (s[i] - s[j])
+                out_v.append(verts[i] + t * (verts[j] - verts[i]))
+                out_l.append(label)
+        elif inside[j]:
+            t = s[i] / (s[i] - s[j])
+            out_v.append(verts[i] + t * (verts[j] - verts[i]))
+            out_l.append(int(labels[i]))
+    v = np.array(out_v)
+    lab = np.array(out_l, dtype=np.int64)
+    # Drop vertices that coincide (a cut through a vertex) so that every edge has length.
+    d = np.hypot(*(np.roll(v, -1, axis=0) - v).T)
+    keep = d > 1e-13
+    if keep.sum() < 3:
+        return np.empty((0, 2)), np.empty(0, dtype=np.int64)
+    return v[keep], lab[keep]
+
+
+def intersect_halfplanes(
+    a: Array, b: Array, box_lo: Array, box_hi: Array, labels: IntArray | None = None
+) -> tuple[Array, IntArray]:
+    """Intersection of half-planes inside a bounding box, redundant rows never touched.
+
+    Repeatedly clips by the most violated row, so the work is proportional to the number of
+    facets of the answer, not to the number of rows: one matrix product per cut.
+
+    Parameters
+    ----------
+    a : (m, 2) unit normals.  b : (m,) offsets.  box_lo, box_hi : (2,) bounding box.
+    labels : (m,) a label per row (default: the row index). Box edges get labels -1..-4.
+
+    Returns
+    -------
+    verts : (k, 2) counter-clockwise vertices, or (0, 2) when the set is empty or flat.
+    edge_labels : (k,) the label of the row that generated each edge.
+    """
+    lab = np.arange(len(b)) if labels is None else labels
+    (x0, y0), (x1, y1) = box_lo, box_hi
+    verts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
+    elab = np.array([-1, -2, -3, -4], dtype=np.int64)
+    used = np.zeros(len(b), dtype=bool)
+    while True:
+        viol = (a @ verts.T).max(axis=1) - b
+        viol[used] = -np.inf
+        if len(viol) == 0:
+            break
+        i = int(np.argmax(viol))
+        if viol[i] <= CLIP_TOL:
+            break
+        used[i] = True
+        verts, elab = clip(verts, elab, a[i], b[i], int(lab[i]))
+        if len(verts) == 0:
+            break
+    return verts, elab
+
+
+def area(verts: Array) -> float:
+    """Area of a polygon with counter-clockwise vertices (k, 2)."""
+    if len(verts) < 3:
+        return 0.0
+    x, y = verts[:, 0], verts[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def edge_halfplanes(verts: Array) -> tuple[Array, Array]:
+    """The half-planes (unit normals) of a counter-clockwise polygon's edges: (k, 2), (k,)."""
+    d = np.roll(verts, -1, axis=0) - verts
+    n = np.column_stack([d[:, 1], -d[:, 0]])
+    n /= np.hypot(n[:, 0], n[:, 1])[:, None]
+    return n, np.einsum("ij,ij->i", n, verts)
+
+
+def contains(a: Array, b: Array, points: Array, tol: float = 1e-9) -> npt.NDArray[np.bool_]:
+    """Which of points (n, 2) satisfy every row of ``a x <= b + tol``."""
+    return np.all(points @ a.T <= b + tol, axis=1)
+
+
+def intersection_area(p: Array, q: Array) -> float:
+    """Area of the intersection of two convex polygons (counter-clockwise vertices)."""
+    if len(p) < 3 or len(q) < 3:
+        return 0.0
+    n, c = edge_halfplanes(q)
+    v, lab = p, np.zeros(len(p), dtype=np.int64)
+    for i in range(len(c)):
+        v, lab = clip(v, lab, n[i], c[i], 0)
+        if len(v) == 0:
+            return 0.0
+    return area(v)

@@ -34,7 +34,6 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 
-import daqp
 import numpy as np
 import numpy.typing as npt
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
@@ -42,7 +41,16 @@ from scipy.optimize import nnls
 
 from station.errors import SynthesisError
 from station.mpc import AxisProblem, CondensedQP
-from station.polygon import area, contains, edge_halfplanes, intersect_halfplanes, normalize_rows
+from station.online import ParametricQP
+from station.polygon import (
+    area,
+    contains,
+    edge_halfplanes,
+    intersect_halfplanes,
+    intersection_area,
+    normalize_rows,
+    subtract,
+)
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -92,6 +100,7 @@ class _Data:
         self.M = qp.G @ self.HinvGt
         self.T = qp.G @ self.HinvF
         self.m = len(qp.w)
+        self.online = ParametricQP(qp)
         self.lo = box_lo - 0.01 * (box_hi - box_lo)
         self.hi = box_hi + 0.01 * (box_hi - box_lo)
 
@@ -136,12 +145,8 @@ class _Data:
 
     def solve(self, theta: Array) -> tuple[Array, Array] | None:
         """Solve the QP at xi_0 = theta: (z, lambda), or None when infeasible."""
-        qp = self.qp
-        bu = qp.w + qp.S @ theta
-        z, _, flag, info = daqp.solve(qp.H, qp.F @ theta, qp.G, bu, np.full_like(bu, -1e30))
-        if flag != 1:
-            return None
-        return np.asarray(z), np.asarray(info["lam"])
+        res = self.online.solve(theta)
+        return (res.z, res.lam) if res.ok else None
 
     def regions_at(self, theta: Array) -> list[Region]:
         """Candidate regions from the optimal active set at theta (see the module docstring)."""
@@ -178,10 +183,14 @@ class MPQPSolution:
     qp_solves: int
     fast_steps: int
     uncovered_repairs: int
+    overlaps_removed: int = 0
 
 
-def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
+def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolution:
     """Compute every critical region of the per-axis MPC problem (8).
+
+    ``qp`` replaces the problem's own condensed QP (same parameter box and feasible set), e.g.
+    to add redundant rows that make active sets degenerate.
 
     Returns
     -------
@@ -191,14 +200,14 @@ def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
     ------
     SynthesisError when a seed inside the feasible set yields no region.
     """
-    qp = problem.qp
+    qp = problem.qp if qp is None else qp
     data = _Data(qp, problem.box_lo, problem.box_hi)
     fa, fb, fverts = problem.feasible_set
     m = data.m
     regions: list[Region] = []
     known: set[tuple[int, ...]] = set()
     bbox = np.empty((1 << 16, 4))
-    stats = {"qp": 0, "fast": 0}
+    stats = {"qp": 0, "fast": 0, "overlaps": 0}
 
     def locate(p: Array) -> int:
         bb = bbox[: len(regions)]
@@ -215,16 +224,39 @@ def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
         return -1
 
     def add(reg: Region) -> int:
-        regions.append(reg)
+        """Add a region, minus any part already covered (several active sets, one law)."""
         known.add(reg.active)
-        j = len(regions) - 1
-        if j >= len(bbox):
-            raise SynthesisError(f"axis {problem.axis}: more than {len(bbox)} regions")
-        bbox[j, :2] = reg.verts.min(axis=0)
-        bbox[j, 2:] = reg.verts.max(axis=0)
-        for e in range(len(reg.b)):
-            queue.append((j, e))
-        return j
+        pieces = [reg]
+        lo, hi = reg.verts.min(axis=0), reg.verts.max(axis=0)
+        bb = bbox[: len(regions)]
+        near = np.flatnonzero(np.all(bb[:, :2] < hi, axis=1) & np.all(bb[:, 2:] > lo, axis=1))
+        for k in near:
+            other = regions[k].verts
+            kept = []
+            for pc in pieces:
+                if intersection_area(pc.verts, other) <= MIN_AREA:
+                    kept.append(pc)
+                    continue
+                stats["overlaps"] += 1
+                for verts, lab in subtract(pc.verts, other):
+                    if area(verts) <= MIN_AREA:
+                        continue
+                    a_e, b_e = edge_halfplanes(verts)
+                    labels = _relabel(verts, lab, pc)
+                    kept.append(Region(pc.active, verts, a_e, b_e, labels, pc.zF, pc.zf,
+                                       area(verts)))  # fmt: skip
+            pieces = kept
+        first = len(regions)
+        for pc in pieces:
+            j = len(regions)
+            if j >= len(bbox):
+                raise SynthesisError(f"axis {problem.axis}: more than {len(bbox)} regions")
+            regions.append(pc)
+            bbox[j, :2] = pc.verts.min(axis=0)
+            bbox[j, 2:] = pc.verts.max(axis=0)
+            for e in range(len(pc.b)):
+                queue.append((j, e))
+        return first
 
     def inside_feasible(p: Array) -> bool:
         return bool(np.all(fa @ p <= fb - 1e-12))
@@ -248,7 +280,7 @@ def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
             src = regions[j]
             lab = int(src.labels[e])
             if lab < 0 or lab >= 2 * m:
-                continue  # the state box: boundary of the feasible set
+                continue  # the state box (boundary of the feasible set) or a known region
             p0, p1 = src.verts[e], src.verts[(e + 1) % len(src.verts)]
             mid = 0.5 * (p0 + p1)
             out = mid + STEP * src.A[e]
@@ -268,9 +300,7 @@ def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
                 far_side = src.A[e] @ reg.verts.mean(axis=0) > src.b[e]
                 if on_facet and far_side and contains(reg.A, reg.b, out[None], 10 * STEP)[0]:
                     stats["fast"] += 1
-                    k = add(reg)
-                    src.neighbours.add(k)
-                    reg.neighbours.add(j)
+                    add(reg)
                     continue
             stats["qp"] += 1
             cands = data.regions_at(out)
@@ -282,9 +312,7 @@ def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
             reg = cands[0]
             if reg.active in known:
                 continue
-            k = add(reg)
-            src.neighbours.add(k)
-            reg.neighbours.add(j)
+            add(reg)
 
     start = fverts.mean(axis=0)
     explore_from(start)
@@ -297,25 +325,27 @@ def solve_mpqp(problem: AxisProblem) -> MPQPSolution:
             if locate(p) < 0:
                 repairs += 1
                 explore_from(p)
-    return MPQPSolution(regions, stats["qp"], stats["fast"], repairs)
+    link_neighbours(regions)
+    return MPQPSolution(regions, stats["qp"], stats["fast"], repairs, stats["overlaps"])
 
 
-def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> list[Array]:
-    """Points just across interior facets that no neighbour's facet covers.
+def _relabel(verts: Array, lab: IntArray, parent: Region) -> IntArray:
+    """Labels of a piece of ``parent``: its own edges keep the parent's, cut edges get -5."""
+    out = np.full(len(verts), -5, dtype=np.int64)
+    for e in np.flatnonzero(lab == 0):
+        mid = 0.5 * (verts[e] + verts[(e + 1) % len(verts)])
+        d = np.abs(parent.A @ mid - parent.b)
+        out[e] = parent.labels[int(np.argmin(d))]
+    return out
 
-    For every edge of every region that is not on the boundary of the feasible set, the union
-    of the collinear, opposite edges of its neighbours must cover it; a gap means a region was
-    missed. Returns one point per gap, a small step across the facet.
-    """
-    if not regions:
-        return []
+
+def _edge_groups(regions: list[Region]) -> tuple[list[tuple], list[list[int]]]:
+    """All edges, grouped by the line they lie on (collinear within 1e-7)."""
     edges = []
     for j, r in enumerate(regions):
         k = len(r.verts)
         for e in range(k):
             edges.append((j, e, r.verts[e], r.verts[(e + 1) % k], r.A[e], r.b[e]))
-    holes: list[Array] = []
-    # Index edges by their line: canonical (angle, offset) sorted, neighbours grouped by tolerance.
     normals = np.array([x[4] for x in edges])
     offs = np.array([x[5] for x in edges])
     ang = np.arctan2(normals[:, 1], normals[:, 0])
@@ -337,26 +367,61 @@ def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> lis
         cur.append(int(idx))
     if cur:
         groups.append(cur)
+    return edges, groups
+
+
+def _overlaps(edges: list[tuple], a_i: int, grp: list[int]) -> list[tuple[int, float, float]]:
+    """Neighbours of edge a_i along its line: (region, start, end) in its own arc length."""
+    j, _, p0, p1, n, _ = edges[a_i]
+    d = p1 - p0
+    length = float(np.hypot(*d))
+    u = d / max(length, 1e-300)
+    out = []
+    for b_i in grp:
+        jj, _, q0, q1, nn, _ = edges[b_i]
+        if jj == j or n @ nn > -0.999:
+            continue
+        s0, s1 = sorted(((q0 - p0) @ u, (q1 - p0) @ u))
+        if s1 > 1e-9 and s0 < length - 1e-9:
+            out.append((jj, max(s0, 0.0), min(s1, length)))
+    return out
+
+
+def link_neighbours(regions: list[Region]) -> None:
+    """Set ``Region.neighbours`` from shared edges (collinear, opposite, overlapping)."""
+    for r in regions:
+        r.neighbours = set()
+    if not regions:
+        return
+    edges, groups = _edge_groups(regions)
     for grp in groups:
         for a_i in grp:
-            j, e, p0, p1, n, _ = edges[a_i]
+            for jj, _, _ in _overlaps(edges, a_i, grp):
+                regions[edges[a_i][0]].neighbours.add(jj)
+
+
+def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> list[Array]:
+    """Points just across interior facets that no neighbour's facet covers.
+
+    For every edge of every region that is not on the boundary of the feasible set, the union
+    of the collinear, opposite edges of its neighbours must cover it; a gap means a region was
+    missed. Returns one point per gap, a small step across the facet.
+    """
+    if not regions:
+        return []
+    edges, groups = _edge_groups(regions)
+    holes: list[Array] = []
+    for grp in groups:
+        for a_i in grp:
+            _, _, p0, p1, n, _ = edges[a_i]
             mid = 0.5 * (p0 + p1)
             if not np.all(fa @ (mid + STEP * n) <= fb - 1e-12):
                 continue
-            d = p1 - p0
-            length = float(np.hypot(*d))
+            length = float(np.hypot(*(p1 - p0)))
             if length < 1e-9:
                 continue
-            u = d / length
-            cover = []
-            for b_i in grp:
-                jj, _, q0, q1, nn, _ = edges[b_i]
-                if jj == j or n @ nn > -0.999:
-                    continue
-                s0, s1 = sorted(((q0 - p0) @ u, (q1 - p0) @ u))
-                if s1 > 1e-12 and s0 < length - 1e-12:
-                    cover.append((max(s0, 0.0), min(s1, length)))
-            cover.sort()
+            u = (p1 - p0) / length
+            cover = sorted((s0, s1) for _, s0, s1 in _overlaps(edges, a_i, grp))
             t = 0.0
             for s0, s1 in cover:
                 if s0 > t + 1e-8:
@@ -364,6 +429,5 @@ def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> lis
                 t = max(t, s1)
             if t < length - 1e-8:
                 gap_end = min([s0 for s0, _ in cover if s0 > t + 1e-8] + [length])
-                s_gap = 0.5 * (t + gap_end)
-                holes.append(p0 + s_gap * u + STEP * n)
+                holes.append(p0 + 0.5 * (t + gap_end) * u + STEP * n)
     return holes

@@ -148,3 +148,22 @@ def intersection_area(p: Array, q: Array) -> float:
         if len(v) == 0:
             return 0.0
     return area(v)
+
+
+def subtract(p: Array, q: Array) -> list[tuple[Array, IntArray]]:
+    """Convex pieces of p minus q (both convex, counter-clockwise).
+
+    Piece k lies beyond edge k of q and inside edges 0..k-1 of q; the edges of p keep label
+    0 and the edges cut by q get label 1. Pieces that are flat or empty are left out.
+    """
+    n, c = edge_halfplanes(q)
+    out = []
+    rest, rest_lab = p, np.zeros(len(p), dtype=np.int64)
+    for k in range(len(c)):
+        piece, lab = clip(rest, rest_lab, -n[k], -c[k], 1)
+        if len(piece) >= 3 and area(piece) > 0.0:
+            out.append((piece, lab))
+        rest, rest_lab = clip(rest, rest_lab, n[k], c[k], 1)
+        if len(rest) == 0:
+            break
+    return out

@@ -136,8 +136,9 @@ class SimFleet:
         drone already hovering. The drone still starts locked unless a setpoint follows.
     thrust_max_mps2 : scalar or (n,) physical thrust limit (m/s^2), e.g.
         ``ThrustModel.tmax_mps2``.
-    attitude_tau_s : scalar or (n,) time constant of the roll/pitch response (s), > 0.
-    thrust_tau_s : scalar or (n,) time constant of the thrust response (s), > 0.
+    attitude_tau_s : scalar or (n,) time constant of the roll/pitch response (s), >= 0
+        (0: the attitude follows its command at once).
+    thrust_tau_s : scalar or (n,) time constant of the thrust response (s), >= 0.
     wind_mps2 : (3,) or (n, 3) constant disturbance acceleration (m/s^2).
     drag_per_s : scalar or (n,) linear drag coefficient (1/s), >= 0; 0 disables drag.
     noise_pos_m : scalar or (n,) std of the position measurement noise (m), >= 0.
@@ -187,8 +188,8 @@ class SimFleet:
         self.noise_pos_m = _per_drone(noise_pos_m, n, "noise_pos_m")
         self.latency_s = _per_drone(latency_s, n, "latency_s")
         for name, arr, strict in (
-            ("attitude_tau_s", self.attitude_tau_s, True),
-            ("thrust_tau_s", self.thrust_tau_s, True),
+            ("attitude_tau_s", self.attitude_tau_s, False),
+            ("thrust_tau_s", self.thrust_tau_s, False),
             ("thrust_max_mps2", self.thrust_max_mps2, True),
             ("drag_per_s", self.drag_per_s, False),
             ("noise_pos_m", self.noise_pos_m, False),
@@ -245,8 +246,8 @@ class SimFleet:
             self.deliver(commands)
         nsub = max(1, math.ceil(dt_s / self.max_substep_s - 1e-9))
         h = dt_s / nsub
-        a_att = -np.expm1(-h / self.attitude_tau_s)
-        a_thr = -np.expm1(-h / self.thrust_tau_s)
+        a_att = _lag_gain(h, self.attitude_tau_s)
+        a_thr = _lag_gain(h, self.thrust_tau_s)
         for _ in range(nsub):
             self._substep(h, a_att, a_thr)
 
@@ -343,6 +344,12 @@ class SimFleet:
         return Measurement(
             t_s=self.t_s, pos_m=pos, vel_mps=snap[:, 3:6].copy(), yaw_rad=snap[:, 6].copy()
         )
+
+
+def _lag_gain(h_s: float, tau_s: Array) -> Array:
+    """Fraction of the gap a first-order lag closes in h_s: 1 - exp(-h/tau); 1 for tau = 0."""
+    with np.errstate(divide="ignore"):
+        return np.where(tau_s > 0.0, -np.expm1(-h_s / np.where(tau_s > 0.0, tau_s, 1.0)), 1.0)
 
 
 def _wrap(angle_rad: Array) -> Array:

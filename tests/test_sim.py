@@ -114,6 +114,13 @@ def test_new_fleet_starts_locked():
     assert fleet.pos_m[0, 2] == 0.0
 
 
+def test_zero_time_constants_follow_commands_at_once():
+    fleet = unlocked(SimFleet([[0.0, 0.0, 1.0]], attitude_tau_s=0.0, thrust_tau_s=0.0))
+    fleet.step(DT, Commands.every(1, 11.0, 0.1, -0.05, 0.0))
+    np.testing.assert_allclose(fleet.att_rad[0, :2], [0.1, -0.05], rtol=0, atol=1e-15)
+    assert fleet.thrust_mps2[0] == 11.0
+
+
 def test_thrust_is_clipped_to_the_physical_maximum():
     fleet = unlocked(SimFleet([[0.0, 0.0, 0.0]], thrust_max_mps2=12.0))
     fly(fleet, 0.5, Commands.every(1, 100.0))
@@ -166,7 +173,7 @@ def test_invalid_inputs_are_rejected():
     with pytest.raises(ValueError, match="initial_pos_m"):
         SimFleet([[0.0, 0.0, -1.0]])
     with pytest.raises(ValueError, match="attitude_tau_s"):
-        SimFleet([[0.0, 0.0, 0.0]], attitude_tau_s=0.0)
+        SimFleet([[0.0, 0.0, 0.0]], attitude_tau_s=-0.01)
     fleet = SimFleet(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="dt_s"):
         fleet.step(0.0)

@@ -1,0 +1,705 @@
+"""The cflib radio worker: one process per Crazyradio, serving the drones on that radio.
+
+Layers (the core is testable without a radio)::
+
+    setpoint_to_cflib()   pure unit conversion, Setpoint (SI) -> cflib send_setpoint arguments
+    DroneLink             per-drone logic against any object with a cflib-like ``.commander``:
+                          unlock, forward, keep-alive, safe stop; never reads the clock itself
+    CrazyflieConnection   one real cflib link: open with a timeout, log battery / estimate
+    RadioWorker           the process loop: bus <-> DroneLinks on absolute deadlines
+    main(argv)            ``python -m drones.radio --fleet FLEET.yaml [--drones a,b]``
+
+Units and signs at the cflib call (cflib ``Commander.send_setpoint(roll, pitch, yawrate,
+thrust)``, checked against cflib 0.1.34 and crazyflie-firmware's RPYT decoder and PID
+controller):
+
+* roll: degrees, passed as ``degrees(roll_rad)``. Firmware roll and ours agree (right-handed
+  about body x, positive rolls the right side down and accelerates towards -y at yaw 0).
+* pitch: degrees, passed as ``degrees(pitch_rad)`` *without* a sign change. Our pitch is the
+  right-handed one of spec eq. (2) (positive tilts the thrust towards +x). cflib packs
+  ``-pitch`` on the wire because the firmware's attitude setpoint and estimate use the
+  "legacy CF2 body coordinate system, where pitch is inverted" (its stabilizer stores
+  ``pitch = -asin(...)``, and ``crtp_commander_rpyt.c`` copies the wire pitch unchanged).
+  cflib's negation is exactly the legacy conversion, so cflib's argument is the right-handed
+  pitch: negating here as well would fly the drone backwards.
+* yaw rate: degrees per second, passed as ``-degrees(yawrate_rad_s)``. The firmware's RPYT
+  decoder negates the wire yaw rate ("legacy rate input is inverted") before its
+  right-handed controller integrates it, and cflib does not negate it: a positive cflib yaw
+  rate turns the drone clockwise seen from above, ours counter-clockwise (about +z).
+* thrust: PWM integer from :class:`drones.thrust.ThrustModel`, clipped to 10001..60000 while
+  flying, exactly 0 in the modes where the motors must be off (waiting, landed, stopped).
+
+Watchdog handling: the firmware levels after 500 ms without a setpoint and cuts and locks
+after 2 s; thrust is locked at boot and one setpoint with thrust 0 unlocks it. So a link
+unlocks on connection, resends its last setpoint whenever ``keepalive_s`` (0.1 s) passes
+without a send, and when the station has been silent for ``station_timeout_s`` (0.5 s) it
+sends ``send_stop_setpoint()`` (motors off) and from then on thrust-0 setpoints, which keep
+the drone unlocked and on the ground; when the station comes back it unlocks again and
+forwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from drones.thrust import ThrustModel
+from station.errors import ConfigError, MessageError, StationError
+from station.messages import (
+    Setpoint,
+    State,
+    Status,
+    decode,
+    drone_of_key,
+    encode,
+    setpoint_key,
+    state_key,
+    status_key,
+    worker_alive_key,
+)
+
+logger = logging.getLogger(__name__)
+
+MOTORS_OFF_MODES = frozenset({"waiting", "landed", "stopped"})
+"""Setpoint modes sent with PWM 0 (and level attitude): the motors must not spin."""
+
+KEEPALIVE_S = 0.1
+STATION_TIMEOUT_S = 0.5
+
+
+class LinkError(StationError):
+    """A Crazyflie link could not be opened (timeout, no radio, no answer)."""
+
+
+# --- conversion -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CflibSetpoint:
+    """The four arguments of cflib ``Commander.send_setpoint``, in cflib's units."""
+
+    roll_deg: float
+    pitch_deg: float
+    yawrate_deg_s: float
+    thrust_pwm: int
+
+
+UNLOCK = CflibSetpoint(0.0, 0.0, 0.0, 0)
+"""Motors off, level: the firmware's thrust unlock, also the idle keep-alive."""
+
+
+def setpoint_to_cflib(sp: Setpoint, thrust: ThrustModel) -> CflibSetpoint:
+    """Convert one station Setpoint to cflib's send_setpoint arguments (see module doc).
+
+    Parameters
+    ----------
+    sp : the setpoint, SI units (thrust m/s^2, angles rad, yaw rate rad/s).
+    thrust : the drone's thrust model (scalar mass and hover PWM).
+    """
+    if sp.mode in MOTORS_OFF_MODES:
+        return UNLOCK
+    return CflibSetpoint(
+        roll_deg=math.degrees(sp.roll_rad),
+        pitch_deg=math.degrees(sp.pitch_rad),  # cflib negates on the wire (legacy frame)
+        yawrate_deg_s=-math.degrees(sp.yawrate_rad_s),  # legacy RPYT yaw rate is inverted
+        thrust_pwm=int(thrust.pwm_from_thrust(sp.thrust_mps2)),
+    )
+
+
+# --- per-drone core ---------------------------------------------------------------------------
+
+
+class CommanderLike(Protocol):
+    """The part of ``cflib.crazyflie.commander.Commander`` a DroneLink uses."""
+
+    def send_setpoint(self, roll: float, pitch: float, yawrate: float, thrust: int) -> None: ...
+
+    def send_stop_setpoint(self) -> None: ...
+
+    def send_notify_setpoint_stop(self, remain_valid_milliseconds: int = 0) -> None: ...
+
+
+class CrazyflieLike(Protocol):
+    """Anything with a cflib-like ``commander`` (a ``cflib.crazyflie.Crazyflie`` or a fake)."""
+
+    @property
+    def commander(self) -> CommanderLike: ...
+
+
+Phase = Literal["idle", "flying", "stopped"]
+
+
+class DroneLink:
+    """Setpoint forwarding for one drone; the caller supplies the time (monotonic ns).
+
+    Phases: ``idle`` (no station setpoint yet: thrust-0 keep-alives), ``flying`` (forwarding
+    and resending the last setpoint), ``stopped`` (the station went silent: one stop setpoint,
+    then thrust-0 keep-alives). Every call returns quickly; nothing here blocks or sleeps.
+
+    Parameters
+    ----------
+    drone : drone id (the setpoint's ``drone`` field must match).
+    cf : object with ``.commander`` (cflib Crazyflie, or a test fake).
+    thrust : the drone's thrust model.
+    keepalive_s : longest interval between two sends (s); < 0.5 s, the firmware's levelling.
+    station_timeout_s : station silence after which the drone is stopped (s).
+    """
+
+    def __init__(
+        self,
+        drone: str,
+        cf: CrazyflieLike,
+        thrust: ThrustModel,
+        *,
+        keepalive_s: float = KEEPALIVE_S,
+        station_timeout_s: float = STATION_TIMEOUT_S,
+    ) -> None:
+        if not 0.0 < keepalive_s < 0.5:
+            raise ValueError(f"keepalive_s must be in (0, 0.5) s, got {keepalive_s}")
+        if station_timeout_s <= 0.0:
+            raise ValueError(f"station_timeout_s must be > 0, got {station_timeout_s}")
+        self.drone = drone
+        self.cf = cf
+        self.thrust = thrust
+        self.keepalive_ns = int(keepalive_s * 1e9)
+        self.station_timeout_ns = int(station_timeout_s * 1e9)
+        self.phase: Phase = "idle"
+        self.last: CflibSetpoint = UNLOCK
+        self.last_setpoint: Setpoint | None = None
+        self._last_send_ns: int | None = None
+        self._last_rx_ns: int | None = None
+        self._last_seq: int | None = None
+        self.sent = 0  # send_setpoint calls (resends included)
+        self.resent = 0  # of which keep-alive resends
+        self.dropped = 0  # payloads rejected: malformed, other drone, stale
+        self.stops = 0  # safe stops after station silence
+
+    def unlock(self, now_ns: int) -> None:
+        """Send the thrust unlock (one setpoint with thrust 0); call after (re)connecting."""
+        self._send(UNLOCK, now_ns)
+
+    def handle_payload(self, payload: bytes, now_ns: int) -> Setpoint | None:
+        """Decode a setpoint payload and forward it; a malformed one is dropped and counted."""
+        try:
+            sp = decode(Setpoint, payload)
+        except MessageError as exc:
+            self._drop(f"malformed setpoint: {exc}")
+            return None
+        return sp if self.on_setpoint(sp, now_ns) else None
+
+    def on_setpoint(self, sp: Setpoint, now_ns: int) -> bool:
+        """Forward a decoded setpoint at once. Returns False if it was dropped."""
+        if sp.drone != self.drone:
+            self._drop(f"setpoint for {sp.drone!r} reached the link of {self.drone!r}")
+            return False
+        fresh_station = (
+            self._last_rx_ns is None or now_ns - self._last_rx_ns > self.station_timeout_ns
+        )
+        if not fresh_station and self._last_seq is not None and sp.seq <= self._last_seq:
+            self._drop(f"stale setpoint seq {sp.seq} <= {self._last_seq}")
+            return False
+        if self.phase == "stopped":
+            self.unlock(now_ns)  # the stop may have left thrust locked: unlock before flying
+        self._last_rx_ns = now_ns
+        self._last_seq = sp.seq
+        self.last_setpoint = sp
+        self.phase = "flying"
+        self._send(setpoint_to_cflib(sp, self.thrust), now_ns)
+        return True
+
+    def tick(self, now_ns: int) -> None:
+        """Call often (>= 20 Hz): stop after station silence, resend when a send is due."""
+        if (
+            self.phase == "flying"
+            and self._last_rx_ns is not None
+            and now_ns - self._last_rx_ns > self.station_timeout_ns
+        ):
+            self.phase = "stopped"
+            self.stops += 1
+            self.last = UNLOCK
+            self.cf.commander.send_stop_setpoint()
+            self._last_send_ns = now_ns
+            logger.warning(
+                "%s: no setpoint for %.2f s: motors stopped",
+                self.drone,
+                (now_ns - self._last_rx_ns) / 1e9,
+            )
+            return
+        if self._last_send_ns is None or now_ns - self._last_send_ns >= self.keepalive_ns:
+            self.resent += 1
+            self._send(self.last, now_ns)
+
+    def shutdown(self) -> None:
+        """Motors off before the link closes (the firmware watchdog would cut them later)."""
+        self.cf.commander.send_stop_setpoint()
+        self.phase = "stopped"
+        self.last = UNLOCK
+
+    def _send(self, c: CflibSetpoint, now_ns: int) -> None:
+        self.cf.commander.send_setpoint(c.roll_deg, c.pitch_deg, c.yawrate_deg_s, c.thrust_pwm)
+        self.last = c
+        self._last_send_ns = now_ns
+        self.sent += 1
+
+    def _drop(self, why: str) -> None:
+        self.dropped += 1
+        if self.dropped & (self.dropped - 1) == 0:  # 1, 2, 4, ...: visible, never a flood
+            logger.warning("%s: dropped (%d so far): %s", self.drone, self.dropped, why)
+
+
+# --- the real cflib link ----------------------------------------------------------------------
+
+_drivers_lock = threading.Lock()
+_drivers_ready = False
+
+
+def init_drivers_once() -> None:
+    """``cflib.crtp.init_drivers()`` exactly once per process (it appends drivers per call)."""
+    global _drivers_ready
+    with _drivers_lock:
+        if not _drivers_ready:
+            import cflib.crtp
+
+            cflib.crtp.init_drivers()
+            _drivers_ready = True
+
+
+Link = Literal["connecting", "up", "lost", "closed"]
+
+
+class CrazyflieConnection:
+    """One cflib ``Crazyflie`` link with a connection timeout and on-board logging.
+
+    cflib callbacks run on cflib threads: they only store values (battery, estimate, link
+    state) under a lock; the worker loop reads them.
+
+    Parameters
+    ----------
+    uri : cflib link URI, e.g. ``radio://0/80/2M/E7E7E7E7E7``.
+    log_estimate : also log the on-board state estimate (pose_source ``onboard``).
+    crazyflie_factory : builds the ``Crazyflie`` object (tests may pass a fake).
+    """
+
+    def __init__(
+        self,
+        uri: str,
+        *,
+        log_estimate: bool = False,
+        crazyflie_factory: Callable[[], Any] | None = None,
+    ) -> None:
+        self.uri = uri
+        self.log_estimate = log_estimate
+        self._factory = crazyflie_factory
+        self._lock = threading.Lock()
+        self.cf: Any = None
+        self.link: Link = "closed"
+        self.detail = ""
+        self.battery_v: float | None = None
+        self._pose: tuple[float, float, float, float] | None = None  # x, y, z (m), yaw (deg)
+        self._vel: tuple[float, float, float] | None = None
+        self._estimate_seq = 0
+        self._estimate_taken = 0
+
+    def open(self, timeout_s: float) -> None:
+        """Connect and start logging; raises LinkError after ``timeout_s`` without success.
+
+        cflib's ``open_link`` has no timeout and can block forever against a silent link, so
+        the link is opened from a helper thread and abandoned (closed) on timeout.
+        """
+        if self._factory is None:
+            init_drivers_once()
+            from cflib.crazyflie import Crazyflie
+
+            cf = Crazyflie(rw_cache=None)
+        else:
+            cf = self._factory()
+        done = threading.Event()
+        failure: list[str] = []
+        with self._lock:
+            self.cf = cf
+            self.link = "connecting"
+            self.detail = f"connecting to {self.uri}"
+
+        def connected(uri: str) -> None:
+            done.set()
+
+        def failed(uri: str, msg: str) -> None:
+            failure.append(str(msg))
+            done.set()
+
+        def lost(uri: str, msg: str) -> None:
+            with self._lock:
+                self.link = "lost"
+                self.detail = f"link lost: {msg}"
+
+        cf.connected.add_callback(connected)
+        cf.connection_failed.add_callback(failed)
+        cf.connection_lost.add_callback(lost)
+        opener = threading.Thread(
+            target=lambda: cf.open_link(self.uri), name=f"cflib-open {self.uri}", daemon=True
+        )
+        opener.start()
+        if not done.wait(timeout_s) or failure:
+            why = failure[0] if failure else f"no answer within {timeout_s:g} s"
+            with self._lock:
+                self.link = "lost"
+                self.detail = f"cannot connect to {self.uri}: {why}"
+            try:
+                cf.close_link()
+            except Exception:  # closing a half-open link may fail: the reason is the timeout
+                logger.debug("close_link after a failed open raised", exc_info=True)
+            raise LinkError(f"cannot connect to {self.uri}: {why}")
+        self._start_logging(cf)
+        with self._lock:
+            self.link = "up"
+            self.detail = ""
+
+    def _start_logging(self, cf: Any) -> None:
+        from cflib.crazyflie.log import LogConfig
+
+        battery = LogConfig(name="battery", period_in_ms=500)
+        battery.add_variable("pm.vbat", "float")
+        battery.data_received_cb.add_callback(self._on_battery)
+        configs = [battery]
+        if self.log_estimate:
+            # A log packet carries at most 26 bytes: 7 floats need two blocks.
+            pose = LogConfig(name="pose", period_in_ms=10)
+            for var in ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stabilizer.yaw"):
+                pose.add_variable(var, "float")
+            pose.data_received_cb.add_callback(self._on_pose)
+            vel = LogConfig(name="vel", period_in_ms=10)
+            for var in ("stateEstimate.vx", "stateEstimate.vy", "stateEstimate.vz"):
+                vel.add_variable(var, "float")
+            vel.data_received_cb.add_callback(self._on_vel)
+            configs += [pose, vel]
+        for conf in configs:
+            cf.log.add_config(conf)
+            conf.start()
+
+    def _on_battery(self, timestamp: int, data: dict[str, float], conf: Any) -> None:
+        with self._lock:
+            self.battery_v = float(data["pm.vbat"])
+
+    def _on_pose(self, timestamp: int, data: dict[str, float], conf: Any) -> None:
+        with self._lock:
+            self._pose = (
+                float(data["stateEstimate.x"]),
+                float(data["stateEstimate.y"]),
+                float(data["stateEstimate.z"]),
+                float(data["stabilizer.yaw"]),
+            )
+            self._estimate_seq += 1
+
+    def _on_vel(self, timestamp: int, data: dict[str, float], conf: Any) -> None:
+        with self._lock:
+            self._vel = (
+                float(data["stateEstimate.vx"]),
+                float(data["stateEstimate.vy"]),
+                float(data["stateEstimate.vz"]),
+            )
+
+    def take_estimate(
+        self,
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float], float] | None:
+        """The on-board estimate (pos_m, vel_mps, yaw_rad) if a new pose arrived since last call.
+
+        ``stabilizer.yaw`` is in degrees and not inverted (only pitch is, in the legacy frame).
+        """
+        with self._lock:
+            if self._pose is None or self._estimate_seq == self._estimate_taken:
+                return None
+            self._estimate_taken = self._estimate_seq
+            x, y, z, yaw_deg = self._pose
+            vel = self._vel if self._vel is not None else (0.0, 0.0, 0.0)
+        return (x, y, z), vel, math.radians(yaw_deg)
+
+    def snapshot(self) -> tuple[Link, float | None, str]:
+        """(link, battery_v, detail) now."""
+        with self._lock:
+            return self.link, self.battery_v, self.detail
+
+    def close(self) -> None:
+        """Close the link (idempotent)."""
+        with self._lock:
+            cf, self.cf = self.cf, None
+            self.link = "closed"
+        if cf is not None:
+            try:
+                cf.close_link()
+            except Exception:
+                logger.warning("%s: close_link failed", self.uri, exc_info=True)
+
+
+# --- the worker process -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RadioDrone:
+    """What the worker needs to know about one drone (taken from the fleet file)."""
+
+    id: str
+    radio_uri: str
+    mass_kg: float
+    hover_pwm: float
+    pose_source: str = "mocap"
+
+
+class RadioWorker:
+    """Serve the drones of one Crazyradio: bus setpoints -> cflib, cflib -> Status/State.
+
+    Parameters
+    ----------
+    fleet : fleet name (key namespace).
+    worker : worker name for the liveliness token (``worker_alive_key``).
+    drones : the drones on this radio.
+    bus : an open bus (``station.bus.ZenohBus`` or ``MemoryBus``).
+    loop_hz : rate of the forwarding loop; setpoints wait at most one period.
+    status_hz : rate of Status messages per drone.
+    connect_timeout_s : bound on one connection attempt; failed drones are retried every
+        ``retry_s`` while the others fly.
+    connection_factory : builds a CrazyflieConnection-like object per drone (tests).
+    """
+
+    def __init__(
+        self,
+        fleet: str,
+        worker: str,
+        drones: Sequence[RadioDrone],
+        bus: Any,
+        *,
+        loop_hz: float = 100.0,
+        status_hz: float = 2.0,
+        connect_timeout_s: float = 10.0,
+        retry_s: float = 2.0,
+        connection_factory: Callable[[RadioDrone], Any] | None = None,
+    ) -> None:
+        if not drones:
+            raise ValueError("RadioWorker needs at least one drone")
+        self.fleet = fleet
+        self.worker = worker
+        self.drones = list(drones)
+        self.bus = bus
+        self.period_ns = int(1e9 / loop_hz)
+        self.status_period_ns = int(1e9 / status_hz)
+        self.connect_timeout_s = connect_timeout_s
+        self.retry_s = retry_s
+        factory = connection_factory or (
+            lambda d: CrazyflieConnection(d.radio_uri, log_estimate=d.pose_source == "onboard")
+        )
+        self.connections = {d.id: factory(d) for d in self.drones}
+        self.links: dict[str, DroneLink] = {}
+        self._pending_unlock: set[str] = set()
+        self._lock = threading.Lock()
+        self._seq = 0
+        self.overruns = 0
+
+    def _connect_loop(self, drone: RadioDrone, stop: threading.Event) -> None:
+        """Background: (re)connect one drone until stop; a lost link is retried."""
+        conn = self.connections[drone.id]
+        while not stop.is_set():
+            link, _, _ = conn.snapshot()
+            if link != "up":
+                try:
+                    conn.open(self.connect_timeout_s)
+                except LinkError as exc:
+                    logger.warning("%s: %s (retrying in %g s)", drone.id, exc, self.retry_s)
+                    stop.wait(self.retry_s)
+                    continue
+                with self._lock:
+                    self._pending_unlock.add(drone.id)
+            stop.wait(0.1)
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve until ``stop`` is set; then stop motors, close links, drop the token."""
+        token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
+        subs = {
+            d.id: self.bus.subscribe_latest(setpoint_key(self.fleet, d.id)) for d in self.drones
+        }
+        connectors = [
+            threading.Thread(
+                target=self._connect_loop, args=(d, stop), name=f"connect {d.id}", daemon=True
+            )
+            for d in self.drones
+        ]
+        for t in connectors:
+            t.start()
+        next_ns = time.monotonic_ns()
+        next_status_ns = next_ns
+        try:
+            while not stop.is_set():
+                now = time.monotonic_ns()
+                self._serve(subs, now)
+                if now >= next_status_ns:
+                    self._publish_status()
+                    next_status_ns += self.status_period_ns
+                next_ns += self.period_ns
+                delay = next_ns - time.monotonic_ns()
+                if delay < 0:
+                    self.overruns += 1
+                    if delay < -10 * self.period_ns:  # far behind: re-anchor, don't burst
+                        next_ns = time.monotonic_ns()
+                    continue
+                stop.wait(delay / 1e9)
+        finally:
+            for link in self.links.values():
+                link.shutdown()
+            for sub in subs.values():
+                sub.undeclare()
+            for conn in self.connections.values():
+                conn.close()
+            self._publish_status()
+            token.undeclare()
+
+    def _serve(self, subs: dict[str, Any], now: int) -> None:
+        with self._lock:
+            unlock, self._pending_unlock = self._pending_unlock, set()
+        for drone in self.drones:
+            conn = self.connections[drone.id]
+            if drone.id in unlock:
+                link = self.links.get(drone.id)
+                if link is None:
+                    link = DroneLink(drone.id, conn.cf, ThrustModel(drone.mass_kg, drone.hover_pwm))
+                    self.links[drone.id] = link
+                link.cf = conn.cf
+                link.unlock(now)
+            link = self.links.get(drone.id)
+            payloads = subs[drone.id].take()
+            if link is None:
+                continue  # not connected yet: the setpoints would have nowhere to go
+            for key, payload in payloads.items():
+                try:
+                    target = drone_of_key(key)
+                except MessageError:
+                    target = None
+                if target != drone.id:
+                    link._drop(f"payload on unexpected key {key!r}")
+                    continue
+                link.handle_payload(payload, now)
+            link.tick(now)
+            estimate = conn.take_estimate() if drone.pose_source == "onboard" else None
+            if estimate is not None:
+                pos, vel, yaw = estimate
+                self._seq += 1
+                msg = State(
+                    seq=self._seq,
+                    stamp_ns=time.time_ns(),
+                    drone=drone.id,
+                    pos_m=pos,
+                    vel_mps=vel,
+                    yaw_rad=yaw,
+                )
+                self.bus.publish(state_key(self.fleet, drone.id), encode(msg))
+
+    def _publish_status(self) -> None:
+        for drone in self.drones:
+            link_state, battery, detail = self.connections[drone.id].snapshot()
+            link = self.links.get(drone.id)
+            if link is not None:
+                counters = f"phase={link.phase} dropped={link.dropped} stops={link.stops}"
+                detail = f"{detail}; {counters}" if detail else counters
+            if battery is not None and not np.isfinite(battery):
+                battery = None
+            self._seq += 1
+            msg = Status(
+                seq=self._seq,
+                stamp_ns=time.time_ns(),
+                drone=drone.id,
+                link=link_state,
+                battery_v=battery,
+                detail=detail[:200],
+            )
+            self.bus.publish(status_key(self.fleet, drone.id), encode(msg))
+
+
+# --- CLI --------------------------------------------------------------------------------------
+
+
+def radio_index(uri: str) -> int | None:
+    """The Crazyradio index of a ``radio://<index>/...`` URI, else None."""
+    if not uri.startswith("radio://"):
+        return None
+    head = uri[len("radio://") :].split("/", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def load_radio_drones(path: str, wanted: Sequence[str] | None) -> tuple[str, Any, list[RadioDrone]]:
+    """(fleet name, worker ZenohSettings, Crazyflie drones) from a fleet file.
+
+    Raises ``ConfigError`` (a StationError) for a bad file or an unknown/non-crazyflie id.
+    """
+    from station.config import CrazyflieDrone, load_fleet
+
+    fleet = load_fleet(path)
+    drones = []
+    for d in fleet.drones:
+        if not isinstance(d, CrazyflieDrone):
+            continue
+        if wanted is None or d.id in wanted:
+            drones.append(
+                RadioDrone(
+                    id=d.id,
+                    radio_uri=d.radio_uri,
+                    mass_kg=d.mass_kg,
+                    hover_pwm=d.hover_pwm,
+                    pose_source=d.pose_source,
+                )
+            )
+    missing = sorted(set(wanted or ()) - {d.id for d in drones})
+    if missing:
+        raise ConfigError(f"{path}: drones: no crazyflie drone with id {missing}")
+    if not drones:
+        raise ConfigError(f"{path}: drones: no crazyflie drone to serve")
+    return fleet.name, fleet.zenoh.client_of(), drones
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m drones.radio --fleet FLEET.yaml [--drones a,b] [--worker NAME]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m drones.radio",
+        description="Serve the Crazyflies of one Crazyradio (one process per radio).",
+    )
+    parser.add_argument("--fleet", required=True, help="fleet YAML file")
+    parser.add_argument("--drones", help="comma-separated drone ids (default: all crazyflies)")
+    parser.add_argument("--worker", help="worker name (default: radio<index>)")
+    parser.add_argument("--connect-timeout", type=float, default=10.0, help="seconds")
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
+    try:
+        wanted = args.drones.split(",") if args.drones else None
+        fleet_name, zenoh_settings, drones = load_radio_drones(args.fleet, wanted)
+        radios = {radio_index(d.radio_uri) for d in drones}
+        if len(radios) > 1:
+            raise ConfigError(
+                f"drones {[d.id for d in drones]} use several radios: one process per "
+                "Crazyradio, select the drones of one radio with --drones"
+            )
+        index = radios.pop()
+        worker = args.worker or (f"radio{index}" if index is not None else "radio")
+        from station.bus import ZenohBus
+
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        with ZenohBus(zenoh_settings) as bus:
+            RadioWorker(
+                fleet_name, worker, drones, bus, connect_timeout_s=args.connect_timeout
+            ).run(stop)
+    except StationError as exc:
+        print(f"radio worker: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,419 @@
+"""The radio worker's core against fake Crazyflies (no radio here) and the thrust model."""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from cflib.crazyflie.commander import Commander
+from cflib.utils.callbacks import Caller
+
+from drones.radio import (
+    UNLOCK,
+    CflibSetpoint,
+    CrazyflieConnection,
+    DroneLink,
+    LinkError,
+    RadioDrone,
+    RadioWorker,
+    radio_index,
+    setpoint_to_cflib,
+)
+from drones.thrust import PWM_MAX, PWM_MIN, ThrustModel
+from station.bus import MemoryBus
+from station.errors import ConfigError
+from station.flat import G_MPS2, inverse_map
+from station.messages import (
+    Setpoint,
+    State,
+    Status,
+    decode,
+    encode,
+    setpoint_key,
+    state_key,
+    status_key,
+    worker_alive_key,
+)
+
+MS = 1_000_000  # ns
+MODEL = ThrustModel(mass_kg=0.032, hover_pwm=42000)
+
+
+def sp(
+    seq: int = 1,
+    thrust: float = G_MPS2,
+    roll: float = 0.0,
+    pitch: float = 0.0,
+    yawrate: float = 0.0,
+    mode: str = "tracking",
+    drone: str = "cf1",
+) -> Setpoint:
+    return Setpoint(
+        seq=seq,
+        stamp_ns=seq,
+        drone=drone,
+        thrust_mps2=thrust,
+        roll_rad=roll,
+        pitch_rad=pitch,
+        yawrate_rad_s=yawrate,
+        v_mps2=(0.0, 0.0, 0.0),
+        mode=mode,
+    )
+
+
+class FakeCommander:
+    """Records the cflib Commander calls a DroneLink makes."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def send_setpoint(self, roll, pitch, yawrate, thrust) -> None:
+        # what cflib itself rejects: a non-integer or out-of-range thrust
+        assert isinstance(thrust, int) and 0 <= thrust <= 0xFFFF
+        self.calls.append(("setpoint", roll, pitch, yawrate, thrust))
+
+    def send_stop_setpoint(self) -> None:
+        self.calls.append(("stop",))
+
+    def send_notify_setpoint_stop(self, remain_valid_milliseconds=0) -> None:
+        self.calls.append(("notify", remain_valid_milliseconds))
+
+
+class FakeCrazyflie:
+    def __init__(self) -> None:
+        self.commander = FakeCommander()
+
+
+def setpoints(cf: FakeCrazyflie) -> list[tuple]:
+    return [c for c in cf.commander.calls if c[0] == "setpoint"]
+
+
+# --- thrust model ---------------------------------------------------------------------------
+
+
+def test_thrust_model_hover_pwm_gives_g_and_round_trips():
+    model = ThrustModel(mass_kg=np.array([0.03, 0.035]), hover_pwm=np.array([42000.0, 45000.0]))
+    np.testing.assert_allclose(model.thrust_from_pwm(model.hover_pwm), G_MPS2, rtol=1e-15)
+    np.testing.assert_array_equal(model.pwm_from_thrust(G_MPS2), [42000, 45000])
+    t = np.array([5.0, 12.0])
+    back = model.thrust_from_pwm(model.pwm_from_thrust(t))
+    # PWM is an integer: the round trip is exact to half a PWM step, g / hover_pwm / 2
+    np.testing.assert_allclose(back, t, atol=0.5 * G_MPS2 / 42000)
+    np.testing.assert_allclose(model.force_n(G_MPS2), [0.03 * G_MPS2, 0.035 * G_MPS2])
+
+
+def test_thrust_model_clips_to_the_pwm_range():
+    assert MODEL.pwm_from_thrust(0.0) == PWM_MIN
+    assert MODEL.pwm_from_thrust(-3.0) == PWM_MIN
+    assert MODEL.pwm_from_thrust(100.0) == PWM_MAX
+    assert MODEL.tmax_mps2 == pytest.approx(G_MPS2 * 60000 / 42000)  # 1.43 g
+    with pytest.raises(ValueError, match="finite"):
+        MODEL.pwm_from_thrust(math.nan)
+    with pytest.raises(ConfigError, match="hover_pwm"):
+        ThrustModel(mass_kg=0.03, hover_pwm=70000)
+    with pytest.raises(ConfigError, match="mass_kg"):
+        ThrustModel(mass_kg=0.0, hover_pwm=40000)
+
+
+# --- unit conversion ------------------------------------------------------------------------
+
+
+def test_conversion_degrees_pwm_and_yawrate_sign():
+    c = setpoint_to_cflib(sp(thrust=G_MPS2, roll=0.1, pitch=-0.05, yawrate=0.5), MODEL)
+    assert c.roll_deg == pytest.approx(math.degrees(0.1))
+    assert c.pitch_deg == pytest.approx(math.degrees(-0.05))
+    # RPYT yaw rate is inverted in the firmware: our counter-clockwise is cflib's negative
+    assert c.yawrate_deg_s == pytest.approx(-math.degrees(0.5))
+    assert c.thrust_pwm == 42000 and isinstance(c.thrust_pwm, int)
+    assert setpoint_to_cflib(sp(thrust=0.0), MODEL).thrust_pwm == PWM_MIN  # flying: never 0
+    assert setpoint_to_cflib(sp(thrust=50.0), MODEL).thrust_pwm == PWM_MAX
+    for mode in ("waiting", "landed", "stopped"):  # motors off, level
+        assert setpoint_to_cflib(sp(thrust=12.0, roll=0.1, mode=mode), MODEL) == UNLOCK
+
+
+class PacketSink:
+    """A cf for cflib's real Commander: keeps the packets it would put on the radio."""
+
+    def __init__(self) -> None:
+        self.packets = []
+
+    def send_packet(self, pk) -> None:
+        self.packets.append(pk)
+
+
+def test_pitch_for_forward_acceleration_reaches_the_wire_as_legacy_nose_down():
+    """+x acceleration needs positive (right-handed) pitch; the firmware's legacy frame has
+    pitch inverted, so the wire must carry a negative pitch: cflib's own negation does it."""
+    u = inverse_map([[1.0, 0.0, 0.0]], [0.0])[0]
+    assert u[2] > 0.0  # eq. (4): tilt towards +x is positive pitch
+    c = setpoint_to_cflib(sp(thrust=u[0], roll=u[1], pitch=u[2]), MODEL)
+    assert c.pitch_deg == pytest.approx(math.degrees(u[2]))  # passed through, not negated
+    sink = PacketSink()
+    Commander(sink).send_setpoint(c.roll_deg, c.pitch_deg, c.yawrate_deg_s, c.thrust_pwm)
+    roll, pitch, yawrate, thrust = struct.unpack("<fffH", bytes(sink.packets[0].data))
+    assert pitch == pytest.approx(-math.degrees(u[2]), rel=1e-6)  # float32 on the wire
+    assert thrust == c.thrust_pwm
+
+
+# --- DroneLink ------------------------------------------------------------------------------
+
+
+def test_unlock_sends_one_zero_thrust_setpoint_first():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    link.unlock(0)
+    link.on_setpoint(sp(), 1 * MS)
+    assert cf.commander.calls[0] == ("setpoint", 0.0, 0.0, 0.0, 0)
+    assert cf.commander.calls[1][4] == 42000
+
+
+def test_keepalive_resends_the_last_setpoint_at_10_hz_at_least():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    link.unlock(0)
+    link.on_setpoint(sp(roll=0.05), 0)
+    sends_ns = []
+    for t in range(1, 450):  # 1 ms ticks up to 0.449 s: the station is late, not gone
+        n = len(cf.commander.calls)
+        link.tick(t * MS)
+        if len(cf.commander.calls) > n:
+            sends_ns.append(t * MS)
+    assert len(sends_ns) == 4 and link.resent == 4  # at 100, 200, 300, 400 ms
+    assert np.all(np.diff([0, *sends_ns]) <= 100 * MS)
+    for call in cf.commander.calls[1:]:
+        assert call == ("setpoint", pytest.approx(math.degrees(0.05)), 0.0, -0.0, 42000)
+
+
+def test_idle_link_keeps_the_drone_unlocked_with_motors_off():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    link.unlock(0)
+    for t in range(1, 2001, 10):  # 2 s without a station: thrust-0 keep-alives only
+        link.tick(t * MS)
+    assert len(setpoints(cf)) >= 20
+    assert all(c[4] == 0 for c in setpoints(cf))
+    assert ("stop",) not in cf.commander.calls
+
+
+def test_safe_stop_after_station_silence_then_resume_unlocks_first():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    link.unlock(0)
+    link.on_setpoint(sp(seq=1, thrust=11.0), 0)
+    for t in range(1, 1001):
+        link.tick(t * MS)
+    stops = [i for i, c in enumerate(cf.commander.calls) if c == ("stop",)]
+    assert len(stops) == 1 and link.stops == 1 and link.phase == "stopped"
+    stop_at = stops[0]
+    before, after = cf.commander.calls[:stop_at], cf.commander.calls[stop_at + 1 :]
+    assert all(c[4] > 0 for c in before[1:])  # flying until the stop
+    assert after and all(c == ("setpoint", 0.0, 0.0, 0.0, 0) for c in after)  # then off
+    # the station returns (restarted: its seq starts again at 0)
+    n = len(cf.commander.calls)
+    assert link.on_setpoint(sp(seq=0, thrust=11.0), 1100 * MS)
+    assert cf.commander.calls[n] == ("setpoint", 0.0, 0.0, 0.0, 0)  # unlock
+    assert cf.commander.calls[n + 1][4] == MODEL.pwm_from_thrust(11.0)
+    assert link.phase == "flying"
+
+
+def test_stop_timing_is_half_a_second_after_the_last_setpoint():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    link.on_setpoint(sp(), 0)
+    link.tick(500 * MS)
+    assert link.phase == "flying"
+    link.tick(501 * MS)
+    assert link.phase == "stopped"
+
+
+def test_malformed_foreign_and_stale_setpoints_are_dropped_and_counted():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    assert link.handle_payload(encode(sp(seq=5)), 0) is not None
+    n = len(cf.commander.calls)
+    bad = [
+        b"not json",
+        b'{"v": 1}',
+        encode(sp(seq=6)).replace(b'"thrust_mps2":9.81', b'"thrust_mps2":NaN'),
+        encode(sp(seq=7)).replace(b'"v":1', b'"v":2'),
+        encode(sp(seq=8, drone="cf2")),
+        encode(sp(seq=5)),  # stale: not newer than the last accepted
+        b"",
+    ]
+    for payload in bad:
+        assert link.handle_payload(payload, 10 * MS) is None
+    assert link.dropped == len(bad)
+    assert len(cf.commander.calls) == n  # nothing reached the drone
+    assert link.handle_payload(encode(sp(seq=9, thrust=12.0)), 20 * MS) is not None
+    assert cf.commander.calls[-1][4] == MODEL.pwm_from_thrust(12.0)
+
+
+def test_shutdown_stops_the_motors():
+    cf = FakeCrazyflie()
+    link = DroneLink("cf1", cf, MODEL)
+    link.on_setpoint(sp(), 0)
+    link.shutdown()
+    assert cf.commander.calls[-1] == ("stop",)
+
+
+# --- connection timeout ---------------------------------------------------------------------
+
+
+class SilentCrazyflie:
+    """A cflib-like Crazyflie whose open_link never gets an answer (a silent link)."""
+
+    def __init__(self) -> None:
+        self.connected = Caller()
+        self.connection_failed = Caller()
+        self.connection_lost = Caller()
+        self.commander = FakeCommander()
+        self.closed = threading.Event()
+
+    def open_link(self, uri: str) -> None:
+        self.closed.wait(30.0)  # blocks like cflib against a silent radio
+
+    def close_link(self) -> None:
+        self.closed.set()
+
+
+def test_open_link_is_bounded_by_a_timeout():
+    cf = SilentCrazyflie()
+    conn = CrazyflieConnection("radio://0/80/2M/E7E7E7E7E7", crazyflie_factory=lambda: cf)
+    t0 = time.monotonic()
+    with pytest.raises(LinkError, match="no answer within 0.3 s"):
+        conn.open(0.3)
+    assert time.monotonic() - t0 < 2.0
+    assert cf.closed.is_set()  # the half-open link was closed
+    assert conn.snapshot()[0] == "lost"
+
+
+def test_connection_failure_is_reported():
+    class Failing(SilentCrazyflie):
+        def open_link(self, uri: str) -> None:
+            self.connection_failed.call(uri, "Too many packets lost")
+
+    conn = CrazyflieConnection("radio://0/80/2M/E7", crazyflie_factory=Failing)
+    with pytest.raises(LinkError, match="Too many packets lost"):
+        conn.open(5.0)
+
+
+def test_radio_index():
+    assert radio_index("radio://0/80/2M/E7E7E7E7E7") == 0
+    assert radio_index("radio://1/80/2M") == 1
+    assert radio_index("usb://0") is None
+
+
+# --- the worker loop over an in-memory bus --------------------------------------------------
+
+
+class FakeConnection:
+    """Stands in for CrazyflieConnection: connects at once, reports a battery and a pose."""
+
+    def __init__(self, drone: RadioDrone) -> None:
+        self.cf = FakeCrazyflie()
+        self.link = "closed"
+        self.opened = threading.Event()
+        self.estimates = [((1.0, 2.0, 0.5), (0.1, 0.0, 0.0), math.radians(90.0))]
+
+    def open(self, timeout_s: float) -> None:
+        self.link = "up"
+        self.opened.set()
+
+    def snapshot(self):
+        return self.link, 3.9, ""
+
+    def take_estimate(self):
+        return self.estimates.pop() if self.estimates else None
+
+    def close(self) -> None:
+        self.link = "closed"
+
+
+def wait_for(predicate, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
+    bus = MemoryBus()
+    drones = [
+        RadioDrone("cf1", "radio://0/80/2M/E7E7E7E701", 0.032, 42000, pose_source="onboard"),
+        RadioDrone("cf2", "radio://0/80/2M/E7E7E7E702", 0.032, 40000),
+    ]
+    conns: dict[str, FakeConnection] = {}
+
+    def factory(d: RadioDrone) -> FakeConnection:
+        conns[d.id] = FakeConnection(d)
+        return conns[d.id]
+
+    status = bus.subscribe_latest(status_key("lab", "*"))
+    states = bus.subscribe_latest(state_key("lab", "*"))
+    alive: list[tuple[str, bool]] = []
+    bus.watch_liveliness(worker_alive_key("lab", "*"), lambda k, a: alive.append((k, a)))
+    worker = RadioWorker("lab", "radio0", drones, bus, connection_factory=factory)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, args=(stop,))
+    thread.start()
+    try:
+        assert wait_for(lambda: len(conns) == 2 and all(c.opened.is_set() for c in conns.values()))
+        assert wait_for(lambda: "cf1" in worker.links and "cf2" in worker.links)
+        got = states.take()
+        assert wait_for(lambda: got.update(states.take()) or state_key("lab", "cf1") in got)
+        st = decode(State, got[state_key("lab", "cf1")])
+        assert st.pos_m == (1.0, 2.0, 0.5) and st.yaw_rad == pytest.approx(math.pi / 2)
+        assert state_key("lab", "cf2") not in got  # mocap drone: the station has its pose
+
+        bus.publish(setpoint_key("lab", "cf1"), encode(sp(seq=1, thrust=G_MPS2)))
+        bus.publish(setpoint_key("lab", "cf2"), b"garbage")
+        cf1, cf2 = conns["cf1"].cf.commander, conns["cf2"].cf.commander
+        assert wait_for(lambda: any(c[0] == "setpoint" and c[4] == 42000 for c in cf1.calls))
+        assert wait_for(lambda: worker.links["cf2"].dropped == 1)
+        assert cf1.calls[0] == ("setpoint", 0.0, 0.0, 0.0, 0)  # unlocked on connection
+        assert all(c[4] == 0 for c in cf2.calls if c[0] == "setpoint")
+
+        seen: dict[str, bytes] = {}
+        assert wait_for(lambda: seen.update(status.take()) or len(seen) == 2)
+        s1 = decode(Status, seen[status_key("lab", "cf1")])
+        assert s1.link == "up" and s1.battery_v == 3.9
+        assert wait_for(lambda: ("stop",) in cf1.calls, 2.0)  # station silent: safe stop
+    finally:
+        stop.set()
+        thread.join(5.0)
+    assert not thread.is_alive()
+    assert alive == [("swarm/lab/@alive/radio0", True), ("swarm/lab/@alive/radio0", False)]
+    final = decode(Status, status.take()[status_key("lab", "cf2")])
+    assert final.link == "closed"
+    assert conns["cf2"].cf.commander.calls[-1] == ("stop",)
+
+
+# --- hardware -------------------------------------------------------------------------------
+
+
+@pytest.mark.hardware
+def test_real_crazyflie_connects_and_reports_battery():
+    """Needs a Crazyradio and a powered Crazyflie on CF_URI (motors stay off)."""
+    uri = os.environ.get("CF_URI", "radio://0/80/2M/E7E7E7E7E7")
+    conn = CrazyflieConnection(uri)
+    conn.open(10.0)
+    try:
+        link = DroneLink("hw", conn.cf, MODEL)
+        link.unlock(time.monotonic_ns())
+        assert wait_for(lambda: conn.snapshot()[1] is not None, 5.0)
+        link_state, battery, _ = conn.snapshot()
+        assert link_state == "up" and 2.5 < battery < 4.5
+        link.shutdown()
+    finally:
+        conn.close()
+
+
+def test_cflib_setpoint_is_a_plain_value():
+    assert CflibSetpoint(1.0, 2.0, 3.0, 4) == CflibSetpoint(1.0, 2.0, 3.0, 4)

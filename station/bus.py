@@ -1,0 +1,464 @@
+"""The pub/sub seam: a small ``Bus`` protocol, a Zenoh adapter and an in-process one.
+
+Payloads are opaque bytes here (``station.messages`` encodes and decodes them); the bus never
+decodes, so a malformed payload can only fail in the consumer, and a consumer's exception never
+reaches Zenoh's threads (it is logged and counted in ``callback_errors``).
+
+    Bus (protocol)
+    ├── ZenohBus    one Zenoh session; a context manager that always closes it
+    └── MemoryBus   synchronous, in-process, same key-expression semantics (for unit tests)
+
+Topology used by the station: the station's session is a Zenoh *router* listening on
+``tcp/127.0.0.1:<port>``; each drone worker process connects to it as a *client*. Plain peers
+do not forward for each other, so the router is what lets two workers hear each other.
+Multicast and gossip scouting are always off: nothing leaves the configured endpoints.
+
+Congestion control: every publisher uses ``CongestionControl.BLOCK``. ``DROP`` (Zenoh's default)
+silently discards messages when a transmission queue is full, and a silently lost setpoint or
+command is worse than a late one. Blocking is bounded: at our rates (a few hundred bytes at
+10-100 Hz per key) the queue only fills if a peer stops reading, and such a peer is dropped
+when its lease expires (``lease_ms``, 1 s by default) or after Zenoh's ``wait_before_close``
+(5 s), whichever comes first.
+
+Logging: Zenoh's own log output goes to stdout, but only once
+``zenoh.init_log_from_env_or(level)`` has been called; this module never calls it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any, Literal, Protocol, Self
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from station.errors import StationError
+
+logger = logging.getLogger(__name__)
+
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws")
+
+SampleCallback = Callable[[str, bytes], None]
+LivelinessCallback = Callable[[str, bool], None]
+
+
+class BusError(StationError):
+    """A bus operation failed: session could not open, bad key expression, bus closed."""
+
+
+# --- settings ---------------------------------------------------------------------------------
+
+
+class ZenohSettings(BaseModel):
+    """How one process joins the Zenoh network.
+
+    ``lease_ms`` is the transport lease this session announces: a peer that hears nothing from
+    it for that long (a frozen or unplugged process) closes the link and its liveliness tokens
+    disappear. ``connect_timeout_ms`` bounds how long opening a session waits for its
+    ``connect`` endpoints (-1: wait forever); a client that cannot reach its router by then
+    fails with ``BusError``. Once connected, a lost link is retried every 200 ms.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["peer", "client", "router"] = "router"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=list)
+    lease_ms: int = Field(1000, ge=100, le=600_000)
+    connect_timeout_ms: int = Field(5000, ge=-1)
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            proto, sep, addr = endpoint.partition("/")
+            if not sep or proto not in ENDPOINT_PROTOCOLS or not addr:
+                raise ValueError(
+                    f"endpoint {endpoint!r} is not '<protocol>/<address>' with protocol one of "
+                    f"{', '.join(ENDPOINT_PROTOCOLS)} (e.g. 'tcp/127.0.0.1:7447')"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _client_connects(self) -> Self:
+        if self.mode == "client" and not self.connect:
+            raise ValueError("a client must have at least one 'connect' endpoint")
+        if self.mode == "client" and self.listen:
+            raise ValueError("a client cannot 'listen': set listen: [] or use mode peer/router")
+        return self
+
+    def client_of(self) -> ZenohSettings:
+        """Settings for a worker process that connects as a client to this (router) session."""
+        if not self.listen:
+            raise ValueError("this session listens nowhere: there is nothing to connect to")
+        return ZenohSettings(
+            mode="client",
+            listen=[],
+            connect=list(self.listen),
+            lease_ms=self.lease_ms,
+            connect_timeout_ms=self.connect_timeout_ms,
+        )
+
+
+def zenoh_config_dict(settings: ZenohSettings) -> dict[str, Any]:
+    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh."""
+    return {
+        "mode": settings.mode,
+        # Multicast scouting would send traffic off the machine; gossip would make sessions
+        # discover each other beyond the endpoints we list. Both off, always.
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": list(settings.listen)},
+        "connect": {
+            "endpoints": list(settings.connect),
+            "timeout_ms": settings.connect_timeout_ms,
+            # Zenoh's default backoff (1 s doubling to 4 s) makes a reconnect take seconds.
+            "retry": {"period_init_ms": 200, "period_max_ms": 200, "period_increase_factor": 1.0},
+        },
+        "transport": {"link": {"tx": {"lease": settings.lease_ms}}},
+    }
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A ``zenoh.Config`` for ``settings`` (multicast and gossip scouting off)."""
+    return zenoh.Config.from_json5(json.dumps(zenoh_config_dict(settings)))
+
+
+# --- handles ----------------------------------------------------------------------------------
+
+
+class Handle(Protocol):
+    def undeclare(self) -> None: ...
+
+
+class Latest:
+    """Newest payload per concrete key since the last ``take()``; filled by a subscription.
+
+    The subscription callback only stores bytes in a dict under a lock: no decoding, no
+    blocking. ``take()`` never blocks either (beyond that lock).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: dict[str, bytes] = {}
+        self._undeclare: Callable[[], None] | None = None
+        self.received = 0  # payloads stored since creation (superseded ones included)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            self._latest[key] = payload
+            self.received += 1
+
+    def take(self) -> dict[str, bytes]:
+        """Return ``{key: newest payload}`` received since the last call, and forget them."""
+        with self._lock:
+            latest, self._latest = self._latest, {}
+        return latest
+
+    def undeclare(self) -> None:
+        if self._undeclare is not None:
+            self._undeclare()
+            self._undeclare = None
+
+
+class _CallbackHandle:
+    def __init__(self, undeclare: Callable[[], None]) -> None:
+        self._undeclare: Callable[[], None] | None = undeclare
+
+    def undeclare(self) -> None:
+        if self._undeclare is not None:
+            self._undeclare()
+            self._undeclare = None
+
+
+class Bus(Protocol):
+    """Publish bytes on a key; receive them by key expression; liveliness tokens."""
+
+    def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe_latest(self, key_expr: str) -> Latest: ...
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle: ...
+
+    def declare_token(self, key: str) -> Handle: ...
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Handle: ...
+
+    def close(self) -> None: ...
+
+
+class _Guard:
+    """Runs user callbacks so that an exception is logged and counted, never propagated."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.errors = 0
+
+    def call(self, what: str, fn: Callable[..., None], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception:
+            with self._lock:
+                self.errors += 1
+                n = self.errors
+            if n & (n - 1) == 0:  # 1, 2, 4, 8...: visible, but a flood cannot flood the log
+                logger.exception("bus callback for %s failed (%d failures so far)", what, n)
+
+
+def _check_key(key: str) -> str:
+    if not isinstance(key, str) or "*" in key:
+        raise BusError(f"publish/token key must be a concrete key without wildcards: {key!r}")
+    _key_expr(key)
+    return key
+
+
+def _key_expr(key_expr: str) -> zenoh.KeyExpr:
+    try:
+        return zenoh.KeyExpr(key_expr)
+    except (zenoh.ZError, TypeError) as exc:
+        raise BusError(f"invalid key expression {key_expr!r}: {exc}") from None
+
+
+# --- Zenoh ------------------------------------------------------------------------------------
+
+
+class ZenohBus:
+    """A ``Bus`` over one Zenoh session. Use as a context manager; ``close()`` is idempotent.
+
+    Raises ``BusError`` if the session cannot be opened (e.g. a client finds no router within
+    ``connect_timeout_ms``).
+    """
+
+    def __init__(self, settings: ZenohSettings) -> None:
+        self.settings = settings
+        try:
+            self._session = zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as exc:
+            raise BusError(
+                f"cannot open Zenoh {settings.mode} session "
+                f"(listen={settings.listen}, connect={settings.connect}): {exc}"
+            ) from None
+        self._lock = threading.Lock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []
+        self._guard = _Guard()
+        self._closed = False
+
+    @property
+    def callback_errors(self) -> int:
+        """How many subscriber/liveliness callbacks raised (each was logged)."""
+        return self._guard.errors
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _alive(self) -> zenoh.Session:
+        if self._closed:
+            raise BusError("the bus is closed")
+        return self._session
+
+    def publish(self, key: str, payload: bytes) -> None:
+        """Put ``payload`` on ``key`` through a publisher declared once per key (BLOCK)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            with self._lock:
+                pub = self._publishers.get(key)
+                if pub is None:
+                    session = self._alive()
+                    pub = session.declare_publisher(
+                        _check_key(key),
+                        encoding=zenoh.Encoding.APPLICATION_JSON,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                    )
+                    self._publishers[key] = pub
+        try:
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"publish on {key!r} failed: {exc}") from None
+
+    def subscribe_latest(self, key_expr: str) -> Latest:
+        """Keep the newest payload per concrete key matching ``key_expr`` (see ``Latest``)."""
+        latest = Latest()  # exists before declare: the callback may fire before it returns
+        put = latest._put
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == put_kind:
+                put(str(sample.key_expr), sample.payload.to_bytes())
+
+        sub = self._declare(lambda s: s.declare_subscriber(_key_expr(key_expr), on_sample))
+        latest._undeclare = sub.undeclare
+        return latest
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:
+        """Call ``callback(key, payload)`` on Zenoh's thread for each sample; must not block."""
+        guard = self._guard
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == put_kind:
+                guard.call(key_expr, callback, str(sample.key_expr), sample.payload.to_bytes())
+
+        sub = self._declare(lambda s: s.declare_subscriber(_key_expr(key_expr), on_sample))
+        return _CallbackHandle(sub.undeclare)
+
+    def declare_token(self, key: str) -> Handle:
+        """Declare a liveliness token; it vanishes on ``undeclare()``, close, crash or freeze."""
+        token = self._declare(lambda s: s.liveliness().declare_token(_check_key(key)))
+        return _CallbackHandle(token.undeclare)
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Handle:
+        """Call ``callback(key, alive)`` per token appearing/disappearing, existing ones too."""
+        guard = self._guard
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            guard.call(key_expr, callback, str(sample.key_expr), sample.kind == put_kind)
+
+        sub = self._declare(
+            lambda s: s.liveliness().declare_subscriber(
+                _key_expr(key_expr), on_sample, history=True
+            )
+        )
+        return _CallbackHandle(sub.undeclare)
+
+    def _declare(self, declare: Callable[[zenoh.Session], Any]) -> Any:
+        with self._lock:
+            session = self._alive()
+            try:
+                obj = declare(session)
+            except zenoh.ZError as exc:
+                raise BusError(str(exc)) from None
+            self._declared.append(obj)  # keep a reference for the session's lifetime
+            return obj
+
+    def close(self) -> None:
+        """Close the session: every publisher, subscriber and token goes with it."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._publishers.clear()
+            self._declared.clear()
+        self._session.close()
+
+
+# --- in-process -------------------------------------------------------------------------------
+
+
+class MemoryBus:
+    """An in-process ``Bus``: one instance is the whole network.
+
+    Delivery is synchronous, on the publisher's thread, to every matching subscription (the
+    publisher's own included, as in Zenoh). Key expressions follow Zenoh's rules exactly
+    (matching is delegated to ``zenoh.KeyExpr``, which needs no session).
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subs: dict[int, tuple[zenoh.KeyExpr, SampleCallback]] = {}
+        self._watchers: dict[int, tuple[zenoh.KeyExpr, LivelinessCallback]] = {}
+        self._tokens: dict[int, str] = {}
+        self._next_id = 0
+        self._guard = _Guard()
+        self._closed = False
+        self.published: dict[str, int] = {}  # messages published per key (for tests)
+
+    @property
+    def callback_errors(self) -> int:
+        return self._guard.errors
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _new_id(self) -> int:
+        if self._closed:
+            raise BusError("the bus is closed")
+        self._next_id += 1
+        return self._next_id
+
+    def publish(self, key: str, payload: bytes) -> None:
+        _check_key(key)
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise BusError(f"payload must be bytes, not {type(payload).__name__}")
+        payload = bytes(payload)
+        with self._lock:
+            if self._closed:
+                raise BusError("the bus is closed")
+            self.published[key] = self.published.get(key, 0) + 1
+            targets = [cb for ke, cb in self._subs.values() if ke.intersects(key)]
+        for cb in targets:
+            self._guard.call(key, cb, key, payload)
+
+    def subscribe_latest(self, key_expr: str) -> Latest:
+        latest = Latest()
+        handle = self._add_sub(key_expr, latest._put)
+        latest._undeclare = handle.undeclare
+        return latest
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:
+        return self._add_sub(key_expr, callback)
+
+    def _add_sub(self, key_expr: str, callback: SampleCallback) -> Handle:
+        ke = _key_expr(key_expr)
+        with self._lock:
+            sid = self._new_id()
+            self._subs[sid] = (ke, callback)
+        return _CallbackHandle(lambda: self._drop(self._subs, sid))
+
+    def declare_token(self, key: str) -> Handle:
+        _check_key(key)
+        with self._lock:
+            tid = self._new_id()
+            already_alive = key in self._tokens.values()
+            self._tokens[tid] = key
+            watchers = [cb for ke, cb in self._watchers.values() if ke.intersects(key)]
+            if already_alive:
+                watchers = []  # Zenoh aggregates tokens per key: one alive event only
+        for cb in watchers:
+            self._guard.call(key, cb, key, True)
+        return _CallbackHandle(lambda: self._undeclare_token(tid))
+
+    def _undeclare_token(self, tid: int) -> None:
+        with self._lock:
+            key = self._tokens.pop(tid, None)
+            if key is None or key in self._tokens.values():
+                return  # another token on the same key keeps it alive, as in Zenoh
+            watchers = [cb for ke, cb in self._watchers.values() if ke.intersects(key)]
+        for cb in watchers:
+            self._guard.call(key, cb, key, False)
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Handle:
+        ke = _key_expr(key_expr)
+        with self._lock:
+            wid = self._new_id()
+            self._watchers[wid] = (ke, callback)
+            existing = sorted({k for k in self._tokens.values() if ke.intersects(k)})
+        for key in existing:
+            self._guard.call(key_expr, callback, key, True)
+        return _CallbackHandle(lambda: self._drop(self._watchers, wid))
+
+    def _drop(self, table: dict[int, Any], entry_id: int) -> None:
+        with self._lock:
+            table.pop(entry_id, None)
+
+    def close(self) -> None:
+        """Undeclare everything; watchers are told that the remaining tokens died."""
+        with self._lock:
+            if self._closed:
+                return
+            tokens = list(self._tokens)
+        for tid in tokens:
+            self._undeclare_token(tid)
+        with self._lock:
+            self._closed = True
+            self._subs.clear()
+            self._watchers.clear()

@@ -70,7 +70,7 @@ class ExplicitLaw:
         neighbours: Sequence[set[int]],
         box_lo: Array,
         box_hi: Array,
-        cells_per_region: int = 64,
+        cells_per_region: int = 512,
     ) -> ExplicitLaw:
         """Pack regions into arrays and build the point-location grid.
 
@@ -296,39 +296,45 @@ def _build_grid(
 ) -> tuple[IntArray, IntArray]:
     """Per cell: the one region that covers it, none, or the list of regions that touch it."""
     nx, ny = int(shape[0]), int(shape[1])
-    touching: list[list[int]] = [[] for _ in range(nx * ny)]
+    touch_cell, touch_reg = [], []
     covering = np.full(nx * ny, -1, dtype=np.int64)
     for r, (poly, (a, b)) in enumerate(zip(polygons, halfspaces, strict=True)):
         pmin, pmax = poly.min(axis=0), poly.max(axis=0)
         i0, j0 = np.maximum(np.floor((pmin - lo) / cell).astype(int) - 1, 0)
         i1, j1 = np.minimum(np.floor((pmax - lo) / cell).astype(int) + 1, [nx - 1, ny - 1])
+        ni, nj = i1 - i0 + 1, j1 - j0 + 1
         ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
         ii, jj = ii.ravel(), jj.ravel()
         c0 = lo + np.column_stack([ii, jj]) * cell  # (nc, 2) lower corners
-        corners = c0[:, None, :] + np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) * cell  # (nc,4,2)
-        s = corners @ a.T - b  # (nc, 4, k)
+        # the rows at the lattice of cell corners, then gathered per cell (4 corners each)
+        gx = lo[0] + np.arange(i0, i1 + 2) * cell[0]
+        gy = lo[1] + np.arange(j0, j1 + 2) * cell[1]
+        lat = (gx[:, None, None] * a[:, 0] + gy[None, :, None] * a[:, 1] - b)  # (ni+1, nj+1, k)
+        li, lj = ii - i0, jj - j0
+        s = np.stack([lat[li, lj], lat[li + 1, lj], lat[li + 1, lj + 1], lat[li, lj + 1]], axis=1)
+        del ni, nj
         # separated by a polygon edge: all four corners outside it (with the location tolerance)
         sep_edge = np.any(np.all(s > LOCATE_TOL, axis=1), axis=1)
         # separated by a cell side: the polygon's bounding box misses the cell
         sep_box = np.any((c0 > pmax + LOCATE_TOL) | (c0 + cell < pmin - LOCATE_TOL), axis=1)
-        touch = ~(sep_edge | sep_box)
-        cover = np.all(s <= -LOCATE_TOL, axis=(1, 2))
         flat = ii * ny + jj
-        for f, t, cv in zip(flat, touch, cover, strict=True):
-            if t:
-                touching[f].append(r)
-            if cv:
-                covering[f] = r
+        touch = ~(sep_edge | sep_box)
+        touch_cell.append(flat[touch])
+        touch_reg.append(np.full(int(touch.sum()), r))
+        covering[flat[np.all(s <= -LOCATE_TOL, axis=(1, 2))]] = r
+    cells = np.concatenate(touch_cell)
+    regs = np.concatenate(touch_reg)
+    keep = covering[cells] < 0  # a covered cell needs no candidate list
+    cells, regs = cells[keep], regs[keep]
+    order = np.lexsort((regs, cells))
+    cells, regs = cells[order], regs[order]
+    amb_cells, start, count = np.unique(cells, return_index=True, return_counts=True)
+    kmax = int(count.max()) if len(count) else 1
+    amb = np.full((len(amb_cells), kmax), -1, dtype=np.int32)
+    row = np.repeat(np.arange(len(amb_cells)), count)
+    col = np.arange(len(cells)) - np.repeat(start, count)
+    amb[row, col] = regs
     code = np.full(nx * ny, -1, dtype=np.int32)
-    rows: list[list[int]] = []
-    for f in range(nx * ny):
-        if covering[f] >= 0:
-            code[f] = covering[f]
-        elif touching[f]:
-            code[f] = -2 - len(rows)
-            rows.append(touching[f])
-    kmax = max((len(r) for r in rows), default=1)
-    amb = np.full((len(rows), kmax), -1, dtype=np.int32)
-    for i, r in enumerate(rows):
-        amb[i, : len(r)] = r
+    code[covering >= 0] = covering[covering >= 0]
+    code[amb_cells] = -2 - np.arange(len(amb_cells))
     return code, amb

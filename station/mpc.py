@@ -219,7 +219,12 @@ class AxisProblem:
             verts, _ = intersect_halfplanes(a_u, b_u, self.box_lo * 1.01, self.box_hi * 1.01)
             if len(verts) == 0:
                 raise InfeasibleError(f"axis {self.axis}: the MPC problem has no feasible state")
-            hk, hkv = edge_halfplanes(verts)
+            new_hk, new_hkv = edge_halfplanes(verts)
+            if new_hk.shape == hk.shape and np.allclose(new_hk, hk, atol=1e-12) and np.allclose(
+                new_hkv, hkv, atol=1e-12
+            ):
+                break  # a fixed point of the recursion: every longer horizon gives this set
+            hk, hkv = new_hk, new_hkv
         return hk, hkv, verts
 
 

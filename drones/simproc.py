@@ -1,0 +1,356 @@
+"""The simulated-drone process: one process simulates many drones of a fleet file.
+
+    python -m drones.simproc --fleet FLEET.yaml [--drones id1,id2] [--worker NAME]
+
+It connects to the station's Zenoh router as a client (``fleet.zenoh.client_of()``), declares
+the liveliness token ``swarm/<fleet>/@alive/<worker>``, subscribes to
+``swarm/<fleet>/*/setpoint`` (keeping its own drones' newest setpoints), and on absolute
+deadlines (``time.monotonic_ns``, period 1 / ``sim.state_rate_hz``):
+
+1. delivers the setpoints that arrived (after the drone's ``latency_s``: the fleet file's
+   latency delays setpoints as well as states) to the :class:`drones.sim.SimFleet`;
+2. advances the physics to the wall clock, ``sim.physics_substeps`` substeps per period;
+3. publishes one ``State`` per drone (position noise and ``latency_s`` applied by the
+   SimFleet) and, at ~2 Hz, a ``Status`` (link ``up``; ``detail`` names the watchdog state).
+
+What a simulated drone receives is what the radio worker would send: the thrust goes through
+the drone's PWM model (clipped to 10001..60000, so floored at ~0.24 g and capped at
+``60000 / hover_pwm`` g), and the modes waiting / landed / stopped mean motors off. Like the
+radio worker, a setpoint for a thrust-locked drone is preceded by the unlock (a thrust-0
+setpoint). Unlike the radio worker, nothing here resends setpoints or stops the drone when the
+station goes silent: the SimFleet's firmware watchdog levels it after 0.5 s and cuts and locks
+the motors after 2 s, which is what a real Crazyflie does when its ground link dies.
+
+Message rate: every drone publishes ``state_rate_hz`` States; encoding and publishing costs
+Python some 10-20 us per message, so 1000 drones at 100 Hz (100k msg/s) do not keep up. For
+large fleets lower ``sim.state_rate_hz`` (the station samples at 10 Hz; 20-25 Hz suffices)
+or split the fleet over several processes with ``--drones``. Overruns are counted and shown
+in the Status detail; the physics always catches up with the wall clock.
+
+Malformed setpoints are dropped and counted (Status detail), never fatal. SIGINT and SIGTERM
+close the session cleanly (token withdrawn, final Status ``closed``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from drones.radio import MOTORS_OFF_MODES
+from drones.sim import Commands, SimFleet
+from drones.thrust import ThrustModel
+from station.errors import ConfigError, MessageError, StationError
+from station.messages import (
+    Setpoint,
+    State,
+    Status,
+    decode,
+    drone_of_key,
+    encode,
+    setpoint_key,
+    state_key,
+    status_key,
+    worker_alive_key,
+)
+
+logger = logging.getLogger(__name__)
+
+STATUS_PERIOD_S = 0.5
+
+
+def sim_fleet_from_config(drones: Sequence[Any], *, max_substep_s: float, seed: int) -> SimFleet:
+    """A SimFleet for fleet-file sim drones (``station.config.SimDrone``).
+
+    Parameters
+    ----------
+    drones : n SimDrone models (id, initial_pos_m, mass_kg, hover_pwm, attitude_tau_s,
+        noise_pos_m, wind_mps2, latency_s).
+    max_substep_s : integration substep (s).
+    seed : measurement-noise seed.
+    """
+    thrust = ThrustModel(
+        mass_kg=np.array([d.mass_kg for d in drones], dtype=float),
+        hover_pwm=np.array([d.hover_pwm for d in drones], dtype=float),
+    )
+    return SimFleet(
+        np.array([d.initial_pos_m for d in drones], dtype=float),
+        thrust_max_mps2=thrust.tmax_mps2,
+        attitude_tau_s=np.array([d.attitude_tau_s for d in drones], dtype=float),
+        wind_mps2=np.array([d.wind_mps2 for d in drones], dtype=float),
+        noise_pos_m=np.array([d.noise_pos_m for d in drones], dtype=float),
+        latency_s=np.array([d.latency_s for d in drones], dtype=float),
+        max_substep_s=max_substep_s,
+        seed=seed,
+    )
+
+
+class SimWorker:
+    """Serve simulated drones over a bus in real time (see the module docstring).
+
+    Parameters
+    ----------
+    fleet : fleet name (key namespace).
+    worker : worker name of the liveliness token.
+    drones : the fleet file's SimDrone models to simulate (n >= 1).
+    bus : an open ``station.bus`` Bus.
+    state_rate_hz : States per second per drone; also the loop rate.
+    physics_substeps : integration substeps per loop period.
+    seed : measurement-noise seed.
+    """
+
+    def __init__(
+        self,
+        fleet: str,
+        worker: str,
+        drones: Sequence[Any],
+        bus: Any,
+        *,
+        state_rate_hz: float = 100.0,
+        physics_substeps: int = 10,
+        seed: int = 0,
+    ) -> None:
+        if not drones:
+            raise ValueError("SimWorker needs at least one drone")
+        self.fleet = fleet
+        self.worker = worker
+        self.ids = [d.id for d in drones]
+        self.index = {drone_id: i for i, drone_id in enumerate(self.ids)}
+        self.bus = bus
+        self.period_ns = round(1e9 / state_rate_hz)
+        self.sim = sim_fleet_from_config(
+            drones, max_substep_s=1.0 / (state_rate_hz * physics_substeps), seed=seed
+        )
+        self.thrust = ThrustModel(
+            mass_kg=np.array([d.mass_kg for d in drones], dtype=float),
+            hover_pwm=np.array([d.hover_pwm for d in drones], dtype=float),
+        )
+        self.latency_ns = np.array([round(d.latency_s * 1e9) for d in drones], dtype=np.int64)
+        self._pending: list[tuple[int, int, int, tuple[float, float, float, float]]] = []
+        self._pending_n = 0  # tie-breaker: equal due times keep arrival order
+        self._keys = [state_key(fleet, i) for i in self.ids]
+        self._status_keys = [status_key(fleet, i) for i in self.ids]
+        self._seq = 0
+        self.dropped = 0
+        self.overruns = 0
+        self.ticks = 0
+
+    # -- inputs --------------------------------------------------------------------------
+
+    def accept(self, key: str, payload: bytes, now_ns: int) -> bool:
+        """Queue one received setpoint payload; a malformed or foreign one is dropped."""
+        try:
+            drone = drone_of_key(key)
+        except MessageError:
+            return self._drop(f"setpoint on unexpected key {key!r}")
+        i = self.index.get(drone)
+        if i is None:
+            return False  # another worker's drone: not ours to count
+        try:
+            sp = decode(Setpoint, payload)
+        except MessageError as exc:
+            return self._drop(f"malformed setpoint on {key}: {exc}")
+        if sp.drone != drone:
+            return self._drop(f"setpoint for {sp.drone!r} on the key of {drone!r}")
+        if sp.mode in MOTORS_OFF_MODES:
+            cmd = (0.0, 0.0, 0.0, 0.0)
+        else:
+            # what the radio worker would send: the PWM model's floor, ceiling and step
+            thrust = float(
+                self.thrust.thrust_from_pwm(self.thrust.pwm_from_thrust(sp.thrust_mps2))[i]
+            )
+            cmd = (thrust, sp.roll_rad, sp.pitch_rad, sp.yawrate_rad_s)
+        self._pending_n += 1
+        heapq.heappush(self._pending, (now_ns + int(self.latency_ns[i]), self._pending_n, i, cmd))
+        return True
+
+    def _drop(self, why: str) -> bool:
+        self.dropped += 1
+        if self.dropped & (self.dropped - 1) == 0:  # 1, 2, 4, ...: visible, never a flood
+            logger.warning("dropped %d setpoint(s) so far; latest: %s", self.dropped, why)
+        return False
+
+    def _due_commands(self, now_ns: int) -> list[Commands]:
+        """Setpoints due by now as SimFleet deliveries: unlocks first, then the setpoints."""
+        n = self.sim.n
+        due: dict[int, tuple[float, float, float, float]] = {}
+        while self._pending and self._pending[0][0] <= now_ns:
+            _, _, i, cmd = heapq.heappop(self._pending)
+            due[i] = cmd  # several due at once: the newest wins, as on a real link
+        if not due:
+            return []
+        idx = np.fromiter(due, dtype=np.int64, count=len(due))
+        vals = np.array([due[i] for i in due], dtype=float)
+        out = []
+        relock = idx[self.sim.locked[idx]]
+        if relock.size:
+            unlock = Commands.none(n)
+            unlock.fresh[relock] = True
+            out.append(unlock)
+        c = Commands.none(n)
+        c.fresh[idx] = True
+        c.thrust_mps2[idx], c.roll_rad[idx], c.pitch_rad[idx], c.yawrate_rad_s[idx] = vals.T
+        out.append(c)
+        return out
+
+    # -- outputs -------------------------------------------------------------------------
+
+    def publish_states(self) -> None:
+        """One State per drone from the SimFleet's measurement."""
+        m = self.sim.measure()
+        stamp = time.time_ns()
+        pos, vel, yaw = m.pos_m.tolist(), m.vel_mps.tolist(), m.yaw_rad.tolist()
+        for i, drone in enumerate(self.ids):
+            self._seq += 1
+            msg = State(
+                seq=self._seq,
+                stamp_ns=stamp,
+                drone=drone,
+                pos_m=tuple(pos[i]),
+                vel_mps=tuple(vel[i]),
+                yaw_rad=yaw[i],
+            )
+            self.bus.publish(self._keys[i], encode(msg))
+
+    def watchdog_states(self) -> list[str]:
+        """Per drone: ``ok``, ``level`` (no setpoint for 0.5 s) or ``cut`` (motors off)."""
+        cut, level = self.sim.cut, self.sim.leveling
+        return ["cut" if c else "level" if lv else "ok" for c, lv in zip(cut, level, strict=True)]
+
+    def publish_status(self, link: str = "up") -> None:
+        """One Status per drone; detail: watchdog state, dropped setpoints, overruns."""
+        stamp = time.time_ns()
+        for i, wd in enumerate(self.watchdog_states()):
+            self._seq += 1
+            msg = Status(
+                seq=self._seq,
+                stamp_ns=stamp,
+                drone=self.ids[i],
+                link=link,  # type: ignore[arg-type]
+                battery_v=None,
+                detail=f"sim watchdog={wd} dropped={self.dropped} overruns={self.overruns}",
+            )
+            self.bus.publish(self._status_keys[i], encode(msg))
+
+    # -- loop ----------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve until ``stop`` is set; always withdraws the token and reports ``closed``."""
+        token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
+        latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
+        t0 = time.monotonic_ns()
+        deadline = t0
+        next_status = t0
+        status_ns = round(STATUS_PERIOD_S * 1e9)
+        try:
+            while not stop.is_set():
+                now = time.monotonic_ns()
+                for key, payload in latest.take().items():
+                    self.accept(key, payload, now)
+                for c in self._due_commands(now):
+                    self.sim.deliver(c)
+                dt_s = (deadline - t0) / 1e9 - self.sim.t_s
+                if dt_s > 0.0:
+                    self.sim.step(dt_s)
+                self.publish_states()
+                if now >= next_status:
+                    self.publish_status()
+                    next_status += status_ns
+                self.ticks += 1
+                deadline += self.period_ns
+                delay = deadline - time.monotonic_ns()
+                if delay <= 0:
+                    self.overruns += 1
+                    if delay < -5 * self.period_ns:  # far behind: skip ticks, keep sim time
+                        deadline = time.monotonic_ns()
+                    continue
+                stop.wait(delay / 1e9)
+        finally:
+            latest.undeclare()
+            try:
+                self.publish_status("closed")
+            except StationError:
+                logger.warning("could not publish the final status", exc_info=True)
+            token.undeclare()
+
+
+def select_sim_drones(fleet: Any, wanted: Sequence[str] | None) -> list[Any]:
+    """The fleet's sim drones, all or those named (ConfigError for an unknown/non-sim id)."""
+    from station.config import SimDrone
+
+    sims = [d for d in fleet.drones if isinstance(d, SimDrone)]
+    if wanted is None:
+        if not sims:
+            raise ConfigError(f"{fleet.source_path}: drones: no sim drone to simulate")
+        return sims
+    by_id = {d.id: d for d in sims}
+    missing = [w for w in wanted if w not in by_id]
+    if missing:
+        raise ConfigError(f"{fleet.source_path}: drones: no sim drone with id {missing}")
+    return [by_id[w] for w in wanted]
+
+
+def run(
+    fleet: Any,
+    drone_ids: Sequence[str] | None,
+    stop_event: threading.Event,
+    *,
+    worker: str | None = None,
+) -> None:
+    """Simulate ``drone_ids`` (None: every sim drone) of a loaded ``station.config.Fleet``."""
+    from station.bus import ZenohBus
+
+    drones = select_sim_drones(fleet, drone_ids)
+    name = worker or ("sim" if drone_ids is None else f"sim-{drones[0].id}")
+    with ZenohBus(fleet.zenoh.client_of()) as bus:
+        SimWorker(
+            fleet.name,
+            name,
+            drones,
+            bus,
+            state_rate_hz=fleet.sim.state_rate_hz,
+            physics_substeps=fleet.sim.physics_substeps,
+            seed=fleet.sim.seed,
+        ).run(stop_event)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry: parse, load the fleet file, run until SIGINT/SIGTERM. Exit 0, or 2 on error."""
+    from station.config import load_fleet
+
+    parser = argparse.ArgumentParser(
+        prog="python -m drones.simproc", description="Simulate drones of a fleet file."
+    )
+    parser.add_argument("--fleet", required=True, help="fleet YAML file")
+    parser.add_argument("--drones", help="comma-separated sim drone ids (default: all)")
+    parser.add_argument("--worker", help="worker name (default: sim, or sim-<first id>)")
+    parser.add_argument("--log-level", default="WARNING")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        fleet = load_fleet(args.fleet)
+        ids = args.drones.split(",") if args.drones else None
+        print(f"simproc: fleet {fleet.name}, drones {ids or 'all sim'}", flush=True)
+        run(fleet, ids, stop, worker=args.worker)
+    except StationError as exc:
+        print(f"simproc: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # e.g. an invalid --worker name
+        print(f"simproc: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,261 @@
+"""The simulated-drone process: its loop over an in-memory bus, then as a real process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from drones.simproc import SimWorker, select_sim_drones
+from station.bus import MemoryBus, ZenohBus
+from station.config import load_fleet, parse_fleet
+from station.errors import ConfigError
+from station.flat import G_MPS2
+from station.messages import (
+    Setpoint,
+    State,
+    Status,
+    decode,
+    encode,
+    setpoint_key,
+    state_key,
+    status_key,
+    worker_alive_key,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+MS = 1_000_000
+
+
+def fleet_doc(port: int, **sim_drone: object) -> dict:
+    drone = {"kind": "sim", "noise_pos_m": 0.0}
+    drone.update(sim_drone)
+    return {
+        "name": "simtest",
+        "zenoh": {"mode": "router", "listen": [f"tcp/127.0.0.1:{port}"], "lease_ms": 1000},
+        "mission": {
+            "trajectory": {
+                "shape": "setpoint",
+                "targets_m": {"a": [0.0, 0.0, 1.0], "b": [1.0, 0.0, 1.0]},
+            }
+        },
+        "sim": {"state_rate_hz": 100, "physics_substeps": 10},
+        "drones": [
+            {**drone, "id": "a", "initial_pos_m": [0.0, 0.0, 0.0]},
+            {**drone, "id": "b", "initial_pos_m": [1.0, 0.0, 0.0]},
+        ],
+    }
+
+
+def setpoint(drone: str, seq: int, thrust: float, mode: str = "tracking", **kw: float) -> bytes:
+    return encode(
+        Setpoint(
+            seq=seq,
+            stamp_ns=time.time_ns(),
+            drone=drone,
+            thrust_mps2=thrust,
+            roll_rad=kw.get("roll", 0.0),
+            pitch_rad=kw.get("pitch", 0.0),
+            yawrate_rad_s=0.0,
+            v_mps2=(0.0, 0.0, thrust - G_MPS2),
+            mode=mode,
+        )
+    )
+
+
+# --- the loop's parts, in memory ------------------------------------------------------------
+
+
+def worker(**sim_drone: object) -> SimWorker:
+    fleet = parse_fleet(fleet_doc(7447, **sim_drone))
+    return SimWorker("simtest", "sim", fleet.drones, MemoryBus(), state_rate_hz=100)
+
+
+def test_setpoints_reach_the_sim_through_the_pwm_model_unlock_first():
+    w = worker()
+    assert w.sim.locked.all()  # never had a setpoint
+    assert w.accept(setpoint_key("simtest", "a"), setpoint("a", 1, 1.2 * G_MPS2), 0)
+    assert w.accept(setpoint_key("simtest", "b"), setpoint("b", 1, 12.0, mode="landed"), 0)
+    deliveries = w._due_commands(0)
+    assert len(deliveries) == 2  # the unlock, then the setpoints
+    assert deliveries[0].fresh.tolist() == [True, True]
+    assert deliveries[0].thrust_mps2.tolist() == [0.0, 0.0]
+    sent = deliveries[1]
+    # 1.2 g through the 42000-PWM model: 50400 PWM, exactly 1.2 g again
+    assert sent.thrust_mps2[0] == pytest.approx(1.2 * G_MPS2, abs=G_MPS2 / 42000)
+    assert sent.thrust_mps2[1] == 0.0  # landed: motors off
+    for c in deliveries:
+        w.sim.deliver(c)
+    assert not w.sim.locked.any()
+
+
+def test_malformed_and_foreign_setpoints_are_dropped_and_counted():
+    w = worker()
+    key = setpoint_key("simtest", "a")
+    assert not w.accept(key, b"{not json", 0)
+    assert not w.accept(key, setpoint("b", 1, 9.0), 0)  # body names another drone
+    assert not w.accept("swarm/simtest/setpoint", setpoint("a", 1, 9.0), 0)  # bad key
+    assert not w.accept(setpoint_key("simtest", "zz"), b"whatever", 0)  # not ours: ignored
+    assert w.dropped == 3
+    assert w._due_commands(0) == []
+
+
+def test_setpoint_latency_delays_delivery():
+    w = worker(latency_s=0.05)
+    w.accept(setpoint_key("simtest", "a"), setpoint("a", 1, 11.0), 0)
+    assert w._due_commands(49 * MS) == []
+    assert len(w._due_commands(50 * MS)) == 2
+
+
+def test_selecting_drones():
+    fleet = parse_fleet(fleet_doc(7447))
+    assert [d.id for d in select_sim_drones(fleet, ["b"])] == ["b"]
+    with pytest.raises(ConfigError, match="nope"):
+        select_sim_drones(fleet, ["nope"])
+
+
+# --- the real process over Zenoh on loopback ------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Watch:
+    """Latest State and Status per drone and the liveliness events, with waits."""
+
+    def __init__(self, bus: ZenohBus) -> None:
+        self.cond = threading.Condition()
+        self.states: dict[str, State] = {}
+        self.status: dict[str, Status] = {}
+        self.watchdog_seen: dict[str, list[str]] = {"a": [], "b": []}
+        self.alive: dict[str, bool] = {}
+        bus.subscribe(state_key("simtest", "*"), self._on_state)
+        bus.subscribe(status_key("simtest", "*"), self._on_status)
+        bus.watch_liveliness(worker_alive_key("simtest", "*"), self._on_alive)
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        msg = decode(State, payload)
+        with self.cond:
+            self.states[msg.drone] = msg
+            self.cond.notify_all()
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        msg = decode(Status, payload)
+        wd = msg.detail.split("watchdog=")[1].split()[0]
+        with self.cond:
+            self.status[msg.drone] = msg
+            seen = self.watchdog_seen[msg.drone]
+            if not seen or seen[-1] != wd:
+                seen.append(wd)
+            self.cond.notify_all()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        with self.cond:
+            self.alive[key.rsplit("/", 1)[1]] = alive
+            self.cond.notify_all()
+
+    def wait(self, predicate, timeout_s: float, what: str) -> None:
+        with self.cond:
+            if not self.cond.wait_for(predicate, timeout_s):
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Sender:
+    """Publishes one drone's setpoint at 20 Hz from a thread until stopped."""
+
+    def __init__(self, bus: ZenohBus, drone: str, thrust: float) -> None:
+        self.bus, self.drone, self.thrust = bus, drone, thrust
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        seq = 0
+        while not self.stop.wait(0.05):
+            seq += 1
+            self.bus.publish(
+                setpoint_key("simtest", self.drone), setpoint(self.drone, seq, self.thrust)
+            )
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+
+
+@pytest.fixture
+def router_and_process(tmp_path):
+    port = free_port()
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(fleet_doc(port)))
+    fleet = load_fleet(path)
+    log = open(tmp_path / "simproc.log", "wb")  # a file, not a pipe: a full pipe would block it
+    with ZenohBus(fleet.zenoh) as bus:
+        watch = Watch(bus)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "drones.simproc", "--fleet", str(path)],
+            cwd=REPO,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        try:
+            yield bus, watch, proc
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(10.0)
+            log.close()
+
+
+@pytest.mark.integration
+def test_simproc_flies_levels_cuts_and_its_token_dies_with_it(router_and_process):
+    bus, watch, proc = router_and_process
+    watch.wait(lambda: watch.alive.get("sim") is True, 20.0, "the worker's token")
+    watch.wait(lambda: {"a", "b"} <= watch.states.keys(), 5.0, "states of both drones")
+    assert watch.states["a"].pos_m[2] == 0.0
+
+    bus.publish(setpoint_key("simtest", "a"), b"\x00garbage")  # dropped, never fatal
+    sender = Sender(bus, "a", 1.1 * G_MPS2)  # above hover: lifts off
+    try:
+        watch.wait(lambda: watch.states["a"].pos_m[2] > 0.1, 5.0, "drone a to lift off")
+        watch.wait(lambda: watch.watchdog_seen["a"][-1:] == ["ok"], 2.0, "watchdog ok")
+        assert watch.states["b"].pos_m[2] == 0.0  # no setpoints: stays on the ground
+    finally:
+        sender.close()
+    # the station went silent: level after 0.5 s, cut after 2 s, fall to the ground
+    watch.wait(lambda: watch.watchdog_seen["a"][-2:] == ["ok", "level"], 2.0, "levelling")
+    watch.wait(lambda: watch.watchdog_seen["a"][-1] == "cut", 3.0, "motor cut")
+    assert watch.watchdog_seen["a"][-3:] == ["ok", "level", "cut"]
+    watch.wait(lambda: watch.states["a"].pos_m[2] == 0.0, 5.0, "drone a back on the ground")
+    assert "dropped=1" in watch.status["a"].detail
+    assert proc.poll() is None  # the garbage did not kill it
+
+    proc.kill()  # a crash: Zenoh withdraws the token when the TCP link closes
+    t_kill = time.monotonic()
+    watch.wait(lambda: watch.alive.get("sim") is False, 1.0, "the token to go")
+    assert time.monotonic() - t_kill < 1.0
+
+
+@pytest.mark.integration
+def test_simproc_closes_cleanly_on_sigterm(router_and_process):
+    bus, watch, proc = router_and_process
+    watch.wait(lambda: watch.alive.get("sim") is True, 20.0, "the worker's token")
+    proc.send_signal(signal.SIGTERM)
+    watch.wait(lambda: watch.alive.get("sim") is False, 1.0, "the token to go")
+    assert proc.wait(5.0) == 0
+    watch.wait(
+        lambda: watch.status.get("a") is not None and watch.status["a"].link == "closed",
+        1.0,
+        "the final closed status",
+    )

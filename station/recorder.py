@@ -1,0 +1,567 @@
+"""MCAP recording of a run: JSON messages with jsonschema schemas, readable by Foxglove.
+
+Topics the station writes (schema in brackets)::
+
+    /<drone>/state      [State]       as received from the drone worker (wire JSON, verbatim)
+    /<drone>/reference  [Reference]   the reference the controller tracked
+    /<drone>/setpoint   [Setpoint]    as sent to the drone worker (wire JSON, verbatim)
+    /<drone>/mode       [Mode]        on every mode change, with the reason
+    /<drone>/pose       [foxglove.PoseInFrame]  for Foxglove's 3D panel (frame "world")
+    /station/tick       [Tick]        one per control period: compute time, overruns
+
+Metadata records: ``fleet`` (the fleet file text) and ``laws`` (hashes of the explicit laws),
+written first, so they survive a crash.
+
+Crash safety. Messages are buffered in a chunk (64 KiB before compression) that is written out
+when full *and* at least once per ``flush_interval_s`` (1 s): on every ``write`` whose chunk is
+older than that, and from a background timer when writes stop. A run killed with SIGKILL (or
+a power cut after the OS wrote its cache) therefore loses at most the last ~1 s of messages and
+the summary at the end of the file. (Flushing hands the bytes to the OS; it does not fsync.)
+
+Recovering a file cut short. ``read_messages`` and ``read_metadata`` read such a file as it is
+(a linear scan that stops at the first incomplete record). To turn it into a complete, indexed
+file that every tool opens (Foxglove, ``mcap info``)::
+
+    python -c "from station.recorder import recover; print(recover('run.mcap', 'run-fixed.mcap'))"
+
+``recover`` copies every complete schema, channel, message, metadata and attachment record into
+a new file and finishes it with a summary. The original is never modified.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import struct
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import IO, Any, Self
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel, ConfigDict
+
+from station import messages
+from station.errors import StationError
+
+logger = logging.getLogger(__name__)
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+PROFILE = ""  # JSON channels need no MCAP profile
+CHUNK_SIZE = 64 * 1024
+FLUSH_INTERVAL_S = 1.0
+
+
+# --- schemas ----------------------------------------------------------------------------------
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ModeRecord(_Record):
+    """A mode change of one drone (``/<drone>/mode``)."""
+
+    stamp_ns: int
+    mode: messages.Mode
+    reason: str
+
+
+class ReferenceRecord(_Record):
+    """The reference tracked by one drone at ``stamp_ns`` (``/<drone>/reference``)."""
+
+    stamp_ns: int
+    pos_m: messages.Vec3
+    vel_mps: messages.Vec3
+    acc_mps2: messages.Vec3
+
+
+class TickRecord(_Record):
+    """One control period of the station (``/station/tick``)."""
+
+    stamp_ns: int
+    seq: int
+    compute_ms: float
+    overrun: bool
+    overruns_total: int
+    n_drones: int
+
+
+def _vector(*names: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "properties": {n: {"type": "number"} for n in names},
+        "required": list(names),
+    }
+
+
+POSE_IN_FRAME_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.PoseInFrame",
+    "description": "A timestamped pose for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+            },
+            "required": ["sec", "nsec"],
+        },
+        "frame_id": {"type": "string"},
+        "pose": {
+            "type": "object",
+            "properties": {
+                "position": _vector("x", "y", "z"),
+                "orientation": _vector("x", "y", "z", "w"),
+            },
+            "required": ["position", "orientation"],
+        },
+    },
+    "required": ["timestamp", "frame_id", "pose"],
+}
+
+
+def _schemas() -> dict[str, dict[str, Any]]:
+    out = messages.json_schemas()
+    out["Mode"] = ModeRecord.model_json_schema()
+    out["Reference"] = ReferenceRecord.model_json_schema()
+    out["Tick"] = TickRecord.model_json_schema()
+    out["foxglove.PoseInFrame"] = POSE_IN_FRAME_SCHEMA
+    return out
+
+
+SCHEMAS: dict[str, dict[str, Any]] = _schemas()
+"""JSON schema by schema name: State, Setpoint, Status, Command, Mode, Reference, Tick,
+foxglove.PoseInFrame."""
+
+
+# --- record builders (plain dicts: cheap enough for every tick) -------------------------------
+
+
+def foxglove_time(stamp_ns: int) -> dict[str, int]:
+    """``{"sec", "nsec"}`` of an integer-nanosecond time (Foxglove's ``Time``)."""
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def yaw_quaternion(yaw_rad: float) -> dict[str, float]:
+    """Unit quaternion ``{x, y, z, w}`` of a rotation by ``yaw_rad`` about +z."""
+    half = 0.5 * float(yaw_rad)
+    return {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)}
+
+
+def pose_record(
+    stamp_ns: int, pos_m: Any, yaw_rad: float, frame_id: str = "world"
+) -> dict[str, Any]:
+    """A ``foxglove.PoseInFrame`` dict; ``pos_m``: (3,) metres, ``yaw_rad``: heading."""
+    x, y, z = (float(c) for c in pos_m)
+    return {
+        "timestamp": foxglove_time(stamp_ns),
+        "frame_id": frame_id,
+        "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": yaw_quaternion(yaw_rad)},
+    }
+
+
+def reference_record(stamp_ns: int, pos_m: Any, vel_mps: Any, acc_mps2: Any) -> dict[str, Any]:
+    """A ``Reference`` dict; each vector (3,) in m, m/s, m/s^2."""
+    return {
+        "stamp_ns": int(stamp_ns),
+        "pos_m": [float(c) for c in pos_m],
+        "vel_mps": [float(c) for c in vel_mps],
+        "acc_mps2": [float(c) for c in acc_mps2],
+    }
+
+
+def mode_record(stamp_ns: int, mode: str, reason: str) -> dict[str, Any]:
+    """A ``Mode`` dict."""
+    return {"stamp_ns": int(stamp_ns), "mode": mode, "reason": reason}
+
+
+def tick_record(
+    stamp_ns: int,
+    seq: int,
+    compute_ms: float,
+    overrun: bool,
+    overruns_total: int,
+    n_drones: int,
+) -> dict[str, Any]:
+    """A ``Tick`` dict."""
+    return {
+        "stamp_ns": int(stamp_ns),
+        "seq": int(seq),
+        "compute_ms": float(compute_ms),
+        "overrun": bool(overrun),
+        "overruns_total": int(overruns_total),
+        "n_drones": int(n_drones),
+    }
+
+
+# --- writing ----------------------------------------------------------------------------------
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+def _finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+class Recorder:
+    """Writes one MCAP file; a context manager whose exit always finishes the file.
+
+    Parameters
+    ----------
+    path
+        Output file (overwritten).
+    metadata
+        ``{name: {key: value}}`` metadata records, written at the start of the file
+        (e.g. ``{"fleet": {"text": ...}, "laws": {"cf1": "sha256:..."}}``).
+    chunk_size
+        Uncompressed bytes per chunk before it is written out.
+    flush_interval_s
+        The oldest buffered message is written out after at most about this long.
+    compression
+        ``"zstd"``, ``"lz4"`` or ``"none"``.
+
+    ``write`` may be called from several threads.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        metadata: Mapping[str, Mapping[str, str]] | None = None,
+        *,
+        chunk_size: int = CHUNK_SIZE,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        compression: str = "zstd",
+    ) -> None:
+        if not hasattr(Writer, "flush"):
+            raise StationError("mcap >= 1.6 is needed (Writer.flush bounds the crash loss)")
+        if flush_interval_s <= 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
+        kinds["none"] = CompressionType.NONE
+        if compression not in kinds:
+            raise ValueError(f"compression must be one of {sorted(kinds)}, got {compression!r}")
+        self.path = os.fspath(path)
+        self._flush_interval_ns = int(flush_interval_s * 1e9)
+        self._lock = threading.Lock()
+        self._schema_ids: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
+        self._pending_since_ns: int | None = None  # monotonic time of oldest unflushed message
+        self._closed = False
+        self.messages_written = 0
+        self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        try:
+            self._writer = Writer(
+                self._stream, chunk_size=chunk_size, compression=kinds[compression]
+            )
+            self._writer.start(profile=PROFILE, library=f"swarm-station/{_version()}")
+            for name, data in (metadata or {}).items():
+                self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+            self._writer.flush()  # header and metadata on disk before the first message
+        except BaseException:
+            self._stream.close()
+            raise
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(
+            target=self._flush_periodically, name=f"recorder-flush:{self.path}", daemon=True
+        )
+        self._flusher.start()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def write(
+        self,
+        topic: str,
+        msg_json: Mapping[str, Any] | bytes,
+        log_time_ns: int,
+        schema_name: str,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Append one message.
+
+        ``msg_json`` is a JSON-able dict or already-encoded JSON bytes (e.g. a wire payload,
+        stored verbatim). ``schema_name`` is a key of ``SCHEMAS``; a topic keeps the schema it
+        was first written with. Non-finite floats in a dict are stored as ``null`` (logged).
+        """
+        if isinstance(msg_json, (bytes, bytearray, memoryview)):
+            data = bytes(msg_json)
+        else:
+            data = self._encode(topic, msg_json)
+        now = time.monotonic_ns()
+        with self._lock:
+            if self._closed:
+                raise StationError(f"recorder {self.path} is closed")
+            channel_id = self._channel(topic, schema_name)
+            self._writer.add_message(
+                channel_id=channel_id,
+                log_time=int(log_time_ns),
+                publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+                data=data,
+            )
+            self.messages_written += 1
+            if self._pending_since_ns is None:
+                self._pending_since_ns = now
+            elif now - self._pending_since_ns >= self._flush_interval_ns:
+                self._flush_locked()
+
+    @staticmethod
+    def _encode(topic: str, obj: Mapping[str, Any]) -> bytes:
+        try:
+            text = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default)
+            return text.encode()
+        except ValueError:
+            logger.warning("non-finite number in a %s message: stored as null", topic)
+            return json.dumps(_finite(obj), separators=(",", ":"), default=_json_default).encode()
+
+    def _channel(self, topic: str, schema_name: str) -> int:
+        known = self._channels.get(topic)
+        if known is not None:
+            if known[1] != schema_name:
+                raise ValueError(f"topic {topic!r} has schema {known[1]!r}, not {schema_name!r}")
+            return known[0]
+        schema_id = self._schema_ids.get(schema_name)
+        if schema_id is None:
+            if schema_name not in SCHEMAS:
+                raise ValueError(f"unknown schema {schema_name!r}; known: {sorted(SCHEMAS)}")
+            schema_id = self._writer.register_schema(
+                name=schema_name,
+                encoding="jsonschema",
+                data=json.dumps(SCHEMAS[schema_name]).encode(),
+            )
+            self._schema_ids[schema_name] = schema_id
+        channel_id = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=schema_id
+        )
+        self._channels[topic] = (channel_id, schema_name)
+        return channel_id
+
+    def flush(self) -> None:
+        """Write out the chunk in progress now (it costs compression ratio, not data)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        self._writer.flush()
+        self._pending_since_ns = None
+
+    def _flush_periodically(self) -> None:
+        period_s = self._flush_interval_ns / 4e9
+        while not self._stop.wait(period_s):
+            with self._lock:
+                since = self._pending_since_ns
+                if self._closed:
+                    return
+                if since is not None and time.monotonic_ns() - since >= self._flush_interval_ns:
+                    try:
+                        self._flush_locked()
+                    except Exception:
+                        logger.exception("periodic flush of %s failed", self.path)
+                        return
+
+    def close(self) -> None:
+        """Finish the file (last chunk, indexes, summary, footer) and close it. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._stop.set()
+        self._flusher.join()
+        try:
+            self._writer.finish()
+        finally:
+            self._stream.close()
+
+
+def _version() -> str:
+    from station import __version__
+
+    return __version__
+
+
+# --- reading ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecoverReport:
+    """What ``recover`` copied, and why the source ended where it did."""
+
+    messages: int
+    channels: int
+    metadata: int
+    truncated: bool
+    reason: str
+
+
+def _is_complete(path: str) -> bool:
+    size = os.path.getsize(path)
+    if size < 2 * len(MCAP_MAGIC):
+        return False
+    with open(path, "rb") as f:
+        f.seek(-len(MCAP_MAGIC), os.SEEK_END)
+        return f.read() == MCAP_MAGIC
+
+
+# Everything a cut-short file can raise while its last record is parsed: our own EndOfFile and
+# friends, struct on a partial length field, the decompressors and the CRC check on a partial
+# chunk (ValueError subclasses or their own error types).
+def _truncation_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError]
+    try:
+        import zstandard
+
+        errors.append(zstandard.ZstdError)
+    except ImportError:  # pragma: no cover - mcap depends on it
+        pass
+    return tuple(errors)
+
+
+_TRUNCATION_ERRORS = _truncation_errors()
+
+
+def _scan(f: IO[bytes], state: dict[str, Any]) -> Iterator[Any]:
+    """Yield the complete records of a stream; stop (and note why) at the first broken one."""
+    records = StreamReader(f, validate_crcs=True).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except _TRUNCATION_ERRORS as exc:
+            state["truncated"] = True
+            state["reason"] = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            return
+        yield record
+
+
+def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """Yield ``(topic, log_time_ns, decoded JSON)`` for every message, in file order.
+
+    Works on complete files (indexed reader) and on files cut short by a crash (linear scan up
+    to the last complete chunk; a warning names where it stopped).
+    """
+    path = os.fspath(path)
+    with open(path, "rb") as f:
+        if _is_complete(path):
+            reader = make_reader(f)
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                yield channel.topic, message.log_time, json.loads(message.data)
+            return
+        channels: dict[int, Channel] = {}
+        state: dict[str, Any] = {"truncated": False, "reason": ""}
+        for record in _scan(f, state):
+            if isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is not None:
+                    yield channel.topic, record.log_time, json.loads(record.data)
+        logger.warning(
+            "%s has no summary (the writer did not finish); read up to its last complete "
+            "chunk (%s). Use station.recorder.recover to rewrite it.",
+            path,
+            state["reason"] or "clean end without footer",
+        )
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
+    """The metadata records of a file (complete or cut short), ``{name: {key: value}}``."""
+    path = os.fspath(path)
+    out: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as f:
+        if _is_complete(path):
+            for record in make_reader(f).iter_metadata():
+                out[record.name] = dict(record.metadata)
+            return out
+        for record in _scan(f, {}):
+            if isinstance(record, Metadata):
+                out[record.name] = dict(record.metadata)
+    return out
+
+
+def recover(path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -> RecoverReport:
+    """Rewrite a (possibly cut-short) MCAP file as a complete, indexed one at ``out_path``.
+
+    Copies every complete schema, channel, message, metadata and attachment record; the
+    messages of the chunk that was being written when the writer died are gone.
+    """
+    src, dst = os.fspath(path), os.fspath(out_path)
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise ValueError("recover writes a new file: out_path must differ from path")
+    state: dict[str, Any] = {"truncated": False, "reason": ""}
+    schema_ids: dict[int, int] = {0: 0}
+    channel_ids: dict[int, int] = {}
+    n_messages = n_metadata = 0
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        writer = Writer(out, chunk_size=CHUNK_SIZE * 16, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library=f"swarm-station/{_version()} recover")
+        try:
+            for record in _scan(f, state):
+                if isinstance(record, Schema):
+                    if record.id not in schema_ids:
+                        schema_ids[record.id] = writer.register_schema(
+                            record.name, record.encoding, record.data
+                        )
+                elif isinstance(record, Channel):
+                    if record.id not in channel_ids and record.schema_id in schema_ids:
+                        channel_ids[record.id] = writer.register_channel(
+                            record.topic,
+                            record.message_encoding,
+                            schema_ids[record.schema_id],
+                            dict(record.metadata),
+                        )
+                elif isinstance(record, Message):
+                    channel_id = channel_ids.get(record.channel_id)
+                    if channel_id is not None:
+                        writer.add_message(
+                            channel_id=channel_id,
+                            log_time=record.log_time,
+                            data=record.data,
+                            publish_time=record.publish_time,
+                            sequence=record.sequence,
+                        )
+                        n_messages += 1
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, dict(record.metadata))
+                    n_metadata += 1
+                elif isinstance(record, Attachment):
+                    writer.add_attachment(
+                        record.create_time,
+                        record.log_time,
+                        record.name,
+                        record.media_type,
+                        record.data,
+                    )
+        finally:
+            writer.finish()
+    truncated = bool(state["truncated"]) or not _is_complete(src)
+    reason = state["reason"] or ("no footer" if truncated else "complete")
+    return RecoverReport(n_messages, len(channel_ids), n_metadata, truncated, reason)

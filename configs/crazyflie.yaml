@@ -1,0 +1,60 @@
+# Four real Crazyflies (2.1) on one Crazyradio, positions from a motion-capture system:
+# the circle of configs/fleet.yaml, flown for real.
+#
+#   station run configs/crazyflie.yaml
+#
+# Before flying: one Crazyradio PA plugged in, each drone flashed with its own address
+# (cfclient: Connect > Configure 2.x), batteries charged, the workspace below clear and
+# matching your motion-capture volume, and every drone placed at its initial_pos_m.
+
+name: lab4
+
+zenoh:
+  mode: router
+  listen: ["tcp/127.0.0.1:7447"]
+  lease_ms: 1000
+
+controller:
+  horizon: 30
+  ts_s: 0.1
+  stale_state_s: 0.3            # motion-capture dropouts longer than this: hold, then land
+
+workspace:                      # keep a margin to the nets/walls of your flight area
+  lo_m: [-1.5, -1.5, 0.0]
+  hi_m: [1.5, 1.5, 2.0]
+
+mission:
+  takeoff_height_m: 1.0
+  trajectory:
+    shape: circle
+    center_m: [0.0, 0.0]
+    radius_m: 0.6
+    altitude_m: 1.0
+    period_s: 10.0
+    direction: ccw
+    laps: 2
+    spin_s: 2.0
+  land: true
+
+drones:
+  # radio_uri: radio://<radio index>/<channel 0-125>/<rate 250K|1M|2M>/<address, 10 hex digits>
+  # All four share channel 80 at 2M on radio 0 and differ by address.
+  - kind: crazyflie
+    id: cf1
+    radio_uri: radio://0/80/2M/E7E7E7E701
+    initial_pos_m: [0.6, 0.0, 0.0]
+    mass_kg: 0.033              # with the motion-capture markers
+    hover_pwm: 42000            # tune per drone: the PWM that holds it in hover
+    pose_source: mocap
+  - kind: crazyflie
+    id: cf2
+    radio_uri: radio://0/80/2M/E7E7E7E702
+    initial_pos_m: [0.0, 0.6, 0.0]
+  - kind: crazyflie
+    id: cf3
+    radio_uri: radio://0/80/2M/E7E7E7E703
+    initial_pos_m: [-0.6, 0.0, 0.0]
+  - kind: crazyflie
+    id: cf4
+    radio_uri: radio://0/80/2M/E7E7E7E704
+    initial_pos_m: [0.0, -0.6, 0.0]

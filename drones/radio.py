@@ -334,7 +334,8 @@ class CrazyflieConnection:
             done.set()
 
         def failed(uri: str, msg: str) -> None:
-            failure.append(str(msg))
+            # cflib appends a traceback to some messages: the first line says what failed
+            failure.append(str(msg).strip().splitlines()[0] if str(msg).strip() else "failed")
             done.set()
 
         def lost(uri: str, msg: str) -> None:
@@ -433,6 +434,7 @@ class CrazyflieConnection:
         with self._lock:
             cf, self.cf = self.cf, None
             self.link = "closed"
+            self.detail = "closed by the worker"
         if cf is not None:
             try:
                 cf.close_link()

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from cflib.crazyflie.commander import Commander
 from cflib.utils.callbacks import Caller
 
@@ -25,7 +31,8 @@ from drones.radio import (
     setpoint_to_cflib,
 )
 from drones.thrust import PWM_MAX, PWM_MIN, ThrustModel
-from station.bus import MemoryBus
+from station.bus import MemoryBus, ZenohBus
+from station.config import load_fleet
 from station.errors import ConfigError
 from station.flat import G_MPS2, inverse_map
 from station.messages import (
@@ -417,3 +424,63 @@ def test_real_crazyflie_connects_and_reports_battery():
 
 def test_cflib_setpoint_is_a_plain_value():
     assert CflibSetpoint(1.0, 2.0, 3.0, 4) == CflibSetpoint(1.0, 2.0, 3.0, 4)
+
+
+# --- the process, as a user runs it (no Crazyradio on this machine) -------------------------
+
+
+@pytest.mark.integration
+def test_radio_process_without_a_radio_reports_lost_links_and_exits_cleanly(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    doc = yaml.safe_load((repo / "configs" / "crazyflie.yaml").read_text())
+    doc["zenoh"] = {"mode": "router", "listen": [f"tcp/127.0.0.1:{port}"]}
+    path = tmp_path / "cf.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    fleet = load_fleet(path)
+    first = fleet.drone_ids[0]
+    cond = threading.Condition()
+    statuses: dict[str, Status] = {}
+    alive: dict[str, bool] = {}
+
+    def on_status(key: str, payload: bytes) -> None:
+        with cond:
+            msg = decode(Status, payload)
+            statuses[msg.drone] = msg
+            cond.notify_all()
+
+    def on_alive(key: str, up: bool) -> None:
+        with cond:
+            alive[key] = up
+            cond.notify_all()
+
+    token = worker_alive_key(fleet.name, "radio0")
+    log = open(tmp_path / "radio.log", "wb")
+    with ZenohBus(fleet.zenoh) as bus:
+        bus.subscribe(status_key(fleet.name, "*"), on_status)
+        bus.watch_liveliness(worker_alive_key(fleet.name, "*"), on_alive)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "drones.radio", "--fleet", str(path), "--connect-timeout", "1"],
+            cwd=repo,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            with cond:
+                assert cond.wait_for(lambda: alive.get(token) is True, 20.0)
+                assert cond.wait_for(
+                    lambda: first in statuses and statuses[first].link == "lost", 10.0
+                )
+            assert "cannot connect" in statuses[first].detail
+            assert "Traceback" not in statuses[first].detail
+            proc.send_signal(signal.SIGTERM)
+            with cond:
+                assert cond.wait_for(lambda: alive.get(token) is False, 5.0)
+            assert proc.wait(5.0) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(10.0)
+            log.close()

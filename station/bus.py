@@ -67,8 +67,8 @@ class ZenohSettings(BaseModel):
     mode: Literal["peer", "client", "router"] = "router"
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=list)
-    lease_ms: int = Field(1000, ge=100, le=600_000)
-    connect_timeout_ms: int = Field(5000, ge=-1)
+    lease_ms: int = Field(default=1000, ge=100, le=600_000)
+    connect_timeout_ms: int = Field(default=5000, ge=-1)
 
     @field_validator("listen", "connect")
     @classmethod

@@ -69,18 +69,20 @@ class ControllerSettings(_Strict):
     knocked further than that from its reference has no admissible input and is held/landed.
     """
 
-    horizon: int = Field(30, ge=1, le=200, description="prediction horizon Np (steps)")
-    ts_s: float = Field(0.1, gt=0.0, le=1.0, description="sampling period (s)")
-    q: tuple[PositiveFloat, PositiveFloat] = Field((50.0, 5.0), description="Q = diag(q)")
-    r: float = Field(10.0, gt=0.0, description="R (input weight)")
-    tmax_g: float = Field(1.45, gt=1.0, le=4.0, description="Tmax as a multiple of g")
-    eps_max_rad: float = Field(0.1745, gt=0.0, lt=math.pi / 4, description="roll/pitch bound")
-    l1: int = Field(8, ge=4, le=64, description="Vc~ approximation: angles per ring")
-    l2: int = Field(3, ge=2, le=32, description="Vc~ approximation: rings")
+    horizon: int = Field(default=30, ge=1, le=200, description="prediction horizon Np (steps)")
+    ts_s: float = Field(default=0.1, gt=0.0, le=1.0, description="sampling period (s)")
+    q: tuple[PositiveFloat, PositiveFloat] = Field(default=(50.0, 5.0), description="Q = diag(q)")
+    r: float = Field(default=10.0, gt=0.0, description="R (input weight)")
+    tmax_g: float = Field(default=1.45, gt=1.0, le=4.0, description="Tmax as a multiple of g")
+    eps_max_rad: float = Field(
+        default=0.1745, gt=0.0, lt=math.pi / 4, description="roll/pitch bound"
+    )
+    l1: int = Field(default=8, ge=4, le=64, description="Vc~ approximation: angles per ring")
+    l2: int = Field(default=3, ge=2, le=32, description="Vc~ approximation: rings")
     p_err_max_m: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.5, 1.5, 1.5)
     v_err_max_mps: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.0, 1.0, 1.5)
     stale_state_s: float = Field(
-        0.3, gt=0.0, le=5.0, description="a drone whose newest state is older is held"
+        default=0.3, gt=0.0, le=5.0, description="a drone whose newest state is older is held"
     )
 
     @model_validator(mode="after")
@@ -132,8 +134,8 @@ class CircleTrajectory(_Strict):
     altitude_m: float = Field(gt=0.0)
     period_s: float = Field(gt=0.0, description="one lap at cruise speed")
     direction: Literal["cw", "ccw"] = "ccw"
-    laps: float = Field(2.0, gt=0.0)
-    spin_s: float = Field(2.0, ge=0.0, description="smooth spin-up/down from rest")
+    laps: float = Field(default=2.0, gt=0.0)
+    spin_s: float = Field(default=2.0, ge=0.0, description="smooth spin-up/down from rest")
 
 
 class SquareTrajectory(_Strict):
@@ -146,8 +148,8 @@ class SquareTrajectory(_Strict):
     altitude_m: float = Field(gt=0.0)
     period_s: float = Field(gt=0.0)
     direction: Literal["cw", "ccw"] = "ccw"
-    laps: float = Field(1.0, gt=0.0)
-    spin_s: float = Field(2.0, ge=0.0)
+    laps: float = Field(default=1.0, gt=0.0)
+    spin_s: float = Field(default=2.0, ge=0.0)
 
 
 class SetpointTrajectory(_Strict):
@@ -156,7 +158,7 @@ class SetpointTrajectory(_Strict):
     shape: Literal["setpoint"]
     target_m: Vec3 | None = None
     targets_m: dict[Name, Vec3] | None = None
-    hold_s: float = Field(10.0, gt=0.0)
+    hold_s: float = Field(default=10.0, gt=0.0)
 
     @model_validator(mode="after")
     def _one_target_form(self) -> Self:
@@ -169,9 +171,9 @@ class WaypointsTrajectory(_Strict):
     """Rest-to-rest path through waypoints: ``points_m`` (one drone) or ``points_by_drone_m``."""
 
     shape: Literal["waypoints"]
-    points_m: list[Vec3] | None = Field(None, min_length=2)
+    points_m: list[Vec3] | None = Field(default=None, min_length=2)
     points_by_drone_m: dict[Name, Annotated[list[Vec3], Field(min_length=2)]] | None = None
-    speed_mps: float = Field(0.5, gt=0.0, le=3.0)
+    speed_mps: float = Field(default=0.5, gt=0.0, le=3.0)
 
     @model_validator(mode="after")
     def _one_points_form(self) -> Self:
@@ -189,7 +191,7 @@ Trajectory = Annotated[
 
 
 class Mission(_Strict):
-    takeoff_height_m: float = Field(1.0, gt=0.0)
+    takeoff_height_m: float = Field(default=1.0, gt=0.0)
     trajectory: Trajectory
     land: bool = True
 
@@ -200,8 +202,8 @@ class Mission(_Strict):
 class _DroneBase(_Strict):
     id: Name
     initial_pos_m: Vec3
-    mass_kg: float = Field(0.033, gt=0.0, le=2.0)
-    hover_pwm: int = Field(42000, gt=PWM_MIN, lt=PWM_MAX)
+    mass_kg: float = Field(default=0.033, gt=0.0, le=2.0)
+    hover_pwm: int = Field(default=42000, gt=PWM_MIN, lt=PWM_MAX)
     pose_source: Literal["mocap", "onboard"] = "mocap"
 
 
@@ -209,10 +211,10 @@ class SimDrone(_DroneBase):
     """A simulated Crazyflie (run by the simulator process)."""
 
     kind: Literal["sim"]
-    attitude_tau_s: float = Field(0.05, ge=0.0, le=1.0, description="attitude loop lag")
-    noise_pos_m: float = Field(0.0, ge=0.0, le=0.5, description="position noise std")
+    attitude_tau_s: float = Field(default=0.05, ge=0.0, le=1.0, description="attitude loop lag")
+    noise_pos_m: float = Field(default=0.0, ge=0.0, le=0.5, description="position noise std")
     wind_mps2: Vec3 = (0.0, 0.0, 0.0)
-    latency_s: float = Field(0.0, ge=0.0, le=1.0, description="state and setpoint delay")
+    latency_s: float = Field(default=0.0, ge=0.0, le=1.0, description="state and setpoint delay")
 
 
 class CrazyflieDrone(_DroneBase):
@@ -241,9 +243,9 @@ Drone = Annotated[SimDrone | CrazyflieDrone, Field(discriminator="kind")]
 class SimSettings(_Strict):
     """The simulator process."""
 
-    state_rate_hz: float = Field(100.0, gt=0.0, le=1000.0)
-    physics_substeps: int = Field(10, ge=1, le=1000, description="physics steps per state")
-    seed: int = Field(0, ge=0)
+    state_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
+    physics_substeps: int = Field(default=10, ge=1, le=1000, description="physics steps per state")
+    seed: int = Field(default=0, ge=0)
 
 
 # --- fleet ------------------------------------------------------------------------------------
@@ -253,11 +255,11 @@ class Fleet(_Strict):
     """A whole fleet file. Cross-field rules are checked here, at load time."""
 
     name: Name
-    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
-    controller: ControllerSettings = Field(default_factory=ControllerSettings)
-    workspace: Workspace = Field(default_factory=Workspace)
+    zenoh: ZenohSettings = Field(default_factory=lambda: ZenohSettings())
+    controller: ControllerSettings = Field(default_factory=lambda: ControllerSettings())
+    workspace: Workspace = Field(default_factory=lambda: Workspace())
     mission: Mission
-    sim: SimSettings = Field(default_factory=SimSettings)
+    sim: SimSettings = Field(default_factory=lambda: SimSettings())
     drones: list[Drone] = Field(min_length=1)
 
     _source_path: str | None = PrivateAttr(None)

@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from station.errors import MessageError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Literal[1] = 1
 
 NAME_PATTERN = r"^[A-Za-z0-9_-]+$"
 _NAME_RE = re.compile(NAME_PATTERN)

@@ -481,9 +481,9 @@ def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
             if isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is not None:
-                    yield channel.topic, record.log_time, json.loads(record.data)
+                known = channels.get(record.channel_id)
+                if known is not None:
+                    yield known.topic, record.log_time, json.loads(record.data)
         logger.warning(
             "%s has no summary (the writer did not finish); read up to its last complete "
             "chunk (%s). Use station.recorder.recover to rewrite it.",

@@ -429,6 +429,12 @@ class CrazyflieConnection:
         with self._lock:
             return self.link, self.battery_v, self.detail
 
+    def __enter__(self) -> CrazyflieConnection:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def close(self) -> None:
         """Close the link (idempotent)."""
         with self._lock:

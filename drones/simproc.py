@@ -41,7 +41,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -225,7 +225,7 @@ class SimWorker:
         cut, level = self.sim.cut, self.sim.leveling
         return ["cut" if c else "level" if lv else "ok" for c, lv in zip(cut, level, strict=True)]
 
-    def publish_status(self, link: str = "up") -> None:
+    def publish_status(self, link: Literal["up", "closed"] = "up") -> None:
         """One Status per drone; detail: watchdog state, dropped setpoints, overruns."""
         stamp = time.time_ns()
         for i, wd in enumerate(self.watchdog_states()):
@@ -234,7 +234,7 @@ class SimWorker:
                 seq=self._seq,
                 stamp_ns=stamp,
                 drone=self.ids[i],
-                link=link,  # type: ignore[arg-type]
+                link=link,
                 battery_v=None,
                 detail=f"sim watchdog={wd} dropped={self.dropped} overruns={self.overruns}",
             )

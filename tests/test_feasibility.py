@@ -69,7 +69,7 @@ def test_vref_box_bounds_the_acceleration_everywhere(name: str, spi: int) -> Non
     lo_d, hi_d = vref_box(ref, per_drone=True, samples_per_interval=spi)
     assert lo_d.shape == hi_d.shape == (ref.n_drones, 3)
     assert_allclose(lo_d.min(axis=0), lo, atol=0)  # the fleet box is the hull, exactly
-    assert_allclose(hi_d.max(axis=0), hi, atol=0)
+    assert_allclose(hi_d.max(axis=0), hi, atol=0)  # same numbers, min/max only
     if spi == 16:
         # And it is tight: the margin h/2 max|jerk| is a few percent of the range at most.
         span = np.maximum(hi - lo, 1e-3)
@@ -86,9 +86,10 @@ def test_vref_box_bounds_the_acceleration_everywhere(name: str, spi: int) -> Non
 def test_pontryagin_difference_is_exact(lo: list[float], hi: list[float], seed: int) -> None:
     lo_a, hi_a = np.array(lo), np.array(hi)
     a2, b2 = pontryagin_difference(A_VC, B_VC, lo_a, hi_a)
-    assert_allclose(a2, A_VC, atol=0)
+    assert_allclose(a2, A_VC, atol=0)  # the normals are copied, not recomputed
     corners = TrackingBox(lo_a, hi_a).vertices()
-    # Exact: every row is attained with equality by some box corner.
+    # Exact: every row is attained with equality by some box corner (1e-12: rounding of a
+    # 3-term dot product of numbers below 10).
     assert_allclose(np.max(A_VC @ corners.T, axis=1), B_VC - b2, atol=1e-12)
     rng = np.random.default_rng(seed)
     if np.all(b2 > 0):  # points of the difference plus points of the box stay in Vc~
@@ -136,7 +137,8 @@ def test_max_volume_box_is_inside_and_optimal(l1: int, l2: int) -> None:
     ref = _slsqp_box(a2, b2)
     # Barrier gap 1e-10 in log-volume; SLSQP ftol 1e-14 on the same objective.
     assert np.log(box.volume) >= np.log(np.prod(ref[3:] - ref[:3])) - 1e-8
-    assert_allclose(np.concatenate([box.lo_mps2, box.hi_mps2]), ref, atol=1e-4)  # flat optimum
+    # The optimum is unique but shallow: 1e-8 in log-volume lets the corners move ~1e-4.
+    assert_allclose(np.concatenate([box.lo_mps2, box.hi_mps2]), ref, atol=1e-4)
 
 
 def test_symmetric_box_at_hover_is_the_papers_box_B() -> None:
@@ -144,7 +146,7 @@ def test_symmetric_box_at_hover_is_the_papers_box_B() -> None:
     # B touches Vc only on the cone, which this Vc~ reproduces on the axes' planes.
     box = max_volume_box(A_VC, B_VC, symmetric=True)
     assert_allclose(box.hi_mps2, box_B(LIMITS), rtol=1e-6)  # barrier gap 1e-10 in log-volume
-    assert_allclose(box.lo_mps2, -box.hi_mps2, atol=0)
+    assert_allclose(box.lo_mps2, -box.hi_mps2, atol=0)  # built as (-w, w)
 
 
 def test_max_volume_box_can_touch_the_origin_without_a_min_half_width() -> None:

@@ -145,10 +145,12 @@ def test_setpoint_reaches_test1_target_within_limits() -> None:
 def test_takeoff_and_landing_move_straight_up_and_down() -> None:
     p0 = np.array([[0.3, -0.2, 0.02], [-0.5, 0.4, 0.0]])
     up = takeoff(p0, 0.9)
+    # End = last B-spline coefficient: exact up to float rounding.
     assert_allclose(up.end_pos_m, [[0.3, -0.2, 0.9], [-0.5, 0.4, 0.9]], atol=1e-12)
     down = landing(up.end_pos_m + [0.1, 0.0, 0.1], ground_z_m=0.05)
     assert_allclose(down.end_pos_m, [[0.4, -0.2, 0.05], [-0.4, 0.4, 0.05]], atol=1e-12)
     s = down.evaluate(np.linspace(0.0, down.duration_s, 50))
+    # x, y coefficients are all equal: the basis sums to one up to rounding.
     assert_allclose(s.pos_m[:, :, :2], s.pos_m[:, :1, :2].repeat(50, axis=1), atol=1e-12)
     # Descent stays within the landing speed limit (default 0.3 m/s).
     assert np.abs(s.vel_mps[:, :, 2]).max() <= 0.3 * (1 + 1e-9)
@@ -160,7 +162,7 @@ def test_hold_stays_put() -> None:
     ref = hold([0.1, 0.2, 0.3], 2.0)
     s = ref.evaluate(np.linspace(0.0, 2.0, 9))
     assert_allclose(s.pos_m[0], np.tile([0.1, 0.2, 0.3], (9, 1)), atol=1e-15)  # all coefs equal
-    assert_allclose(s.vel_mps, 0.0, atol=1e-12)
+    assert_allclose(s.vel_mps, 0.0, atol=1e-12)  # differences of equal coefficients
 
 
 @settings(max_examples=15, deadline=None)
@@ -183,7 +185,7 @@ def test_circle_radius_period_altitude_direction(
     # Quintic interpolation at 64 points per lap errs by ~(2 pi / 64)^6 / 720 relative,
     # about 1e-9; its derivatives lose a factor (64 / 2 pi) each.
     assert_allclose(np.linalg.norm(rel, axis=2), radius, rtol=1e-7)
-    assert_allclose(s.pos_m[:, :, 2], altitude, atol=1e-9)
+    assert_allclose(s.pos_m[:, :, 2], altitude, atol=1e-9)  # constant data: solver rounding
     assert_allclose(s_next.pos_m, s.pos_m, atol=1e-7 * radius)  # periodic
     speed = np.linalg.norm(s.vel_mps, axis=2)
     assert_allclose(speed, 2 * np.pi * radius / period, rtol=1e-6)
@@ -226,7 +228,7 @@ def test_square_formation_keeps_its_shape(path: str) -> None:
         ),
         atol=1e-9,
     )
-    assert_allclose(s.pos_m[..., 2], 1.0, atol=1e-9)
+    assert_allclose(s.pos_m[..., 2], 1.0, atol=1e-9)  # constant data: solver rounding
     rel = centre[:, :2] - [0.2, 0.1]
     if path == "circle":
         assert_allclose(np.linalg.norm(rel, axis=1), 0.8, rtol=1e-6)  # interpolation error
@@ -237,7 +239,7 @@ def test_square_formation_keeps_its_shape(path: str) -> None:
         np.diff(square_offsets(1.0, 4), axis=0, append=[[-0.5, -0.5]]),
         [[1, 0], [0, 1], [-1, 0], [0, -1]],
         atol=1e-15,
-    )  # corners, ccw
+    )  # corners, ccw; halves of 1.0 are exact in binary
 
 
 def _waypoint_objective(ref: Reference) -> float:
@@ -253,8 +255,8 @@ def test_waypoints_interpolate_rest_to_rest_and_are_minimal() -> None:
     # Waypoint times follow chord lengths; the KKT solve meets the constraints to ~1e-12.
     chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     tau = 12.0 * np.concatenate([[0.0], np.cumsum(chords)]) / chords.sum()
-    assert_allclose(spl(tau)[:, 0], pts, atol=1e-9)
-    assert_allclose(ref.start_state()[1:3], 0.0, atol=1e-9)
+    assert_allclose(spl(tau)[:, 0], pts, atol=1e-9)  # KKT solve residual, ~1e-12
+    assert_allclose(ref.start_state()[1:3], 0.0, atol=1e-9)  # same solve residual
     assert_allclose(ref.end_state()[1:3], 0.0, atol=1e-9)
     # C2 everywhere, even at the knots: simple knots of a quintic give C4.
     for nu in range(3):

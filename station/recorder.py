@@ -145,6 +145,35 @@ SCHEMAS: dict[str, dict[str, Any]] = _schemas()
 foxglove.PoseInFrame."""
 
 
+TICK_TOPIC = "/station/tick"
+
+DRONE_TOPIC_SCHEMAS: dict[str, str] = {
+    "state": "State",
+    "reference": "Reference",
+    "setpoint": "Setpoint",
+    "mode": "Mode",
+    "pose": "foxglove.PoseInFrame",
+}
+"""Schema name of each per-drone topic leaf (``/<drone>/<leaf>``)."""
+
+
+def drone_topic(drone: str, leaf: str) -> str:
+    """``/<drone>/<leaf>``, for a leaf of ``DRONE_TOPIC_SCHEMAS``."""
+    if leaf not in DRONE_TOPIC_SCHEMAS:
+        raise ValueError(f"unknown per-drone topic {leaf!r}; known: {sorted(DRONE_TOPIC_SCHEMAS)}")
+    return f"/{messages.check_name(drone, 'drone id')}/{leaf}"
+
+
+def run_metadata(
+    fleet_text: str, laws: Mapping[str, str], fleet_path: str | None = None
+) -> dict[str, dict[str, str]]:
+    """The station's metadata records: ``fleet`` (file text and path) and ``laws`` (hashes)."""
+    fleet = {"text": fleet_text}
+    if fleet_path is not None:
+        fleet["path"] = fleet_path
+    return {"fleet": fleet, "laws": {str(k): str(v) for k, v in laws.items()}}
+
+
 # --- record builders (plain dicts: cheap enough for every tick) -------------------------------
 
 

@@ -290,3 +290,15 @@ def test_recover_refuses_to_overwrite_its_source(tmp_path: Path) -> None:
         rec.recover(path, path)
     report = rec.recover(path, tmp_path / "b.mcap")
     assert not report.truncated and report.messages == 0
+
+
+def test_topic_and_metadata_helpers() -> None:
+    assert rec.drone_topic("cf1", "pose") == "/cf1/pose"
+    assert rec.DRONE_TOPIC_SCHEMAS["pose"] == "foxglove.PoseInFrame"
+    assert set(rec.DRONE_TOPIC_SCHEMAS.values()) <= set(rec.SCHEMAS)
+    with pytest.raises(ValueError):
+        rec.drone_topic("cf1", "battery")
+    with pytest.raises(ValueError):
+        rec.drone_topic("a/b", "state")
+    meta = rec.run_metadata("name: x\n", {"x": "h1"}, "configs/x.yaml")
+    assert meta == {"fleet": {"text": "name: x\n", "path": "configs/x.yaml"}, "laws": {"x": "h1"}}

@@ -40,14 +40,24 @@ def main():
         states = np.stack([sample_feasible(p, n, rng) for p in problems])  # (3, n, 2)
         t_grid = best_time(lambda s=states: ls.evaluate(s), args.repeat)
         n_seq = min(n, 100)  # the baselines are slow: time a subset, scale per drone
-        t_seq = best_time(
-            lambda s=states: [law.evaluate_sequential(s[i, :n_seq]) for i, law in enumerate(laws)],
-            max(3, args.repeat // 10),
-        ) * n / n_seq
-        t_qp = best_time(
-            lambda s=states: [online[i].solve_batch(s[i, :n_seq]) for i in range(3)],
-            max(3, args.repeat // 10),
-        ) * n / n_seq
+        t_seq = (
+            best_time(
+                lambda s=states, k=n_seq: [
+                    law.evaluate_sequential(s[i, :k]) for i, law in enumerate(laws)
+                ],
+                max(3, args.repeat // 10),
+            )
+            * n
+            / n_seq
+        )
+        t_qp = (
+            best_time(
+                lambda s=states, k=n_seq: [online[i].solve_batch(s[i, :k]) for i in range(3)],
+                max(3, args.repeat // 10),
+            )
+            * n
+            / n_seq
+        )
         out["fleets"][n] = {
             "grid_ms": t_grid * 1e3,
             "sequential_ms": t_seq * 1e3,

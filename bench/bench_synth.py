@@ -35,8 +35,14 @@ def main():
                 ov = _overlap_area(polys)
                 gap = _continuity_gap(law, polys)
                 t3 = time.perf_counter()
-                rows[axis] = {"regions": law.n_regions, "synth_s": t2 - t1, "cert_s": t3 - t2,
-                              "coverage": cov, "overlap": ov, "continuity_gap": gap}
+                rows[axis] = {
+                    "regions": law.n_regions,
+                    "synth_s": t2 - t1,
+                    "cert_s": t3 - t2,
+                    "coverage": cov,
+                    "overlap": ov,
+                    "continuity_gap": gap,
+                }
             total = time.perf_counter() - t0
             if best is None or total < best[0]:
                 best = (total, rows)

@@ -32,9 +32,8 @@ class Progress:
         self.done += 1
         if self.tty and time.monotonic() - self.t0 > 0.5:
             filled = int(30 * self.done / self.total)
-            sys.stderr.write(
-                f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total} {what}"
-            )
+            bar = "#" * filled + "." * (30 - filled)
+            sys.stderr.write(f"\r{self.label} [{bar}] {self.done}/{self.total} {what}")
             sys.stderr.flush()
 
     def close(self) -> None:
@@ -136,7 +135,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="station", description="Ground station for Crazyflie swarms (flatness-based explicit MPC)"
+        prog="station",
+        description="Ground station for Crazyflie swarms (flatness-based explicit MPC)",
     )
     sub = parser.add_subparsers(dest="command", required=True)
 

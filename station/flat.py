@@ -121,7 +121,11 @@ def vc_tilde_vertices(limits: InputLimits, l1: int = 5, l2: int = 2) -> Array:
     ring = np.column_stack([r_star * np.cos(a), r_star * np.sin(a), np.full(l1, v3_star)])
     rr, aa = np.meshgrid(r, a, indexing="ij")
     cap = np.column_stack(
-        [(rr * np.cos(aa)).ravel(), (rr * np.sin(aa)).ravel(), (np.sqrt(tmax**2 - rr**2) - g).ravel()]
+        [
+            (rr * np.cos(aa)).ravel(),
+            (rr * np.sin(aa)).ravel(),
+            (np.sqrt(tmax**2 - rr**2) - g).ravel(),
+        ]
     )
     pts = np.vstack([[[0.0, 0.0, -g]], ring, cap])
     # linspace(0, 2 pi) repeats its first angle and r = 0 repeats the apex of the cap.

@@ -254,7 +254,9 @@ class LawSet:
         return u.reshape(n_laws, n), local.reshape(n_laws, n)
 
 
-def _cell_of(x: Array, lo: Array, cell: Array, shape: npt.NDArray) -> tuple[npt.NDArray, npt.NDArray]:
+def _cell_of(
+    x: Array, lo: Array, cell: Array, shape: npt.NDArray
+) -> tuple[npt.NDArray, npt.NDArray]:
     ij = np.floor((x - lo) / cell).astype(np.int64)
     # a state on the far edge of the box belongs to the last cell
     on_edge = (ij == shape) & (x <= lo + cell * shape + LOCATE_TOL)
@@ -302,17 +304,15 @@ def _build_grid(
         pmin, pmax = poly.min(axis=0), poly.max(axis=0)
         i0, j0 = np.maximum(np.floor((pmin - lo) / cell).astype(int) - 1, 0)
         i1, j1 = np.minimum(np.floor((pmax - lo) / cell).astype(int) + 1, [nx - 1, ny - 1])
-        ni, nj = i1 - i0 + 1, j1 - j0 + 1
-        ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
-        ii, jj = ii.ravel(), jj.ravel()
+        gi, gj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
+        ii, jj = gi.ravel(), gj.ravel()
         c0 = lo + np.column_stack([ii, jj]) * cell  # (nc, 2) lower corners
         # the rows at the lattice of cell corners, then gathered per cell (4 corners each)
         gx = lo[0] + np.arange(i0, i1 + 2) * cell[0]
         gy = lo[1] + np.arange(j0, j1 + 2) * cell[1]
-        lat = (gx[:, None, None] * a[:, 0] + gy[None, :, None] * a[:, 1] - b)  # (ni+1, nj+1, k)
+        lat = gx[:, None, None] * a[:, 0] + gy[None, :, None] * a[:, 1] - b  # (ni+1, nj+1, k)
         li, lj = ii - i0, jj - j0
         s = np.stack([lat[li, lj], lat[li + 1, lj], lat[li + 1, lj + 1], lat[li, lj + 1]], axis=1)
-        del ni, nj
         # separated by a polygon edge: all four corners outside it (with the location tolerance)
         sep_edge = np.any(np.all(s > LOCATE_TOL, axis=1), axis=1)
         # separated by a cell side: the polygon's bounding box misses the cell

@@ -127,7 +127,8 @@ class AxisProblem:
     def K(self) -> Array:
         """(1, 2) LQR gain, v = K xi."""
         b, a, p = self.B, self.A, self.P
-        return -np.linalg.solve(self.r + b.T @ p @ b, b.T @ p @ a)
+        gain = np.asarray(-np.linalg.solve(self.r + b.T @ p @ b, b.T @ p @ a), dtype=np.float64)
+        return gain
 
     def state_halfspaces(self) -> tuple[Array, Array]:
         """X as rows C xi <= c: (4, 2), (4,)."""
@@ -220,8 +221,10 @@ class AxisProblem:
             if len(verts) == 0:
                 raise InfeasibleError(f"axis {self.axis}: the MPC problem has no feasible state")
             new_hk, new_hkv = edge_halfplanes(verts)
-            if new_hk.shape == hk.shape and np.allclose(new_hk, hk, atol=1e-12) and np.allclose(
-                new_hkv, hkv, atol=1e-12
+            if (
+                new_hk.shape == hk.shape
+                and np.allclose(new_hk, hk, atol=1e-12)
+                and np.allclose(new_hkv, hkv, atol=1e-12)
             ):
                 break  # a fixed point of the recursion: every longer horizon gives this set
             hk, hkv = new_hk, new_hkv
@@ -283,10 +286,14 @@ def condense(problem: AxisProblem) -> CondensedQP:
     y = phi.T @ qbar @ phi
     c, cv = problem.state_halfspaces()
     hf, hfv = problem.terminal_set
-    g_rows, w_rows, s_rows = [np.eye(n), -np.eye(n)], [
-        np.full(n, problem.u_max_mps2),
-        np.full(n, -problem.u_min_mps2),
-    ], [np.zeros((2 * n, 2))]
+    g_rows, w_rows, s_rows = (
+        [np.eye(n), -np.eye(n)],
+        [
+            np.full(n, problem.u_max_mps2),
+            np.full(n, -problem.u_min_mps2),
+        ],
+        [np.zeros((2 * n, 2))],
+    )
     for j in range(1, n):
         g_rows.append(c @ gam[2 * j : 2 * j + 2])
         w_rows.append(cv)
@@ -294,6 +301,8 @@ def condense(problem: AxisProblem) -> CondensedQP:
     g_rows.append(hf @ gam[2 * n :])
     w_rows.append(hfv)
     s_rows.append(-hf @ phi[2 * n :])
-    g, w, s, dup = remove_duplicate_rows(np.vstack(g_rows), np.concatenate(w_rows), np.vstack(s_rows))
+    g, w, s, dup = remove_duplicate_rows(
+        np.vstack(g_rows), np.concatenate(w_rows), np.vstack(s_rows)
+    )
     h = 0.5 * (h + h.T)
     return CondensedQP(H=h, F=f, Y=y, G=g, w=w, S=s, D=c, d=cv, n_duplicates=dup)

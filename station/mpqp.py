@@ -291,8 +291,10 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
                 src.neighbours.add(k)
                 regions[k].neighbours.add(j)
                 continue
-            cand = tuple(sorted(set(src.active) | {lab})) if lab < m else tuple(
-                i for i in src.active if i != lab - m
+            cand = (
+                tuple(sorted(set(src.active) | {lab}))
+                if lab < m
+                else tuple(i for i in src.active if i != lab - m)
             )
             reg = None if cand in known else data.region(cand)
             if reg is not None:
@@ -358,9 +360,10 @@ def _edge_groups(regions: list[Region]) -> tuple[list[tuple], list[list[int]]]:
     for idx in order:
         if cur:
             prev = cur[-1]
-            same = abs(canon_ang[idx] - canon_ang[prev]) < 1e-7 and abs(
-                canon_off[idx] - canon_off[prev]
-            ) < 1e-7
+            same = (
+                abs(canon_ang[idx] - canon_ang[prev]) < 1e-7
+                and abs(canon_off[idx] - canon_off[prev]) < 1e-7
+            )
             if not same:
                 groups.append(cur)
                 cur = []

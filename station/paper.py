@@ -89,9 +89,7 @@ def run_paper(horizon: int, laws: list[ExplicitLaw] | None = None, impc: bool = 
     xi_nl, _, _ = simulate(explicit, PAPER_X0, steps, ts, plant=nonlinear)
 
     online = [OnlineAxisMPC(p) for p in problems]
-    v_qp = np.array(
-        [[online[i].solve(xi_lin[k, i]).v0 for i in range(3)] for k in range(steps)]
-    )
+    v_qp = np.array([[online[i].solve(xi_lin[k, i]).v0 for i in range(3)] for k in range(steps)])
     rms, rms_axis = rms_cm(xi_lin[:, :, 0])
     out = {
         "horizon": horizon,
@@ -103,8 +101,10 @@ def run_paper(horizon: int, laws: list[ExplicitLaw] | None = None, impc: bool = 
         "nonlinear_rms_cm": rms_cm(xi_nl[:, :, 0])[0],
         "max_nonlinear_gap_m": float(np.max(np.abs(xi_nl - xi_lin))),
         "max_abs_u_diff_vs_qp": float(np.max(np.abs(v_qp - v_lin))),
-        "max_input_use": {a: float(np.max(np.abs(v_lin[:, i])) / p.u_max_mps2)
-                          for i, (a, p) in enumerate(zip("xyz", problems, strict=True))},  # fmt: skip
+        "max_input_use": {
+            a: float(np.max(np.abs(v_lin[:, i])) / p.u_max_mps2)
+            for i, (a, p) in enumerate(zip("xyz", problems, strict=True))
+        },  # fmt: skip
     }
     if impc:
         mpc6 = ImplicitMPC6D(horizon, limits=limits)

@@ -20,7 +20,9 @@ IntArray = npt.NDArray[np.int64]
 CLIP_TOL = 1e-11
 
 
-def normalize_rows(a: Array, b: Array, zero_tol: float = 1e-12) -> tuple[Array, Array, IntArray, bool]:
+def normalize_rows(
+    a: Array, b: Array, zero_tol: float = 1e-12
+) -> tuple[Array, Array, IntArray, bool]:
     """Scale each half-plane ``a . x <= b`` to a unit normal.
 
     Parameters

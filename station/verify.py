@@ -70,7 +70,9 @@ def sample_feasible(problem: AxisProblem, n: int, rng: np.random.Generator) -> n
     return np.vstack(out)[:n]
 
 
-def verify(problem: AxisProblem, law: ExplicitLaw, samples: int = 10000, seed: int = 0) -> Verification:
+def verify(
+    problem: AxisProblem, law: ExplicitLaw, samples: int = 10000, seed: int = 0
+) -> Verification:
     """Check an explicit law against the online QP and its own geometry (see module docstring)."""
     rng = np.random.default_rng(seed)
     x = sample_feasible(problem, samples, rng)

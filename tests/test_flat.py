@@ -62,7 +62,9 @@ def test_box_B_agrees_with_numerical_maximization():
         c = corners(x)
         vz = c[:, 2] + G_MPS2
         r2 = c[:, 0] ** 2 + c[:, 1] ** 2
-        return np.concatenate([LIM.tmax_mps2**2 - r2 - vz**2, vz**2 * np.tan(LIM.eps_max_rad) ** 2 - r2])
+        return np.concatenate(
+            [LIM.tmax_mps2**2 - r2 - vz**2, vz**2 * np.tan(LIM.eps_max_rad) ** 2 - r2]
+        )
 
     res = minimize(
         lambda x: -np.sum(np.log(x)),

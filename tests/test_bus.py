@@ -184,23 +184,34 @@ def test_pubsub_both_ways(trio: tuple[Bus, Bus, Bus]) -> None:
 
 def test_latest_keeps_newest_per_key(trio: tuple[Bus, Bus, Bus]) -> None:
     station, a, b = trio
-    latest = station.subscribe_latest(m.state_key(FLEET, "*"))
-    first = threading.Event()
-    station.subscribe(m.state_key(FLEET, "cf0"), lambda k, p: first.set())
-    publish_until(a, m.state_key(FLEET, "cf0"), state_payload("cf0", 0), first)
-    latest.take()
-    received0 = latest.received
+    seen: list[bytes] = []
+    arrived = threading.Event()
 
+    def on_state(key: str, payload: bytes) -> None:
+        seen.append(payload)
+        arrived.set()
+
+    station.subscribe(m.state_key(FLEET, "*"), on_state)
+    for worker, fence in ((a, b"fence-a"), (b, b"fence-b")):
+        arrived.clear()
+        publish_until(worker, m.state_key(FLEET, "cf0"), b"ready?", arrived)
+        # Copies of "ready?" may still be in flight: one publisher's messages arrive in order,
+        # so once the fence is in, none is left to land in the subscription declared below.
+        worker.publish(m.state_key(FLEET, "cf0"), fence)
+        assert wait_for(lambda f=fence: f in seen)  # type: ignore[misc]
+
+    latest = station.subscribe_latest(m.state_key(FLEET, "*"))  # routes are up: nothing lost
     for seq in range(50):
         a.publish(m.state_key(FLEET, "cf1"), state_payload("cf1", seq))
         b.publish(m.state_key(FLEET, "cf2"), state_payload("cf2", 1000 + seq))
-    assert wait_for(lambda: latest.received - received0 >= 100)
+    assert wait_for(lambda: latest.received >= 100)
 
     got = latest.take()
     assert set(got) == {"swarm/t/cf1/state", "swarm/t/cf2/state"}
     assert m.decode(m.State, got["swarm/t/cf1/state"]).seq == 49
     assert m.decode(m.State, got["swarm/t/cf2/state"]).seq == 1049
     assert latest.take() == {}  # since the last take: nothing new
+    assert latest.received == 100
     latest.undeclare()
 
 
@@ -396,15 +407,19 @@ def test_latency_through_router_benchmark(
     ):
         lat_ns: list[int] = []
         got = threading.Event()
+        primed = threading.Event()
 
         def on_state(key: str, payload: bytes) -> None:
-            lat_ns.append(time.perf_counter_ns() - m.decode(m.State, payload).stamp_ns)
+            msg = m.decode(m.State, payload)
+            if msg.drone == "prime":  # late copies of the priming message are not timed
+                primed.set()
+                return
+            lat_ns.append(time.perf_counter_ns() - msg.stamp_ns)
             got.set()
 
         b.subscribe(m.state_key(FLEET, "cf1"), on_state)
         key = m.state_key(FLEET, "cf1")
-        publish_until(a, key, state_payload("cf1", 0), got)
-        lat_ns.clear()
+        publish_until(a, key, state_payload("prime", 0), primed)
         for seq in range(300):
             got.clear()
             payload = m.encode(

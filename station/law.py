@@ -330,11 +330,14 @@ def _build_grid(
     cells, regs = cells[order], regs[order]
     amb_cells, start, count = np.unique(cells, return_index=True, return_counts=True)
     kmax = int(count.max()) if len(count) else 1
-    amb = np.full((len(amb_cells), kmax), -1, dtype=np.int32)
+    # region indices fit 16 bits for laws of up to 32k regions: half the index storage
+    small = len(polygons) < 2**15 - 1 and len(amb_cells) < 2**15 - 2
+    itype = np.int16 if small else np.int32
+    amb = np.full((len(amb_cells), kmax), -1, dtype=itype)
     row = np.repeat(np.arange(len(amb_cells)), count)
     col = np.arange(len(cells)) - np.repeat(start, count)
     amb[row, col] = regs
-    code = np.full(nx * ny, -1, dtype=np.int32)
+    code = np.full(nx * ny, -1, dtype=itype)
     code[covering >= 0] = covering[covering >= 0]
     code[amb_cells] = -2 - np.arange(len(amb_cells))
     return code, amb

@@ -145,6 +145,8 @@ class _Data:
 
     def solve(self, theta: Array) -> tuple[Array, Array] | None:
         """Solve the QP at xi_0 = theta: (z, lambda), or None when infeasible."""
+        # ParametricQP runs daqp at a tight primal tolerance: at daqp's default (1e-6) a row
+        # violated by 1e-6 can pass for inactive, and the active set then misses a thin region.
         res = self.online.solve(theta)
         return (res.z, res.lam) if res.ok else None
 
@@ -164,6 +166,12 @@ class _Data:
             reg = self.region(cand)
             if reg is not None and contains(reg.A, reg.b, theta[None], INSIDE_TOL)[0]:
                 return [reg]
+        # Rows weakly active at theta: one of them may be inactive on the region that holds it.
+        if len(weak) > len(strong):
+            for drop in weak:
+                reg = self.region(tuple(i for i in weak if i != drop))
+                if reg is not None and contains(reg.A, reg.b, theta[None], INSIDE_TOL)[0]:
+                    return [reg]
         # LICQ lost: the independent support of a non-negative multiplier.
         if weak:
             grad = qp.H @ z + qp.F @ theta

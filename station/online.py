@@ -25,6 +25,10 @@ BoolArray = npt.NDArray[np.bool_]
 
 #: daqp's exit flag for "optimal solution found"
 DAQP_OPTIMAL = 1
+#: daqp's primal tolerance. Its default (1e-6) lets a row be violated by up to 1e-6, and the
+#: active set reported then can be a neighbour's: the first input was seen off by 3e-5 near a
+#: thin region. 1e-10 makes the online QP a verifier to 1e-6 at no measurable cost.
+PRIMAL_TOL = 1e-10
 #: a parameter row D xi <= d may be exceeded by this much (m or m/s) and still count as held:
 #: states on the boundary of X (e.g. sampled on it) must not flip to infeasible by rounding
 PARAM_TOL = 1e-9
@@ -54,7 +58,7 @@ class ParametricQP:
     qp : the condensed QP (any parameter dimension p: F (n, p), S (m, p), D (k, p)).
     """
 
-    def __init__(self, qp: CondensedQP) -> None:
+    def __init__(self, qp: CondensedQP, primal_tol: float = PRIMAL_TOL) -> None:
         self.qp = qp
         self._h = np.ascontiguousarray(qp.H, dtype=float)
         self._g = np.ascontiguousarray(qp.G, dtype=float)
@@ -66,6 +70,7 @@ class ParametricQP:
         flag, _ = self._model.setup(self._h, self._f, self._g, self._bu, self._bl)
         if flag < 0:
             raise RuntimeError(f"daqp setup failed with exit flag {flag}")
+        self._model.settings = {"primal_tol": primal_tol}
 
     @property
     def n_vars(self) -> int:

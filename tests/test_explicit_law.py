@@ -12,10 +12,15 @@ from station.polygon import area, intersection_area
 from station.verify import sample_feasible, verify
 
 
-@pytest.fixture(scope="module", params=[("x", 5), ("z", 5), ("x", 30), ("y", 100)])
+@pytest.fixture(scope="module", params=[("x", 5), ("z", 5), ("x", 30), ("y", 100), ("tight", 10)])
 def case(request):
     axis, n = request.param
-    p = AxisProblem.paper(axis, n)
+    if axis == "tight":
+        # small, asymmetric input bounds (a tracking box): many thin regions, some of which
+        # a QP at default tolerance (1e-6) misses
+        p = AxisProblem("tight", n, 1.5, 1.0, -0.45, 0.5)
+    else:
+        p = AxisProblem.paper(axis, n)
     return p, synthesize(p)
 
 

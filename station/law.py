@@ -304,24 +304,23 @@ def _build_grid(
         pmin, pmax = poly.min(axis=0), poly.max(axis=0)
         i0, j0 = np.maximum(np.floor((pmin - lo) / cell).astype(int) - 1, 0)
         i1, j1 = np.minimum(np.floor((pmax - lo) / cell).astype(int) + 1, [nx - 1, ny - 1])
-        gi, gj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
-        ii, jj = gi.ravel(), gj.ravel()
-        c0 = lo + np.column_stack([ii, jj]) * cell  # (nc, 2) lower corners
-        # the rows at the lattice of cell corners, then gathered per cell (4 corners each)
+        # the rows at the lattice of cell corners; a cell's corners are four shifted slices
         gx = lo[0] + np.arange(i0, i1 + 2) * cell[0]
         gy = lo[1] + np.arange(j0, j1 + 2) * cell[1]
         lat = gx[:, None, None] * a[:, 0] + gy[None, :, None] * a[:, 1] - b  # (ni+1, nj+1, k)
-        li, lj = ii - i0, jj - j0
-        s = np.stack([lat[li, lj], lat[li + 1, lj], lat[li + 1, lj + 1], lat[li, lj + 1]], axis=1)
+        out = lat > LOCATE_TOL
         # separated by a polygon edge: all four corners outside it (with the location tolerance)
-        sep_edge = np.any(np.all(s > LOCATE_TOL, axis=1), axis=1)
+        sep_edge = (out[:-1, :-1] & out[1:, :-1] & out[:-1, 1:] & out[1:, 1:]).any(axis=2)
         # separated by a cell side: the polygon's bounding box misses the cell
-        sep_box = np.any((c0 > pmax + LOCATE_TOL) | (c0 + cell < pmin - LOCATE_TOL), axis=1)
-        flat = ii * ny + jj
-        touch = ~(sep_edge | sep_box)
+        sep_x = (gx[:-1] > pmax[0] + LOCATE_TOL) | (gx[1:] < pmin[0] - LOCATE_TOL)
+        sep_y = (gy[:-1] > pmax[1] + LOCATE_TOL) | (gy[1:] < pmin[1] - LOCATE_TOL)
+        touch = ~(sep_edge | sep_x[:, None] | sep_y[None, :])  # (ni, nj)
+        inside = (lat <= -LOCATE_TOL).all(axis=2)
+        cover = inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:]
+        flat = np.arange(i0, i1 + 1)[:, None] * ny + np.arange(j0, j1 + 1)[None, :]
         touch_cell.append(flat[touch])
         touch_reg.append(np.full(int(touch.sum()), r))
-        covering[flat[np.all(s <= -LOCATE_TOL, axis=(1, 2))]] = r
+        covering[flat[cover]] = r
     cells = np.concatenate(touch_cell)
     regs = np.concatenate(touch_reg)
     keep = covering[cells] < 0  # a covered cell needs no candidate list

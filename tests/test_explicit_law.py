@@ -141,3 +141,21 @@ def test_cache_stores_once(tmp_path, monkeypatch):
     law2, hit2 = cached_law(p, on_synthesize=calls.append)
     assert hit2 and len(calls) == 1 and law2.key == law.key
     assert (tmp_path / f"law-{p.key()}.npz").exists()
+
+
+def test_slivers_and_boundaries_are_located(case):
+    """Regions are closed sets located with a 1e-9 tolerance: every vertex of every region
+    (shared vertices and facets, the thinnest places of the tiling) finds a region, and no
+    kept region is a sliver below MIN_AREA."""
+    from station.mpqp import MIN_AREA
+
+    p, law = case
+    verts = law.verts
+    _, reg = law.evaluate(verts)
+    assert (reg >= 0).all()
+    assert min(area(law.region_polygon(i)) for i in range(law.n_regions)) > MIN_AREA
+    # a state a hair outside the feasible set's boundary vertices is outside the law
+    fv = p.feasible_set[2]
+    centre = fv.mean(axis=0)
+    _, reg_out = law.evaluate(fv + 1e-6 * (fv - centre))
+    assert (reg_out == -1).all()

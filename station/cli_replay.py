@@ -1,0 +1,323 @@
+"""``station replay`` and ``station regions``: look at a recorded run, draw explicit laws.
+
+    station replay LOG.mcap [--json] [--check] [--plot OUT.png]
+                   [--publish [--rate R] [--fleet NAME] [--connect EP | --listen EP]]
+    station regions [--horizon N] [--plot OUT.png] [--json]
+
+A plugin of :mod:`station.cli` (``register(subparsers)``); ``main(argv)`` runs it alone.
+Exit status: 0 success, 1 ``--check`` found a difference (or a run-time failure), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+from station.errors import ConfigError, StationError
+
+AXES = ("x", "y", "z")
+
+
+# --- replay -----------------------------------------------------------------------------------
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from station.replay import check, default_controller, load_log, summarize
+    from station.service import Console
+
+    if args.rate is not None and not args.rate >= 0:
+        raise ConfigError(f"--rate must be >= 0 (0: as fast as possible), got {args.rate}")
+    log = load_log(args.log)
+    out: dict[str, Any] = summarize(log)
+    status = 0
+    if args.check:
+        stderr = Console(sys.stderr, live=False)  # stdout stays one JSON object with --json
+        result = check(log, lambda fleet, ids: default_controller(fleet, ids, stderr))
+        out["check"] = result.to_dict()
+        status = 0 if result.ok else 1
+    if args.plot:
+        from station.plots import plot_run
+
+        out["plot"] = plot_run(log, args.plot)
+    if args.publish:
+        out["publish"] = _publish(log, args)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_summary(out)
+    return status
+
+
+def _publish(log: Any, args: argparse.Namespace) -> dict[str, Any]:
+    from station import messages
+    from station.bus import ZenohBus, ZenohSettings
+    from station.replay import publish
+
+    try:
+        fleet = log.fleet()
+    except ConfigError:
+        fleet = None
+    if args.connect:
+        settings = ZenohSettings(mode="client", listen=[], connect=list(args.connect))
+    elif args.listen:
+        settings = ZenohSettings(mode="router", listen=list(args.listen))
+    elif fleet is not None:
+        settings = fleet.zenoh
+    else:
+        raise ConfigError(f"{log.path}: no recorded fleet: give --connect or --listen")
+    name = args.fleet or (f"{fleet.name}-replay" if fleet is not None else None)
+    if name is None:
+        raise ConfigError(f"{log.path}: no recorded fleet name: give --fleet")
+    try:
+        messages.fleet_prefix(name)
+    except ValueError as exc:
+        raise ConfigError(f"--fleet: {exc}") from None
+    rate = math.inf if args.rate == 0 else (args.rate or 1.0)
+    stop = threading.Event()
+    previous = signal.getsignal(signal.SIGINT)
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        with ZenohBus(settings) as bus:
+            report = publish(log, bus, name, rate, stop=stop)
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, previous)
+    return {
+        "fleet": name,
+        "rate": rate if math.isfinite(rate) else None,
+        "published": report.published,
+        "keys": report.keys,
+        "seconds": round(report.duration_s, 3),
+        "stopped": report.stopped,
+        "mode": settings.mode,
+        "endpoints": settings.connect or settings.listen,
+    }
+
+
+def _f(x: float | None, fmt: str = ".3g") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    from station.cli import print_table
+
+    state = "CUT SHORT (no summary section)" if s["truncated"] else "complete"
+    print(f"log       {s['path']}  ({state})")
+    print(f"fleet     {s['fleet'] or '?'}: {len(s['drones'])} drone(s) {' '.join(s['drones'])}")
+    print(f"duration  {s['duration_s']:.3f} s, {s['messages']} messages")
+    if s["truncated"]:
+        print(
+            f"ends at   last message +{s['last_message_s']:.3f} s "
+            f"(log time {s['last_message_ns']} ns): {s['end_reason']}"
+        )
+    lim = s["limits"]
+    print(
+        f"limits    Tmax {lim['tmax_mps2']:.4g} m/s^2, eps_max {lim['eps_max_rad']:.4g} rad "
+        f"({lim['source']})"
+    )
+    rows = []
+    for name, d in s["per_drone"].items():
+        use = d["input_use"]
+        rows.append(
+            {
+                "drone": name,
+                "rms_x_cm": _f(None if d["rms_m"]["x"] is None else 100 * d["rms_m"]["x"], ".3f"),
+                "rms_y_cm": _f(None if d["rms_m"]["y"] is None else 100 * d["rms_m"]["y"], ".3f"),
+                "rms_z_cm": _f(None if d["rms_m"]["z"] is None else 100 * d["rms_m"]["z"], ".3f"),
+                "samples": d["samples"],
+                "T/Tmax": _f(use["thrust"] and use["thrust"]["max"], ".3f"),
+                "|roll|/eps": _f(use["roll"] and use["roll"]["max"], ".3f"),
+                "|pitch|/eps": _f(use["pitch"] and use["pitch"]["max"], ".3f"),
+                "modes": len(d["modes"]),
+            }
+        )
+    print(f"tracking  state vs reference, matched by {s['time_base']} time")
+    if rows:
+        print_table(rows, list(rows[0]))
+    t = s["ticks"]
+    if t["count"]:
+        c = t["compute_ms"]
+        print(
+            f"ticks     {t['count']}, overruns {t['overruns']}, missed {t['missed_seq']}, "
+            f"compute mean {c['mean']:.3f} / p99 {c['p99']:.3f} / max {c['max']:.3f} ms, "
+            f"longest period {_f(t['max_period_s'], '.3f')} s"
+        )
+        for k, v in t.get("diagnostics", {}).items():
+            print(f"          {k}: {v}")
+    else:
+        print("ticks     none recorded")
+    workers = [
+        f"{name} {' '.join(f'{k}={v}' for k, v in d['worker']['counters'].items()) or '-'}"
+        for name, d in s["per_drone"].items()
+        if d["worker"] is not None
+    ]
+    if workers:
+        print(f"workers   (last Status) {'; '.join(workers)}")
+    bad = s["malformed"]
+    print(f"malformed {bad['total']}" + (f" {bad['by_topic']}" if bad["total"] else ""))
+    for e in bad["examples"]:
+        print(f"          {e}")
+    print("modes")
+    for name, d in s["per_drone"].items():
+        for m in d["modes"]:
+            print(f"  {m['t_s']:+9.3f} s  {name:<8} {m['mode']:<9} {m['reason']}")
+    faults = s["faults"]
+    print(f"faults    {len(faults) or 'none'}")
+    for f in faults:
+        print(f"  {f['t_s']:+9.3f} s  {f['drone']:<8} {f['mode']:<9} {f['reason']}")
+    if "check" in s:
+        c = s["check"]
+        verdict = "OK" if c["ok"] else "FAILED"
+        m = c["max_abs"]
+        print(
+            f"check     {verdict}: {c['compared']} setpoints re-run "
+            f"({c['explicit_inputs']} from recorded inputs, the others inferred; "
+            f"{c['skipped_dead_reckoned']} dead-reckoned skipped, {c['unmatched']} unmatched), "
+            f"tolerance {c['tolerance']:g}"
+        )
+        print(
+            f"          max |diff| thrust {m['thrust']:.3g} m/s^2, roll {m['roll']:.3g} rad, "
+            f"pitch {m['pitch']:.3g} rad, v {m['v']:.3g} m/s^2"
+        )
+        print(
+            f"          laws {'match' if c['laws_ok'] else 'DIFFER'}: "
+            f"recorded {c['laws_recorded']}, rebuilt {c['laws_rebuilt']}"
+        )
+        if c["worst"] and not c["ok"]:
+            w = c["worst"]
+            print(
+                f"          worst: {w['drone']} at +{w['t_s']:.3f} s {w['quantity']} "
+                f"recorded {w['recorded']} recomputed {w['recomputed']}"
+            )
+        for p in c["problems"]:
+            print(f"          {p}")
+        for n in c["notes"]:
+            print(f"          note: {n}")
+    if "plot" in s:
+        print(f"plot      {s['plot']}")
+    if "publish" in s:
+        p = s["publish"]
+        print(
+            f"publish   {p['published']} messages on {p['keys']} keys under swarm/{p['fleet']} "
+            f"in {p['seconds']} s ({p['mode']} {p['endpoints']})"
+        )
+
+
+# --- regions ----------------------------------------------------------------------------------
+
+
+def cmd_regions(args: argparse.Namespace) -> int:
+    from station.control import AxisProblem, cached_law
+    from station.plots import plot_regions
+
+    if args.fleet or args.log:
+        # the tracking laws a fleet's mission is flown with (problems built by the controller)
+        from station.config import load_fleet
+        from station.replay import default_controller, load_log
+
+        fleet = load_fleet(args.fleet) if args.fleet else load_log(args.log).fleet()
+        from station.service import Console
+
+        ctrl = default_controller(fleet, fleet.drone_ids, Console(sys.stderr, live=False))
+        problems, laws = list(ctrl.problems), list(ctrl.laws)
+        source = args.fleet or f"{args.log} (recorded fleet)"
+    else:
+        problems = [AxisProblem.paper(a, args.horizon) for a in AXES]
+        laws = [cached_law(p)[0] for p in problems]
+        source = f"paper problems, Np = {args.horizon}"
+    out: dict[str, Any] = {
+        "source": source,
+        "horizon": problems[0].horizon,
+        "axes": {
+            a: {"regions": law.n_regions, "key": law.key} for a, law in zip(AXES, laws, strict=True)
+        },
+    }
+    if args.plot:
+        feasible = [p.feasible_set[2] for p in problems]
+        out["plot"] = plot_regions(laws, args.plot, feasible=feasible)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{source}")
+        for a, v in out["axes"].items():
+            print(f"axis {a}: {v['regions']} regions  key {v['key']}")
+        if args.plot:
+            print(f"plot {out['plot']}")
+    return 0
+
+
+# --- wiring -----------------------------------------------------------------------------------
+
+
+def register(subparsers: Any) -> None:
+    """Add ``replay`` and ``regions`` to the ``station`` command line."""
+    p = subparsers.add_parser("replay", help="summarize, check, plot or republish a run's log")
+    p.add_argument("log", help="an MCAP file written by the station (complete or cut short)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="re-run the controller on the recorded inputs; exit 1 on a difference",
+    )
+    p.add_argument("--plot", metavar="OUT.png", help="positions and inputs against time")
+    p.add_argument("--publish", action="store_true", help="republish the messages on Zenoh")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="publish speed-up (2: twice as fast; 0: as fast as possible)",
+    )
+    p.add_argument("--fleet", help="key namespace swarm/<FLEET> (default: <recorded>-replay)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--connect",
+        action="append",
+        metavar="EP",
+        help="connect as a client to this endpoint (e.g. tcp/127.0.0.1:7447)",
+    )
+    where.add_argument(
+        "--listen", action="append", metavar="EP", help="listen as a router on this endpoint"
+    )
+    p.set_defaults(func=cmd_replay)
+
+    p = subparsers.add_parser("regions", help="draw the critical regions of the explicit laws")
+    p.add_argument("--horizon", type=int, default=30, help="prediction horizon Np")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--fleet", metavar="FLEET.yaml", help="the tracking laws of this fleet")
+    src.add_argument("--log", metavar="LOG.mcap", help="the tracking laws of a recorded fleet")
+    p.add_argument("--plot", metavar="OUT.png", help="write the figure here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_regions)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="station", description="replay and regions")
+    register(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "horizon", 1) < 1:
+        parser.error("--horizon must be >= 1")
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"station: {exc}", file=sys.stderr)
+        return 2
+    except StationError as exc:
+        print(f"station: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

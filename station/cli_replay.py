@@ -29,7 +29,6 @@ AXES = ("x", "y", "z")
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from station.replay import check, default_controller, load_log, summarize
-    from station.service import Console
 
     if args.rate is not None and not args.rate >= 0:
         raise ConfigError(f"--rate must be >= 0 (0: as fast as possible), got {args.rate}")
@@ -37,6 +36,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out: dict[str, Any] = summarize(log)
     status = 0
     if args.check:
+        from station.service import Console
+
         stderr = Console(sys.stderr, live=False)  # stdout stays one JSON object with --json
         result = check(log, lambda fleet, ids: default_controller(fleet, ids, stderr))
         out["check"] = result.to_dict()

@@ -611,6 +611,7 @@ def sim_log(cache, tmp_path_factory):
     """``station.service.up``: two simulated drones take off, land after 1 s (~3 s of flight)."""
     import io
 
+    pytest.importorskip("station.service", reason="station.service (station up) not in the tree")
     from station.config import load_fleet
     from station.service import Console, UpOptions, up
 

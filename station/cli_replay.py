@@ -110,7 +110,7 @@ def _f(x: float | None, fmt: str = ".3g") -> str:
 def _print_summary(s: dict[str, Any]) -> None:
     from station.cli import print_table
 
-    state = "CUT SHORT (no summary section)" if s["truncated"] else "complete"
+    state = "CUT SHORT: no summary section" if s["truncated"] else "complete"
     print(f"log       {s['path']}  ({state})")
     print(f"fleet     {s['fleet'] or '?'}: {len(s['drones'])} drone(s) {' '.join(s['drones'])}")
     print(f"duration  {s['duration_s']:.3f} s, {s['messages']} messages")

@@ -84,15 +84,19 @@ def plot_run(
     for ax in axs:
         ax.grid(True, lw=0.4, alpha=0.6)
     axs[-1].set_xlabel("time (s)")
+    end = "  (log cut short: ends at the last complete record)" if log.truncated else ""
+    title = f"{os.path.basename(log.path)}{end}"
     if names:
-        h, lab = axs[0].get_legend_handles_labels()
         from matplotlib.lines import Line2D
 
+        h, lab = axs[0].get_legend_handles_labels()
         h += [Line2D([], [], color="0.3", lw=1.2), Line2D([], [], color="0.3", lw=1.0, ls="--")]
         lab += ["measured", "reference"]
-        axs[0].legend(h, lab, loc="upper right", ncols=min(len(lab), 6), fontsize="small")
-    end = "  (log cut short: ends at the last complete record)" if log.truncated else ""
-    fig.suptitle(f"{os.path.basename(log.path)}{end}", fontsize="medium")
+        # above the panels (constrained layout makes room): never over the data
+        fig.legend(h, lab, loc="outside upper center", ncols=min(len(lab), 8),
+                   fontsize="small", title=title, title_fontsize="medium")  # fmt: skip
+    else:
+        fig.suptitle(title, fontsize="medium")
     return _save(fig, path, dpi)
 
 

@@ -31,7 +31,7 @@ from station.polygon import edge_halfplanes, intersect_halfplanes, normalize_row
 Array = npt.NDArray[np.float64]
 
 #: bumped whenever the synthesis changes in a way that changes a law: part of the cache key
-ALGORITHM_VERSION = 1
+ALGORITHM_VERSION = 2
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 

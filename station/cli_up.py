@@ -1,0 +1,127 @@
+"""``station up``: fly a fleet file's mission over Zenoh, with simulated or real drones.
+
+    station up --fleet configs/fleet.yaml [--duration 30] [--log-dir DIR] [--no-spawn]
+
+``register(subparsers)`` adds the subcommand to ``station.cli``; ``main(argv)`` runs it on its
+own (``python -m station.cli_up --fleet ...``). Exit status: 0 every drone landed without a
+fault, 1 a fault, an emergency stop, an interrupted run or a failed start (e.g. no state from
+a drone, the Zenoh port in use), 2 a bad fleet file (the message names the file and field).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from station.errors import ConfigError, StationError
+
+HELP = "fly the fleet file's mission: Zenoh router, drone workers, 10 Hz loop, MCAP log"
+
+EPILOG = """\
+while running, type a command and Enter: start | land | stop [drone]
+(stop = motors off). Ctrl-C lands everyone; a second Ctrl-C stops the motors.
+Command messages on swarm/<fleet>/@command do the same over Zenoh."""
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fleet", required=True, help="fleet YAML file (see configs/fleet.yaml)")
+    p.add_argument("--duration", type=_positive, metavar="S",
+                   help="land everyone S seconds after take-off started (default: fly the "
+                        "whole mission)")  # fmt: skip
+    p.add_argument(
+        "--log-dir",
+        type=Path,
+        default=Path("logs"),
+        metavar="DIR",
+        help="where the MCAP recording and worker logs go (default: logs)",
+    )
+    p.add_argument(
+        "--no-spawn",
+        action="store_true",
+        help="do not start drone workers: they are started separately",
+    )
+    p.add_argument(
+        "--wait-start",
+        action="store_true",
+        help="wait for a start command instead of taking off at once",
+    )
+    p.add_argument("--sim-procs", type=_count, metavar="N",
+                   help="simulator processes for the sim drones (default: one per drone up "
+                        "to 4; with --no-spawn, 1)")  # fmt: skip
+    p.add_argument(
+        "--state-timeout",
+        type=_positive,
+        default=20.0,
+        metavar="S",
+        help="how long to wait for every drone's first state (default 20 s)",
+    )
+    p.add_argument("--log-level", default="WARNING", help="Python logging level")
+    p.set_defaults(func=cmd_up)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add ``up`` to the ``station`` command line."""
+    p = subparsers.add_parser(
+        "up", help=HELP, description=HELP, epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    add_arguments(p)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Load the fleet file and call ``station.service.up``. ConfigError propagates (exit 2)."""
+    from station.config import load_fleet
+    from station.service import UpOptions, up
+
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
+    fleet = load_fleet(args.fleet)
+    sim_procs = args.sim_procs if args.sim_procs is not None else (1 if args.no_spawn else None)
+    options = UpOptions(
+        duration_s=args.duration,
+        log_dir=args.log_dir,
+        spawn=not args.no_spawn,
+        wait_start=args.wait_start,
+        sim_procs=sim_procs,
+        state_timeout_s=args.state_timeout,
+        stdin=sys.stdin,
+    )
+    return up(fleet, options)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``station up`` as a program of its own; the same exit statuses as ``station``."""
+    parser = argparse.ArgumentParser(
+        prog="station up", description=HELP, epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"station: {exc}", file=sys.stderr)
+        return 2
+    except StationError as exc:
+        print(f"station: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

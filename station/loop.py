@@ -1,0 +1,522 @@
+"""One control step of the station: a pure function of (time, latest states, mission, modes).
+
+No clock, no I/O, no threads: the runner (``station.service``) owns time and the bus and calls
+:func:`control_step` once per period with what arrived. Everything is a batch over the fleet::
+
+    plan = build_mission(fleet)                      # the mission reference, checked once
+    config = StepConfig.from_fleet(fleet)
+    loop = LoopState.initial(plan)
+    r = control_step(t_s, states, plan, loop, controller, config, commands=[...])
+    r.thrust_mps2, r.roll_rad, r.pitch_rad, r.v_mps2, r.mode   # one setpoint per drone
+    loop = r.state                                   # carried to the next step
+
+The mission (:func:`build_mission`): take-off straight up from each drone's initial position
+to ``mission.takeoff_height_m``; a straight transfer to the trajectory's first point when they
+differ; the trajectory of the fleet file (circle, square formation, set-point + hold,
+waypoints), built with ``trajectories``; then, with ``mission.land``, a landing straight down to
+the floor. The whole reference is checked against the workspace before anything flies, and
+the tracking controller is built for its Vref (``TrackingController.from_reference``).
+
+Stale states. A drone whose newest state is older than ``controller.stale_state_s`` cannot be
+controlled on its measurement. Decision: the station keeps flying it on a *dead-reckoned*
+state (as it does for a flying drone whose state simply did not arrive since the previous
+step), the exact-linearized model (a double integrator per axis) advanced from its last used
+state with the flat input actually sent, ``p += v dt + a dt^2 / 2``, ``v += a dt``, stopped
+by the floor; the mode
+machine holds it (which brakes it on the prediction), then lands it. The commanded attitude
+is therefore the law's on the prediction: level and near hover thrust once the prediction is
+at rest, and a gentle descent during the landing. Errors of the model (wind, a wrong hover
+thrust) are not corrected, so the drift grows with time: the hold is short (``hold_s``, 1 s)
+and a landing from 1 m lasts ~6 s. A drone whose worker is lost gets the same treatment
+(nothing reaches it anyway: its firmware levels after 0.5 s and cuts after 2 s).
+
+Motors-off modes (waiting, landed, stopped) get thrust 0, level attitude and
+v = (0, 0, -g), the flat input of zero thrust. A non-finite controller output (not expected:
+the tracking controller's fallback always returns u in U) is replaced by level hover thrust
+and counted in ``StepResult.replaced``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from station.errors import ConfigError, InfeasibleError
+from station.flat import G_MPS2, InputLimits, in_U
+from station.modes import (
+    HOLD,
+    LANDING,
+    TAKEOFF,
+    TRACKING,
+    Faults,
+    MissionPhases,
+    ModeCommand,
+    ModeEvent,
+    ModeParams,
+    ModeState,
+    advance,
+    airborne,
+    own_reference,
+)
+from trajectories import (
+    Reference,
+    circle,
+    concatenate,
+    hold,
+    landing,
+    setpoint,
+    square_formation,
+    takeoff,
+    waypoints,
+)
+from trajectories.feasibility import check_workspace
+
+Array = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+WORKSPACE_TOL_M = 0.05
+"""A drone counts as outside the workspace when beyond its box by more than this (m): the
+floor is z = 0 and a drone resting on it measures z = 0 plus motion-capture noise."""
+HOLD_MARGIN_M = 0.1
+"""A hold point is clipped into the workspace shrunk by this much horizontally and from the
+ceiling (m), so a drone that left the workspace is brought back inside before it lands."""
+MAX_DEAD_RECKON_STEP_S = 1.0
+
+
+class Controller(Protocol):
+    """What the step needs from the tracking controller (``station.tracking``)."""
+
+    def step(
+        self,
+        pos_m: Array,
+        vel_mps: Array,
+        yaw_rad: Array,
+        ref_pos_m: Array,
+        ref_vel_mps: Array,
+        ref_acc_mps2: Array,
+    ) -> Any: ...
+
+
+# --- mission ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class MissionPlan:
+    """The fleet's mission reference and its phases.
+
+    Attributes
+    ----------
+    drone_ids : the drones, in fleet-file order (the batch order everywhere).
+    reference : the whole mission for the fleet, on the mission clock (s).
+    phases : take-off end, landing start (inf without landing), end (s).
+    initial_pos_m : (n, 3) planned initial positions (m).
+    """
+
+    drone_ids: tuple[str, ...]
+    reference: Reference
+    phases: MissionPhases
+    initial_pos_m: Array
+
+    @property
+    def n(self) -> int:
+        return len(self.drone_ids)
+
+
+def _trajectory(fleet: Any, start_m: Array) -> Reference:
+    """The fleet file's trajectory as a Reference; ``start_m`` (n, 3) is where take-off ends."""
+    t = fleet.mission.trajectory
+    ids = fleet.drone_ids
+    n = len(ids)
+    if t.shape == "circle":
+        return circle(
+            t.center_m, t.radius_m, t.altitude_m, t.period_s,
+            n_drones=n, laps=t.laps, ccw=t.direction == "ccw", spin_s=t.spin_s,
+        )  # fmt: skip
+    if t.shape == "square":
+        return square_formation(
+            t.side_m, t.center_m, t.altitude_m, t.period_s,
+            path="circle", path_size_m=t.path_radius_m, n_drones=n, laps=t.laps,
+            ccw=t.direction == "ccw", spin_s=t.spin_s,
+        )  # fmt: skip
+    if t.shape == "setpoint":
+        target = np.array(
+            [t.target_m] if t.target_m is not None else [t.targets_m[i] for i in ids], dtype=float
+        )
+        go = setpoint(start_m, target)
+        return concatenate([go, hold(target, t.hold_s)])
+    if t.shape == "waypoints":
+        if t.points_m is not None:
+            pts = np.array([t.points_m], dtype=float)
+        else:
+            counts = {i: len(t.points_by_drone_m[i]) for i in ids}
+            if len(set(counts.values())) > 1:
+                raise ConfigError(
+                    f"points_by_drone_m: every drone needs the same number of waypoints "
+                    f"(they share the knots), got {counts}"
+                )
+            pts = np.array([t.points_by_drone_m[i] for i in ids], dtype=float)
+        return waypoints(pts, max_speed_mps=t.speed_mps)
+    raise ConfigError(f"shape: unknown trajectory shape {t.shape!r}")
+
+
+def build_mission(fleet: Any) -> MissionPlan:
+    """The mission reference of a fleet file (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and ``mission.trajectory`` when the reference cannot be built, is
+        discontinuous (e.g. a circle with ``spin_s: 0`` starts at full speed) or leaves the
+        workspace.
+    """
+    source = fleet.source_path or "<fleet>"
+    ids = tuple(fleet.drone_ids)
+    p0 = np.array([d.initial_pos_m for d in fleet.drones], dtype=float)
+    ws = fleet.workspace
+    mission = fleet.mission
+    try:
+        up = takeoff(p0, mission.takeoff_height_m)
+        traj = _trajectory(fleet, up.end_pos_m)
+        parts = [up]
+        if np.max(np.abs(traj.start_pos_m - up.end_pos_m)) > 1e-6:
+            parts.append(setpoint(up.end_pos_m, traj.start_pos_m, name="transfer"))
+        parts.append(traj)
+        down = landing(traj.end_pos_m, ground_z_m=ws.lo_m[2]) if mission.land else None
+        if down is not None:
+            parts.append(down)
+        ref = concatenate([r.with_drone_ids(ids) for r in parts])
+        check_workspace(ref, ws.lo_m, ws.hi_m)
+    except (ConfigError, InfeasibleError) as exc:
+        raise ConfigError(f"{source}: mission.trajectory: {exc}") from None
+    end = ref.duration_s
+    phases = MissionPhases(
+        takeoff_end_s=up.duration_s,
+        landing_start_s=end - down.duration_s if down is not None else np.inf,
+        end_s=end,
+    )
+    return MissionPlan(ids, ref, phases, p0)
+
+
+# --- configuration of the step ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    """What the step needs from the fleet file, in SI units."""
+
+    ts_s: float
+    stale_s: float
+    limits: InputLimits
+    ws_lo_m: tuple[float, float, float]
+    ws_hi_m: tuple[float, float, float]
+    params: ModeParams
+    ws_tol_m: float = WORKSPACE_TOL_M
+
+    @classmethod
+    def from_fleet(cls, fleet: Any) -> StepConfig:
+        c, ws = fleet.controller, fleet.workspace
+        lo, hi = np.asarray(ws.lo_m, dtype=float), np.asarray(ws.hi_m, dtype=float)
+        margin = np.minimum(HOLD_MARGIN_M, 0.25 * (hi - lo))
+        hold_lo = (lo[0] + margin[0], lo[1] + margin[1], lo[2])
+        hold_hi = tuple(float(x) for x in hi - margin)
+        return cls(
+            ts_s=c.ts_s,
+            stale_s=c.stale_state_s,
+            limits=InputLimits(tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad),
+            ws_lo_m=tuple(float(x) for x in lo),  # type: ignore[arg-type]
+            ws_hi_m=tuple(float(x) for x in hi),  # type: ignore[arg-type]
+            params=ModeParams(
+                ground_z_m=float(lo[2]),
+                hold_lo_m=tuple(float(x) for x in hold_lo),  # type: ignore[arg-type]
+                hold_hi_m=hold_hi,  # type: ignore[arg-type]
+            ),
+        )
+
+
+# --- the step ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class StateBatch:
+    """The newest state of every drone, as the runner has it at this step.
+
+    pos_m, vel_mps : (n, 3), NaN for a drone never heard from.  yaw_rad : (n,).
+    age_s : (n,) time since the newest state arrived (station clock), inf if never.
+    new : (n,) bool, the state arrived since the previous step. A flying drone without a new
+        state is dead-reckoned (and held once its state is older than the stale limit).
+    """
+
+    pos_m: Array
+    vel_mps: Array
+    yaw_rad: Array
+    age_s: Array
+    new: BoolArray
+
+    @classmethod
+    def empty(cls, n: int) -> StateBatch:
+        return cls(np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full(n, np.nan),
+                   np.full(n, np.inf), np.zeros(n, dtype=bool))  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class LoopState:
+    """What a step carries to the next: modes and the state and input used (dead reckoning).
+
+    t_s : time of the previous step (NaN before the first).
+    pos_m, vel_mps : (n, 3) the state used at that step.  v_mps2 : (n, 3) the flat input sent.
+    """
+
+    modes: ModeState
+    t_s: float
+    pos_m: Array
+    vel_mps: Array
+    v_mps2: Array
+
+    @classmethod
+    def initial(cls, plan: MissionPlan) -> LoopState:
+        n = plan.n
+        return cls(ModeState.initial(n), float("nan"), plan.initial_pos_m.copy(),
+                   np.zeros((n, 3)), np.zeros((n, 3)))  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """The setpoints of one step and what they were computed from (all arrays per drone).
+
+    mode : (n,) int8 mode codes.  thrust_mps2, roll_rad, pitch_rad, yawrate_rad_s : (n,).
+    v_mps2 : (n, 3) flat input.  ref_pos_m, ref_vel_mps, ref_acc_mps2 : (n, 3) reference.
+    pos_m, vel_mps : (n, 3) the state used (measured, or dead-reckoned where ``dead_reckoned``:
+        flying without a new state).
+    stale, outside, dead_reckoned : (n,) bool.
+    err_m : (n,) |measured position - reference| for flying drones with a fresh state, else NaN.
+    inside_U : (n,) bool, u in U.  in_law : (n, 3) bool.  fallback : (n,) bool.
+    replaced : (n,) bool, a non-finite output was replaced by level hover thrust.
+    events : mode changes.  notices : refused or ignored commands.  state : for the next step.
+    """
+
+    state: LoopState
+    mode: npt.NDArray[np.int8]
+    thrust_mps2: Array
+    roll_rad: Array
+    pitch_rad: Array
+    yawrate_rad_s: Array
+    v_mps2: Array
+    ref_pos_m: Array
+    ref_vel_mps: Array
+    ref_acc_mps2: Array
+    pos_m: Array
+    vel_mps: Array
+    stale: BoolArray
+    outside: BoolArray
+    dead_reckoned: BoolArray
+    err_m: Array
+    inside_U: BoolArray
+    in_law: BoolArray
+    fallback: BoolArray
+    replaced: BoolArray
+    events: tuple[ModeEvent, ...]
+    notices: tuple[str, ...]
+
+
+def _outside(pos: Array, config: StepConfig) -> BoolArray:
+    lo = np.asarray(config.ws_lo_m) - config.ws_tol_m
+    hi = np.asarray(config.ws_hi_m) + config.ws_tol_m
+    return np.any((pos < lo) | (pos > hi), axis=1)
+
+
+def _why(
+    i: int, stale: BoolArray, outside: BoolArray, lost: BoolArray, states: StateBatch,
+    config: StepConfig, lost_why: Mapping[int, str],
+) -> str:  # fmt: skip
+    if lost[i]:
+        return lost_why.get(i, "worker lost")
+    if stale[i]:
+        age = states.age_s[i]
+        return f"stale state: none for {age:.2f} s (limit {config.stale_s:g} s)"
+    p = states.pos_m[i]
+    for a, c, lo, hi in zip("xyz", p, config.ws_lo_m, config.ws_hi_m, strict=True):
+        if not lo - config.ws_tol_m <= c <= hi + config.ws_tol_m:
+            return f"outside the workspace: {a} = {c:.2f} m, not in [{lo:g}, {hi:g}]"
+    return "fault"
+
+
+def references(
+    modes: ModeState, t_s: float, plan: MissionPlan, pos_m: Array
+) -> tuple[Array, Array, Array]:
+    """The reference of every drone at ``t_s`` under ``modes``: (n, 3) position, velocity and
+    acceleration. Mission followers are evaluated on their own mission clocks (one evaluation
+    per distinct clock), own segments by ``own_reference``; a drone on the ground (motors off)
+    gets its own position ``pos_m`` at rest."""
+    n = plan.n
+    fly = airborne(modes.mode)
+    ref_pos = np.array(pos_m, dtype=float)
+    ref_vel = np.zeros((n, 3))
+    ref_acc = np.zeros((n, 3))
+    rows = np.flatnonzero(fly & ~modes.own)
+    if rows.size:
+        tm, inv = np.unique(t_s - modes.mission_t0_s[rows], return_inverse=True)
+        rs = plan.reference.evaluate(tm)  # (n_drones, k, 3)
+        ref_pos[rows], ref_vel[rows], ref_acc[rows] = (
+            rs.pos_m[rows, inv],
+            rs.vel_mps[rows, inv],
+            rs.acc_mps2[rows, inv],
+        )
+    rows = np.flatnonzero(fly & modes.own)
+    if rows.size:
+        p, v, a = own_reference(modes, t_s)
+        ref_pos[rows], ref_vel[rows], ref_acc[rows] = p[rows], v[rows], a[rows]
+    return ref_pos, ref_vel, ref_acc
+
+
+def control_step(
+    t_s: float,
+    states: StateBatch,
+    plan: MissionPlan,
+    prev: LoopState,
+    controller: Controller,
+    config: StepConfig,
+    *,
+    commands: Sequence[ModeCommand] = (),
+    worker_lost: BoolArray | None = None,
+    lost_why: Mapping[int, str] | None = None,
+) -> StepResult:
+    """Compute every drone's setpoint at station time ``t_s`` (s). Pure: no clock, no I/O.
+
+    Parameters
+    ----------
+    t_s : station time of this step (s, any origin, increasing from step to step).
+    states : newest state per drone and its age.
+    plan : the mission.
+    prev : what the previous step returned (``LoopState.initial(plan)`` at first).
+    controller : the tracking controller (``station.tracking.TrackingController``).
+    config : fleet settings (``StepConfig.from_fleet``).
+    commands : operator commands that arrived since the previous step, in order.
+    worker_lost : (n,) bool, the drone's worker process is gone (latched by the caller).
+    lost_why : text per lost drone index, e.g. ``worker sim-cf2 lost``.
+    """
+    n = plan.n
+    fly0 = airborne(prev.modes.mode)
+    dt = t_s - prev.t_s if np.isfinite(prev.t_s) else 0.0
+    dt = min(max(dt, 0.0), MAX_DEAD_RECKON_STEP_S)
+    fly_col = fly0[:, None]
+    pred_pos = prev.pos_m + np.where(fly_col, prev.vel_mps * dt + 0.5 * dt * dt * prev.v_mps2, 0.0)
+    pred_vel = np.where(fly_col, prev.vel_mps + prev.v_mps2 * dt, 0.0)
+    floor = config.params.ground_z_m
+    below = pred_pos[:, 2] < floor  # the floor is a hard stop: touchdown stops the drone
+    pred_pos[below, 2] = floor
+    pred_vel[below] = 0.0
+
+    stale = ~(states.age_s <= config.stale_s)
+    seen = np.all(np.isfinite(states.pos_m), axis=1) & np.all(np.isfinite(states.vel_mps), axis=1)
+    dead = (~states.new | stale | ~seen) & fly0
+    use_meas = ~dead & seen
+    pos = np.where(dead[:, None], pred_pos, np.where(use_meas[:, None], states.pos_m, pred_pos))
+    vel = np.where(use_meas[:, None], states.vel_mps, pred_vel)
+    yaw = np.where(np.isfinite(states.yaw_rad), states.yaw_rad, 0.0)
+
+    outside = fly0 & ~stale & seen & _outside(np.where(seen[:, None], states.pos_m, 0.0), config)
+    lost = np.zeros(n, dtype=bool) if worker_lost is None else np.asarray(worker_lost, dtype=bool)
+    faulty = np.flatnonzero(fly0 & (stale | outside | lost))
+    why = {int(i): _why(int(i), stale, outside, lost, states, config, lost_why or {})
+           for i in faulty}  # fmt: skip
+    faults = Faults(stale | ~seen, outside, lost, why)
+    ref_before = references(prev.modes, t_s, plan, pos)
+    modes, events, notices = advance(
+        prev.modes, t_s, pos, faults, plan.phases, config.params, plan.initial_pos_m,
+        reference=ref_before, commands=commands,
+    )  # fmt: skip
+    mode = modes.mode
+    fly = airborne(mode)
+    ref_pos, ref_vel, ref_acc = references(modes, t_s, plan, pos) if events else ref_before
+
+    out = controller.step(pos, vel, yaw, ref_pos, ref_vel, ref_acc)
+    u = np.array(out.u, dtype=float)
+    v_cmd = np.array(out.v_mps2, dtype=float)
+    replaced = fly & ~(np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(v_cmd), axis=1))
+    u[replaced] = (config.limits.g_mps2, 0.0, 0.0)
+    v_cmd[replaced] = 0.0
+    off = ~fly
+    u[off] = 0.0
+    v_cmd[off] = (0.0, 0.0, -config.limits.g_mps2)
+
+    tracked = (mode == TAKEOFF) | (mode == TRACKING) | (mode == LANDING) | (mode == HOLD)
+    fresh = tracked & ~stale & seen
+    err = np.full(n, np.nan)
+    err[fresh] = np.linalg.norm(states.pos_m[fresh] - ref_pos[fresh], axis=1)
+    return StepResult(
+        state=LoopState(modes, float(t_s), pos, vel, v_cmd),
+        mode=mode,
+        thrust_mps2=u[:, 0],
+        roll_rad=u[:, 1],
+        pitch_rad=u[:, 2],
+        yawrate_rad_s=np.zeros(n),
+        v_mps2=v_cmd,
+        ref_pos_m=ref_pos,
+        ref_vel_mps=ref_vel,
+        ref_acc_mps2=ref_acc,
+        pos_m=pos,
+        vel_mps=vel,
+        stale=stale,
+        outside=outside,
+        dead_reckoned=dead,
+        err_m=err,
+        inside_U=in_U(u, config.limits),
+        in_law=np.asarray(out.in_law, dtype=bool),
+        fallback=np.asarray(out.fallback, dtype=bool) & fly,
+        replaced=replaced,
+        events=tuple(events),
+        notices=tuple(notices),
+    )
+
+
+# --- statistics of a run ----------------------------------------------------------------------
+
+
+class RunStats:
+    """Per-drone figures accumulated over the steps of a run (no clock, no I/O).
+
+    RMS tracking error over the steps in take-off, tracking or landing with a fresh state;
+    the share of setpoints inside U over every flying step; fallback and replaced counts.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.steps = 0
+        self.sq_err = np.zeros(n)
+        self.err_steps = np.zeros(n, dtype=np.int64)
+        self.max_err_m = np.zeros(n)
+        self.fly_steps = np.zeros(n, dtype=np.int64)
+        self.inside_steps = np.zeros(n, dtype=np.int64)
+        self.fallback_steps = np.zeros(n, dtype=np.int64)
+        self.replaced_steps = np.zeros(n, dtype=np.int64)
+        self.dead_reckoned_steps = np.zeros(n, dtype=np.int64)
+
+    def add(self, r: StepResult) -> None:
+        self.steps += 1
+        m = r.mode
+        counted = ((m == TAKEOFF) | (m == TRACKING) | (m == LANDING)) & np.isfinite(r.err_m)
+        e = np.where(counted, r.err_m, 0.0)
+        self.sq_err += e * e
+        self.err_steps += counted
+        np.maximum(self.max_err_m, e, out=self.max_err_m)
+        fly = airborne(m)
+        self.fly_steps += fly
+        self.inside_steps += fly & r.inside_U
+        self.fallback_steps += r.fallback
+        self.replaced_steps += r.replaced
+        self.dead_reckoned_steps += r.dead_reckoned
+
+    @property
+    def rms_err_m(self) -> Array:
+        """(n,) RMS tracking error (m); NaN for a drone that never flew with a fresh state."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.err_steps > 0, np.sqrt(self.sq_err / self.err_steps), np.nan)
+
+    @property
+    def inside_share(self) -> Array:
+        """(n,) share of flying setpoints with u in U (NaN for a drone that never flew)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.fly_steps > 0, self.inside_steps / self.fly_steps, np.nan)

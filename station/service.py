@@ -1,0 +1,974 @@
+"""The station runner: owns time, the bus, the recorder and the drone worker processes.
+
+    up(fleet, UpOptions(duration_s=30))     # what ``station up`` calls
+
+1. Builds the mission (``station.loop.build_mission``) and the tracking controller (explicit
+   laws from the cache, synthesized on a miss) before anything starts.
+2. Opens the fleet's Zenoh session (a router on loopback by default), declares the station's
+   liveliness token, subscribes to ``swarm/<fleet>/*/state`` (newest value per key, decoded at
+   the tick), ``.../*/status``, the command key and the workers' liveliness tokens.
+3. Spawns the workers unless ``spawn=False``: simulated drones in ``python -m drones.simproc``
+   processes (by default one per drone for up to four drones, else four processes sharing the
+   fleet), one ``python -m drones.radio`` per Crazyradio. Their output goes to log files next
+   to the recording. Without spawning, the station expects the workers under the same names
+   (``sim`` for a single simulator process serving every sim drone, ``sim-<first id>`` per
+   group, ``radio<index>``) to notice a lost worker; other tokens are only reported.
+4. Waits until every drone's state has arrived (``state_timeout_s``, then a clear error that
+   names the missing drones and their workers).
+5. Runs the 10 Hz loop on absolute deadlines (``time.monotonic_ns``, next += period): take
+   the newest states, compute every setpoint in one ``control_step``, publish one Setpoint
+   per drone, record, show the status. A tick that ends after the next deadline is an
+   overrun: counted, recorded in ``/station/tick`` and reported; missed deadlines are
+   skipped, never bunched.
+6. Stops its children by PID (SIGTERM, then SIGKILL after 3 s) and finishes the recording.
+
+Commands, all as ``station.messages.Command``: ``start``, ``land``, ``stop`` (motors off)
+for the fleet or one drone, from Command messages on ``swarm/<fleet>/@command``, from
+stdin lines (``start``, ``land``, ``stop``, optionally followed by a drone id) and from
+signals: the first Ctrl-C (or SIGTERM) lands everyone, the second stops the motors, a third
+leaves at once (the recording is still finished).
+
+End of a run: when every drone is landed or stopped (a few more motors-off setpoints are sent
+first). Without ``duration_s`` that is after the whole mission; with it, everyone still
+flying is landed ``duration_s`` after the loop started (the run then lasts until they are
+down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still up are stopped).
+``wait_start`` waits for a start command instead of taking off at once.
+
+Exit status of :func:`up`: 0 when every drone landed without a fault, 1 when a drone faulted,
+was stopped or the run was cut short, 2 for a bad fleet file (``ConfigError``).
+
+Recording: ``<log_dir>/<fleet>-<UTC time>.mcap`` (see ``station.recorder``), per drone
+``/<drone>/state`` (as received), ``/<drone>/pose``, ``/<drone>/reference``,
+``/<drone>/setpoint`` (as sent), ``/<drone>/mode`` (on change, with the reason),
+``/<drone>/status`` (as received); ``/station/tick`` and ``/station/command``; metadata
+``fleet`` (the file's text) and ``laws`` (the law hashes per axis).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any, Literal
+
+import numpy as np
+
+from station import recorder as rec
+from station.errors import MessageError, StationError
+from station.flat import G_MPS2, InputLimits
+from station.loop import (
+    LoopState,
+    MissionPlan,
+    RunStats,
+    StateBatch,
+    StepConfig,
+    StepResult,
+    build_mission,
+    control_step,
+)
+from station.messages import (
+    Command,
+    Setpoint,
+    State,
+    Status,
+    command_key,
+    decode,
+    encode,
+    setpoint_key,
+    state_key,
+    station_alive_key,
+    status_key,
+    worker_alive_key,
+)
+from station.modes import MODES, ModeCommand, mode_counts, terminal
+
+logger = logging.getLogger(__name__)
+
+LAND_GRACE_S = 20.0
+"""After ``duration_s``, how long the landing may take before the motors are stopped."""
+LINGER_TICKS = 3
+"""Motors-off setpoints sent after every drone is down, before the run ends."""
+STOP_TIMEOUT_S = 3.0
+STATUS_EVERY_TICKS = 5
+MAX_SIM_PROCS = 4
+
+
+# --- workers ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """One worker process: its liveliness name, kind and the drones it serves."""
+
+    name: str
+    kind: Literal["sim", "radio"]
+    drone_ids: tuple[str, ...]
+
+    def argv(self, fleet_path: str) -> list[str]:
+        module = "drones.simproc" if self.kind == "sim" else "drones.radio"
+        return [sys.executable, "-m", module, "--fleet", fleet_path,
+                "--drones", ",".join(self.drone_ids), "--worker", self.name]  # fmt: skip
+
+
+def plan_workers(fleet: Any, sim_procs: int | None = None) -> list[WorkerSpec]:
+    """The worker processes of a fleet.
+
+    Sim drones are split into ``sim_procs`` contiguous groups (default: one per drone up to
+    four, else four); a single group is named ``sim`` (``python -m drones.simproc``'s own
+    default), several ``sim-<first id>``. Crazyflies: one worker per Crazyradio, ``radio<k>``.
+    """
+    from drones.radio import radio_index
+    from station.config import CrazyflieDrone, SimDrone
+
+    sims = [d.id for d in fleet.drones if isinstance(d, SimDrone)]
+    specs: list[WorkerSpec] = []
+    if sims:
+        k = (
+            min(len(sims), MAX_SIM_PROCS)
+            if sim_procs is None
+            else max(1, min(sim_procs, len(sims)))
+        )
+        groups = [list(g) for g in np.array_split(np.array(sims, dtype=object), k)]
+        for g in groups:
+            name = "sim" if k == 1 else f"sim-{g[0]}"
+            specs.append(WorkerSpec(name, "sim", tuple(g)))
+    radios: dict[int | None, list[str]] = {}
+    for d in fleet.drones:
+        if isinstance(d, CrazyflieDrone):
+            radios.setdefault(radio_index(d.radio_uri), []).append(d.id)
+    for index, ids in radios.items():
+        specs.append(WorkerSpec(f"radio{index}" if index is not None else "radio", "radio",
+                                tuple(ids)))  # fmt: skip
+    return specs
+
+
+class Children:
+    """Worker processes started by the station; a context manager that always stops them."""
+
+    def __init__(self, log_dir: Path, stem: str) -> None:
+        self.log_dir, self.stem = log_dir, stem
+        self.procs: dict[str, tuple[subprocess.Popen[bytes], WorkerSpec, Path, IO[bytes]]] = {}
+
+    def __enter__(self) -> Children:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self, spec: WorkerSpec, fleet_path: str) -> subprocess.Popen[bytes]:
+        log_path = self.log_dir / f"{self.stem}-{spec.name}.log"
+        log = open(log_path, "wb")  # noqa: SIM115 (closed in stop()); a file: a pipe could fill
+        try:
+            proc = subprocess.Popen(
+                spec.argv(fleet_path),
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+        except BaseException:
+            log.close()
+            raise
+        self.procs[spec.name] = (proc, spec, log_path, log)
+        return proc
+
+    def exited(self) -> list[tuple[WorkerSpec, int, Path]]:
+        """Workers that have exited: (spec, exit status, log file)."""
+        out = []
+        for proc, spec, path, _ in self.procs.values():
+            code = proc.poll()
+            if code is not None:
+                out.append((spec, code, path))
+        return out
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """SIGTERM every child by PID, wait, SIGKILL those still running. Idempotent."""
+        for proc, _, _, _ in self.procs.values():
+            if proc.poll() is None:
+                proc.terminate()
+        deadline = time.monotonic() + timeout_s
+        for proc, spec, _, log in self.procs.values():
+            try:
+                proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                logger.warning("worker %s (pid %d) ignored SIGTERM: killed", spec.name, proc.pid)
+                proc.kill()
+                proc.wait()
+            log.close()
+        self.procs.clear()
+
+
+def _tail(path: Path, lines: int = 5) -> str:
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join("    " + line for line in text[-lines:])
+
+
+# --- console ----------------------------------------------------------------------------------
+
+
+class Console:
+    """Event lines, and on a terminal a live one-line status (rewritten in place)."""
+
+    def __init__(self, out: IO[str] | None = None, live: bool | None = None) -> None:
+        self.out = out if out is not None else sys.stdout
+        self.live = bool(self.out.isatty()) if live is None else live
+        self._status_shown = False
+
+    def line(self, text: str) -> None:
+        if self._status_shown:
+            self.out.write("\r\x1b[K")
+            self._status_shown = False
+        self.out.write(text + "\n")
+        self.out.flush()
+
+    def status(self, text: str) -> None:
+        if not self.live:
+            return
+        self.out.write("\r" + text + "\x1b[K")
+        self.out.flush()
+        self._status_shown = True
+
+    def close(self) -> None:
+        if self._status_shown:
+            self.out.write("\n")
+            self.out.flush()
+            self._status_shown = False
+
+
+def _names(ids: Sequence[str], most: int = 6) -> str:
+    if len(ids) <= most:
+        return ", ".join(ids)
+    return ", ".join(ids[:most]) + f" and {len(ids) - most} more"
+
+
+# --- the runner -------------------------------------------------------------------------------
+
+
+@dataclass
+class RunSummary:
+    """What a run did; ``text()`` is the closing summary ``station up`` prints."""
+
+    fleet: str
+    drone_ids: tuple[str, ...]
+    duration_s: float
+    ticks: int
+    overruns: int
+    max_tick_ms: float
+    mean_tick_ms: float
+    rms_err_m: list[float]
+    inside_share: list[float]
+    final_modes: list[str]
+    faults: list[str]
+    dropped: dict[str, int]
+    log_path: str | None
+    interrupted: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return (
+            not self.interrupted
+            and all(m == "landed" for m in self.final_modes)
+            and not any(self.faults)
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "fleet": self.fleet, "duration_s": self.duration_s, "ticks": self.ticks,
+            "overruns": self.overruns, "max_tick_ms": self.max_tick_ms,
+            "mean_tick_ms": self.mean_tick_ms,
+            "drones": {
+                d: {"rms_err_cm": None if not np.isfinite(e) else 100.0 * e,
+                    "inside_U": None if not np.isfinite(s) else s, "mode": m, "fault": f}
+                for d, e, s, m, f in zip(self.drone_ids, self.rms_err_m, self.inside_share,
+                                         self.final_modes, self.faults, strict=True)
+            },
+            "dropped": self.dropped, "log": self.log_path, "ok": self.ok,
+        }  # fmt: skip
+
+    def text(self) -> str:
+        n = len(self.drone_ids)
+        lines = [f"station up: fleet {self.fleet}, {n} drone{'s' if n != 1 else ''}, "
+                 f"{self.duration_s:.1f} s, {self.ticks} ticks"]  # fmt: skip
+        width = max(5, *(len(d) for d in self.drone_ids))
+        lines.append(f"  {'drone':<{width}}  {'mode':<8} {'rms error':>10} {'inside U':>9}  fault")
+        shown = list(range(n)) if n <= 20 else list(range(10))
+        for i in shown:
+            e, s = self.rms_err_m[i], self.inside_share[i]
+            es = f"{100 * e:7.2f} cm" if np.isfinite(e) else "         -"
+            ss = f"{100 * s:8.1f}%" if np.isfinite(s) else "        -"
+            lines.append(f"  {self.drone_ids[i]:<{width}}  {self.final_modes[i]:<8} {es:>10} "
+                         f"{ss:>9}  {self.faults[i] or '-'}")  # fmt: skip
+        if n > len(shown):
+            lines.append(f"  ... {n - len(shown)} more drones")
+        if n > 1:
+            errs = np.array(self.rms_err_m)
+            shares = np.array(self.inside_share)
+            fe, fs = errs[np.isfinite(errs)], shares[np.isfinite(shares)]
+            lines.append(
+                "  fleet: worst rms error "
+                + (f"{100 * fe.max():.2f} cm" if fe.size else "-")
+                + ", setpoints inside U "
+                + (f"{100 * fs.min():.1f}% (worst drone)" if fs.size else "-")
+            )
+        counts = Counter(self.final_modes)
+        lines.append("  final modes: " + ", ".join(f"{m} {c}" for m, c in sorted(counts.items())))
+        lines.append(f"  overruns {self.overruns} of {self.ticks} ticks (tick work mean "
+                     f"{self.mean_tick_ms:.2f} ms, max {self.max_tick_ms:.2f} ms)")  # fmt: skip
+        dropped = ", ".join(f"{k} {v}" for k, v in sorted(self.dropped.items()) if v)
+        lines.append(f"  malformed or foreign messages dropped: {dropped or 'none'}")
+        for note in self.notes:
+            lines.append(f"  {note}")
+        lines.append(f"  log {self.log_path or '(not recorded)'}")
+        return "\n".join(lines)
+
+
+class StationRunner:
+    """The 10 Hz loop over a bus (see the module docstring).
+
+    Parameters
+    ----------
+    fleet : the loaded fleet file.
+    plan : its mission; controller : the tracking controller for it.
+    bus : an open ``station.bus`` Bus (ZenohBus, or MemoryBus in tests).
+    recorder : a ``station.recorder.Recorder`` or None.
+    workers : the worker processes expected (names map liveliness tokens to drones).
+    console : where events and the live status go.
+    clock_ns, wall_ns : monotonic clock (deadlines, ages) and wall clock (stamps).
+    sleep : waits a number of seconds (tests pass a simulated clock's).
+    """
+
+    def __init__(
+        self,
+        fleet: Any,
+        plan: MissionPlan,
+        controller: Any,
+        bus: Any,
+        *,
+        recorder: rec.Recorder | None = None,
+        workers: Sequence[WorkerSpec] = (),
+        console: Console | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        wall_ns: Callable[[], int] = time.time_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.fleet = fleet
+        self.sleep = sleep
+        self.name = fleet.name
+        self.plan = plan
+        self.controller = controller
+        self.bus = bus
+        self.recorder = recorder
+        self.console = console or Console(live=False)
+        self.clock_ns, self.wall_ns = clock_ns, wall_ns
+        self.config = StepConfig.from_fleet(fleet)
+        self.period_ns = round(self.config.ts_s * 1e9)
+        ids = plan.drone_ids
+        self.ids = ids
+        n = self.n = len(ids)
+        self.index = {d: i for i, d in enumerate(ids)}
+        self._key_index = {state_key(self.name, d): i for i, d in enumerate(ids)}
+        self._status_index = {status_key(self.name, d): i for i, d in enumerate(ids)}
+        self._setpoint_keys = [setpoint_key(self.name, d) for d in ids]
+        self._topics = {
+            leaf: [rec.drone_topic(d, leaf) for d in ids] for leaf in rec.DRONE_TOPIC_SCHEMAS
+        }
+        self._status_topics = [f"/{d}/status" for d in ids]
+        self.pos = np.full((n, 3), np.nan)
+        self.vel = np.full((n, 3), np.nan)
+        self.yaw = np.full(n, np.nan)
+        self.recv_ns = np.full(n, -1, dtype=np.int64)
+        self.stamp_ns = np.zeros(n, dtype=np.int64)
+        self.loop = LoopState.initial(plan)
+        self.stats = RunStats(n)
+        self.dropped: Counter[str] = Counter()
+        self.ticks = 0
+        self.overruns = 0
+        self.tick_ms: list[float] = []
+        self.step_ms: list[float] = []
+        self.latency_ms: list[np.ndarray] = []
+        self.notes: list[str] = []
+        # workers and liveliness
+        self.workers = {w.name: w for w in workers}
+        self.alive: dict[str, bool] = {}
+        self.lost = np.zeros(n, dtype=bool)
+        self.lost_why: dict[int, str] = {}
+        self._lost_at_ns: dict[str, int] = {}
+        # inputs from other threads
+        self._commands: queue.SimpleQueue[tuple[bytes, str]] = queue.SimpleQueue()
+        self._status: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+        self._alive_q: queue.SimpleQueue[tuple[str, bool, int]] = queue.SimpleQueue()
+        self._interrupts = 0
+        self._handled_interrupts = 0
+        self._cmd_seq = 0
+        self._handles: list[Any] = []
+        self.latest = bus.subscribe_latest(state_key(self.name, "*"))
+        self._handles.append(self.latest)
+        self._handles.append(bus.subscribe(command_key(self.name), self._on_command))
+        self._handles.append(bus.subscribe(status_key(self.name, "*"), self._on_status))
+        self._handles.append(
+            bus.watch_liveliness(worker_alive_key(self.name, "*"), self._on_liveliness)
+        )
+        self._handles.append(bus.declare_token(station_alive_key(self.name)))
+
+    # -- callbacks (Zenoh threads, stdin thread, signal handler): store, never block --------
+
+    def _on_command(self, key: str, payload: bytes) -> None:
+        self._commands.put((payload, "zenoh"))
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        self._status.put((key, payload, self.wall_ns()))
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        name = key.rsplit("/", 1)[-1]
+        if name != "station":  # the station's own token matches @alive/* too
+            self._alive_q.put((name, alive, self.clock_ns()))
+
+    def command(self, command: str, drone: str | None = None, source: str = "operator") -> None:
+        """Queue a command as if it came over the bus (thread-safe)."""
+        self._cmd_seq += 1
+        msg = Command(seq=self._cmd_seq, stamp_ns=self.wall_ns(), command=command, drone=drone)  # type: ignore[arg-type]
+        self._commands.put((encode(msg), source))
+
+    def interrupt(self) -> None:
+        """Ctrl-C: the first lands everyone, the second stops the motors (signal-safe)."""
+        self._interrupts += 1
+
+    def read_commands(self, stream: IO[str]) -> threading.Thread:
+        """Read ``start | land | stop [drone]`` lines from ``stream`` on a daemon thread."""
+
+        def run() -> None:
+            for line in stream:
+                words = line.split()
+                if not words:
+                    continue
+                cmd = words[0].lower()
+                drone = words[1] if len(words) > 1 else None
+                if cmd not in ("start", "land", "stop") or len(words) > 2:
+                    self.console.line(
+                        f"unknown command {line.strip()!r}: start | land | stop [drone]"
+                    )
+                    continue
+                if drone is not None and drone not in self.index:
+                    self.console.line(f"unknown drone {drone!r}: one of {_names(self.ids)}")
+                    continue
+                self.command(cmd, drone, source="stdin")
+
+        t = threading.Thread(target=run, name="station-stdin", daemon=True)
+        t.start()
+        return t
+
+    # -- intake ----------------------------------------------------------------------------
+
+    def _drop(self, kind: str, why: str) -> None:
+        self.dropped[kind] += 1
+        n = self.dropped[kind]
+        if n & (n - 1) == 0:  # 1, 2, 4, ...: visible, never a flood
+            logger.warning("dropped %d %s message(s) so far; latest: %s", n, kind, why)
+
+    def _take_states(self, now_ns: int, wall_ns: int) -> list[tuple[int, bytes, State]]:
+        new: list[tuple[int, bytes, State]] = []
+        for key, payload in self.latest.take().items():
+            i = self._key_index.get(key)
+            if i is None:
+                self._drop("state", f"state on a key of no drone of the fleet: {key!r}")
+                continue
+            try:
+                msg = decode(State, payload)
+            except MessageError as exc:
+                self._drop("state", f"{key}: {exc}")
+                continue
+            if msg.drone != self.ids[i]:
+                self._drop("state", f"state of {msg.drone!r} on the key of {self.ids[i]!r}")
+                continue
+            if msg.stamp_ns < self.stamp_ns[i]:
+                self._drop("state", f"{key}: older than the state already used (out of order)")
+                continue
+            self.pos[i] = msg.pos_m
+            self.vel[i] = msg.vel_mps
+            self.yaw[i] = msg.yaw_rad
+            self.recv_ns[i] = now_ns
+            self.stamp_ns[i] = msg.stamp_ns
+            new.append((i, payload, msg))
+        if self.recorder is not None:
+            topics_s, topics_p = self._topics["state"], self._topics["pose"]
+            for i, payload, msg in new:
+                self.recorder.write(topics_s[i], payload, wall_ns, "State", msg.stamp_ns)
+                self.recorder.write(
+                    topics_p[i], rec.pose_record(msg.stamp_ns, msg.pos_m, msg.yaw_rad),
+                    wall_ns, "foxglove.PoseInFrame", msg.stamp_ns,
+                )  # fmt: skip
+        return new
+
+    def _take_commands(self, wall_ns: int) -> list[ModeCommand]:
+        out: list[ModeCommand] = []
+        while True:
+            try:
+                payload, source = self._commands.get_nowait()
+            except queue.Empty:
+                return out
+            try:
+                msg = decode(Command, payload)
+            except MessageError as exc:
+                self._drop("command", str(exc))
+                continue
+            if msg.drone is not None and msg.drone not in self.index:
+                self._drop("command", f"{msg.command} for unknown drone {msg.drone!r}")
+                continue
+            if self.recorder is not None:
+                self.recorder.write("/station/command", payload, wall_ns, "Command", msg.stamp_ns)
+            idx = None if msg.drone is None else self.index[msg.drone]
+            self.console.line(f"command {msg.command} {msg.drone or 'all'} ({source})")
+            out.append(ModeCommand(msg.command, idx, source))
+
+    def _take_status(self) -> None:
+        while True:
+            try:
+                key, payload, wall = self._status.get_nowait()
+            except queue.Empty:
+                return
+            i = self._status_index.get(key)
+            try:
+                msg = decode(Status, payload)
+            except MessageError as exc:
+                self._drop("status", f"{key}: {exc}")
+                continue
+            if i is None or msg.drone != self.ids[i]:
+                self._drop("status", f"status of {msg.drone!r} on {key!r}")
+                continue
+            if self.recorder is not None:
+                self.recorder.write(self._status_topics[i], payload, wall, "Status", msg.stamp_ns)
+
+    def _take_liveliness(self) -> None:
+        while True:
+            try:
+                name, alive, t_ns = self._alive_q.get_nowait()
+            except queue.Empty:
+                return
+            was = self.alive.get(name)
+            self.alive[name] = alive
+            spec = self.workers.get(name)
+            if alive:
+                if was is not True:
+                    self.console.line(f"worker {name} is up" + ("" if spec else " (not expected)"))
+                continue
+            if was is not True:
+                continue
+            self._lost_at_ns[name] = t_ns
+            if spec is None:
+                self.console.line(f"worker {name} is gone (not one of this station's workers)")
+                continue
+            self.console.line(f"worker {name} lost: its drones {_names(spec.drone_ids)} "
+                              "hold, then land")  # fmt: skip
+            for d in spec.drone_ids:
+                i = self.index[d]
+                if not self.lost[i]:
+                    self.lost[i] = True
+                    self.lost_why[i] = f"worker {name} lost"
+
+    # -- waiting for the drones ---------------------------------------------------------------
+
+    def wait_for_states(self, timeout_s: float, children: Children | None = None) -> None:
+        """Block until every drone has sent a state (polling every 50 ms).
+
+        Raises StationError naming the missing drones and their workers on timeout, or when a
+        spawned worker exits first.
+        """
+        deadline = self.clock_ns() + round(timeout_s * 1e9)
+        while True:
+            now = self.clock_ns()
+            self._take_states(now, self.wall_ns())
+            self._take_liveliness()
+            self._take_status()
+            missing = [d for i, d in enumerate(self.ids) if self.recv_ns[i] < 0]
+            if not missing:
+                return
+            if children is not None:
+                for spec, code, path in children.exited():
+                    raise StationError(
+                        f"worker {spec.name} ({_names(spec.drone_ids)}) exited with status "
+                        f"{code} before its drones reported; its log {path}:\n{_tail(path)}"
+                    )
+            if now >= deadline:
+                by_worker = {d: w.name for w in self.workers.values() for d in w.drone_ids}
+                detail = []
+                for d in missing[:10]:
+                    w = by_worker.get(d)
+                    if w is None:
+                        detail.append(f"{d} (no worker known)")
+                    else:
+                        seen = {True: "alive", False: "gone", None: "never seen"}[self.alive.get(w)]
+                        detail.append(f"{d} (worker {w}: token {seen})")
+                raise StationError(
+                    f"no state after {timeout_s:g} s from {len(missing)} of {self.n} drones: "
+                    + ", ".join(detail)
+                    + f"; is every worker connected to {self.fleet.zenoh.listen}?"
+                )
+            self.sleep(0.05)
+
+    # -- one tick ----------------------------------------------------------------------------
+
+    def tick(self, now_ns: int, commands: Sequence[ModeCommand] = ()) -> StepResult:
+        """One control period at monotonic time ``now_ns``: intake, step, publish, record."""
+        wall = self.wall_ns()
+        self._take_liveliness()
+        self._take_status()
+        fresh = self._take_states(now_ns, wall)
+        cmds = list(commands) + self._take_commands(wall)
+        age_s = np.where(self.recv_ns >= 0, (now_ns - self.recv_ns) / 1e9, np.inf)
+        new = np.zeros(self.n, dtype=bool)
+        new[[i for i, _, _ in fresh]] = True
+        states = StateBatch(self.pos.copy(), self.vel.copy(), self.yaw.copy(), age_s, new)
+        t_s = now_ns / 1e9
+        t0 = time.perf_counter()
+        r = control_step(
+            t_s, states, self.plan, self.loop, self.controller, self.config,
+            commands=cmds, worker_lost=self.lost, lost_why=self.lost_why,
+        )  # fmt: skip
+        self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        self.loop = r.state
+        self.ticks += 1
+        self.stats.add(r)
+        self._publish(r)
+        self._record(r, wall)
+        self._report(r, t_s)
+        return r
+
+    def _publish(self, r: StepResult) -> None:
+        seq = self.ticks  # one setpoint per drone per tick: the tick number is each key's seq
+        stamp = self.wall_ns()
+        thrust, roll, pitch = r.thrust_mps2.tolist(), r.roll_rad.tolist(), r.pitch_rad.tolist()
+        yawrate, v = r.yawrate_rad_s.tolist(), r.v_mps2.tolist()
+        modes = [MODES[m] for m in r.mode.tolist()]
+        payloads = []
+        for i, d in enumerate(self.ids):
+            payload = encode(
+                Setpoint(
+                    seq=seq, stamp_ns=stamp, drone=d, thrust_mps2=thrust[i], roll_rad=roll[i],
+                    pitch_rad=pitch[i], yawrate_rad_s=yawrate[i], v_mps2=tuple(v[i]),
+                    mode=modes[i],  # type: ignore[arg-type]
+                )
+            )  # fmt: skip
+            self.bus.publish(self._setpoint_keys[i], payload)
+            payloads.append(payload)
+        done = self.wall_ns()
+        fresh = ~r.stale & (self.recv_ns >= 0)
+        if np.any(fresh):
+            self.latency_ms.append((done - self.stamp_ns[fresh]) / 1e6)
+        self._last_payloads = payloads
+        self._stamp = stamp
+
+    def _record(self, r: StepResult, wall: int) -> None:
+        if self.recorder is None:
+            return
+        w = self.recorder.write
+        stamp = self._stamp
+        ref_p, ref_v, ref_a = r.ref_pos_m.tolist(), r.ref_vel_mps.tolist(), r.ref_acc_mps2.tolist()
+        t_ref, t_sp = self._topics["reference"], self._topics["setpoint"]
+        for i in range(self.n):
+            w(t_ref[i], {"stamp_ns": stamp, "pos_m": ref_p[i], "vel_mps": ref_v[i],
+                         "acc_mps2": ref_a[i]}, wall, "Reference")  # fmt: skip
+            w(t_sp[i], self._last_payloads[i], wall, "Setpoint", stamp)
+        t_mode = self._topics["mode"]
+        for e in r.events:
+            w(t_mode[e.drone], rec.mode_record(stamp, e.new_name, e.reason), wall, "Mode")
+
+    def _report(self, r: StepResult, t_s: float) -> None:
+        groups: dict[tuple[str, str, str], list[str]] = {}
+        for e in r.events:
+            groups.setdefault((e.old_name, e.new_name, e.reason), []).append(self.ids[e.drone])
+        for (old, new, reason), ids in groups.items():
+            self.console.line(f"{self._elapsed_s(t_s):7.1f} s  {_names(ids)}: {old} -> {new} "
+                              f"({reason})")  # fmt: skip
+        for note in r.notices:
+            self.console.line(f"{self._elapsed_s(t_s):7.1f} s  {self._named(note)}")
+        if self.console.live and self.ticks % STATUS_EVERY_TICKS == 0:
+            self.console.status(self.status_line(r, t_s))
+
+    def _named(self, notice: str) -> str:
+        # the mode machine speaks of drone indices: name them
+        if notice.startswith("drone "):
+            head, _, rest = notice.partition(":")
+            idx = head.split()[1]
+            if idx.isdigit() and int(idx) < self.n:
+                return f"{self.ids[int(idx)]}:{rest}"
+        return notice
+
+    def _elapsed_s(self, t_s: float) -> float:
+        return t_s - self._t0_s if hasattr(self, "_t0_s") else 0.0
+
+    def status_line(self, r: StepResult, t_s: float) -> str:
+        counts = {m: c for m, c in mode_counts(r.mode).items() if c}
+        err = r.err_m[np.isfinite(r.err_m)]
+        worst = f"{100 * err.max():.1f} cm" if err.size else "-"
+        dropped = sum(self.dropped.values())
+        modes = " ".join(f"{m} {c}" for m, c in counts.items())
+        line = f"{self._elapsed_s(t_s):6.1f} s | {modes} | worst error {worst}"
+        line += f" | overruns {self.overruns}"
+        return line + (f" | dropped {dropped}" if dropped else "")
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def run(
+        self,
+        *,
+        duration_s: float | None = None,
+        wait_start: bool = False,
+        handle_signals: bool = True,
+        max_ticks: int | None = None,
+    ) -> RunSummary:
+        """Run until every drone is down (see the module docstring); returns the summary."""
+        restore = self._install_signals() if handle_signals else {}
+        start_ns = self.clock_ns()
+        self._t0_s = start_ns / 1e9
+        next_ns = start_ns
+        if not wait_start:
+            self.command("start", None, "mission")
+        if wait_start:
+            self.console.line("waiting for a start command (stdin 'start', or a Command message)")
+        land_at_ns = None if duration_s is None else start_ns + round(duration_s * 1e9)
+        landing_forced = False
+        cut_at_ns: int | None = None
+        linger = 0
+        interrupted = False
+        try:
+            while True:
+                now = self.clock_ns()
+                if self._interrupts > self._handled_interrupts:
+                    self._handled_interrupts += 1
+                    if self._handled_interrupts == 1:
+                        self.console.line("Ctrl-C: landing everyone (Ctrl-C again: motors off)")
+                        self.command("land", None, "Ctrl-C")
+                    else:
+                        self.console.line("Ctrl-C again: motors off")
+                        self.command("stop", None, "Ctrl-C")
+                    interrupted = True
+                if land_at_ns is not None and not landing_forced and now >= land_at_ns:
+                    landing_forced = True
+                    cut_at_ns = now + round(LAND_GRACE_S * 1e9)
+                    if not np.all(terminal(self.loop.modes.mode)):
+                        self.console.line(f"--duration {duration_s:g} s reached: landing everyone")
+                    self.command("land", None, "duration")
+                if cut_at_ns is not None and now >= cut_at_ns:
+                    cut_at_ns = None
+                    self.notes.append(f"landing took over {LAND_GRACE_S:g} s: motors stopped")
+                    self.command("stop", None, "landing grace over")
+                r = self.tick(now)
+                next_ns += self.period_ns
+                after = self.clock_ns()
+                tick_ms = (after - now) / 1e6
+                self.tick_ms.append(tick_ms)
+                overrun = after > next_ns
+                if overrun:
+                    self.overruns += 1
+                    missed = (after - next_ns) // self.period_ns + 1
+                    next_ns += missed * self.period_ns  # skip, never bunch
+                if self.recorder is not None:
+                    self.recorder.write(
+                        rec.TICK_TOPIC,
+                        rec.tick_record(
+                            self._stamp, self.ticks, tick_ms, overrun, self.overruns, self.n
+                        ),  # fmt: skip
+                        self._stamp,
+                        "Tick",
+                    )
+                if np.all(terminal(r.mode)):
+                    linger += 1
+                    if linger > LINGER_TICKS:
+                        break
+                if max_ticks is not None and self.ticks >= max_ticks:
+                    self.notes.append(f"stopped after max_ticks={max_ticks}")
+                    interrupted = True
+                    break
+                delay = next_ns - self.clock_ns()
+                if delay > 0:
+                    self.sleep(delay / 1e9)
+        except KeyboardInterrupt:
+            interrupted = True
+            self.notes.append("left at once on a third Ctrl-C: drones still up were not landed")
+        finally:
+            for sig, handler in restore.items():
+                signal.signal(sig, handler)
+            self.console.close()
+        return self.summary(interrupted, (self.clock_ns() - start_ns) / 1e9)
+
+    def _install_signals(self) -> dict[int, Any]:
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def on_signal(signum: int, frame: Any) -> None:
+            if self._interrupts >= 2:
+                raise KeyboardInterrupt
+            self.interrupt()
+
+        old: dict[int, Any] = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, on_signal)
+        return old
+
+    def summary(self, interrupted: bool, duration_s: float) -> RunSummary:
+        ticks = np.asarray(self.tick_ms) if self.tick_ms else np.zeros(1)
+        modes = [MODES[m] for m in self.loop.modes.mode.tolist()]
+        faults = list(self.loop.modes.fault)
+        return RunSummary(
+            fleet=self.name,
+            drone_ids=self.ids,
+            duration_s=duration_s,
+            ticks=self.ticks,
+            overruns=self.overruns,
+            max_tick_ms=float(ticks.max()),
+            mean_tick_ms=float(ticks.mean()),
+            rms_err_m=self.stats.rms_err_m.tolist(),
+            inside_share=self.stats.inside_share.tolist(),
+            final_modes=modes,
+            faults=faults,
+            dropped=dict(self.dropped),
+            log_path=self.recorder.path if self.recorder is not None else None,
+            interrupted=interrupted,
+            notes=list(self.notes),
+        )
+
+    def close(self) -> None:
+        """Undeclare the subscriptions and the station's token."""
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()
+            except StationError:
+                pass
+        self._handles.clear()
+
+
+# --- station up -------------------------------------------------------------------------------
+
+
+@dataclass
+class UpOptions:
+    """Options of ``station up`` (see ``station.cli_up``)."""
+
+    duration_s: float | None = None
+    log_dir: Path = Path("logs")
+    spawn: bool = True
+    wait_start: bool = False
+    sim_procs: int | None = None
+    state_timeout_s: float = 20.0
+    stdin: IO[str] | None = None
+    record: bool = True
+
+
+def build_controller(fleet: Any, plan: MissionPlan, console: Console | None = None) -> Any:
+    """The tracking controller of a fleet's mission (explicit laws from the cache)."""
+    from station.errors import InfeasibleError
+    from station.tracking import TrackingController
+
+    c = fleet.controller
+    limits = InputLimits(tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad)
+
+    def synthesizing(problem: Any) -> None:
+        if console is not None:
+            console.line(f"synthesizing the explicit law of axis {problem.axis} "
+                         f"(Np = {problem.horizon}); cached for the next runs")  # fmt: skip
+
+    try:
+        return TrackingController.from_reference(
+            plan.reference, limits=limits, l1=c.l1, l2=c.l2, horizon=c.horizon,
+            p_err_max_m=c.p_err_max_m, v_err_max_mps=c.v_err_max_mps, q=c.q, r=c.r,
+            ts_s=c.ts_s, on_synthesize=synthesizing,
+        )  # fmt: skip
+    except InfeasibleError as exc:
+        from station.errors import ConfigError
+
+        raise ConfigError(f"{fleet.source_path or '<fleet>'}: mission.trajectory: {exc}") from None
+
+
+def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
+    """``<fleet>-<UTC time>``, made unique in ``log_dir``."""
+    stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+    stem = f"{fleet_name}-{stamp}"
+    k = 1
+    while (log_dir / f"{stem}.mcap").exists():
+        k += 1
+        stem = f"{fleet_name}-{stamp}-{k}"
+    return stem
+
+
+def _stdin_usable(stream: IO[str] | None) -> bool:
+    """Reading a terminal from a background process would stop it (SIGTTIN): don't."""
+    if stream is None or stream.closed:
+        return False
+    try:
+        fd = stream.fileno()
+    except (OSError, ValueError):
+        return True  # not a real file (tests): readable
+    if not os.isatty(fd):
+        return True
+    try:
+        return os.tcgetpgrp(fd) == os.getpgrp()
+    except OSError:
+        return False
+
+
+def up(fleet: Any, options: UpOptions, console: Console | None = None) -> int:
+    """``station up``: fly the fleet file's mission (see the module docstring).
+
+    Returns the exit status; raises ConfigError for a bad fleet file or mission and
+    StationError (e.g. BusError, a state timeout) for a failed start.
+    """
+    from station.bus import ZenohBus
+
+    console = console or Console()
+    plan = build_mission(fleet)
+    controller = build_controller(fleet, plan, console)
+    workers = plan_workers(fleet, options.sim_procs)
+    fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else None
+    if options.spawn and fleet_path is None:
+        raise StationError("spawning workers needs a fleet loaded from a file")
+    log_dir = Path(options.log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stem = log_stem(fleet.name, log_dir)
+    laws = dict(zip("xyz", controller.law_keys, strict=True))
+    with ZenohBus(fleet.zenoh) as bus, Children(log_dir, stem) as children:
+        recorder = (
+            rec.Recorder(log_dir / f"{stem}.mcap",
+                         rec.run_metadata(fleet.source_text or "", laws, fleet.source_path))
+            if options.record else None
+        )  # fmt: skip
+        try:
+            runner = StationRunner(
+                fleet, plan, controller, bus, recorder=recorder, workers=workers, console=console
+            )
+            console.line(f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
+                         f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
+                         f"{plan.reference.duration_s:.1f} s; laws "
+                         + " ".join(f"{a}:{k}" for a, k in laws.items()))  # fmt: skip
+            if options.spawn:
+                for w in workers:
+                    proc = children.start(w, fleet_path)  # type: ignore[arg-type]
+                    console.line(f"spawned {w.name} ({_names(w.drone_ids)}) pid {proc.pid}, "
+                                 f"log {log_dir / f'{stem}-{w.name}.log'}")  # fmt: skip
+            runner.wait_for_states(options.state_timeout_s, children if options.spawn else None)
+            console.line(
+                f"all {plan.n} drones reported; "
+                + ("waiting for start" if options.wait_start else "taking off")
+            )
+            if _stdin_usable(options.stdin):
+                runner.read_commands(options.stdin)  # type: ignore[arg-type]
+            summary = runner.run(duration_s=options.duration_s, wait_start=options.wait_start)
+            runner.close()
+        finally:
+            if recorder is not None:
+                recorder.close()
+    console.line(summary.text())
+    return 0 if summary.ok else 1

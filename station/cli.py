@@ -17,7 +17,7 @@ from station.errors import ConfigError, StationError
 AXES = ("x", "y", "z")
 
 #: modules that add subcommands: each has ``register(subparsers)``; listed here, not discovered
-PLUGINS: tuple[str, ...] = ("station.cli_track", "station.cli_replay")
+PLUGINS: tuple[str, ...] = ("station.cli_up", "station.cli_track", "station.cli_replay")
 
 
 class Progress:

@@ -290,7 +290,7 @@ class StepResult:
     mode : (n,) int8 mode codes.  thrust_mps2, roll_rad, pitch_rad, yawrate_rad_s : (n,).
     v_mps2 : (n, 3) flat input.  ref_pos_m, ref_vel_mps, ref_acc_mps2 : (n, 3) reference.
     pos_m, vel_mps : (n, 3) the state used (measured, or dead-reckoned where ``dead_reckoned``:
-        flying without a new state).
+        flying without a new state).  yaw_rad : (n,) the yaw used (a missing one is 0).
     stale, outside, dead_reckoned : (n,) bool.
     err_m : (n,) |measured position - reference| for flying drones with a fresh state, else NaN.
     inside_U : (n,) bool, u in U.  in_law : (n, 3) bool.  fallback : (n,) bool.
@@ -310,6 +310,7 @@ class StepResult:
     ref_acc_mps2: Array
     pos_m: Array
     vel_mps: Array
+    yaw_rad: Array
     stale: BoolArray
     outside: BoolArray
     dead_reckoned: BoolArray
@@ -460,6 +461,7 @@ def control_step(
         ref_acc_mps2=ref_acc,
         pos_m=pos,
         vel_mps=vel,
+        yaw_rad=yaw,
         stale=stale,
         outside=outside,
         dead_reckoned=dead,

@@ -37,7 +37,9 @@ down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still u
 Exit status of :func:`up`: 0 when every drone landed without a fault, 1 when a drone faulted,
 was stopped or the run was cut short, 2 for a bad fleet file (``ConfigError``).
 
-Recording: ``<log_dir>/<fleet>-<UTC time>.mcap`` (see ``station.recorder``), per drone
+Recording: ``<log_dir>/<fleet>-<UTC time>.mcap`` (see ``station.recorder``), written by a
+child process (``RecorderProcess``: the tick only queues its records) that finishes the file
+even when the station is killed; per drone
 ``/<drone>/state`` (as received), ``/<drone>/pose``, ``/<drone>/reference``,
 ``/<drone>/setpoint`` (as sent), ``/<drone>/mode`` (on change, with the reason),
 ``/<drone>/status`` (as received); ``/station/tick`` and ``/station/command``; metadata
@@ -47,6 +49,7 @@ Recording: ``<log_dir>/<fleet>-<UTC time>.mcap`` (see ``station.recorder``), per
 from __future__ import annotations
 
 import logging
+import math
 import os
 import queue
 import signal
@@ -254,6 +257,194 @@ def _names(ids: Sequence[str], most: int = 6) -> str:
     return ", ".join(ids[:most]) + f" and {len(ids) - most} more"
 
 
+# --- recording in a child process -------------------------------------------------------------
+
+
+MAX_PENDING_BATCHES = 50
+"""Ticks of records the recording process may fall behind before batches are dropped."""
+
+
+class RecorderProcess:
+    """A ``station.recorder.Recorder`` in a child process, fed one batch of records per tick.
+
+    Why: mcap's Python writer costs ~5 us per message and a fleet of 1000 drones writes
+    ~4000 messages per tick; in the station's process that work competes with the loop for
+    the GIL. Here a tick only queues its batch (``write_batch``: never blocks); a sender
+    thread pickles it down a pipe; the child writes it. A child that falls behind by more
+    than ``MAX_PENDING_BATCHES`` ticks costs whole batches (counted in ``dropped_batches``,
+    logged), never a deadline.
+
+    The child ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group: the
+    station decides) and finishes the file when the pipe closes: at ``close()``, or when the
+    station dies, even by SIGKILL. It is started with "spawn" (a fresh interpreter, ~1 s):
+    forking a process that runs Zenoh's threads is not safe.
+
+    Raises StationError if the file cannot be created.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        metadata: dict[str, dict[str, str]],
+        *,
+        start_timeout_s: float = 60.0,
+    ) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self.path = os.fspath(path)
+        reader, self._conn = ctx.Pipe(duplex=False)
+        ack_reader, ack_writer = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(
+            target=_recorder_main,
+            args=(self.path, metadata, reader, ack_writer),
+            name="station-recorder",
+        )
+        self._proc.start()
+        reader.close()  # the child's end: EOF reaches it once this process's end closes
+        ack_writer.close()
+        try:
+            if not ack_reader.poll(start_timeout_s):
+                raise StationError(f"the recording process did not start within "
+                                   f"{start_timeout_s:g} s")  # fmt: skip
+            answer = ack_reader.recv()
+        except EOFError:
+            answer = f"the recording process exited with status {self._proc.exitcode}"
+        except StationError:
+            self._proc.kill()
+            raise
+        finally:
+            ack_reader.close()
+        if answer != "ok":
+            self._conn.close()
+            self._proc.join(5.0)
+            raise StationError(f"cannot record to {self.path}: {answer}")
+        self.dropped_batches = 0
+        self.failed = False
+        self._queue: queue.Queue[list[Any] | None] = queue.Queue(MAX_PENDING_BATCHES)
+        self._sender = threading.Thread(target=self._send, name="recorder-send", daemon=True)
+        self._sender.start()
+        self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def __enter__(self) -> RecorderProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def write_batch(self, records: list[Any]) -> None:
+        """Queue records ``(topic, payload, log_time_ns, schema, publish_time_ns)``."""
+        if self._closed or self.failed:
+            return
+        try:
+            self._queue.put_nowait(records)
+        except queue.Full:
+            self.dropped_batches += 1
+            n = self.dropped_batches
+            if n & (n - 1) == 0:
+                logger.warning("recording falls behind: %d batch(es) of records dropped", n)
+
+    def _send(self) -> None:
+        import pickle
+
+        while True:
+            batch = self._queue.get()
+            if batch is None:
+                return
+            try:
+                self._conn.send_bytes(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+            except (OSError, ValueError):
+                self.failed = True
+                logger.error("the recording process is gone (exit status %s): recording "
+                             "stopped", self._proc.exitcode)  # fmt: skip
+                return
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Send what is queued, close the pipe, wait for the child to finish the file."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(None)
+        self._sender.join(timeout_s)
+        self._conn.close()
+        self._proc.join(timeout_s)
+        if self._proc.exitcode is None:
+            logger.error("the recording process did not finish %s in %g s: killed",
+                         self.path, timeout_s)  # fmt: skip
+            self._proc.kill()
+            self._proc.join()
+        elif self._proc.exitcode != 0:
+            logger.error("the recording process exited with status %d", self._proc.exitcode)
+
+
+def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ack: Any) -> None:
+    """The recording process: write every batch received until the pipe closes."""
+    import pickle
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        recorder = rec.Recorder(path, metadata)
+    except Exception as exc:  # reported to the station, which refuses to start
+        ack.send(f"{type(exc).__name__}: {exc}")
+        return
+    ack.send("ok")
+    ack.close()
+    failures = 0
+    with recorder:
+        while True:
+            try:
+                data = conn.recv_bytes()
+            except (EOFError, OSError):
+                break
+            for record in pickle.loads(data):
+                try:
+                    recorder.write(*record)
+                except Exception:  # one bad record costs itself, not the rest of the log
+                    failures += 1
+                    if failures & (failures - 1) == 0:
+                        logger.exception("record on %s not written (%d so far)", record[0],
+                                         failures)  # fmt: skip
+
+
+# --- record payloads --------------------------------------------------------------------------
+# ``Recorder.write`` of a dict costs json.dumps (~5 us); a fleet of 1000 drones writes two such
+# records per drone per tick. These build the same JSON as ``station.recorder.pose_record`` /
+# ``reference_record`` with one format string (``%r`` of a finite float is its shortest exact
+# repr, valid JSON); a non-finite number falls back to the dict (stored as null, logged).
+
+_POSE = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":'
+    '{"x":%r,"y":%r,"z":%r},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}'
+)
+_REFERENCE = '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"acc_mps2":[%r,%r,%r]}'
+
+
+def pose_json(stamp_ns: int, pos_m: Sequence[float], yaw_rad: float) -> bytes | dict[str, Any]:
+    """``station.recorder.pose_record`` as JSON bytes (frame "world")."""
+    x, y, z = (float(c) for c in pos_m)
+    half = 0.5 * float(yaw_rad)
+    vals = (x, y, z, math.sin(half), math.cos(half))
+    if not all(math.isfinite(v) for v in vals):
+        return rec.pose_record(stamp_ns, pos_m, yaw_rad)
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return (_POSE % (sec, nsec, *vals)).encode()
+
+
+def reference_json(
+    stamp_ns: int, pos_m: Sequence[float], vel_mps: Sequence[float], acc_mps2: Sequence[float]
+) -> bytes | dict[str, Any]:
+    """``station.recorder.reference_record`` as JSON bytes."""
+    vals = (*pos_m, *vel_mps, *acc_mps2)
+    if not all(math.isfinite(v) for v in vals):
+        return rec.reference_record(stamp_ns, pos_m, vel_mps, acc_mps2)
+    return (_REFERENCE % (int(stamp_ns), *(float(v) for v in vals))).encode()
+
+
 # --- the runner -------------------------------------------------------------------------------
 
 
@@ -344,7 +535,8 @@ class StationRunner:
     fleet : the loaded fleet file.
     plan : its mission; controller : the tracking controller for it.
     bus : an open ``station.bus`` Bus (ZenohBus, or MemoryBus in tests).
-    recorder : a ``station.recorder.Recorder`` or None.
+    recorder : a ``RecorderProcess`` (``write_batch``), a ``station.recorder.Recorder``
+        (``write``) or None.
     workers : the worker processes expected (names map liveliness tokens to drones).
     console : where events and the live status go.
     clock_ns, wall_ns : monotonic clock (deadlines, ages) and wall clock (stamps).
@@ -358,7 +550,7 @@ class StationRunner:
         controller: Any,
         bus: Any,
         *,
-        recorder: rec.Recorder | None = None,
+        recorder: Any = None,
         workers: Sequence[WorkerSpec] = (),
         console: Console | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -398,8 +590,11 @@ class StationRunner:
         self.ticks = 0
         self.overruns = 0
         self.tick_ms: list[float] = []
-        self.step_ms: list[float] = []
-        self.latency_ms: list[np.ndarray] = []
+        # per tick (ms): decode and intake, control_step, publish, record
+        self.section_ms: dict[str, list[float]] = {k: [] for k in ("intake", "step", "publish",
+                                                                   "record")}  # fmt: skip
+        self.publish_ms: list[float] = []  # tick start to the last setpoint published
+        self.latency_ms: list[np.ndarray] = []  # per drone: state stamp to setpoint published
         self.notes: list[str] = []
         # workers and liveliness
         self.workers = {w.name: w for w in workers}
@@ -415,6 +610,7 @@ class StationRunner:
         self._handled_interrupts = 0
         self._cmd_seq = 0
         self._handles: list[Any] = []
+        self._batch: list[tuple[str, Any, int, str, int | None]] = []
         self.latest = bus.subscribe_latest(state_key(self.name, "*"))
         self._handles.append(self.latest)
         self._handles.append(bus.subscribe(command_key(self.name), self._on_command))
@@ -503,15 +699,36 @@ class StationRunner:
             self.recv_ns[i] = now_ns
             self.stamp_ns[i] = msg.stamp_ns
             new.append((i, payload, msg))
-        if self.recorder is not None:
-            topics_s, topics_p = self._topics["state"], self._topics["pose"]
-            for i, payload, msg in new:
-                self.recorder.write(topics_s[i], payload, wall_ns, "State", msg.stamp_ns)
-                self.recorder.write(
-                    topics_p[i], rec.pose_record(msg.stamp_ns, msg.pos_m, msg.yaw_rad),
-                    wall_ns, "foxglove.PoseInFrame", msg.stamp_ns,
-                )  # fmt: skip
         return new
+
+    def _rec(
+        self, topic: str, payload: Any, log_ns: int, schema: str, pub_ns: int | None = None
+    ) -> None:
+        """Queue one record for this tick's batch (written by ``_flush_records``)."""
+        if self.recorder is not None:
+            self._batch.append((topic, payload, log_ns, schema, pub_ns))
+
+    def _flush_records(self) -> None:
+        """Hand the records queued since the last flush to the recorder, as one batch."""
+        if self.recorder is None or not self._batch:
+            return
+        batch, self._batch = self._batch, []
+        write_batch = getattr(self.recorder, "write_batch", None)
+        if write_batch is not None:
+            write_batch(batch)
+        else:
+            for record in batch:
+                self.recorder.write(*record)
+
+    def _record_states(self, new: list[tuple[int, bytes, State]], wall_ns: int) -> None:
+        if self.recorder is None:
+            return
+        b = self._batch.append
+        topics_s, topics_p = self._topics["state"], self._topics["pose"]
+        for i, payload, msg in new:
+            b((topics_s[i], payload, wall_ns, "State", msg.stamp_ns))
+            b((topics_p[i], pose_json(msg.stamp_ns, msg.pos_m, msg.yaw_rad), wall_ns,
+               "foxglove.PoseInFrame", msg.stamp_ns))  # fmt: skip
 
     def _take_commands(self, wall_ns: int) -> list[ModeCommand]:
         out: list[ModeCommand] = []
@@ -528,8 +745,7 @@ class StationRunner:
             if msg.drone is not None and msg.drone not in self.index:
                 self._drop("command", f"{msg.command} for unknown drone {msg.drone!r}")
                 continue
-            if self.recorder is not None:
-                self.recorder.write("/station/command", payload, wall_ns, "Command", msg.stamp_ns)
+            self._rec("/station/command", payload, wall_ns, "Command", msg.stamp_ns)
             idx = None if msg.drone is None else self.index[msg.drone]
             self.console.line(f"command {msg.command} {msg.drone or 'all'} ({source})")
             out.append(ModeCommand(msg.command, idx, source))
@@ -549,8 +765,7 @@ class StationRunner:
             if i is None or msg.drone != self.ids[i]:
                 self._drop("status", f"status of {msg.drone!r} on {key!r}")
                 continue
-            if self.recorder is not None:
-                self.recorder.write(self._status_topics[i], payload, wall, "Status", msg.stamp_ns)
+            self._rec(self._status_topics[i], payload, wall, "Status", msg.stamp_ns)
 
     def _take_liveliness(self) -> None:
         while True:
@@ -590,7 +805,8 @@ class StationRunner:
         deadline = self.clock_ns() + round(timeout_s * 1e9)
         while True:
             now = self.clock_ns()
-            self._take_states(now, self.wall_ns())
+            wall = self.wall_ns()
+            self._record_states(self._take_states(now, wall), wall)
             self._take_liveliness()
             self._take_status()
             missing = [d for i, d in enumerate(self.ids) if self.recv_ns[i] < 0]
@@ -617,6 +833,7 @@ class StationRunner:
                     + ", ".join(detail)
                     + f"; is every worker connected to {self.fleet.zenoh.listen}?"
                 )
+            self._flush_records()
             self.sleep(0.05)
 
     # -- one tick ----------------------------------------------------------------------------
@@ -624,30 +841,36 @@ class StationRunner:
     def tick(self, now_ns: int, commands: Sequence[ModeCommand] = ()) -> StepResult:
         """One control period at monotonic time ``now_ns``: intake, step, publish, record."""
         wall = self.wall_ns()
+        c0 = time.perf_counter()
         self._take_liveliness()
         self._take_status()
-        fresh = self._take_states(now_ns, wall)
+        fresh = self._take_states(now_ns, wall)  # decoded now, recorded after the publish
         cmds = list(commands) + self._take_commands(wall)
         age_s = np.where(self.recv_ns >= 0, (now_ns - self.recv_ns) / 1e9, np.inf)
         new = np.zeros(self.n, dtype=bool)
         new[[i for i, _, _ in fresh]] = True
         states = StateBatch(self.pos.copy(), self.vel.copy(), self.yaw.copy(), age_s, new)
         t_s = now_ns / 1e9
-        t0 = time.perf_counter()
+        c1 = time.perf_counter()
         r = control_step(
             t_s, states, self.plan, self.loop, self.controller, self.config,
             commands=cmds, worker_lost=self.lost, lost_why=self.lost_why,
         )  # fmt: skip
-        self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        c2 = time.perf_counter()
         self.loop = r.state
         self.ticks += 1
         self.stats.add(r)
-        self._publish(r)
+        self._publish(r, wall)
+        c3 = time.perf_counter()
+        self._record_states(fresh, wall)
         self._record(r, wall)
+        c4 = time.perf_counter()
         self._report(r, t_s)
+        for name, ms in zip(self.section_ms, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
+            self.section_ms[name].append(ms * 1e3)
         return r
 
-    def _publish(self, r: StepResult) -> None:
+    def _publish(self, r: StepResult, tick_wall_ns: int) -> None:
         seq = self.ticks  # one setpoint per drone per tick: the tick number is each key's seq
         stamp = self.wall_ns()
         thrust, roll, pitch = r.thrust_mps2.tolist(), r.roll_rad.tolist(), r.pitch_rad.tolist()
@@ -665,6 +888,7 @@ class StationRunner:
             self.bus.publish(self._setpoint_keys[i], payload)
             payloads.append(payload)
         done = self.wall_ns()
+        self.publish_ms.append((done - tick_wall_ns) / 1e6)
         fresh = ~r.stale & (self.recv_ns >= 0)
         if np.any(fresh):
             self.latency_ms.append((done - self.stamp_ns[fresh]) / 1e6)
@@ -674,17 +898,27 @@ class StationRunner:
     def _record(self, r: StepResult, wall: int) -> None:
         if self.recorder is None:
             return
-        w = self.recorder.write
+        b = self._batch.append
         stamp = self._stamp
         ref_p, ref_v, ref_a = r.ref_pos_m.tolist(), r.ref_vel_mps.tolist(), r.ref_acc_mps2.tolist()
         t_ref, t_sp = self._topics["reference"], self._topics["setpoint"]
+        payloads = self._last_payloads
         for i in range(self.n):
-            w(t_ref[i], {"stamp_ns": stamp, "pos_m": ref_p[i], "vel_mps": ref_v[i],
-                         "acc_mps2": ref_a[i]}, wall, "Reference")  # fmt: skip
-            w(t_sp[i], self._last_payloads[i], wall, "Setpoint", stamp)
+            b((t_ref[i], reference_json(stamp, ref_p[i], ref_v[i], ref_a[i]), wall, "Reference",
+               None))  # fmt: skip
+            b((t_sp[i], payloads[i], wall, "Setpoint", stamp))
+        if "input" in self._topics:  # the controller's exact inputs, for station replay --check
+            t_in = self._topics["input"]
+            pos, vel, yaw = r.pos_m.tolist(), r.vel_mps.tolist(), r.yaw_rad.tolist()
+            dead, st = r.dead_reckoned.tolist(), self.stamp_ns.tolist()
+            schema = rec.DRONE_TOPIC_SCHEMAS["input"]
+            for i in range(self.n):
+                b((t_in[i], {"stamp_ns": stamp, "pos_m": pos[i], "vel_mps": vel[i],
+                             "yaw_rad": yaw[i], "dead_reckoned": dead[i],
+                             "state_stamp_ns": st[i]}, wall, schema, None))  # fmt: skip
         t_mode = self._topics["mode"]
         for e in r.events:
-            w(t_mode[e.drone], rec.mode_record(stamp, e.new_name, e.reason), wall, "Mode")
+            b((t_mode[e.drone], rec.mode_record(stamp, e.new_name, e.reason), wall, "Mode", None))
 
     def _report(self, r: StepResult, t_s: float) -> None:
         groups: dict[tuple[str, str, str], list[str]] = {}
@@ -767,6 +1001,7 @@ class StationRunner:
                     self.notes.append(f"landing took over {LAND_GRACE_S:g} s: motors stopped")
                     self.command("stop", None, "landing grace over")
                 r = self.tick(now)
+                self._flush_records()  # this tick's records; the tick record goes with the next
                 next_ns += self.period_ns
                 after = self.clock_ns()
                 tick_ms = (after - now) / 1e6
@@ -777,7 +1012,7 @@ class StationRunner:
                     missed = (after - next_ns) // self.period_ns + 1
                     next_ns += missed * self.period_ns  # skip, never bunch
                 if self.recorder is not None:
-                    self.recorder.write(
+                    self._rec(
                         rec.TICK_TOPIC,
                         rec.tick_record(
                             self._stamp, self.ticks, tick_ms, overrun, self.overruns, self.n
@@ -800,6 +1035,7 @@ class StationRunner:
             interrupted = True
             self.notes.append("left at once on a third Ctrl-C: drones still up were not landed")
         finally:
+            self._flush_records()
             for sig, handler in restore.items():
                 signal.signal(sig, handler)
             self.console.close()
@@ -822,6 +1058,12 @@ class StationRunner:
     def summary(self, interrupted: bool, duration_s: float) -> RunSummary:
         ticks = np.asarray(self.tick_ms) if self.tick_ms else np.zeros(1)
         modes = [MODES[m] for m in self.loop.modes.mode.tolist()]
+        notes = list(self.notes)
+        if getattr(self.recorder, "dropped_batches", 0):
+            notes.append(f"recording fell behind: {self.recorder.dropped_batches} ticks of "
+                         "records dropped")  # fmt: skip
+        if getattr(self.recorder, "failed", False):
+            notes.append("the recording process died: the log ends early")
         faults = list(self.loop.modes.fault)
         return RunSummary(
             fleet=self.name,
@@ -838,7 +1080,7 @@ class StationRunner:
             dropped=dict(self.dropped),
             log_path=self.recorder.path if self.recorder is not None else None,
             interrupted=interrupted,
-            notes=list(self.notes),
+            notes=notes,
         )
 
     def close(self) -> None:
@@ -920,11 +1162,13 @@ def _stdin_usable(stream: IO[str] | None) -> bool:
         return False
 
 
-def up(fleet: Any, options: UpOptions, console: Console | None = None) -> int:
-    """``station up``: fly the fleet file's mission (see the module docstring).
+def run_station(
+    fleet: Any, options: UpOptions, console: Console | None = None
+) -> tuple[RunSummary, StationRunner]:
+    """Start, fly and stop (see the module docstring); the summary and the runner (figures).
 
-    Returns the exit status; raises ConfigError for a bad fleet file or mission and
-    StationError (e.g. BusError, a state timeout) for a failed start.
+    Raises ConfigError for a bad fleet file or mission and StationError (e.g. BusError, a
+    state timeout) for a failed start.
     """
     from station.bus import ZenohBus
 
@@ -941,23 +1185,32 @@ def up(fleet: Any, options: UpOptions, console: Console | None = None) -> int:
     laws = dict(zip("xyz", controller.law_keys, strict=True))
     with ZenohBus(fleet.zenoh) as bus, Children(log_dir, stem) as children:
         recorder = (
-            rec.Recorder(log_dir / f"{stem}.mcap",
-                         rec.run_metadata(fleet.source_text or "", laws, fleet.source_path))
-            if options.record else None
-        )  # fmt: skip
+            RecorderProcess(
+                log_dir / f"{stem}.mcap",
+                rec.run_metadata(fleet.source_text or "", laws, fleet.source_path),
+            )
+            if options.record
+            else None
+        )
         try:
             runner = StationRunner(
                 fleet, plan, controller, bus, recorder=recorder, workers=workers, console=console
             )
-            console.line(f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
-                         f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
-                         f"{plan.reference.duration_s:.1f} s; laws "
-                         + " ".join(f"{a}:{k}" for a, k in laws.items()))  # fmt: skip
+            console.line(
+                f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
+                f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
+                f"{plan.reference.duration_s:.1f} s; laws "
+                + " ".join(f"{a}:{k}" for a, k in laws.items())
+            )
+            if isinstance(recorder, RecorderProcess):
+                console.line(f"recording {recorder.path} (pid {recorder.pid})")
             if options.spawn:
                 for w in workers:
                     proc = children.start(w, fleet_path)  # type: ignore[arg-type]
-                    console.line(f"spawned {w.name} ({_names(w.drone_ids)}) pid {proc.pid}, "
-                                 f"log {log_dir / f'{stem}-{w.name}.log'}")  # fmt: skip
+                    console.line(
+                        f"spawned {w.name} ({_names(w.drone_ids)}) pid {proc.pid}, "
+                        f"log {log_dir / f'{stem}-{w.name}.log'}"
+                    )
             runner.wait_for_states(options.state_timeout_s, children if options.spawn else None)
             console.line(
                 f"all {plan.n} drones reported; "
@@ -970,5 +1223,16 @@ def up(fleet: Any, options: UpOptions, console: Console | None = None) -> int:
         finally:
             if recorder is not None:
                 recorder.close()
+    return summary, runner
+
+
+def up(fleet: Any, options: UpOptions, console: Console | None = None) -> int:
+    """``station up``: fly the fleet file's mission, print the closing summary.
+
+    Returns the exit status (0: every drone landed without a fault, else 1); raises
+    ConfigError for a bad fleet file or mission and StationError for a failed start.
+    """
+    console = console or Console()
+    summary, _ = run_station(fleet, options, console)
     console.line(summary.text())
     return 0 if summary.ok else 1

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from mcap.reader import make_reader
 
 from station.bus import ZenohBus
 from station.config import load_fleet
@@ -174,8 +175,13 @@ class Run:
 
     def child_pids(self) -> dict[str, int]:
         assert self.station is not None
-        return {m.group(1): int(m.group(2)) for m in
-                re.finditer(r"spawned (\S+) \(.*\) pid (\d+)", self.station.text)}  # fmt: skip
+        text = self.station.text
+        pids = {m.group(1): int(m.group(2)) for m in
+                re.finditer(r"spawned (\S+) \(.*\) pid (\d+)", text)}  # fmt: skip
+        m = re.search(r"recording (\S+) \(pid (\d+)\)", text)
+        if m:
+            pids["recorder"] = int(m.group(2))
+        return pids
 
     def simproc(self, drone: str) -> subprocess.Popen:
         log = open(self.tmp / f"simproc-{drone}.log", "wb")  # noqa: SIM115 (closed with the run)
@@ -282,7 +288,8 @@ def test_four_drone_processes_fly_the_circle_and_land(run):
     obs = Observer(run.fleet_path)
     try:
         pids = run.child_pids()
-        assert sorted(pids) == [f"sim-{d}" for d in DRONES] and len(set(pids.values())) == 4
+        sims = {k: v for k, v in pids.items() if k.startswith("sim-")}
+        assert sorted(sims) == [f"sim-{d}" for d in DRONES] and len(set(sims.values())) == 4
         for d in DRONES:  # each process's liveliness token reached the station's router
             st.wait_line(rf"worker sim-{d} is up", 20.0)
         code = st.wait(60.0)
@@ -417,6 +424,7 @@ def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
     finally:
         obs.close()
     pids = run.child_pids()
+    log = Path(re.search(r"recording (\S+) \(pid", st.text).group(1))
     st.proc.kill()  # no landing, no goodbye: the drones stop getting setpoints
     st.wait(10.0)
     # take the router's place so the orphaned drone processes can be heard again
@@ -451,16 +459,26 @@ def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
     for d in DRONES:
         assert seen[d] == ["level", "cut"], seen  # never "ok" again, levelled before the cut
         assert max(z[d]) > 0.3  # still up while levelled: the thrust was kept
-    for name, pid in pids.items():  # the orphans are still running (real drones would be)
-        assert _alive(pid), name
+    for name, pid in pids.items():  # the drone processes still run (real drones would)
+        if name != "recorder":
+            assert _alive(pid), name
+    # the recording process saw its station die and finished the file: summary and footer
+    deadline = time.monotonic() + 10.0
+    while _alive(pids["recorder"]) and time.monotonic() < deadline:
+        time.sleep(0.05)  # polling a condition with a deadline: the recorder is not our child
+    assert not _alive(pids["recorder"])
+    with open(log, "rb") as f:
+        assert make_reader(f).get_summary() is not None
+    assert any(t == "/cf1/setpoint" for t, _, _ in read_messages(log))
 
 
 def _alive(pid: int) -> bool:
+    """Running (a zombie whose new parent has not reaped it yet counts as gone)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
         return False
-    return True
 
 
 # --- bad input --------------------------------------------------------------------------------

@@ -439,13 +439,17 @@ def test_runner_run_lands_at_the_duration_records_everything_and_sums_up(tmp_pat
     assert "a, b: tracking -> landing (land command (duration))" in out
     topics: dict[str, int] = {}
     setpoints = []
-    for topic, _, msg in read_messages(tmp_path / "run.mcap"):
+    first: dict[str, int] = {}
+    for topic, log_ns, msg in read_messages(tmp_path / "run.mcap"):
         topics[topic] = topics.get(topic, 0) + 1
+        first.setdefault(topic, log_ns)
         if topic == "/a/setpoint" or topic == "/b/setpoint":
             setpoints.append(msg)
     for leaf in ("state", "pose", "reference", "setpoint", "mode"):
         assert topics[f"/a/{leaf}"] > 0 and topics[f"/b/{leaf}"] > 0
     assert topics["/station/tick"] == summary.ticks
+    # the states the first tick used (taken while waiting for the drones) are in the log
+    assert first["/a/state"] <= first["/a/setpoint"] and first["/b/state"] <= first["/b/setpoint"]
     # recorded verbatim: exactly what went on the bus, in order
     assert setpoints == [json.loads(p) for p in h.raw]
     assert read_metadata(tmp_path / "run.mcap")["laws"] == {"x": "k"}
@@ -499,3 +503,56 @@ def test_worker_plan(tmp_path):
     argv = plan[0].argv(str(path))
     assert argv[1:] == ["-m", "drones.simproc", "--fleet", str(path), "--drones", "a,b",
                         "--worker", "sim-a"]  # fmt: skip
+
+
+# --- recording ----------------------------------------------------------------------------------
+
+
+def test_record_payloads_are_the_recorder_builders_json():
+    from station import recorder as rec
+    from station.service import pose_json, reference_json
+
+    stamp = 1_700_000_000_123_456_789
+    pos, yaw = (0.1, -2.5e-7, 1.0000000000000002), 2.9
+    # the same numbers: %r is the shortest repr that reads back to the same double
+    assert json.loads(pose_json(stamp, pos, yaw)) == rec.pose_record(stamp, pos, yaw)
+    p, v, a = (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (-1e-300, 0.0, 9.81)
+    assert json.loads(reference_json(stamp, p, v, a)) == rec.reference_record(stamp, p, v, a)
+    # non-finite: the recorder's dicts, which it stores with null
+    assert isinstance(reference_json(stamp, (float("nan"), 0.0, 0.0), v, a), dict)
+
+
+def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies(tmp_path):
+    from mcap.reader import make_reader
+
+    from station.service import RecorderProcess
+
+    meta = {"fleet": {"text": "name: x"}, "laws": {"x": "k1"}}
+    rp = RecorderProcess(tmp_path / "a.mcap", meta)
+    sp = encode(Setpoint(seq=1, stamp_ns=5, drone="a", thrust_mps2=9.81, roll_rad=0.0,
+                         pitch_rad=0.0, yawrate_rad_s=0.0, v_mps2=(0.0, 0.0, 0.0),
+                         mode="tracking"))  # fmt: skip
+    rp.write_batch([("/a/setpoint", sp, 10, "Setpoint", 5)] * 3)
+    rp.write_batch([("/a/mode", {"stamp_ns": 5, "mode": "hold", "reason": "r"}, 11, "Mode", None),
+                    ("/a/bogus", b"{}", 12, "NoSuchSchema", None)])  # fmt: skip
+    # the station dies: its end of the pipe closes without a goodbye
+    rp._queue.put(None)
+    rp._sender.join(10.0)
+    rp._conn.close()
+    rp._proc.join(30.0)
+    assert rp._proc.exitcode == 0
+    with open(tmp_path / "a.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None  # finished: summary and footer
+    got = [(t, m) for t, _, m in read_messages(tmp_path / "a.mcap")]
+    assert got[:3] == [("/a/setpoint", json.loads(sp))] * 3
+    assert got[3] == ("/a/mode", {"stamp_ns": 5, "mode": "hold", "reason": "r"})
+    assert len(got) == 4  # the record with an unknown schema cost itself only
+    assert read_metadata(tmp_path / "a.mcap") == meta
+
+
+def test_recorder_process_refuses_a_path_it_cannot_write(tmp_path):
+    from station.errors import StationError
+    from station.service import RecorderProcess
+
+    with pytest.raises(StationError, match="cannot record to .*nope"):
+        RecorderProcess(tmp_path / "nope" / "a.mcap", {})

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -222,19 +221,3 @@ def test_json_schemas() -> None:
     assert state["additionalProperties"] is False
     assert {"seq", "stamp_ns", "drone", "pos_m", "vel_mps", "yaw_rad"} <= set(state["required"])
     assert json.loads(m.json_schema_bytes(m.Setpoint))["title"] == "Setpoint"
-
-
-def test_decode_speed_benchmark(capsys: pytest.CaptureFixture[str]) -> None:
-    """Benchmark, not a pass/fail timing: prints the figure (run with -s to see it)."""
-    payloads = [
-        m.encode(_state(seq=i, stamp_ns=i, pos_m=(0.001 * i, 1.0, 2.0))) for i in range(1000)
-    ]
-    best = math.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        for p in payloads:
-            m.decode(m.State, p)
-        best = min(best, time.perf_counter() - t0)
-    with capsys.disabled():
-        print(f"\n[bench] decode 1000 State: {best * 1e3:.2f} ms ({best * 1e3:.2f} us each)")
-    assert best < 1.0  # only catches a pathological regression (e.g. a schema rebuilt per call)

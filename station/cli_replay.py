@@ -16,10 +16,9 @@ import math
 import signal
 import sys
 import threading
-from collections.abc import Sequence
 from typing import Any
 
-from station.errors import ConfigError, StationError
+from station.errors import ConfigError
 
 AXES = ("x", "y", "z")
 
@@ -297,28 +296,3 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plot", metavar="OUT.png", help="write the figure here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_regions)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="station", description="replay and regions")
-    register(parser.add_subparsers(dest="command", required=True))
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "horizon", 1) < 1:
-        parser.error("--horizon must be >= 1")
-    try:
-        return int(args.func(args))
-    except ConfigError as exc:
-        print(f"station: {exc}", file=sys.stderr)
-        return 2
-    except StationError as exc:
-        print(f"station: {exc}", file=sys.stderr)
-        return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from collections.abc import Sequence
 
-from station.errors import ConfigError, StationError
 from station.tracking import AXES, SCENARIOS
 
 
@@ -76,25 +73,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="exact-linearized model, or the nonlinear map h(u, yaw)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_track)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``track`` without the rest of the CLI: argv as for ``station`` (``track ...``)."""
-    parser = argparse.ArgumentParser(prog="station")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    args = parser.parse_args(argv)
-    if args.horizon < 1:
-        parser.error("--horizon must be >= 1")
-    try:
-        return int(args.func(args))
-    except ConfigError as exc:
-        print(f"station: {exc}", file=sys.stderr)
-        return 2
-    except StationError as exc:
-        print(f"station: {exc}", file=sys.stderr)
-        return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

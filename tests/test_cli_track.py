@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from station import cli, cli_track
+from station import cli
 
 AXES = ("x", "y", "z")
 
@@ -34,7 +34,7 @@ def _check_json(out: dict, n_drones: int) -> None:
 
 
 def test_track_json_in_process(capsys, cache) -> None:  # type: ignore[no-untyped-def]
-    rc = cli_track.main(["track", "--scenario", "square", "--horizon", "10", "--json"])
+    rc = cli.main(["track", "--scenario", "square", "--horizon", "10", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     _check_json(out, 4)
@@ -44,7 +44,7 @@ def test_track_json_in_process(capsys, cache) -> None:  # type: ignore[no-untype
 
 
 def test_track_table(capsys) -> None:  # type: ignore[no-untyped-def]
-    rc = cli_track.main(["track", "--scenario", "square", "--horizon", "10",
+    rc = cli.main(["track", "--scenario", "square", "--horizon", "10",
                          "--offset", "0.1", "-0.2", "0.0", "--plant", "nonlinear"])  # fmt: skip
     assert rc == 0
     text = capsys.readouterr().out
@@ -57,10 +57,10 @@ def test_track_table(capsys) -> None:  # type: ignore[no-untyped-def]
 
 def test_track_usage_errors(capsys) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(SystemExit) as exc:
-        cli_track.main(["track", "--scenario", "spiral"])
+        cli.main(["track", "--scenario", "spiral"])
     assert exc.value.code == 2
     with pytest.raises(SystemExit) as exc:
-        cli_track.main(["track", "--scenario", "setpoint", "--horizon", "0"])
+        cli.main(["track", "--scenario", "setpoint", "--horizon", "0"])
     assert exc.value.code == 2 and "horizon" in capsys.readouterr().err
 
 
@@ -71,13 +71,6 @@ def _run(module: str, args: list[str]) -> subprocess.CompletedProcess[str]:
     )  # fmt: skip
 
 
-def test_track_as_a_process() -> None:
-    r = _run("station.cli_track", ["track", "--scenario", "setpoint", "--horizon", "10", "--json"])
-    assert r.returncode == 0, r.stderr
-    _check_json(json.loads(r.stdout), 1)
-
-
-@pytest.mark.skipif("station.cli_track" not in cli.PLUGINS, reason="not yet wired into station.cli")
 def test_station_track_through_the_main_cli() -> None:
     r = _run("station.cli", ["track", "--scenario", "setpoint", "--horizon", "10", "--json"])
     assert r.returncode == 0, r.stderr

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from station import plots, replay
-from station.cli_replay import main
+from station.cli import main
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_replay import cache, write_log  # noqa: E402,F401  (the module fixture is reused)

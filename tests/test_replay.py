@@ -23,7 +23,7 @@ import pytest
 from station import messages as m
 from station import recorder as rec
 from station import replay
-from station.cli_replay import main
+from station.cli import main
 
 TIMEOUT_S = 10.0
 BASE_NS = 1_700_000_000_000_000_000  # wall-clock-like stamps: int64 ns, not float-safe
@@ -499,7 +499,7 @@ def test_not_an_mcap_file_is_an_error(tmp_path):
 
 def run_cli(args, env=None):
     return subprocess.run(
-        [sys.executable, "-m", "station.cli_replay", *args],
+        [sys.executable, "-m", "station.cli", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -1,7 +1,7 @@
 # Four real Crazyflies (2.1) on one Crazyradio, positions from a motion-capture system:
 # the circle of configs/fleet.yaml, flown for real.
 #
-#   station run configs/crazyflie.yaml
+#   station up --fleet configs/crazyflie.yaml
 #
 # Before flying: one Crazyradio PA plugged in, each drone flashed with its own address
 # (cfclient: Connect > Configure 2.x), batteries charged, the workspace below clear and

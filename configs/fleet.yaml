@@ -1,6 +1,6 @@
 # Four simulated Crazyflies flying one circle at 1 m, spread 90 degrees apart.
 #
-#   station run configs/fleet.yaml
+#   station up --fleet configs/fleet.yaml
 #
 # Units are SI and in the field names: _m metres, _s seconds, _mps m/s, _rad radians.
 # Positions are in the motion-capture (world) frame, z up. Unknown keys are an error:

@@ -1,7 +1,7 @@
 # Paper Test 1: one drone flies from its take-off point to the set-point (0.6, 0.6, 0.8) m
 # and holds it.
 #
-#   station run configs/setpoint.yaml
+#   station up --fleet configs/setpoint.yaml
 
 name: setpoint1
 

@@ -1,7 +1,7 @@
 # Four simulated Crazyflies in a square formation at 1 m (paper Test 2b). The formation
 # keeps its orientation while its centre goes round a circle.
 #
-#   station run configs/square.yaml
+#   station up --fleet configs/square.yaml
 
 name: square4
 

@@ -283,6 +283,7 @@ def bench_e2e(
         "pose_to_setpoint_ms": stats_ms(lat),
         "final_modes": {m: summary.final_modes.count(m) for m in set(summary.final_modes)},
         "worst_rms_err_cm": round(100 * float(np.nanmax(summary.rms_err_m)), 2),
+        "faulted_drones": sum(1 for f in summary.faults if f),
         "mcap_mb": round(mcap.stat().st_size / 1e6, 2) if mcap else None,
         "run_s": round(wall_s, 1),
         # CPU seconds per second of the run: the station process (loop, Zenoh threads, law

@@ -2,10 +2,10 @@
 
     station up --fleet configs/fleet.yaml [--duration 30] [--log-dir DIR] [--no-spawn]
 
-``register(subparsers)`` adds the subcommand to ``station.cli``; ``main(argv)`` runs it on its
-own (``python -m station.cli_up --fleet ...``). Exit status: 0 every drone landed without a
-fault, 1 a fault, an emergency stop, an interrupted run or a failed start (e.g. no state from
-a drone, the Zenoh port in use), 2 a bad fleet file (the message names the file and field).
+``register(subparsers)`` adds the subcommand to ``station.cli`` (listed in its PLUGINS), which
+maps the errors to exit statuses: 0 every drone landed without a fault, 1 a fault, an
+emergency stop, an interrupted run or a failed start (e.g. no state from a drone, the Zenoh
+port in use), 2 a bad fleet file (the message names the file and the field).
 """
 
 from __future__ import annotations
@@ -13,10 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
 from pathlib import Path
-
-from station.errors import ConfigError, StationError
 
 HELP = "fly the fleet file's mission: Zenoh router, drone workers, 10 Hz loop, MCAP log"
 
@@ -43,8 +40,8 @@ def _count(text: str) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fleet", required=True, help="fleet YAML file (see configs/fleet.yaml)")
     p.add_argument("--duration", type=_positive, metavar="S",
-                   help="land everyone S seconds after take-off started (default: fly the "
-                        "whole mission)")  # fmt: skip
+                   help="land everyone S seconds after the loop started (take-off, or the "
+                        "wait with --wait-start); default: fly the whole mission")  # fmt: skip
     p.add_argument(
         "--log-dir",
         type=Path,
@@ -103,25 +100,3 @@ def cmd_up(args: argparse.Namespace) -> int:
         stdin=sys.stdin,
     )
     return up(fleet, options)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``station up`` as a program of its own; the same exit statuses as ``station``."""
-    parser = argparse.ArgumentParser(
-        prog="station up", description=HELP, epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )  # fmt: skip
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except ConfigError as exc:
-        print(f"station: {exc}", file=sys.stderr)
-        return 2
-    except StationError as exc:
-        print(f"station: {exc}", file=sys.stderr)
-        return 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

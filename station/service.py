@@ -368,7 +368,10 @@ class RecorderProcess:
         if self._closed:
             return
         self._closed = True
-        self._queue.put(None)
+        try:  # a dead sender drains nothing: never wait on a full queue
+            self._queue.put(None, timeout=timeout_s if self._sender.is_alive() else 0.0)
+        except queue.Full:
+            logger.error("the recording process fell behind at the end: records lost")
         self._sender.join(timeout_s)
         self._conn.close()
         self._proc.join(timeout_s)
@@ -689,9 +692,6 @@ class StationRunner:
                 continue
             if msg.drone != self.ids[i]:
                 self._drop("state", f"state of {msg.drone!r} on the key of {self.ids[i]!r}")
-                continue
-            if msg.stamp_ns < self.stamp_ns[i]:
-                self._drop("state", f"{key}: older than the state already used (out of order)")
                 continue
             self.pos[i] = msg.pos_m
             self.vel[i] = msg.vel_mps

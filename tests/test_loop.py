@@ -381,7 +381,7 @@ def test_runner_publishes_one_setpoint_per_drone_and_drops_what_is_malformed():
     assert [len(h.setpoints[d]) for d in "ab"] == [1, 1]
     assert h.setpoints["a"][0].mode == "waiting" and h.setpoints["a"][0].thrust_mps2 == 0.0
     assert h.runner.dropped["state"] == 1
-    # garbage, a wrong body, an out-of-order state: dropped and counted, the newest kept
+    # garbage and a body naming another drone: dropped and counted; a malformed command too
     h.bus.publish(state_key("looptest", "a"), b"\xffnot json")
     h.bus.publish(
         state_key("looptest", "b"),

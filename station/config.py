@@ -77,7 +77,10 @@ class ControllerSettings(_Strict):
     eps_max_rad: float = Field(
         default=0.1745, gt=0.0, lt=math.pi / 4, description="roll/pitch bound"
     )
-    l1: int = Field(default=8, ge=4, le=64, description="Vc~ approximation: angles per ring")
+    l1: int = Field(
+        default=9, ge=4, le=64,
+        description="Vc~ approximation: angles per ring (9 = 8 distinct headings, x-y symmetric)",
+    )  # fmt: skip
     l2: int = Field(default=3, ge=2, le=32, description="Vc~ approximation: rings")
     p_err_max_m: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.5, 1.5, 1.5)
     v_err_max_mps: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.0, 1.0, 1.5)

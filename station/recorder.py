@@ -75,6 +75,22 @@ class ModeRecord(_Record):
     reason: str
 
 
+class InputRecord(_Record):
+    """What the controller was fed for one drone at one tick (``/<drone>/input``).
+
+    Written per drone per tick from the loop's step result, with ``stamp_ns`` equal to that
+    tick's setpoints' stamp, so that ``station replay --check`` re-runs exactly that step
+    (including a dead-reckoned state, which no ``/<drone>/state`` message holds).
+    """
+
+    stamp_ns: int
+    pos_m: messages.Vec3
+    vel_mps: messages.Vec3
+    yaw_rad: float
+    dead_reckoned: bool = False
+    state_stamp_ns: int = 0
+
+
 class ReferenceRecord(_Record):
     """The reference tracked by one drone at ``stamp_ns`` (``/<drone>/reference``)."""
 
@@ -136,12 +152,13 @@ def _schemas() -> dict[str, dict[str, Any]]:
     out["Mode"] = ModeRecord.model_json_schema()
     out["Reference"] = ReferenceRecord.model_json_schema()
     out["Tick"] = TickRecord.model_json_schema()
+    out["Input"] = InputRecord.model_json_schema()
     out["foxglove.PoseInFrame"] = POSE_IN_FRAME_SCHEMA
     return out
 
 
 SCHEMAS: dict[str, dict[str, Any]] = _schemas()
-"""JSON schema by schema name: State, Setpoint, Status, Command, Mode, Reference, Tick,
+"""JSON schema by schema name: State, Setpoint, Status, Command, Mode, Reference, Tick, Input,
 foxglove.PoseInFrame."""
 
 
@@ -153,6 +170,8 @@ DRONE_TOPIC_SCHEMAS: dict[str, str] = {
     "setpoint": "Setpoint",
     "mode": "Mode",
     "pose": "foxglove.PoseInFrame",
+    "input": "Input",
+    "status": "Status",
 }
 """Schema name of each per-drone topic leaf (``/<drone>/<leaf>``)."""
 

@@ -86,24 +86,6 @@ class ModeChange:
     reason: str
 
 
-class InputRecord(pydantic.BaseModel):
-    """What the controller was fed for one drone at one tick (``/<drone>/input``).
-
-    The schema proposed for ``station.recorder`` (as ``Input``): the station writes one per
-    drone per tick from ``StepResult`` (``pos_m``, ``vel_mps``, the yaw passed to the step,
-    ``dead_reckoned``), with ``stamp_ns`` equal to that tick's setpoints' stamp.
-    """
-
-    model_config = pydantic.ConfigDict(extra="forbid")
-
-    stamp_ns: int
-    pos_m: messages.Vec3
-    vel_mps: messages.Vec3
-    yaw_rad: float
-    dead_reckoned: bool = False
-    state_stamp_ns: int = 0
-
-
 def input_record(
     stamp_ns: int,
     pos_m: Any,
@@ -388,7 +370,7 @@ def _dispatch(
             (st.stamp_ns, st.link, st.detail, st.battery_v)
         )
     elif leaf == INPUT_LEAF:
-        i = InputRecord.model_validate(obj)
+        i = rec.InputRecord.model_validate(obj)
         _finite(i.pos_m, i.vel_mps, (i.yaw_rad,))
         c = collect.setdefault(drone, _Collect())
         c.inputs.append((i.stamp_ns, i.pos_m, i.vel_mps, i.yaw_rad, i.dead_reckoned))

@@ -115,7 +115,7 @@ def test_defaults() -> None:
         1.45,
         0.1745,
     )
-    assert (c.l1, c.l2, c.stale_state_s) == (8, 3, 0.3)
+    assert (c.l1, c.l2, c.stale_state_s) == (9, 3, 0.3)
     assert c.p_err_max_m == (1.5, 1.5, 1.5) and c.v_err_max_mps == (1.0, 1.0, 1.5)
     assert fleet.workspace.lo_m == (-2.0, -2.0, 0.0) and fleet.workspace.hi_m == (2.0, 2.0, 2.5)
     assert fleet.mission.takeoff_height_m == 1.0 and fleet.mission.land is True

@@ -361,7 +361,9 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
             t_mute = time.monotonic()
             obs.wait(lambda: obs.mode("cf4") == "hold", 2.0, "cf4 to hold")
             t_hold = obs.modes["cf4"][-1][0]
-            assert 0.3 < t_hold - t_mute < 0.7  # stale after 0.3 s, seen at the next tick
+            # stale 0.3 s after the last state, which left up to one state period (20 ms at
+            # 50 Hz) before the mute; seen at the next tick (<= 0.1 s) plus delivery
+            assert 0.3 - 0.02 - 0.005 < t_hold - t_mute < 0.7
             obs.wait(lambda: obs.mode("cf4") == "landed", 15.0, "cf4 to land")
             # a fault of cf4 only: the others flew on the whole time
             assert all(obs.mode(d) == "tracking" for d in DRONES[:3])

@@ -422,10 +422,9 @@ def test_check_fails_when_the_law_hashes_differ(cache, tmp_path):
 
 
 @pytest.fixture
-def input_schema(monkeypatch):
-    """The proposed ``Input`` schema, registered for the real Recorder (until it has one)."""
-    if "Input" not in rec.SCHEMAS:
-        monkeypatch.setitem(rec.SCHEMAS, "Input", replay.InputRecord.model_json_schema())
+def input_schema():
+    """The recorder knows the ``Input`` schema of ``/<drone>/input``."""
+    assert "Input" in rec.SCHEMAS
 
 
 def test_check_skips_dead_reckoned_setpoints_it_cannot_reproduce(cache, tmp_path):

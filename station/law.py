@@ -8,6 +8,7 @@ lists the few regions that touch it, which are checked as one vectorized batch. 
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -158,6 +159,17 @@ class ExplicitLaw:
                     u[i] = self.gain[r, :2] @ xi + self.gain[r, 2]
                     break
         return u, reg
+
+    def digest(self) -> str:
+        """A hash of the law's content (regions and gains), 16 hex digits.
+
+        ``key`` names the problem; the digest names the law, so a law synthesized differently
+        for the same key (an algorithm change) is told apart.
+        """
+        h = hashlib.sha256()
+        for arr in (self.hs, self.gain):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        return h.hexdigest()[:16]
 
     def region_polygon(self, i: int) -> Array:
         """(k, 2) vertices of region i."""

@@ -23,7 +23,6 @@ the same tick. See ``inputs_of`` for how they are found (an explicit record, els
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -883,24 +882,11 @@ def _law_keys(controller: Any) -> dict[str, str]:
     return {a: str(k) for a, k in zip("xyz", keys, strict=True)}
 
 
-def law_digest(law: Any) -> str:
-    """A hash of a law's content (regions and gains), 16 hex digits.
-
-    The recorded ``laws`` are problem hashes (``AxisProblem.key``): the same key names a
-    different law if the synthesis changed without bumping ``mpc.ALGORITHM_VERSION``. This
-    digest tells the two apart.
-    """
-    h = hashlib.sha256()
-    for name in ("hs", "gain"):
-        h.update(np.ascontiguousarray(getattr(law, name), dtype=np.float64).tobytes())
-    return h.hexdigest()[:16]
-
-
 def _law_digests(controller: Any) -> dict[str, str]:
     laws = getattr(controller, "laws", None)
     if laws is None:
         return {}
-    return {f"{a}_digest": law_digest(law) for a, law in zip("xyz", laws, strict=True)}
+    return {f"{a}_digest": law.digest() for a, law in zip("xyz", laws, strict=True)}
 
 
 def _laws_agree(recorded: Mapping[str, str], rebuilt: Mapping[str, str]) -> bool:

@@ -1183,6 +1183,10 @@ def run_station(
     log_dir.mkdir(parents=True, exist_ok=True)
     stem = log_stem(fleet.name, log_dir)
     laws = dict(zip("xyz", controller.law_keys, strict=True))
+    # the problem hashes name the problems, the digests the laws themselves (replay --check)
+    laws.update(
+        {f"{a}_digest": law.digest() for a, law in zip("xyz", controller.laws, strict=True)}
+    )
     with ZenohBus(fleet.zenoh) as bus, Children(log_dir, stem) as children:
         recorder = (
             RecorderProcess(

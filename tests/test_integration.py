@@ -319,7 +319,7 @@ def test_four_drone_processes_fly_the_circle_and_land(run):
     assert counts["/station/tick"] > 100
     meta = read_metadata(log)
     assert meta["fleet"]["text"] == run.fleet_path.read_text()
-    assert set(meta["laws"]) == {"x", "y", "z"}
+    assert set(meta["laws"]) == {"x", "y", "z", "x_digest", "y_digest", "z_digest"}
 
 
 # --- faults -----------------------------------------------------------------------------------

@@ -724,7 +724,8 @@ def test_regions_of_a_recorded_fleet(sim_log, tmp_path, capsys):
     out = tmp_path / "fleet-regions.png"
     assert main(["regions", "--log", str(sim_log), "--plot", str(out), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert {a: v["key"] for a, v in res["axes"].items()} == replay.load_log(sim_log).laws
+    recorded = replay.load_log(sim_log).laws
+    assert {a: v["key"] for a, v in res["axes"].items()} == {a: recorded[a] for a in "xyz"}
     assert res["horizon"] == 10
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # tests/test_plots.py checks PNGs
 

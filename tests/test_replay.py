@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -625,6 +626,7 @@ def sim_log(cache, tmp_path_factory):
     )
     assert status == 0, out.getvalue()
     (log,) = (d / "logs").glob("*.mcap")
+    (d / "printed.txt").write_text(out.getvalue())  # the run's closing summary, for comparison
     return log
 
 
@@ -667,6 +669,15 @@ def test_real_run_summary_and_check(sim_log):
     assert c["ok"] and c["laws_ok"] and c["compared"] == n_air and c["unmatched"] == 0
     assert max(c["max_abs"].values()) <= replay.CHECK_ATOL
     assert s["ticks"]["count"] >= 25 and s["malformed"]["total"] == 0
+    # what the run printed at its end: the same drones, ticks and overruns
+    printed = (sim_log.parent.parent / "printed.txt").read_text()
+    m = re.search(r"overruns (\d+) of (\d+) ticks", printed)
+    assert m, printed
+    assert (s["ticks"]["overruns"], s["ticks"]["count"]) == (int(m.group(1)), int(m.group(2)))
+    assert re.search(r"fleet simrun, 2 drones", printed)
+    for d in ("cf1", "cf2"):
+        final = re.search(rf"^\s+{d}\s+(\w+)", printed, re.M)
+        assert final and final.group(1) == s["per_drone"][d]["modes"][-1]["mode"]
 
 
 @pytest.mark.integration

@@ -15,6 +15,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +24,8 @@ from station.errors import SynthesisError
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int32]
+#: region indices of the location grid: int16 below 32k regions, else int32
+Index = npt.NDArray[np.signedinteger[Any]]
 
 FORMAT_VERSION = 1
 #: a state within this distance of a region (m, m/s) belongs to it: regions are closed sets
@@ -56,8 +59,8 @@ class ExplicitLaw:
     grid_lo: Array
     grid_cell: Array
     grid_shape: IntArray
-    cell_code: IntArray
-    amb: IntArray
+    cell_code: Index
+    amb: Index
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -307,8 +310,11 @@ def _build_grid(
     lo: Array,
     cell: Array,
     shape: IntArray,
-) -> tuple[IntArray, IntArray]:
-    """Per cell: the one region that covers it, none, or the list of regions that touch it."""
+) -> tuple[Index, Index]:
+    """Per cell: the one region that covers it, none, or the list of regions that touch it.
+
+    Region indices are int16 for laws of fewer than 32k regions, int32 otherwise.
+    """
     nx, ny = int(shape[0]), int(shape[1])
     touch_cell, touch_reg = [], []
     covering = np.full(nx * ny, -1, dtype=np.int64)
@@ -351,4 +357,4 @@ def _build_grid(
     code = np.full(nx * ny, -1, dtype=itype)
     code[covering >= 0] = covering[covering >= 0]
     code[amb_cells] = -2 - np.arange(len(amb_cells))
-    return code, amb
+    return cast(Index, code), cast(Index, amb)

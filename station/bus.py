@@ -136,20 +136,37 @@ class Handle(Protocol):
 class Latest:
     """Newest payload per concrete key since the last ``take()``; filled by a subscription.
 
-    The subscription callback only stores bytes in a dict under a lock: no decoding, no
-    blocking. ``take()`` never blocks either (beyond that lock).
+    The subscription callback only stores bytes in a dict under a lock, never blocks.
+    ``take()`` never blocks either (beyond that lock).
+
+    With ``accept``, a payload it refuses never replaces the newest accepted one of its key:
+    it is kept apart for ``take_rejected()`` (so that it can be counted). Without that, junk
+    published on a key faster than the valid messages would hide them, and the drone behind
+    the key would look stale. ``accept`` runs on the subscriber's thread: keep it cheap.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, accept: Callable[[str, bytes], bool] | None = None) -> None:
         self._lock = threading.Lock()
         self._latest: dict[str, bytes] = {}
+        self._rejected: dict[str, bytes] = {}
+        self._accept = accept
         self._undeclare: Callable[[], None] | None = None
         self.received = 0  # payloads stored since creation (superseded ones included)
 
     def _put(self, key: str, payload: bytes) -> None:
+        ok = self._accept is None or self._accept(key, payload)
         with self._lock:
-            self._latest[key] = payload
+            if ok:
+                self._latest[key] = payload
+            else:
+                self._rejected[key] = payload
             self.received += 1
+
+    def take_rejected(self) -> dict[str, bytes]:
+        """Return ``{key: newest refused payload}`` since the last call, and forget them."""
+        with self._lock:
+            rejected, self._rejected = self._rejected, {}
+        return rejected
 
     def take(self) -> dict[str, bytes]:
         """Return ``{key: newest payload}`` received since the last call, and forget them."""
@@ -178,7 +195,9 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
-    def subscribe_latest(self, key_expr: str) -> Latest: ...
+    def subscribe_latest(
+        self, key_expr: str, accept: Callable[[str, bytes], bool] | None = None
+    ) -> Latest: ...
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle: ...
 
@@ -281,9 +300,11 @@ class ZenohBus:
         except zenoh.ZError as exc:
             raise BusError(f"publish on {key!r} failed: {exc}") from None
 
-    def subscribe_latest(self, key_expr: str) -> Latest:
+    def subscribe_latest(
+        self, key_expr: str, accept: Callable[[str, bytes], bool] | None = None
+    ) -> Latest:
         """Keep the newest payload per concrete key matching ``key_expr`` (see ``Latest``)."""
-        latest = Latest()  # exists before declare: the callback may fire before it returns
+        latest = Latest(accept)  # exists before declare: the callback may fire before it returns
         put = latest._put
         put_kind = zenoh.SampleKind.PUT
 
@@ -398,8 +419,10 @@ class MemoryBus:
         for cb in targets:
             self._guard.call(key, cb, key, payload)
 
-    def subscribe_latest(self, key_expr: str) -> Latest:
-        latest = Latest()
+    def subscribe_latest(
+        self, key_expr: str, accept: Callable[[str, bytes], bool] | None = None
+    ) -> Latest:
+        latest = Latest(accept)
         handle = self._add_sub(key_expr, latest._put)
         latest._undeclare = handle.undeclare
         return latest

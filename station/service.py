@@ -614,7 +614,7 @@ class StationRunner:
         self._cmd_seq = 0
         self._handles: list[Any] = []
         self._batch: list[tuple[str, Any, int, str, int | None]] = []
-        self.latest = bus.subscribe_latest(state_key(self.name, "*"))
+        self.latest = bus.subscribe_latest(state_key(self.name, "*"), self._valid_state)
         self._handles.append(self.latest)
         self._handles.append(bus.subscribe(command_key(self.name), self._on_command))
         self._handles.append(bus.subscribe(status_key(self.name, "*"), self._on_status))
@@ -678,9 +678,21 @@ class StationRunner:
         if n & (n - 1) == 0:  # 1, 2, 4, ...: visible, never a flood
             logger.warning("dropped %d %s message(s) so far; latest: %s", n, kind, why)
 
+    def _valid_state(self, key: str, payload: bytes) -> bool:
+        """Subscriber-thread filter: a state the tick would drop never hides a good one."""
+        i = self._key_index.get(key)
+        if i is None:
+            return False
+        try:
+            return decode(State, payload).drone == self.ids[i]
+        except MessageError:
+            return False
+
     def _take_states(self, now_ns: int, wall_ns: int) -> list[tuple[int, bytes, State]]:
         new: list[tuple[int, bytes, State]] = []
-        for key, payload in self.latest.take().items():
+        # refused payloads first: they are counted (and fail again), then the good ones
+        incoming = list(self.latest.take_rejected().items()) + list(self.latest.take().items())
+        for key, payload in incoming:
             i = self._key_index.get(key)
             if i is None:
                 self._drop("state", f"state on a key of no drone of the fleet: {key!r}")

@@ -449,3 +449,18 @@ def test_zenoh_version_is_1x() -> None:
 
     assert version("eclipse-zenoh").startswith("1.")
     assert hasattr(zenoh, "CongestionControl")
+
+
+def test_latest_with_accept_keeps_the_last_good_payload() -> None:
+    """Junk published after a good message on the same key must not hide it (the drone behind
+    the key would look stale); the junk is kept apart so that it can be counted."""
+    from station.bus import MemoryBus
+
+    bus = MemoryBus()
+    latest = bus.subscribe_latest("swarm/t/*/state", lambda key, p: p.startswith(b"{"))
+    bus.publish("swarm/t/cf1/state", b'{"good": 1}')
+    bus.publish("swarm/t/cf1/state", b"\x00junk")
+    assert latest.take() == {"swarm/t/cf1/state": b'{"good": 1}'}
+    assert latest.take_rejected() == {"swarm/t/cf1/state": b"\x00junk"}
+    assert latest.take() == {} and latest.take_rejected() == {}
+    bus.close()

@@ -243,7 +243,27 @@ def _key_expr(key_expr: str) -> zenoh.KeyExpr:
 # --- Zenoh ------------------------------------------------------------------------------------
 
 
-class ZenohBus:
+class _BusBase:
+    """What both adapters share: a context manager that closes, and the callback error count."""
+
+    _guard: _Guard
+
+    @property
+    def callback_errors(self) -> int:
+        """How many subscriber/liveliness callbacks raised (each was logged)."""
+        return self._guard.errors
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class ZenohBus(_BusBase):
     """A ``Bus`` over one Zenoh session. Use as a context manager; ``close()`` is idempotent.
 
     Raises ``BusError`` if the session cannot be opened (e.g. a client finds no router within
@@ -264,17 +284,6 @@ class ZenohBus:
         self._declared: list[Any] = []
         self._guard = _Guard()
         self._closed = False
-
-    @property
-    def callback_errors(self) -> int:
-        """How many subscriber/liveliness callbacks raised (each was logged)."""
-        return self._guard.errors
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _alive(self) -> zenoh.Session:
         if self._closed:
@@ -372,7 +381,7 @@ class ZenohBus:
 # --- in-process -------------------------------------------------------------------------------
 
 
-class MemoryBus:
+class MemoryBus(_BusBase):
     """An in-process ``Bus``: one instance is the whole network.
 
     Delivery is synchronous, on the publisher's thread, to every matching subscription (the
@@ -389,16 +398,6 @@ class MemoryBus:
         self._guard = _Guard()
         self._closed = False
         self.published: dict[str, int] = {}  # messages published per key (for tests)
-
-    @property
-    def callback_errors(self) -> int:
-        return self._guard.errors
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _new_id(self) -> int:
         if self._closed:

@@ -12,8 +12,8 @@ import time
 import numpy as np
 
 from station.control import AxisProblem, LawSet, synthesize
-from station.online import OnlineAxisMPC
-from station.verify import sample_feasible
+from station.control.online import OnlineAxisMPC
+from station.control.verify import sample_feasible
 
 
 def best_time(fn, repeat):

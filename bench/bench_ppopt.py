@@ -31,7 +31,7 @@ Region counts: besides the count, PPOPT's regions are summarised (distinct activ
 many are lower-dimensional / slivers of area <= 1e-12, total area over the feasible set's
 area, the overlap implied by it) and our number of distinct active sets is given, since our
 synthesis may split one active set's region into several polygons where it meets a region
-found first (see ``station.mpqp``).
+found first (see ``station.control.mpqp``).
 
 Prints one JSON object (PPOPT's own prints go to stderr).
 """
@@ -49,8 +49,8 @@ import time
 import numpy as np
 
 from station.control import AxisProblem, synthesize
-from station.mpqp import solve_mpqp as our_solve_mpqp
-from station.polygon import area, intersect_halfplanes, normalize_rows
+from station.control.mpqp import solve_mpqp as our_solve_mpqp
+from station.control.polygon import area, intersect_halfplanes, normalize_rows
 
 SLIVER_AREA = 1e-12
 

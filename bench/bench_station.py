@@ -2,10 +2,10 @@
 
 Two measurements per fleet size:
 
-- ``step``: ``station.loop.control_step`` alone (mode machine, references, tracking controller
+- ``step``: ``station.mission.step.control_step`` alone (mode machine, references, tracking controller
   with the explicit laws, setpoint arrays) in closed loop with the exact-linearized model, no
   I/O: the control time per tick, over the ticks of take-off and tracking.
-- ``e2e``: the real runner (``station.service.StationRunner``) with a Zenoh router on
+- ``e2e``: the real runner (``station.runtime.runner.StationRunner``) with a Zenoh router on
   127.0.0.1 (scouting off, a free port), MCAP recording on, and the drones in one
   ``python -m drones.simproc`` process (states at ``--state-hz``, 20 Hz for 1000 drones: one
   Python process cannot publish 100k states/s). Per tick: the whole tick's work (decode every
@@ -39,10 +39,10 @@ import numpy as np
 import yaml
 
 from station.config import load_fleet
-from station.flat import G_MPS2
-from station.loop import LoopState, StateBatch, StepConfig, build_mission, control_step
-from station.modes import ModeCommand
-from station.service import Console, UpOptions, build_controller, run_station
+from station.control.flat import G_MPS2
+from station.mission.modes import ModeCommand
+from station.mission.step import LoopState, StateBatch, StepConfig, build_mission, control_step
+from station.runtime.runner import Console, UpOptions, build_controller, run_station
 
 SPACING_M = 0.25
 
@@ -136,7 +136,7 @@ def flat_drones(fleet_path: str, rate_hz: float) -> None:
     import json as _json
     import signal
 
-    from station.bus import ZenohBus
+    from station.io.bus import ZenohBus
     from station.messages import setpoint_key, state_key, worker_alive_key
 
     fleet = load_fleet(fleet_path)

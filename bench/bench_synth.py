@@ -1,6 +1,6 @@
 """Synthesis time per horizon (5, 30, 100) for all three axes, certificates included.
 
-"Certificates" are the geometric checks of ``station.verify`` (coverage against the
+"Certificates" are the geometric checks of ``station.control.verify`` (coverage against the
 independently computed feasible set, pairwise overlaps, continuity on shared vertices); the
 sampled comparison with the online QP is left out here (``station verify`` runs it).
 Prints one JSON object. Usage: python bench/bench_synth.py [--repeat 3]
@@ -11,8 +11,8 @@ import json
 import time
 
 from station.control import AxisProblem, synthesize
-from station.polygon import area
-from station.verify import _continuity_gap, _overlap_area
+from station.control.polygon import area
+from station.control.verify import _continuity_gap, _overlap_area
 
 
 def main():

@@ -470,7 +470,7 @@ class RadioWorker:
     fleet : fleet name (key namespace).
     worker : worker name for the liveliness token (``worker_alive_key``).
     drones : the drones on this radio.
-    bus : an open bus (``station.bus.ZenohBus`` or ``MemoryBus``).
+    bus : an open bus (``station.io.bus.ZenohBus`` or ``MemoryBus``).
     loop_hz : rate of the forwarding loop; setpoints wait at most one period.
     status_hz : rate of Status messages per drone.
     connect_timeout_s : bound on one connection attempt; failed drones are retried every
@@ -694,7 +694,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         index = radios.pop()
         worker = args.worker or (f"radio{index}" if index is not None else "radio")
-        from station.bus import ZenohBus
+        from station.io.bus import ZenohBus
 
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):

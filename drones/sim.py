@@ -10,7 +10,7 @@ Model, per drone (z up, yaw about +z, angles in rad):
 * Thrust: first-order response of the normalized thrust T (m/s^2) to its command, time
   constant ``thrust_tau_s``; the command is clipped to [0, ``thrust_max_mps2``].
 * Translation, spec eq. (2): ``acc = h(u, yaw) + wind - drag * vel`` with u = [T, roll, pitch]
-  and h = :func:`station.flat.input_map`.
+  and h = :func:`station.control.flat.input_map`.
 * Ground: the plane z = 0. A drone on it whose net vertical acceleration is <= 0 rests
   (acceleration and velocity zero: no sliding, no falling through); a drone that reaches it
   from above stops there (inelastic touchdown, velocity zeroed).
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from station.flat import G_MPS2, input_map
+from station.control.flat import G_MPS2, input_map
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

@@ -101,7 +101,7 @@ class SimWorker:
     fleet : fleet name (key namespace).
     worker : worker name of the liveliness token.
     drones : the fleet file's SimDrone models to simulate (n >= 1).
-    bus : an open ``station.bus`` Bus.
+    bus : an open ``station.io.bus`` Bus.
     state_rate_hz : States per second per drone; also the loop rate.
     physics_substeps : integration substeps per loop period.
     seed : measurement-noise seed.
@@ -306,7 +306,7 @@ def run(
     worker: str | None = None,
 ) -> None:
     """Simulate ``drone_ids`` (None: every sim drone) of a loaded ``station.config.Fleet``."""
-    from station.bus import ZenohBus
+    from station.io.bus import ZenohBus
 
     drones = select_sim_drones(fleet, drone_ids)
     name = worker or ("sim" if drone_ids is None else f"sim-{drones[0].id}")

@@ -23,14 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from station.config import PWM_MAX, PWM_MIN
+from station.control.flat import G_MPS2
 from station.errors import ConfigError
-from station.flat import G_MPS2
 
-PWM_MIN = 10001
-"""Lowest PWM sent while flying ("next to no power" in cflib's docstring)."""
-PWM_MAX = 60000
-"""Highest PWM sent (the firmware caps the RPYT thrust at 60000)."""
-
+__all__ = ["PWM_MAX", "PWM_MIN", "ThrustModel"]
 
 @dataclass(frozen=True)
 class ThrustModel:

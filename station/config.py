@@ -37,8 +37,6 @@ from pydantic import (
     model_validator,
 )
 
-from drones.thrust import PWM_MAX, PWM_MIN
-from station.bus import ZenohSettings
 from station.errors import ConfigError
 from station.messages import Name
 
@@ -52,8 +50,71 @@ MIN_SEPARATION_M = 0.2
 """Least distance between two drones' initial positions (a Crazyflie is ~0.1 m across)."""
 
 
+PWM_MIN = 10001
+"""Lowest PWM sent while flying ("next to no power" in cflib's docstring)."""
+PWM_MAX = 60000
+"""Highest PWM sent (the firmware's rpyt decoder caps the thrust at 60000)."""
+
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws")
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+# --- zenoh --------------------------------------------------------------------------------------
+
+
+class ZenohSettings(BaseModel):
+    """How one process joins the Zenoh network.
+
+    ``lease_ms`` is the transport lease this session announces: a peer that hears nothing from
+    it for that long (a frozen or unplugged process) closes the link and its liveliness tokens
+    disappear. ``connect_timeout_ms`` bounds how long opening a session waits for its
+    ``connect`` endpoints (-1: wait forever); a client that cannot reach its router by then
+    fails with ``BusError``. Once connected, a lost link is retried every 200 ms.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["peer", "client", "router"] = "router"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=list)
+    lease_ms: int = Field(default=1000, ge=100, le=600_000)
+    connect_timeout_ms: int = Field(default=5000, ge=-1)
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            proto, sep, addr = endpoint.partition("/")
+            if not sep or proto not in ENDPOINT_PROTOCOLS or not addr:
+                raise ValueError(
+                    f"endpoint {endpoint!r} is not '<protocol>/<address>' with protocol one of "
+                    f"{', '.join(ENDPOINT_PROTOCOLS)} (e.g. 'tcp/127.0.0.1:7447')"
+                )
+        return value
+
+    @model_validator(mode="after")
+    def _client_connects(self) -> Self:
+        if self.mode == "client" and not self.connect:
+            raise ValueError("a client must have at least one 'connect' endpoint")
+        if self.mode == "client" and self.listen:
+            raise ValueError("a client cannot 'listen': set listen: [] or use mode peer/router")
+        return self
+
+    def client_of(self) -> ZenohSettings:
+        """Settings for a worker process that connects as a client to this (router) session."""
+        if not self.listen:
+            raise ValueError("this session listens nowhere: there is nothing to connect to")
+        return ZenohSettings(
+            mode="client",
+            listen=[],
+            connect=list(self.listen),
+            lease_ms=self.lease_ms,
+            connect_timeout_ms=self.connect_timeout_ms,
+        )
+
 
 
 # --- controller, workspace --------------------------------------------------------------------

@@ -22,16 +22,16 @@ import pytest
 import zenoh
 
 from station import messages as m
-from station.bus import (
+from station.config import ZenohSettings
+from station.errors import MessageError
+from station.io.bus import (
     Bus,
     BusError,
     MemoryBus,
     ZenohBus,
-    ZenohSettings,
     zenoh_config,
     zenoh_config_dict,
 )
-from station.errors import MessageError
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEET = "t"
@@ -335,7 +335,8 @@ def test_closed_client_token_reported_dead_within_1s(router_settings: ZenohSetti
 
 WORKER = """
 import sys
-from station.bus import ZenohBus, ZenohSettings
+from station.config import ZenohSettings
+from station.io.bus import ZenohBus
 settings = ZenohSettings.model_validate_json(sys.argv[1])
 with ZenohBus(settings) as bus:
     bus.declare_token(sys.argv[2])
@@ -454,7 +455,7 @@ def test_zenoh_version_is_1x() -> None:
 def test_latest_with_accept_keeps_the_last_good_payload() -> None:
     """Junk published after a good message on the same key must not hide it (the drone behind
     the key would look stale); the junk is kept apart so that it can be counted."""
-    from station.bus import MemoryBus
+    from station.io.bus import MemoryBus
 
     bus = MemoryBus()
     latest = bus.subscribe_latest("swarm/t/*/state", lambda key, p: p.startswith(b"{"))

@@ -11,7 +11,7 @@ import pytest
 def run(args, tmp_path):
     env = {**os.environ, "STATION_CACHE_DIR": str(tmp_path / "cache")}
     return subprocess.run(
-        [sys.executable, "-m", "station.cli", *args],
+        [sys.executable, "-m", "station.cli.main", *args],
         capture_output=True, text=True, env=env, timeout=300,
     )  # fmt: skip
 

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from station import cli
+from station.cli import main as cli
 
 AXES = ("x", "y", "z")
 
@@ -72,6 +72,6 @@ def _run(module: str, args: list[str]) -> subprocess.CompletedProcess[str]:
 
 
 def test_station_track_through_the_main_cli() -> None:
-    r = _run("station.cli", ["track", "--scenario", "setpoint", "--horizon", "10", "--json"])
+    r = _run("station.cli.main", ["track", "--scenario", "setpoint", "--horizon", "10", "--json"])
     assert r.returncode == 0, r.stderr
     _check_json(json.loads(r.stdout), 1)

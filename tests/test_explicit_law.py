@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from station.control import AxisProblem, ExplicitLaw, LawSet, cached_law, synthesize
-from station.mpqp import solve_mpqp
-from station.online import OnlineAxisMPC
-from station.polygon import area, intersection_area
-from station.verify import sample_feasible, verify
+from station.control.mpqp import solve_mpqp
+from station.control.online import OnlineAxisMPC
+from station.control.polygon import area, intersection_area
+from station.control.verify import sample_feasible, verify
 
 
 @pytest.fixture(scope="module", params=[("x", 5), ("z", 5), ("x", 30), ("y", 100), ("tight", 10)])
@@ -147,7 +147,7 @@ def test_slivers_and_boundaries_are_located(case):
     """Regions are closed sets located with a 1e-9 tolerance: every vertex of every region
     (shared vertices and facets, the thinnest places of the tiling) finds a region, and no
     kept region is a sliver below MIN_AREA."""
-    from station.mpqp import MIN_AREA
+    from station.control.mpqp import MIN_AREA
 
     p, law = case
     verts = law.verts

@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 from scipy.optimize import minimize
 
+from station.control.flat import InputLimits, box_B, in_U, in_Vc, inverse_map, vc_tilde_halfspaces
 from station.errors import InfeasibleError
-from station.flat import InputLimits, box_B, in_U, in_Vc, inverse_map, vc_tilde_halfspaces
 from trajectories import (
     Reference,
     TrackingBox,

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from station.flat import (
+from station.control.flat import (
     G_MPS2,
     InputLimits,
     box_B,

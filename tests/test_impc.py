@@ -9,11 +9,16 @@ import pytest
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection
 
+from station.control.flat import InputLimits, box_B, vc_tilde_halfspaces
+from station.control.impc import (
+    ImplicitMPC6D,
+    condense_linear,
+    maximal_invariant_set,
+    remove_redundant,
+)
+from station.control.mpc import AxisProblem, condense
+from station.control.online import OnlineAxisMPC
 from station.errors import InfeasibleError
-from station.flat import InputLimits, box_B, vc_tilde_halfspaces
-from station.impc import ImplicitMPC6D, condense_linear, maximal_invariant_set, remove_redundant
-from station.mpc import AxisProblem, condense
-from station.online import OnlineAxisMPC
 
 #: daqp's primal tolerance is 1e-6 and the rows of Vc~ and X are unit normals, so a
 #: computed input or state may cross a facet by about that distance

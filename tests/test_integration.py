@@ -22,8 +22,9 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from station.bus import ZenohBus
 from station.config import load_fleet
+from station.io.bus import ZenohBus
+from station.io.recorder import read_messages, read_metadata
 from station.messages import (
     Command,
     Setpoint,
@@ -37,7 +38,6 @@ from station.messages import (
     status_key,
     worker_alive_key,
 )
-from station.recorder import read_messages, read_metadata
 
 pytestmark = pytest.mark.integration
 
@@ -80,8 +80,8 @@ def write_fleet(path: Path, port: int, laps: float = 1.0, **top: object) -> Path
 
 
 def station_argv(*args: str) -> list[str]:
-    """``station up ARGS`` as a user runs it (the console script is ``station.cli:main``)."""
-    return [sys.executable, "-m", "station.cli", "up", *args]
+    """``station up ARGS`` as a user runs it (the console script is ``station.cli.main:main``)."""
+    return [sys.executable, "-m", "station.cli.main", "up", *args]
 
 
 @pytest.fixture(scope="session")

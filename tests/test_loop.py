@@ -12,18 +12,11 @@ import numpy as np
 import pytest
 import yaml
 
-from station.bus import MemoryBus
 from station.config import load_fleet, parse_fleet
+from station.control.flat import G_MPS2, inverse_map
 from station.errors import ConfigError
-from station.flat import G_MPS2, inverse_map
-from station.loop import (
-    LoopState,
-    RunStats,
-    StateBatch,
-    StepConfig,
-    build_mission,
-    control_step,
-)
+from station.io.bus import MemoryBus
+from station.io.recorder import read_messages, read_metadata
 from station.messages import (
     Command,
     Setpoint,
@@ -35,7 +28,7 @@ from station.messages import (
     state_key,
     worker_alive_key,
 )
-from station.modes import (
+from station.mission.modes import (
     HOLD,
     LANDED,
     LANDING,
@@ -46,8 +39,15 @@ from station.modes import (
     WAITING,
     ModeCommand,
 )
-from station.recorder import read_messages, read_metadata
-from station.service import Console, StationRunner, WorkerSpec, plan_workers
+from station.mission.step import (
+    LoopState,
+    RunStats,
+    StateBatch,
+    StepConfig,
+    build_mission,
+    control_step,
+)
+from station.runtime.runner import Console, StationRunner, WorkerSpec, plan_workers
 
 REPO = Path(__file__).resolve().parents[1]
 TS = 0.1
@@ -214,7 +214,7 @@ def test_whole_mission_in_closed_loop():
 
 
 def test_whole_mission_with_the_tracking_controller():
-    from station.service import build_controller
+    from station.runtime.runner import build_controller
 
     fleet = parse_fleet(fleet_doc())
     ctrl = build_controller(fleet, build_mission(fleet))
@@ -323,7 +323,7 @@ class Harness:
     """A runner, a MemoryBus, a flat plant publishing states, and what the runner sent."""
 
     def __init__(self, tmp_path: Path | None = None, **mission: object) -> None:
-        from station.recorder import Recorder, run_metadata
+        from station.io.recorder import Recorder, run_metadata
 
         self.fleet = parse_fleet(fleet_doc(**mission))
         self.plan = build_mission(self.fleet)
@@ -509,8 +509,8 @@ def test_worker_plan(tmp_path):
 
 
 def test_record_payloads_are_the_recorder_builders_json():
-    from station import recorder as rec
-    from station.service import pose_json, reference_json
+    from station.io import recorder as rec
+    from station.runtime.runner import pose_json, reference_json
 
     stamp = 1_700_000_000_123_456_789
     pos, yaw = (0.1, -2.5e-7, 1.0000000000000002), 2.9
@@ -525,7 +525,7 @@ def test_record_payloads_are_the_recorder_builders_json():
 def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies(tmp_path):
     from mcap.reader import make_reader
 
-    from station.service import RecorderProcess
+    from station.runtime.runner import RecorderProcess
 
     meta = {"fleet": {"text": "name: x"}, "laws": {"x": "k1"}}
     rp = RecorderProcess(tmp_path / "a.mcap", meta)
@@ -552,7 +552,7 @@ def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies
 
 def test_recorder_process_refuses_a_path_it_cannot_write(tmp_path):
     from station.errors import StationError
-    from station.service import RecorderProcess
+    from station.runtime.runner import RecorderProcess
 
     with pytest.raises(StationError, match="cannot record to .*nope"):
         RecorderProcess(tmp_path / "nope" / "a.mcap", {})

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from station.modes import (
+from station.mission.modes import (
     HOLD,
     LANDED,
     LANDING,

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from station.control.mpc import AxisProblem, remove_duplicate_rows
+from station.control.polygon import area
 from station.errors import InfeasibleError
-from station.mpc import AxisProblem, remove_duplicate_rows
-from station.polygon import area
 
 
 def test_riccati_weight_matches_the_paper():
@@ -18,7 +18,7 @@ def test_riccati_weight_matches_the_paper():
 def test_terminal_set_is_invariant_and_admissible(axis):
     p = AxisProblem.paper(axis, 5)
     hf, hv = p.terminal_set
-    from station.polygon import intersect_halfplanes
+    from station.control.polygon import intersect_halfplanes
 
     verts, _ = intersect_halfplanes(hf, hv, p.box_lo * 1.1, p.box_hi * 1.1)
     acl = p.A + p.B @ p.K

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from station.mpc import AxisProblem
-from station.online import OnlineAxisMPC
+from station.control.mpc import AxisProblem
+from station.control.online import OnlineAxisMPC
 
 #: daqp's primal feasibility tolerance is 1e-6; rows of G hold entries up to ~Np * ts, so
 #: a violation of a few 1e-6 on a row is still "satisfied" to solver accuracy

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from station import plots, replay
-from station.cli import main
+from station.analysis import logs as replay
+from station.analysis import plots
+from station.cli.main import main
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_replay import cache, write_log  # noqa: E402,F401  (the module fixture is reused)

@@ -31,10 +31,10 @@ from drones.radio import (
     setpoint_to_cflib,
 )
 from drones.thrust import PWM_MAX, PWM_MIN, ThrustModel
-from station.bus import MemoryBus, ZenohBus
 from station.config import load_fleet
+from station.control.flat import G_MPS2, inverse_map
 from station.errors import ConfigError
-from station.flat import G_MPS2, inverse_map
+from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
     Setpoint,
     State,

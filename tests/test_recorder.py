@@ -18,8 +18,8 @@ import pytest
 from mcap.reader import make_reader
 
 from station import messages as m
-from station import recorder as rec
 from station.errors import StationError
+from station.io import recorder as rec
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 10.0
@@ -185,7 +185,7 @@ def test_idle_recorder_flushes_on_time(tmp_path: Path) -> None:
 CHILD = """
 import sys, time
 from station import messages as m
-from station.recorder import Recorder
+from station.io.recorder import Recorder
 path, rate_hz = sys.argv[1], float(sys.argv[2])
 with Recorder(path, {"fleet": {"text": "kill-test"}}) as r:  # default 64 KiB / 1 s
     t0 = time.monotonic_ns()

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 
 from station import messages as m
-from station import recorder as rec
-from station import replay
-from station.cli import main
+from station.analysis import logs as replay
+from station.cli.main import main
+from station.io import recorder as rec
 
 TIMEOUT_S = 10.0
 BASE_NS = 1_700_000_000_000_000_000  # wall-clock-like stamps: int64 ns, not float-safe
@@ -76,7 +76,7 @@ def reference():
 
 
 def controller(fleet=None, drone_ids=None):
-    from station.tracking import TrackingController
+    from station.control.tracking import TrackingController
 
     return TrackingController.from_reference(reference(), horizon=HORIZON)
 
@@ -499,7 +499,7 @@ def test_not_an_mcap_file_is_an_error(tmp_path):
 
 def run_cli(args, env=None):
     return subprocess.run(
-        [sys.executable, "-m", "station.cli", *args],
+        [sys.executable, "-m", "station.cli.main", *args],
         capture_output=True,
         text=True,
         timeout=120,
@@ -537,7 +537,8 @@ def free_port() -> int:
 
 @pytest.mark.integration
 def test_publish_delivers_to_a_zenoh_subscriber(honest, capsys):
-    from station.bus import ZenohBus, ZenohSettings
+    from station.config import ZenohSettings
+    from station.io.bus import ZenohBus
 
     path, truth = honest
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -608,12 +609,12 @@ sim:
 
 @pytest.fixture(scope="module")
 def sim_log(cache, tmp_path_factory):
-    """``station.service.up``: two simulated drones take off, land after 1 s (~3 s of flight)."""
+    """``station.runtime.runner.up``: two simulated drones take off, land after 1 s (~3 s of flight)."""
     import io
 
-    pytest.importorskip("station.service", reason="station.service (station up) not in the tree")
+    pytest.importorskip("station.runtime.runner", reason="station.runtime.runner (station up) not in the tree")
     from station.config import load_fleet
-    from station.service import Console, UpOptions, up
+    from station.runtime.runner import Console, UpOptions, up
 
     d = tmp_path_factory.mktemp("simrun")
     fleet_path = d / "fleet.yaml"

@@ -7,7 +7,7 @@ import pytest
 
 from drones.sim import CUT_AFTER_S, LEVEL_AFTER_S, Commands, SimFleet
 from drones.thrust import ThrustModel
-from station.flat import G_MPS2, InputLimits, box_B, inverse_map
+from station.control.flat import G_MPS2, InputLimits, box_B, inverse_map
 
 DT = 0.01  # the simulated drone process's physics tick
 

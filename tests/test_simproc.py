@@ -15,10 +15,10 @@ import pytest
 import yaml
 
 from drones.simproc import SimWorker, select_sim_drones
-from station.bus import MemoryBus, ZenohBus
 from station.config import load_fleet, parse_fleet
+from station.control.flat import G_MPS2
 from station.errors import ConfigError
-from station.flat import G_MPS2
+from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
     Setpoint,
     State,

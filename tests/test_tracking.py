@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from station.errors import InfeasibleError
-from station.flat import InputLimits, in_U, vc_tilde_halfspaces
-from station.tracking import (
+from station.control.flat import InputLimits, in_U, vc_tilde_halfspaces
+from station.control.tracking import (
     AXES,
     SCENARIOS,
     TrackingController,
     run_scenario,
     scenario_reference,
 )
+from station.errors import InfeasibleError
 from trajectories import TrackingBox, circle, pontryagin_difference, setpoint, vref_box
 
 HORIZON = 10  # small laws, fast synthesis; the layer does not depend on Np

@@ -9,7 +9,7 @@ Here Vref is an axis-aligned box [lo, hi] bounding the reference's acceleration,
 Pontryagin difference of a polytope and a box is exact and cheap, and the tracking box is the
 maximum-volume box inside dV that contains the origin.
 
-Typical use, with ``A, b = station.flat.vc_tilde_halfspaces(limits, l1, l2)``::
+Typical use, with ``A, b = station.control.flat.vc_tilde_halfspaces(limits, l1, l2)``::
 
     check_workspace(ref, lo_m=(-1.5, -1.5, 0.0), hi_m=(1.5, 1.5, 2.0))
     ref, factor = time_scale_until_feasible(ref, A, b, min_half_width_mps2=0.2)

@@ -40,9 +40,9 @@ import yaml
 from mcap.exceptions import McapError
 
 from station import messages
-from station import recorder as rec
+from station.control.flat import G_MPS2
 from station.errors import ConfigError, MessageError, StationError
-from station.flat import G_MPS2
+from station.io import recorder as rec
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -741,10 +741,10 @@ def inputs_of(log: RunLog, stale_s: float = math.inf, ts_s: float = 0.1) -> Tick
     station wrote one (exactly the arrays it passed to the controller).
 
     State, inferred otherwise: the drone's latest state *logged* (MCAP log time) at or before
-    the setpoint, ties broken by file order. ``station.service`` logs a state only when a tick
+    the setpoint, ties broken by file order. ``station.runtime.runner`` logs a state only when a tick
     takes it (the newest per drone) and logs it, the tick's references and its setpoints with
     one log time, so this is the state that tick used, with one exception: a drone whose state
-    is older than ``stale_s`` is flown on a dead-reckoned prediction (``station.loop``), which
+    is older than ``stale_s`` is flown on a dead-reckoned prediction (``station.mission.step``), which
     the log does not hold. Such setpoints (state logged more than ``stale_s - ts_s / 2`` before
     the setpoint: the age is measured on another clock, so the boundary tick is included) are
     flagged ``maybe_dead_reckoned``.
@@ -815,11 +815,11 @@ ControllerFactory = Callable[[Any, Sequence[str]], Any]
 
 def default_controller(fleet: Any, drone_ids: Sequence[str], console: Any = None) -> Any:
     """The controller ``station up`` flies the recorded fleet with: the mission reference of
-    the fleet file (``station.loop.build_mission``) and the tracking controller built for it
-    (``station.service.build_controller``), its laws from the law cache (``console``, a
-    ``station.service.Console``, is told when a law has to be synthesized)."""
-    from station.loop import build_mission
-    from station.service import build_controller
+    the fleet file (``station.mission.step.build_mission``) and the tracking controller built for it
+    (``station.runtime.runner.build_controller``), its laws from the law cache (``console``, a
+    ``station.runtime.runner.Console``, is told when a law has to be synthesized)."""
+    from station.mission.step import build_mission
+    from station.runtime.runner import build_controller
 
     return build_controller(fleet, build_mission(fleet), console)
 
@@ -1049,7 +1049,7 @@ def publish(
 
     Parameters
     ----------
-    log : the log.  bus : a ``station.bus.Bus`` (e.g. ``ZenohBus``).
+    log : the log.  bus : a ``station.io.bus.Bus`` (e.g. ``ZenohBus``).
     fleet : the key namespace (``swarm/<fleet>/...``).
     rate : speed-up (2.0: twice as fast); ``math.inf`` publishes as fast as possible.
     topics : a filter on the recorded topic names.  stop : set it to stop early.

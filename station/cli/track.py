@@ -3,7 +3,7 @@
     station track --scenario circle|square|setpoint [--horizon N] [--offset X Y Z]
                   [--plant linear|nonlinear] [--json]
 
-A plugin of :mod:`station.cli` (``register(subparsers)``); ``main(argv)`` runs it alone.
+A plugin of :mod:`station.cli.main` (``register(subparsers)``); ``main(argv)`` runs it alone.
 """
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import argparse
 import json
 import time
 
-from station.tracking import AXES, SCENARIOS
+from station.control.tracking import AXES, SCENARIOS
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from station.tracking import run_scenario
+    from station.control.tracking import run_scenario
 
     res = run_scenario(
         args.scenario,
@@ -33,7 +33,7 @@ def cmd_track(args: argparse.Namespace) -> int:
 
 
 def _print_report(res: dict) -> None:
-    from station.cli import print_table
+    from station.cli.common import print_table
 
     off = ", ".join(f"{x:g}" for x in res["offset_m"])
     print(f"Tracking scenario {res['scenario']}, Np = {res['horizon']}, {res['n_drones']} "

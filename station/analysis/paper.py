@@ -12,10 +12,10 @@ from collections.abc import Callable
 import numpy as np
 
 from station.control import AxisProblem, ExplicitLaw, LawSet
-from station.flat import InputLimits, input_map, inverse_map
-from station.impc import ImplicitMPC6D
-from station.mpc import double_integrator
-from station.online import OnlineAxisMPC
+from station.control.flat import InputLimits, input_map, inverse_map
+from station.control.impc import ImplicitMPC6D
+from station.control.mpc import double_integrator
+from station.control.online import OnlineAxisMPC
 
 #: xi_x, xi_y, xi_z at t = 0 (spec section 8): rows are axes, columns [p (m), dp (m/s)]
 PAPER_X0 = np.array([[1.25, -0.8], [0.0, 0.2], [0.5, 0.2]])

@@ -24,9 +24,9 @@ import numpy as np
 import numpy.typing as npt
 from scipy.linalg import solve_discrete_are
 
+from station.control.flat import InputLimits, box_B
+from station.control.polygon import edge_halfplanes, intersect_halfplanes, normalize_rows
 from station.errors import InfeasibleError, SynthesisError
-from station.flat import InputLimits, box_B
-from station.polygon import edge_halfplanes, intersect_halfplanes, normalize_rows
 
 Array = npt.NDArray[np.float64]
 

@@ -19,7 +19,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
-from station.replay import RunLog, limits_of
+from station.analysis.logs import RunLog, limits_of
 
 Array = npt.NDArray[np.float64]
 

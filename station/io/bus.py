@@ -30,16 +30,14 @@ import json
 import logging
 import threading
 from collections.abc import Callable
-from typing import Any, Literal, Protocol, Self
+from typing import Any, Protocol, Self
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from station.config import ZenohSettings
 from station.errors import StationError
 
 logger = logging.getLogger(__name__)
-
-ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws")
 
 SampleCallback = Callable[[str, bytes], None]
 LivelinessCallback = Callable[[str, bool], None]
@@ -49,58 +47,7 @@ class BusError(StationError):
     """A bus operation failed: session could not open, bad key expression, bus closed."""
 
 
-# --- settings ---------------------------------------------------------------------------------
-
-
-class ZenohSettings(BaseModel):
-    """How one process joins the Zenoh network.
-
-    ``lease_ms`` is the transport lease this session announces: a peer that hears nothing from
-    it for that long (a frozen or unplugged process) closes the link and its liveliness tokens
-    disappear. ``connect_timeout_ms`` bounds how long opening a session waits for its
-    ``connect`` endpoints (-1: wait forever); a client that cannot reach its router by then
-    fails with ``BusError``. Once connected, a lost link is retried every 200 ms.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    mode: Literal["peer", "client", "router"] = "router"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = Field(default_factory=list)
-    lease_ms: int = Field(default=1000, ge=100, le=600_000)
-    connect_timeout_ms: int = Field(default=5000, ge=-1)
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, value: list[str]) -> list[str]:
-        for endpoint in value:
-            proto, sep, addr = endpoint.partition("/")
-            if not sep or proto not in ENDPOINT_PROTOCOLS or not addr:
-                raise ValueError(
-                    f"endpoint {endpoint!r} is not '<protocol>/<address>' with protocol one of "
-                    f"{', '.join(ENDPOINT_PROTOCOLS)} (e.g. 'tcp/127.0.0.1:7447')"
-                )
-        return value
-
-    @model_validator(mode="after")
-    def _client_connects(self) -> Self:
-        if self.mode == "client" and not self.connect:
-            raise ValueError("a client must have at least one 'connect' endpoint")
-        if self.mode == "client" and self.listen:
-            raise ValueError("a client cannot 'listen': set listen: [] or use mode peer/router")
-        return self
-
-    def client_of(self) -> ZenohSettings:
-        """Settings for a worker process that connects as a client to this (router) session."""
-        if not self.listen:
-            raise ValueError("this session listens nowhere: there is nothing to connect to")
-        return ZenohSettings(
-            mode="client",
-            listen=[],
-            connect=list(self.listen),
-            lease_ms=self.lease_ms,
-            connect_timeout_ms=self.connect_timeout_ms,
-        )
+# --- settings (the model lives in station.config: a fleet file loads without zenoh) -----------
 
 
 def zenoh_config_dict(settings: ZenohSettings) -> dict[str, Any]:

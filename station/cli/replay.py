@@ -4,7 +4,7 @@
                    [--publish [--rate R] [--fleet NAME] [--connect EP | --listen EP]]
     station regions [--horizon N] [--plot OUT.png] [--json]
 
-A plugin of :mod:`station.cli` (``register(subparsers)``); ``main(argv)`` runs it alone.
+A plugin of :mod:`station.cli.main` (``register(subparsers)``); ``main(argv)`` runs it alone.
 Exit status: 0 success, 1 ``--check`` found a difference (or a run-time failure), 2 bad input.
 """
 
@@ -27,7 +27,7 @@ AXES = ("x", "y", "z")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from station.replay import check, default_controller, load_log, summarize
+    from station.analysis.logs import check, default_controller, load_log, summarize
 
     if args.rate is not None and not args.rate >= 0:
         raise ConfigError(f"--rate must be >= 0 (0: as fast as possible), got {args.rate}")
@@ -35,14 +35,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out: dict[str, Any] = summarize(log)
     status = 0
     if args.check:
-        from station.service import Console
+        from station.runtime.runner import Console
 
         stderr = Console(sys.stderr, live=False)  # stdout stays one JSON object with --json
         result = check(log, lambda fleet, ids: default_controller(fleet, ids, stderr))
         out["check"] = result.to_dict()
         status = 0 if result.ok else 1
     if args.plot:
-        from station.plots import plot_run
+        from station.analysis.plots import plot_run
 
         out["plot"] = plot_run(log, args.plot)
     if args.publish:
@@ -56,8 +56,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def _publish(log: Any, args: argparse.Namespace) -> dict[str, Any]:
     from station import messages
-    from station.bus import ZenohBus, ZenohSettings
-    from station.replay import publish
+    from station.analysis.logs import publish
+    from station.config import ZenohSettings
+    from station.io.bus import ZenohBus
 
     try:
         fleet = log.fleet()
@@ -107,7 +108,7 @@ def _f(x: float | None, fmt: str = ".3g") -> str:
 
 
 def _print_summary(s: dict[str, Any]) -> None:
-    from station.cli import print_table
+    from station.cli.common import print_table
 
     state = "CUT SHORT: no summary section" if s["truncated"] else "complete"
     print(f"log       {s['path']}  ({state})")
@@ -215,16 +216,16 @@ def _print_summary(s: dict[str, Any]) -> None:
 
 
 def cmd_regions(args: argparse.Namespace) -> int:
+    from station.analysis.plots import plot_regions
     from station.control import AxisProblem, cached_law
-    from station.plots import plot_regions
 
     if args.fleet or args.log:
         # the tracking laws a fleet's mission is flown with (problems built by the controller)
+        from station.analysis.logs import default_controller, load_log
         from station.config import load_fleet
-        from station.replay import default_controller, load_log
 
         fleet = load_fleet(args.fleet) if args.fleet else load_log(args.log).fleet()
-        from station.service import Console
+        from station.runtime.runner import Console
 
         ctrl = default_controller(fleet, fleet.drone_ids, Console(sys.stderr, live=False))
         problems, laws = list(ctrl.problems), list(ctrl.laws)

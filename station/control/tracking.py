@@ -43,10 +43,11 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import ConvexHull
 
-from station.control import AxisProblem, ExplicitLaw, LawSet, cached_law
+from station.control.flat import InputLimits, in_U, input_map, inverse_map, vc_tilde_halfspaces
+from station.control.law import ExplicitLaw, LawSet
+from station.control.mpc import AxisProblem, double_integrator
+from station.control.synthesis import cached_law
 from station.errors import ConfigError, InfeasibleError
-from station.flat import InputLimits, in_U, input_map, inverse_map, vc_tilde_halfspaces
-from station.mpc import double_integrator
 from trajectories import Reference, TrackingBox, tracking_box, vref_box
 from trajectories.feasibility import MIN_HALF_WIDTH_MPS2
 

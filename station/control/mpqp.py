@@ -39,10 +39,9 @@ import numpy.typing as npt
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.optimize import nnls
 
-from station.errors import SynthesisError
-from station.mpc import AxisProblem, CondensedQP
-from station.online import ParametricQP
-from station.polygon import (
+from station.control.mpc import AxisProblem, CondensedQP
+from station.control.online import ParametricQP
+from station.control.polygon import (
     area,
     contains,
     edge_halfplanes,
@@ -51,6 +50,7 @@ from station.polygon import (
     normalize_rows,
     subtract,
 )
+from station.errors import SynthesisError
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -2,7 +2,7 @@
 
     up(fleet, UpOptions(duration_s=30))     # what ``station up`` calls
 
-1. Builds the mission (``station.loop.build_mission``) and the tracking controller (explicit
+1. Builds the mission (``station.mission.step.build_mission``) and the tracking controller (explicit
    laws from the cache, synthesized on a miss) before anything starts.
 2. Opens the fleet's Zenoh session (a router on loopback by default), declares the station's
    liveliness token, subscribes to ``swarm/<fleet>/*/state`` (newest value per key, decoded at
@@ -37,7 +37,7 @@ down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still u
 Exit status of :func:`up`: 0 when every drone landed without a fault, 1 when a drone faulted,
 was stopped or the run was cut short, 2 for a bad fleet file (``ConfigError``).
 
-Recording: ``<log_dir>/<fleet>-<UTC time>.mcap`` (see ``station.recorder``), written by a
+Recording: ``<log_dir>/<fleet>-<UTC time>.mcap`` (see ``station.io.recorder``), written by a
 child process (``RecorderProcess``: the tick only queues its records) that finishes the file
 even when the station is killed; per drone
 ``/<drone>/state`` (as received), ``/<drone>/pose``, ``/<drone>/reference``,
@@ -66,19 +66,9 @@ from typing import IO, Any, Literal
 
 import numpy as np
 
-from station import recorder as rec
+from station.control.flat import G_MPS2, InputLimits
 from station.errors import MessageError, StationError
-from station.flat import G_MPS2, InputLimits
-from station.loop import (
-    LoopState,
-    MissionPlan,
-    RunStats,
-    StateBatch,
-    StepConfig,
-    StepResult,
-    build_mission,
-    control_step,
-)
+from station.io import recorder as rec
 from station.messages import (
     Command,
     Setpoint,
@@ -93,7 +83,17 @@ from station.messages import (
     status_key,
     worker_alive_key,
 )
-from station.modes import MODES, ModeCommand, mode_counts, terminal
+from station.mission.modes import MODES, ModeCommand, mode_counts, terminal
+from station.mission.step import (
+    LoopState,
+    MissionPlan,
+    RunStats,
+    StateBatch,
+    StepConfig,
+    StepResult,
+    build_mission,
+    control_step,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -265,7 +265,7 @@ MAX_PENDING_BATCHES = 50
 
 
 class RecorderProcess:
-    """A ``station.recorder.Recorder`` in a child process, fed one batch of records per tick.
+    """A ``station.io.recorder.Recorder`` in a child process, fed one batch of records per tick.
 
     Why: mcap's Python writer costs ~5 us per message and a fleet of 1000 drones writes
     ~4000 messages per tick; in the station's process that work competes with the loop for
@@ -416,7 +416,7 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
 
 # --- record payloads --------------------------------------------------------------------------
 # ``Recorder.write`` of a dict costs json.dumps (~5 us); a fleet of 1000 drones writes two such
-# records per drone per tick. These build the same JSON as ``station.recorder.pose_record`` /
+# records per drone per tick. These build the same JSON as ``station.io.recorder.pose_record`` /
 # ``reference_record`` with one format string (``%r`` of a finite float is its shortest exact
 # repr, valid JSON); a non-finite number falls back to the dict (stored as null, logged).
 
@@ -428,7 +428,7 @@ _REFERENCE = '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"acc_mps2":
 
 
 def pose_json(stamp_ns: int, pos_m: Sequence[float], yaw_rad: float) -> bytes | dict[str, Any]:
-    """``station.recorder.pose_record`` as JSON bytes (frame "world")."""
+    """``station.io.recorder.pose_record`` as JSON bytes (frame "world")."""
     x, y, z = (float(c) for c in pos_m)
     half = 0.5 * float(yaw_rad)
     vals = (x, y, z, math.sin(half), math.cos(half))
@@ -441,7 +441,7 @@ def pose_json(stamp_ns: int, pos_m: Sequence[float], yaw_rad: float) -> bytes | 
 def reference_json(
     stamp_ns: int, pos_m: Sequence[float], vel_mps: Sequence[float], acc_mps2: Sequence[float]
 ) -> bytes | dict[str, Any]:
-    """``station.recorder.reference_record`` as JSON bytes."""
+    """``station.io.recorder.reference_record`` as JSON bytes."""
     vals = (*pos_m, *vel_mps, *acc_mps2)
     if not all(math.isfinite(v) for v in vals):
         return rec.reference_record(stamp_ns, pos_m, vel_mps, acc_mps2)
@@ -537,8 +537,8 @@ class StationRunner:
     ----------
     fleet : the loaded fleet file.
     plan : its mission; controller : the tracking controller for it.
-    bus : an open ``station.bus`` Bus (ZenohBus, or MemoryBus in tests).
-    recorder : a ``RecorderProcess`` (``write_batch``), a ``station.recorder.Recorder``
+    bus : an open ``station.io.bus`` Bus (ZenohBus, or MemoryBus in tests).
+    recorder : a ``RecorderProcess`` (``write_batch``), a ``station.io.recorder.Recorder``
         (``write``) or None.
     workers : the worker processes expected (names map liveliness tokens to drones).
     console : where events and the live status go.
@@ -1110,7 +1110,7 @@ class StationRunner:
 
 @dataclass
 class UpOptions:
-    """Options of ``station up`` (see ``station.cli_up``)."""
+    """Options of ``station up`` (see ``station.cli.up``)."""
 
     duration_s: float | None = None
     log_dir: Path = Path("logs")
@@ -1124,8 +1124,8 @@ class UpOptions:
 
 def build_controller(fleet: Any, plan: MissionPlan, console: Console | None = None) -> Any:
     """The tracking controller of a fleet's mission (explicit laws from the cache)."""
+    from station.control.tracking import TrackingController
     from station.errors import InfeasibleError
-    from station.tracking import TrackingController
 
     c = fleet.controller
     limits = InputLimits(tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad)
@@ -1182,7 +1182,7 @@ def run_station(
     Raises ConfigError for a bad fleet file or mission and StationError (e.g. BusError, a
     state timeout) for a failed start.
     """
-    from station.bus import ZenohBus
+    from station.io.bus import ZenohBus
 
     console = console or Console()
     plan = build_mission(fleet)

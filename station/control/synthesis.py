@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from station.control.law import ExplicitLaw, LawSet
+from station.control.mpc import AxisProblem
+from station.control.mpqp import solve_mpqp
 from station.errors import SynthesisError
-from station.law import ExplicitLaw, LawSet
-from station.mpc import AxisProblem
-from station.mpqp import solve_mpqp
 
 __all__ = ["AxisProblem", "ExplicitLaw", "LawSet", "synthesize", "cached_law", "cache_dir"]
 

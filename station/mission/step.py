@@ -1,6 +1,6 @@
 """One control step of the station: a pure function of (time, latest states, mission, modes).
 
-No clock, no I/O, no threads: the runner (``station.service``) owns time and the bus and calls
+No clock, no I/O, no threads: the runner (``station.runtime.runner``) owns time and the bus and calls
 :func:`control_step` once per period with what arrived. Everything is a batch over the fleet::
 
     plan = build_mission(fleet)                      # the mission reference, checked once
@@ -45,9 +45,9 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from station.control.flat import G_MPS2, InputLimits, in_U
 from station.errors import ConfigError, InfeasibleError
-from station.flat import G_MPS2, InputLimits, in_U
-from station.modes import (
+from station.mission.modes import (
     HOLD,
     LANDING,
     TAKEOFF,
@@ -88,7 +88,7 @@ MAX_DEAD_RECKON_STEP_S = 1.0
 
 
 class Controller(Protocol):
-    """What the step needs from the tracking controller (``station.tracking``)."""
+    """What the step needs from the tracking controller (``station.control.tracking``)."""
 
     def step(
         self,
@@ -393,7 +393,7 @@ def control_step(
     states : newest state per drone and its age.
     plan : the mission.
     prev : what the previous step returned (``LoopState.initial(plan)`` at first).
-    controller : the tracking controller (``station.tracking.TrackingController``).
+    controller : the tracking controller (``station.control.tracking.TrackingController``).
     config : fleet settings (``StepConfig.from_fleet``).
     commands : operator commands that arrived since the previous step, in order.
     worker_lost : (n,) bool, the drone's worker process is gone (latched by the caller).

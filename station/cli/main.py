@@ -6,53 +6,17 @@ Exit status: 0 success, 1 a check failed, 2 bad input (a fleet file, an option).
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
 from collections.abc import Callable, Sequence
 
+from station.cli import replay, track, up
+from station.cli.common import Progress, print_table
 from station.errors import ConfigError, StationError
 
 AXES = ("x", "y", "z")
 
-#: modules that add subcommands: each has ``register(subparsers)``; listed here, not discovered
-PLUGINS: tuple[str, ...] = ("station.cli_up", "station.cli_track", "station.cli_replay")
-
-
-class Progress:
-    """A one-line progress bar on stderr, shown only on a terminal and after 0.5 s."""
-
-    def __init__(self, total: int, label: str) -> None:
-        self.total, self.label, self.done = total, label, 0
-        self.t0 = time.monotonic()
-        self.tty = sys.stderr.isatty()
-
-    def step(self, what: str) -> None:
-        self.done += 1
-        if self.tty and time.monotonic() - self.t0 > 0.5:
-            filled = int(30 * self.done / self.total)
-            bar = "#" * filled + "." * (30 - filled)
-            sys.stderr.write(f"\r{self.label} [{bar}] {self.done}/{self.total} {what}")
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.tty and time.monotonic() - self.t0 > 0.5:
-            sys.stderr.write("\n")
-
-
-def print_table(rows: Sequence[dict], columns: Sequence[str]) -> None:
-    """A plain aligned table on stdout."""
-    cells = [[str(c) for c in columns]] + [[_fmt(r.get(c, "")) for c in columns] for r in rows]
-    widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
-    for row in cells:
-        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
-
-
-def _fmt(v: object) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
 
 
 def _axes(arg: str) -> tuple[str, ...]:
@@ -82,7 +46,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_verify(args: argparse.Namespace) -> int:
     from station.control import AxisProblem, cached_law
-    from station.verify import verify
+    from station.control.verify import verify
 
     results = []
     bar = Progress(len(_axes(args.axis)), f"verifying Np={args.horizon}")
@@ -109,8 +73,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
+    from station.analysis.paper import run_paper
     from station.control import AxisProblem, cached_law
-    from station.paper import run_paper
 
     laws = [cached_law(AxisProblem.paper(a, args.horizon))[0] for a in AXES]
     res = run_paper(args.horizon, laws=laws, impc=not args.no_impc)
@@ -160,8 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_paper)
 
-    for name in PLUGINS:
-        importlib.import_module(name).register(sub)
+    for group in (up, track, replay):  # each adds its subcommands
+        group.register(sub)
     return parser
 
 

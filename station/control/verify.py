@@ -15,10 +15,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from station.law import ExplicitLaw
-from station.mpc import AxisProblem
-from station.online import OnlineAxisMPC
-from station.polygon import area, intersection_area
+from station.control.law import ExplicitLaw
+from station.control.mpc import AxisProblem
+from station.control.online import OnlineAxisMPC
+from station.control.polygon import area, intersection_area
 
 #: tolerance of the law against the online QP: daqp's own primal tolerance is 1e-6 relative
 #: and the laws agree to ~1e-13 in practice, so 1e-6 flags only real disagreement

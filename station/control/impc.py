@@ -1,6 +1,6 @@
 """The 6-D implicit MPC (spec section 7): the three axes stacked, the input in Vc~.
 
-Pure numpy/scipy plus daqp. State ordering (axis by axis, as in ``station.mpc``):
+Pure numpy/scipy plus daqp. State ordering (axis by axis, as in ``station.control.mpc``):
 
     zeta = [p_x, dp_x, p_y, dp_y, p_z, dp_z]   (m, m/s),     v = [v1, v2, v3]   (m/s^2)
 
@@ -39,10 +39,10 @@ import numpy.typing as npt
 from scipy.linalg import block_diag, solve_discrete_are
 from scipy.optimize import linprog
 
+from station.control.flat import InputLimits, vc_tilde_halfspaces
+from station.control.mpc import CondensedQP, double_integrator, remove_duplicate_rows
+from station.control.online import ParametricQP
 from station.errors import InfeasibleError, SynthesisError
-from station.flat import InputLimits, vc_tilde_halfspaces
-from station.mpc import CondensedQP, double_integrator, remove_duplicate_rows
-from station.online import ParametricQP
 
 Array = npt.NDArray[np.float64]
 
@@ -163,7 +163,7 @@ def condense_linear(
 
     Returns
     -------
-    The ``station.mpc.CondensedQP`` with a parameter of dimension n (the same cost
+    The ``station.control.mpc.CondensedQP`` with a parameter of dimension n (the same cost
     convention: H = 2 (Gam' Qbar Gam + Rbar), F = 2 Gam' Qbar Phi), duplicate rows removed.
     """
     n, m = b.shape

@@ -22,7 +22,7 @@ Recovering a file cut short. ``read_messages`` and ``read_metadata`` read such a
 (a linear scan that stops at the first incomplete record). To turn it into a complete, indexed
 file that every tool opens (Foxglove, ``mcap info``)::
 
-    python -c "from station.recorder import recover; print(recover('run.mcap', 'run-fixed.mcap'))"
+    python -c "from station.io.recorder import recover; print(recover('run.mcap', 'run-fixed.mcap'))"
 
 ``recover`` copies every complete schema, channel, message, metadata and attachment record into
 a new file and finishes it with a summary. The original is never modified.
@@ -534,7 +534,7 @@ def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
                     yield known.topic, record.log_time, json.loads(record.data)
         logger.warning(
             "%s has no summary (the writer did not finish); read up to its last complete "
-            "chunk (%s). Use station.recorder.recover to rewrite it.",
+            "chunk (%s). Use station.io.recorder.recover to rewrite it.",
             path,
             state["reason"] or "clean end without footer",
         )

@@ -8,8 +8,16 @@ from station import messages as m
 
 def main():
     payloads = [
-        m.encode(m.State(drone="cf1", seq=i, stamp_ns=i, pos_m=(0.001 * i, 1.0, 2.0),
-                         vel_mps=(0.0, 0.0, 0.0), yaw_rad=0.0))  # fmt: skip
+        m.encode(
+            m.State(
+                drone="cf1",
+                seq=i,
+                stamp_ns=i,
+                pos_m=(0.001 * i, 1.0, 2.0),
+                vel_mps=(0.0, 0.0, 0.0),
+                yaw_rad=0.0,
+            )
+        )  # fmt: skip
         for i in range(1000)
     ]
     best = float("inf")

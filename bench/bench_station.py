@@ -2,7 +2,8 @@
 
 Two measurements per fleet size:
 
-- ``step``: ``station.mission.step.control_step`` alone (mode machine, references, tracking controller
+- ``step``: ``station.mission.step.control_step`` alone (mode machine, references, tracking
+  controller
   with the explicit laws, setpoint arrays) in closed loop with the exact-linearized model, no
   I/O: the control time per tick, over the ticks of take-off and tracking.
 - ``e2e``: the real runner (``station.runtime.runner.StationRunner``) with a Zenoh router on
@@ -40,9 +41,11 @@ import yaml
 
 from station.config import load_fleet
 from station.control.flat import G_MPS2
+from station.io.console import Console
 from station.mission.modes import ModeCommand
-from station.mission.step import LoopState, StateBatch, StepConfig, build_mission, control_step
-from station.runtime.runner import Console, UpOptions, build_controller, run_station
+from station.mission.planning import build_controller, build_mission
+from station.mission.step import LoopState, StateBatch, StepConfig, control_step
+from station.runtime.up import UpOptions, run_station
 
 SPACING_M = 0.25
 

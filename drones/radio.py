@@ -55,7 +55,9 @@ import numpy as np
 
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
+from station.io.clock import Deadlines
 from station.messages import (
+    MOTORS_OFF_MODES,
     Setpoint,
     State,
     Status,
@@ -67,11 +69,9 @@ from station.messages import (
     status_key,
     worker_alive_key,
 )
+from station.topology import radio_index, radio_worker_name
 
 logger = logging.getLogger(__name__)
-
-MOTORS_OFF_MODES = frozenset({"waiting", "landed", "stopped"})
-"""Setpoint modes sent with PWM 0 (and level attitude): the motors must not spin."""
 
 KEEPALIVE_S = 0.1
 STATION_TIMEOUT_S = 0.5
@@ -541,8 +541,8 @@ class RadioWorker:
         ]
         for t in connectors:
             t.start()
-        next_ns = time.monotonic_ns()
-        next_status_ns = next_ns
+        deadlines = Deadlines(self.period_ns)
+        next_status_ns = deadlines.start_ns
         try:
             while not stop.is_set():
                 now = time.monotonic_ns()
@@ -550,14 +550,9 @@ class RadioWorker:
                 if now >= next_status_ns:
                     self._publish_status()
                     next_status_ns += self.status_period_ns
-                next_ns += self.period_ns
-                delay = next_ns - time.monotonic_ns()
-                if delay < 0:
+                if deadlines.advance():
                     self.overruns += 1
-                    if delay < -10 * self.period_ns:  # far behind: re-anchor, don't burst
-                        next_ns = time.monotonic_ns()
-                    continue
-                stop.wait(delay / 1e9)
+                deadlines.sleep(stop)
         finally:
             for link in self.links.values():
                 link.shutdown()
@@ -632,14 +627,6 @@ class RadioWorker:
 # --- CLI --------------------------------------------------------------------------------------
 
 
-def radio_index(uri: str) -> int | None:
-    """The Crazyradio index of a ``radio://<index>/...`` URI, else None."""
-    if not uri.startswith("radio://"):
-        return None
-    head = uri[len("radio://") :].split("/", 1)[0]
-    return int(head) if head.isdigit() else None
-
-
 def load_radio_drones(path: str, wanted: Sequence[str] | None) -> tuple[str, Any, list[RadioDrone]]:
     """(fleet name, worker ZenohSettings, Crazyflie drones) from a fleet file.
 
@@ -693,7 +680,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "Crazyradio, select the drones of one radio with --drones"
             )
         index = radios.pop()
-        worker = args.worker or (f"radio{index}" if index is not None else "radio")
+        worker = args.worker or radio_worker_name(index)
         from station.io.bus import ZenohBus
 
         stop = threading.Event()

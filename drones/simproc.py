@@ -45,11 +45,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drones.radio import MOTORS_OFF_MODES
 from drones.sim import Commands, SimFleet
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
+from station.io.clock import Deadlines
 from station.messages import (
+    MOTORS_OFF_MODES,
     Setpoint,
     State,
     Status,
@@ -61,6 +62,7 @@ from station.messages import (
     status_key,
     worker_alive_key,
 )
+from station.topology import sim_worker_name
 
 logger = logging.getLogger(__name__)
 
@@ -246,8 +248,8 @@ class SimWorker:
         """Serve until ``stop`` is set; always withdraws the token and reports ``closed``."""
         token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
         latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
-        t0 = time.monotonic_ns()
-        deadline = t0
+        deadlines = Deadlines(self.period_ns)
+        t0 = deadlines.start_ns
         next_status = t0
         status_ns = round(STATUS_PERIOD_S * 1e9)
         try:
@@ -257,7 +259,8 @@ class SimWorker:
                     self.accept(key, payload, now)
                 for c in self._due_commands(now):
                     self.sim.deliver(c)
-                dt_s = (deadline - t0) / 1e9 - self.sim.t_s
+                # simulated time follows the deadline grid, i.e. the wall clock
+                dt_s = (deadlines.next_ns - t0) / 1e9 - self.sim.t_s
                 if dt_s > 0.0:
                     self.sim.step(dt_s)
                 self.publish_states()
@@ -265,14 +268,9 @@ class SimWorker:
                     self.publish_status()
                     next_status += status_ns
                 self.ticks += 1
-                deadline += self.period_ns
-                delay = deadline - time.monotonic_ns()
-                if delay <= 0:
+                if deadlines.advance():
                     self.overruns += 1
-                    if delay < -5 * self.period_ns:  # far behind: skip ticks, keep sim time
-                        deadline = time.monotonic_ns()
-                    continue
-                stop.wait(delay / 1e9)
+                deadlines.sleep(stop)
         finally:
             latest.undeclare()
             try:
@@ -309,7 +307,7 @@ def run(
     from station.io.bus import ZenohBus
 
     drones = select_sim_drones(fleet, drone_ids)
-    name = worker or ("sim" if drone_ids is None else f"sim-{drones[0].id}")
+    name = worker or sim_worker_name([d.id for d in drones], single=drone_ids is None)
     with ZenohBus(fleet.zenoh.client_of()) as bus:
         SimWorker(
             fleet.name,

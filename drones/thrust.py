@@ -29,6 +29,7 @@ from station.errors import ConfigError
 
 __all__ = ["PWM_MAX", "PWM_MIN", "ThrustModel"]
 
+
 @dataclass(frozen=True)
 class ThrustModel:
     """Linear thrust model of one drone or of a batch of drones.

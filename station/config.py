@@ -116,7 +116,6 @@ class ZenohSettings(BaseModel):
         )
 
 
-
 # --- controller, workspace --------------------------------------------------------------------
 
 

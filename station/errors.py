@@ -1,10 +1,10 @@
 """The project's exception tree.
 
-    StationError
-    ├── ConfigError          a fleet file or option is wrong (names file, field, reason)
-    ├── InfeasibleError      a problem or reference cannot be satisfied (names what and by how much)
-    ├── SynthesisError       the explicit law could not be computed or failed a certificate
-    └── MessageError         a wire message is malformed (dropped and counted, never fatal)
+StationError
+├── ConfigError          a fleet file or option is wrong (names file, field, reason)
+├── InfeasibleError      a problem or reference cannot be satisfied (names what and by how much)
+├── SynthesisError       the explicit law could not be computed or failed a certificate
+└── MessageError         a wire message is malformed (dropped and counted, never fatal)
 """
 
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import re
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
@@ -47,6 +47,17 @@ Vec3 = tuple[float, float, float]
 
 Mode = Literal["waiting", "takeoff", "tracking", "hold", "landing", "landed", "stopped"]
 """The per-drone mode the station commands (carried by every Setpoint)."""
+
+MODES: tuple[Mode, ...] = get_args(Mode)
+"""Every mode, in the order of their int codes (``station.mission.modes``)."""
+MOTORS_OFF_MODES: frozenset[Mode] = frozenset({"waiting", "landed", "stopped"})
+"""Modes whose setpoints mean motors off (thrust 0)."""
+AIRBORNE_MODES: frozenset[Mode] = frozenset(MODES) - MOTORS_OFF_MODES
+"""Modes in which the station flies the drone on its laws (takeoff, tracking, hold, landing)."""
+TERMINAL_MODES: frozenset[Mode] = frozenset({"landed", "stopped"})
+"""Modes a drone never leaves by itself: the run is over for it."""
+FAULT_MODES: frozenset[Mode] = frozenset({"hold", "stopped"})
+"""Modes entered only on a fault or an emergency stop."""
 
 Link = Literal["connecting", "up", "lost", "closed"]
 

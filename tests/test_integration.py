@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 
 from station.config import load_fleet
 from station.io.bus import ZenohBus
-from station.io.recorder import read_messages, read_metadata
+from station.io.mcap_read import read_messages, read_metadata
 from station.messages import (
     Command,
     Setpoint,

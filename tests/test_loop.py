@@ -16,8 +16,10 @@ from station.config import load_fleet, parse_fleet
 from station.control.flat import G_MPS2, inverse_map
 from station.errors import ConfigError
 from station.io.bus import MemoryBus
-from station.io.recorder import read_messages, read_metadata
+from station.io.console import Console
+from station.io.mcap_read import read_messages, read_metadata
 from station.messages import (
+    MODES,
     Command,
     Setpoint,
     State,
@@ -32,22 +34,23 @@ from station.mission.modes import (
     HOLD,
     LANDED,
     LANDING,
-    MODES,
     STOPPED,
     TAKEOFF,
     TRACKING,
     WAITING,
     ModeCommand,
 )
+from station.mission.planning import build_mission
 from station.mission.step import (
     LoopState,
     RunStats,
     StateBatch,
     StepConfig,
-    build_mission,
     control_step,
 )
-from station.runtime.runner import Console, StationRunner, WorkerSpec, plan_workers
+from station.runtime.runner import StationRunner
+from station.runtime.workers import worker_argv
+from station.topology import WorkerSpec, plan_workers
 
 REPO = Path(__file__).resolve().parents[1]
 TS = 0.1
@@ -214,7 +217,7 @@ def test_whole_mission_in_closed_loop():
 
 
 def test_whole_mission_with_the_tracking_controller():
-    from station.runtime.runner import build_controller
+    from station.mission.planning import build_controller
 
     fleet = parse_fleet(fleet_doc())
     ctrl = build_controller(fleet, build_mission(fleet))
@@ -500,7 +503,7 @@ def test_worker_plan(tmp_path):
     assert [w.name for w in plan_workers(fleet, 1)] == ["sim", "radio1"]
     path = tmp_path / "f.yaml"
     path.write_text(yaml.safe_dump(doc))
-    argv = plan[0].argv(str(path))
+    argv = worker_argv(plan[0], str(path))
     assert argv[1:] == ["-m", "drones.simproc", "--fleet", str(path), "--drones", "a,b",
                         "--worker", "sim-a"]  # fmt: skip
 
@@ -510,7 +513,7 @@ def test_worker_plan(tmp_path):
 
 def test_record_payloads_are_the_recorder_builders_json():
     from station.io import recorder as rec
-    from station.runtime.runner import pose_json, reference_json
+    from station.runtime.recording import pose_json, reference_json
 
     stamp = 1_700_000_000_123_456_789
     pos, yaw = (0.1, -2.5e-7, 1.0000000000000002), 2.9
@@ -525,7 +528,7 @@ def test_record_payloads_are_the_recorder_builders_json():
 def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies(tmp_path):
     from mcap.reader import make_reader
 
-    from station.runtime.runner import RecorderProcess
+    from station.runtime.recording import RecorderProcess
 
     meta = {"fleet": {"text": "name: x"}, "laws": {"x": "k1"}}
     rp = RecorderProcess(tmp_path / "a.mcap", meta)
@@ -552,7 +555,7 @@ def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies
 
 def test_recorder_process_refuses_a_path_it_cannot_write(tmp_path):
     from station.errors import StationError
-    from station.runtime.runner import RecorderProcess
+    from station.runtime.recording import RecorderProcess
 
     with pytest.raises(StationError, match="cannot record to .*nope"):
         RecorderProcess(tmp_path / "nope" / "a.mcap", {})

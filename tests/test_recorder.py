@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 
 from station import messages as m
 from station.errors import StationError
+from station.io import mcap_read
 from station.io import recorder as rec
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,8 +91,8 @@ def test_round_trip_every_topic(tmp_path: Path) -> None:
         assert r.messages_written == len(expected)
 
     assert _complete(path)
-    assert list(rec.read_messages(path)) == expected
-    assert rec.read_metadata(path) == METADATA
+    assert list(mcap_read.read_messages(path)) == expected
+    assert mcap_read.read_metadata(path) == METADATA
 
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
@@ -141,7 +142,7 @@ def test_file_is_finished_on_exception(tmp_path: Path) -> None:
             r.write("/cf1/state", m.encode(_state(1)), 1, "State")
             raise RuntimeError("boom")
     assert _complete(path)
-    assert [t for t, _, _ in rec.read_messages(path)] == ["/cf1/state"]
+    assert [t for t, _, _ in mcap_read.read_messages(path)] == ["/cf1/state"]
 
 
 def test_misuse_is_reported(tmp_path: Path) -> None:
@@ -166,7 +167,7 @@ def test_non_finite_values_are_stored_as_null(
     with rec.Recorder(path) as r:
         r.write("/cf1/reference", rec.reference_record(0, (math.nan, 0, 0), (0, 0, 0), (0, 0, 0)),
                 0, "Reference")  # fmt: skip
-    [(_, _, msg)] = list(rec.read_messages(path))
+    [(_, _, msg)] = list(mcap_read.read_messages(path))
     assert msg["pos_m"] == [None, 0.0, 0.0]
     assert "non-finite" in caplog.text
 
@@ -178,8 +179,8 @@ def test_idle_recorder_flushes_on_time(tmp_path: Path) -> None:
         for k in range(3):
             r.write("/cf1/state", m.encode(_state(k)), k, "State")
         # The chunk is tiny (far below 64 KiB): only the timer can write it out.
-        assert wait_for(lambda: len(list(rec.read_messages(path))) == 3, timeout_s=2.0)
-        assert rec.read_metadata(path) == METADATA
+        assert wait_for(lambda: len(list(mcap_read.read_messages(path))) == 3, timeout_s=2.0)
+        assert mcap_read.read_metadata(path) == METADATA
 
 
 CHILD = """
@@ -237,7 +238,7 @@ def test_sigkill_loses_at_most_the_last_second_and_recovers(tmp_path: Path) -> N
     last_seq, last_t_ns = written[-1]
 
     assert not _complete(path)
-    seqs = [msg["seq"] for _, _, msg in rec.read_messages(path)]
+    seqs = [msg["seq"] for _, _, msg in mcap_read.read_messages(path)]
     assert seqs == list(range(len(seqs))), "what is read back is a gap-free prefix"
     assert seqs, "more than a second was written: something must be on disk"
     kept_t_ns = dict(written)[seqs[-1]]
@@ -248,13 +249,13 @@ def test_sigkill_loses_at_most_the_last_second_and_recovers(tmp_path: Path) -> N
     )
     # Bound: the 1 s flush interval, plus one 250 ms timer period and scheduling slack.
     assert lost_s <= 1.4
-    assert rec.read_metadata(path) == {"fleet": {"text": "kill-test"}}
+    assert mcap_read.read_metadata(path) == {"fleet": {"text": "kill-test"}}
 
-    report = rec.recover(path, fixed)
+    report = mcap_read.recover(path, fixed)
     assert report.truncated and report.messages == len(seqs) and report.metadata == 1
     assert _complete(fixed)
-    assert [msg["seq"] for _, _, msg in rec.read_messages(fixed)] == seqs
-    assert rec.read_metadata(fixed) == {"fleet": {"text": "kill-test"}}
+    assert [msg["seq"] for _, _, msg in mcap_read.read_messages(fixed)] == seqs
+    assert mcap_read.read_metadata(fixed) == {"fleet": {"text": "kill-test"}}
     with open(fixed, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
@@ -268,16 +269,16 @@ def test_cut_anywhere_reads_a_prefix(tmp_path: Path) -> None:
         for k in range(300):
             r.write("/cf1/state", m.encode(_state(k)), k, "State")
     data = full.read_bytes()
-    everything = [msg["seq"] for _, _, msg in rec.read_messages(full)]
+    everything = [msg["seq"] for _, _, msg in mcap_read.read_messages(full)]
     cut = tmp_path / "cut.mcap"
     previous = -1
     for size in sorted({*range(0, len(data), 997), len(data) - 1, 8, 9, 30}):
         cut.write_bytes(data[:size])
-        seqs = [msg["seq"] for _, _, msg in rec.read_messages(cut)]
+        seqs = [msg["seq"] for _, _, msg in mcap_read.read_messages(cut)]
         assert seqs == everything[: len(seqs)]
         assert len(seqs) >= previous  # more bytes never give fewer messages
         previous = len(seqs)
-        report = rec.recover(cut, tmp_path / "re.mcap")
+        report = mcap_read.recover(cut, tmp_path / "re.mcap")
         assert report.messages == len(seqs)
     assert previous == len(everything)  # cut inside the summary: every message survives
 
@@ -287,8 +288,8 @@ def test_recover_refuses_to_overwrite_its_source(tmp_path: Path) -> None:
     with rec.Recorder(path):
         pass
     with pytest.raises(ValueError, match="differ"):
-        rec.recover(path, path)
-    report = rec.recover(path, tmp_path / "b.mcap")
+        mcap_read.recover(path, path)
+    report = mcap_read.recover(path, tmp_path / "b.mcap")
     assert not report.truncated and report.messages == 0
 
 

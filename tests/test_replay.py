@@ -24,6 +24,7 @@ import pytest
 from station import messages as m
 from station.analysis import logs as replay
 from station.cli.main import main
+from station.io import mcap_read
 from station.io import recorder as rec
 
 TIMEOUT_S = 10.0
@@ -193,9 +194,7 @@ def write_log(
                         (
                             tick,
                             f"/{d}/input",
-                            replay.input_record(
-                                tick, fed_pos[i], fed_vel[i], 0.1 * (i + 1), dead[i]
-                            ),
+                            rec.input_record(tick, fed_pos[i], fed_vel[i], 0.1 * (i + 1), dead[i]),
                             "Input",
                         )
                     )
@@ -609,12 +608,12 @@ sim:
 
 @pytest.fixture(scope="module")
 def sim_log(cache, tmp_path_factory):
-    """``station.runtime.runner.up``: two simulated drones take off, land after 1 s (~3 s of flight)."""
+    """``station up``: two simulated drones take off, land after 1 s (~3 s of flight)."""
     import io
 
-    pytest.importorskip("station.runtime.runner", reason="station.runtime.runner (station up) not in the tree")
     from station.config import load_fleet
-    from station.runtime.runner import Console, UpOptions, up
+    from station.io.console import Console
+    from station.runtime.up import UpOptions, up
 
     d = tmp_path_factory.mktemp("simrun")
     fleet_path = d / "fleet.yaml"
@@ -746,7 +745,7 @@ def test_recover_round_trip(honest, tmp_path):
     """A log rewritten by ``recover`` summarizes to the same numbers."""
     path, truth = honest
     fixed = tmp_path / "fixed.mcap"
-    report = rec.recover(path, fixed)
+    report = mcap_read.recover(path, fixed)
     assert report.messages == truth.n_messages and not report.truncated
     a, b = (replay.summarize(replay.load_log(p)) for p in (path, fixed))
     assert a["per_drone"] == b["per_drone"] and a["ticks"] == b["ticks"]

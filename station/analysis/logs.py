@@ -42,17 +42,19 @@ from mcap.exceptions import McapError
 from station import messages
 from station.control.flat import G_MPS2
 from station.errors import ConfigError, MessageError, StationError
+from station.io import mcap_read
 from station.io import recorder as rec
+from station.mission.planning import build_controller, build_mission
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 #: setpoints in these modes are computed by the tracking controller; the others are motor
 #: commands (thrust 0 in waiting / landed / stopped) that involve no law
-CONTROLLED_MODES = frozenset({"takeoff", "tracking", "hold", "landing"})
+CONTROLLED_MODES = messages.AIRBORNE_MODES
 
 #: modes a drone is put in when something went wrong (one drone degrades: hold, then land)
-FAULT_MODES = frozenset({"hold", "stopped"})
+FAULT_MODES = messages.FAULT_MODES
 
 CHECK_ATOL = 1e-9
 """Largest |recorded - recomputed| accepted by ``check`` (m/s^2 for thrust and v, rad for
@@ -83,25 +85,6 @@ class ModeChange:
     t_ns: int
     mode: str
     reason: str
-
-
-def input_record(
-    stamp_ns: int,
-    pos_m: Any,
-    vel_mps: Any,
-    yaw_rad: float,
-    dead_reckoned: bool,
-    state_stamp_ns: int = 0,
-) -> dict[str, Any]:
-    """An ``InputRecord`` dict; vectors (3,) in m and m/s."""
-    return {
-        "stamp_ns": int(stamp_ns),
-        "pos_m": [float(c) for c in pos_m],
-        "vel_mps": [float(c) for c in vel_mps],
-        "yaw_rad": float(yaw_rad),
-        "dead_reckoned": bool(dead_reckoned),
-        "state_stamp_ns": int(state_stamp_ns),
-    }
 
 
 @dataclass(eq=False)
@@ -226,16 +209,6 @@ class _Collect:
         self.inputs: list[tuple[int, Any, Any, float, bool]] = []
 
 
-def _is_complete(path: str) -> bool:
-    n = len(rec.MCAP_MAGIC)
-    size = os.path.getsize(path)
-    if size < 2 * n:
-        return False
-    with open(path, "rb") as f:
-        f.seek(-n, os.SEEK_END)
-        return f.read() == rec.MCAP_MAGIC
-
-
 def _split_topic(topic: str) -> tuple[str, str] | None:
     parts = topic.split("/")
     if len(parts) == 3 and parts[0] == "" and parts[2] in _LEAVES and parts[1] != "station":
@@ -259,8 +232,8 @@ def load_log(path: str | os.PathLike[str]) -> RunLog:
         raise StationError(f"{path}: cannot read the log: {exc}") from None
     if head != rec.MCAP_MAGIC:
         raise StationError(f"{path}: not an MCAP file (no MCAP magic at its start)")
-    complete = _is_complete(path)
-    metadata = rec.read_metadata(path)
+    complete = mcap_read.is_complete(path)
+    metadata = mcap_read.read_metadata(path)
     collect: dict[str, _Collect] = {}
     ticks: list[dict[str, Any]] = []
     counts: dict[str, int] = {}
@@ -275,7 +248,7 @@ def load_log(path: str | os.PathLike[str]) -> RunLog:
             examples.append(f"{topic}: {why}")
 
     try:
-        for topic, log_ns, obj in rec.read_messages(path):
+        for topic, log_ns, obj in mcap_read.read_messages(path):
             counts[topic] = counts.get(topic, 0) + 1
             first = log_ns if first is None else min(first, log_ns)
             last = log_ns if last is None else max(last, log_ns)
@@ -295,7 +268,7 @@ def load_log(path: str | os.PathLike[str]) -> RunLog:
         fleet_text=fleet.get("text"),
         laws=dict(metadata.get("laws", {})),
         truncated=not complete,
-        end_reason="complete" if complete else _end_reason(path),
+        end_reason="complete" if complete else mcap_read.end_reason(path),
         first_log_ns=int(first or 0),
         last_log_ns=int(last or 0),
         topic_counts=counts,
@@ -316,15 +289,6 @@ def load_log(path: str | os.PathLike[str]) -> RunLog:
 def _short(exc: BaseException) -> str:
     text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     return text[:200]
-
-
-def _end_reason(path: str) -> str:
-    """Why the linear scan of a cut-short file stops (its first incomplete record)."""
-    state: dict[str, Any] = {"truncated": False, "reason": ""}
-    with open(path, "rb") as f:
-        for _ in rec._scan(f, state):  # the recorder's own scan: the same stopping point
-            pass
-    return str(state["reason"]) or "clean end of the last record, no footer"
 
 
 def _dispatch(
@@ -741,10 +705,10 @@ def inputs_of(log: RunLog, stale_s: float = math.inf, ts_s: float = 0.1) -> Tick
     station wrote one (exactly the arrays it passed to the controller).
 
     State, inferred otherwise: the drone's latest state *logged* (MCAP log time) at or before
-    the setpoint, ties broken by file order. ``station.runtime.runner`` logs a state only when a tick
+    the setpoint, ties broken by file order. The station's runner logs a state only when a tick
     takes it (the newest per drone) and logs it, the tick's references and its setpoints with
     one log time, so this is the state that tick used, with one exception: a drone whose state
-    is older than ``stale_s`` is flown on a dead-reckoned prediction (``station.mission.step``), which
+    is older than ``stale_s`` is flown on a dead-reckoned prediction (``mission.step``), which
     the log does not hold. Such setpoints (state logged more than ``stale_s - ts_s / 2`` before
     the setpoint: the age is measured on another clock, so the boundary tick is included) are
     flagged ``maybe_dead_reckoned``.
@@ -813,15 +777,14 @@ ControllerFactory = Callable[[Any, Sequence[str]], Any]
 """``factory(fleet, drone_ids) -> controller`` with ``.step(...)`` and ``.law_keys``."""
 
 
-def default_controller(fleet: Any, drone_ids: Sequence[str], console: Any = None) -> Any:
+def default_controller(
+    fleet: Any, drone_ids: Sequence[str], on_synthesize: Callable[[Any], None] | None = None
+) -> Any:
     """The controller ``station up`` flies the recorded fleet with: the mission reference of
-    the fleet file (``station.mission.step.build_mission``) and the tracking controller built for it
-    (``station.runtime.runner.build_controller``), its laws from the law cache (``console``, a
-    ``station.runtime.runner.Console``, is told when a law has to be synthesized)."""
-    from station.mission.step import build_mission
-    from station.runtime.runner import build_controller
-
-    return build_controller(fleet, build_mission(fleet), console)
+    the fleet file and the tracking controller built for it (``station.mission.planning``),
+    its laws from the law cache (``on_synthesize(problem)`` is called before a missing law is
+    synthesized)."""
+    return build_controller(fleet, build_mission(fleet), on_synthesize)
 
 
 _QUANTITIES = ("thrust", "roll", "pitch", "v")

@@ -18,7 +18,6 @@ from station.errors import ConfigError, StationError
 AXES = ("x", "y", "z")
 
 
-
 def _axes(arg: str) -> tuple[str, ...]:
     return AXES if arg == "all" else (arg,)
 

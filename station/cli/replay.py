@@ -35,10 +35,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out: dict[str, Any] = summarize(log)
     status = 0
     if args.check:
-        from station.runtime.runner import Console
+        from station.io.console import Console
 
         stderr = Console(sys.stderr, live=False)  # stdout stays one JSON object with --json
-        result = check(log, lambda fleet, ids: default_controller(fleet, ids, stderr))
+        result = check(log, lambda fleet, ids: default_controller(fleet, ids, stderr.synthesizing))
         out["check"] = result.to_dict()
         status = 0 if result.ok else 1
     if args.plot:
@@ -225,9 +225,10 @@ def cmd_regions(args: argparse.Namespace) -> int:
         from station.config import load_fleet
 
         fleet = load_fleet(args.fleet) if args.fleet else load_log(args.log).fleet()
-        from station.runtime.runner import Console
+        from station.io.console import Console
 
-        ctrl = default_controller(fleet, fleet.drone_ids, Console(sys.stderr, live=False))
+        notice = Console(sys.stderr, live=False).synthesizing
+        ctrl = default_controller(fleet, fleet.drone_ids, notice)
         problems, laws = list(ctrl.problems), list(ctrl.laws)
         source = args.fleet or f"{args.log} (recorded fleet)"
     else:

@@ -2,7 +2,7 @@
 
     station up --fleet configs/fleet.yaml [--duration 30] [--log-dir DIR] [--no-spawn]
 
-``register(subparsers)`` adds the subcommand to ``station.cli.main`` (one command group of several), which
+``register(subparsers)`` adds the subcommand to ``station.cli.main``, which
 maps the errors to exit statuses: 0 every drone landed without a fault, 1 a fault, an
 emergency stop, an interrupted run or a failed start (e.g. no state from a drone, the Zenoh
 port in use), 2 a bad fleet file (the message names the file and the field).
@@ -83,9 +83,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    """Load the fleet file and call ``station.runtime.runner.up``. ConfigError propagates (exit 2)."""
+    """Load the fleet file and call ``station.runtime.up.up``. ConfigError propagates (exit 2)."""
     from station.config import load_fleet
-    from station.runtime.runner import UpOptions, up
+    from station.runtime.up import UpOptions, up
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
     fleet = load_fleet(args.fleet)

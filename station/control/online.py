@@ -1,7 +1,8 @@
 """The per-axis MPC (spec eq. 8) solved online: the implicit baseline and the verifier.
 
 Pure numpy plus daqp (a compiled dual active-set QP solver). The condensed QP of
-``station.control.mpc`` has a constant Hessian, so one daqp workspace (``daqp.Model``) is set up once
+``station.control.mpc`` has a constant Hessian, so one daqp workspace (``daqp.Model``) is set up
+once
 and only the linear cost ``F xi`` and the right-hand side ``w + S xi`` are updated per solve.
 The workspace warm-starts from the previous solve's active set; the optimizer of a strictly
 convex QP is unique, so this changes the speed, not the answer (up to daqp's tolerances).

@@ -22,7 +22,7 @@ Recovering a file cut short. ``read_messages`` and ``read_metadata`` read such a
 (a linear scan that stops at the first incomplete record). To turn it into a complete, indexed
 file that every tool opens (Foxglove, ``mcap info``)::
 
-    python -c "from station.io.recorder import recover; print(recover('run.mcap', 'run-fixed.mcap'))"
+    python -c "from station.io.mcap_read import recover; recover('run.mcap', 'fixed.mcap')"
 
 ``recover`` copies every complete schema, channel, message, metadata and attachment record into
 a new file and finishes it with a summary. The original is never modified.
@@ -34,18 +34,12 @@ import json
 import logging
 import math
 import os
-import struct
 import threading
 import time
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
 from typing import IO, Any, Self
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ConfigDict
 
@@ -89,6 +83,25 @@ class InputRecord(_Record):
     yaw_rad: float
     dead_reckoned: bool = False
     state_stamp_ns: int = 0
+
+
+def input_record(
+    stamp_ns: int,
+    pos_m: Any,
+    vel_mps: Any,
+    yaw_rad: float,
+    dead_reckoned: bool,
+    state_stamp_ns: int = 0,
+) -> dict[str, Any]:
+    """An ``InputRecord`` dict; vectors (3,) in m and m/s."""
+    return {
+        "stamp_ns": int(stamp_ns),
+        "pos_m": [float(c) for c in pos_m],
+        "vel_mps": [float(c) for c in vel_mps],
+        "yaw_rad": float(yaw_rad),
+        "dead_reckoned": bool(dead_reckoned),
+        "state_stamp_ns": int(state_stamp_ns),
+    }
 
 
 class ReferenceRecord(_Record):
@@ -326,7 +339,7 @@ class Recorder:
             self._writer = Writer(
                 self._stream, chunk_size=chunk_size, compression=kinds[compression]
             )
-            self._writer.start(profile=PROFILE, library=f"swarm-station/{_version()}")
+            self._writer.start(profile=PROFILE, library=f"swarm-station/{library_version()}")
             for name, data in (metadata or {}).items():
                 self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
             self._writer.flush()  # header and metadata on disk before the first message
@@ -379,6 +392,15 @@ class Recorder:
                 self._pending_since_ns = now
             elif now - self._pending_since_ns >= self._flush_interval_ns:
                 self._flush_locked()
+
+    def write_batch(self, records: Iterable[tuple[str, Any, int, str, int | None]]) -> None:
+        """``write`` each record ``(topic, payload, log_time_ns, schema, publish_time_ns)``."""
+        for record in records:
+            self.write(*record)
+
+    def problems(self) -> list[str]:
+        """Nothing goes wrong silently in-process: a failed write raises."""
+        return []
 
     @staticmethod
     def _encode(topic: str, obj: Mapping[str, Any]) -> bytes:
@@ -449,167 +471,7 @@ class Recorder:
             self._stream.close()
 
 
-def _version() -> str:
+def library_version() -> str:
     from station import __version__
 
     return __version__
-
-
-# --- reading ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RecoverReport:
-    """What ``recover`` copied, and why the source ended where it did."""
-
-    messages: int
-    channels: int
-    metadata: int
-    truncated: bool
-    reason: str
-
-
-def _is_complete(path: str) -> bool:
-    size = os.path.getsize(path)
-    if size < 2 * len(MCAP_MAGIC):
-        return False
-    with open(path, "rb") as f:
-        f.seek(-len(MCAP_MAGIC), os.SEEK_END)
-        return f.read() == MCAP_MAGIC
-
-
-# Everything a cut-short file can raise while its last record is parsed: our own EndOfFile and
-# friends, struct on a partial length field, the decompressors and the CRC check on a partial
-# chunk (ValueError subclasses or their own error types).
-def _truncation_errors() -> tuple[type[BaseException], ...]:
-    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError]
-    try:
-        import zstandard
-
-        errors.append(zstandard.ZstdError)
-    except ImportError:  # pragma: no cover - mcap depends on it
-        pass
-    return tuple(errors)
-
-
-_TRUNCATION_ERRORS = _truncation_errors()
-
-
-def _scan(f: IO[bytes], state: dict[str, Any]) -> Iterator[Any]:
-    """Yield the complete records of a stream; stop (and note why) at the first broken one."""
-    records = StreamReader(f, validate_crcs=True).records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            return
-        except _TRUNCATION_ERRORS as exc:
-            state["truncated"] = True
-            state["reason"] = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-            return
-        yield record
-
-
-def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """Yield ``(topic, log_time_ns, decoded JSON)`` for every message, in file order.
-
-    Works on complete files (indexed reader) and on files cut short by a crash (linear scan up
-    to the last complete chunk; a warning names where it stopped).
-    """
-    path = os.fspath(path)
-    with open(path, "rb") as f:
-        if _is_complete(path):
-            reader = make_reader(f)
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                yield channel.topic, message.log_time, json.loads(message.data)
-            return
-        channels: dict[int, Channel] = {}
-        state: dict[str, Any] = {"truncated": False, "reason": ""}
-        for record in _scan(f, state):
-            if isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                known = channels.get(record.channel_id)
-                if known is not None:
-                    yield known.topic, record.log_time, json.loads(record.data)
-        logger.warning(
-            "%s has no summary (the writer did not finish); read up to its last complete "
-            "chunk (%s). Use station.io.recorder.recover to rewrite it.",
-            path,
-            state["reason"] or "clean end without footer",
-        )
-
-
-def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
-    """The metadata records of a file (complete or cut short), ``{name: {key: value}}``."""
-    path = os.fspath(path)
-    out: dict[str, dict[str, str]] = {}
-    with open(path, "rb") as f:
-        if _is_complete(path):
-            for record in make_reader(f).iter_metadata():
-                out[record.name] = dict(record.metadata)
-            return out
-        for record in _scan(f, {}):
-            if isinstance(record, Metadata):
-                out[record.name] = dict(record.metadata)
-    return out
-
-
-def recover(path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -> RecoverReport:
-    """Rewrite a (possibly cut-short) MCAP file as a complete, indexed one at ``out_path``.
-
-    Copies every complete schema, channel, message, metadata and attachment record; the
-    messages of the chunk that was being written when the writer died are gone.
-    """
-    src, dst = os.fspath(path), os.fspath(out_path)
-    if os.path.abspath(src) == os.path.abspath(dst):
-        raise ValueError("recover writes a new file: out_path must differ from path")
-    state: dict[str, Any] = {"truncated": False, "reason": ""}
-    schema_ids: dict[int, int] = {0: 0}
-    channel_ids: dict[int, int] = {}
-    n_messages = n_metadata = 0
-    with open(src, "rb") as f, open(dst, "wb") as out:
-        writer = Writer(out, chunk_size=CHUNK_SIZE * 16, compression=CompressionType.ZSTD)
-        writer.start(profile=PROFILE, library=f"swarm-station/{_version()} recover")
-        try:
-            for record in _scan(f, state):
-                if isinstance(record, Schema):
-                    if record.id not in schema_ids:
-                        schema_ids[record.id] = writer.register_schema(
-                            record.name, record.encoding, record.data
-                        )
-                elif isinstance(record, Channel):
-                    if record.id not in channel_ids and record.schema_id in schema_ids:
-                        channel_ids[record.id] = writer.register_channel(
-                            record.topic,
-                            record.message_encoding,
-                            schema_ids[record.schema_id],
-                            dict(record.metadata),
-                        )
-                elif isinstance(record, Message):
-                    channel_id = channel_ids.get(record.channel_id)
-                    if channel_id is not None:
-                        writer.add_message(
-                            channel_id=channel_id,
-                            log_time=record.log_time,
-                            data=record.data,
-                            publish_time=record.publish_time,
-                            sequence=record.sequence,
-                        )
-                        n_messages += 1
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
-                    n_metadata += 1
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(
-                        record.create_time,
-                        record.log_time,
-                        record.name,
-                        record.media_type,
-                        record.data,
-                    )
-        finally:
-            writer.finish()
-    truncated = bool(state["truncated"]) or not _is_complete(src)
-    reason = state["reason"] or ("no footer" if truncated else "complete")
-    return RecoverReport(n_messages, len(channel_ids), n_metadata, truncated, reason)

@@ -42,19 +42,18 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from station.messages import Mode
+from station.messages import MODES, MOTORS_OFF_MODES, TERMINAL_MODES, Mode
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 ModeArray = npt.NDArray[np.int8]
 
-MODES: tuple[Mode, ...] = ("waiting", "takeoff", "tracking", "hold", "landing", "landed", "stopped")
 WAITING, TAKEOFF, TRACKING, HOLD, LANDING, LANDED, STOPPED = range(len(MODES))
 MODE_CODE: dict[str, int] = {m: i for i, m in enumerate(MODES)}
 
-_MOTORS_OFF = np.array([m in ("waiting", "landed", "stopped") for m in MODES])
+_MOTORS_OFF = np.array([m in MOTORS_OFF_MODES for m in MODES])
 _AIRBORNE = ~_MOTORS_OFF
-_TERMINAL = np.array([m in ("landed", "stopped") for m in MODES])
+_TERMINAL = np.array([m in TERMINAL_MODES for m in MODES])
 
 # Peaks of the quintic smoothstep s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 (as trajectories.shapes)
 _PEAK_VEL = 15.0 / 8.0

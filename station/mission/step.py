@@ -1,21 +1,15 @@
 """One control step of the station: a pure function of (time, latest states, mission, modes).
 
-No clock, no I/O, no threads: the runner (``station.runtime.runner``) owns time and the bus and calls
+No clock, no I/O, no threads: the runner (``station.runtime.runner``) owns time and the bus and
+calls
 :func:`control_step` once per period with what arrived. Everything is a batch over the fleet::
 
-    plan = build_mission(fleet)                      # the mission reference, checked once
+    plan = build_mission(fleet)                      # station.mission.planning, checked once
     config = StepConfig.from_fleet(fleet)
     loop = LoopState.initial(plan)
     r = control_step(t_s, states, plan, loop, controller, config, commands=[...])
     r.thrust_mps2, r.roll_rad, r.pitch_rad, r.v_mps2, r.mode   # one setpoint per drone
     loop = r.state                                   # carried to the next step
-
-The mission (:func:`build_mission`): take-off straight up from each drone's initial position
-to ``mission.takeoff_height_m``; a straight transfer to the trajectory's first point when they
-differ; the trajectory of the fleet file (circle, square formation, set-point + hold,
-waypoints), built with ``trajectories``; then, with ``mission.land``, a landing straight down to
-the floor. The whole reference is checked against the workspace before anything flies, and
-the tracking controller is built for its Vref (``TrackingController.from_reference``).
 
 Stale states. A drone whose newest state is older than ``controller.stale_state_s`` cannot be
 controlled on its measurement. Decision: the station keeps flying it on a *dead-reckoned*
@@ -46,14 +40,12 @@ import numpy as np
 import numpy.typing as npt
 
 from station.control.flat import G_MPS2, InputLimits, in_U
-from station.errors import ConfigError, InfeasibleError
 from station.mission.modes import (
     HOLD,
     LANDING,
     TAKEOFF,
     TRACKING,
     Faults,
-    MissionPhases,
     ModeCommand,
     ModeEvent,
     ModeParams,
@@ -62,18 +54,7 @@ from station.mission.modes import (
     airborne,
     own_reference,
 )
-from trajectories import (
-    Reference,
-    circle,
-    concatenate,
-    hold,
-    landing,
-    setpoint,
-    square_formation,
-    takeoff,
-    waypoints,
-)
-from trajectories.feasibility import check_workspace
+from station.mission.planning import MissionPlan
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -99,106 +80,6 @@ class Controller(Protocol):
         ref_vel_mps: Array,
         ref_acc_mps2: Array,
     ) -> Any: ...
-
-
-# --- mission ----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class MissionPlan:
-    """The fleet's mission reference and its phases.
-
-    Attributes
-    ----------
-    drone_ids : the drones, in fleet-file order (the batch order everywhere).
-    reference : the whole mission for the fleet, on the mission clock (s).
-    phases : take-off end, landing start (inf without landing), end (s).
-    initial_pos_m : (n, 3) planned initial positions (m).
-    """
-
-    drone_ids: tuple[str, ...]
-    reference: Reference
-    phases: MissionPhases
-    initial_pos_m: Array
-
-    @property
-    def n(self) -> int:
-        return len(self.drone_ids)
-
-
-def _trajectory(fleet: Any, start_m: Array) -> Reference:
-    """The fleet file's trajectory as a Reference; ``start_m`` (n, 3) is where take-off ends."""
-    t = fleet.mission.trajectory
-    ids = fleet.drone_ids
-    n = len(ids)
-    if t.shape == "circle":
-        return circle(
-            t.center_m, t.radius_m, t.altitude_m, t.period_s,
-            n_drones=n, laps=t.laps, ccw=t.direction == "ccw", spin_s=t.spin_s,
-        )  # fmt: skip
-    if t.shape == "square":
-        return square_formation(
-            t.side_m, t.center_m, t.altitude_m, t.period_s,
-            path="circle", path_size_m=t.path_radius_m, n_drones=n, laps=t.laps,
-            ccw=t.direction == "ccw", spin_s=t.spin_s,
-        )  # fmt: skip
-    if t.shape == "setpoint":
-        target = np.array(
-            [t.target_m] if t.target_m is not None else [t.targets_m[i] for i in ids], dtype=float
-        )
-        go = setpoint(start_m, target)
-        return concatenate([go, hold(target, t.hold_s)])
-    if t.shape == "waypoints":
-        if t.points_m is not None:
-            pts = np.array([t.points_m], dtype=float)
-        else:
-            counts = {i: len(t.points_by_drone_m[i]) for i in ids}
-            if len(set(counts.values())) > 1:
-                raise ConfigError(
-                    f"points_by_drone_m: every drone needs the same number of waypoints "
-                    f"(they share the knots), got {counts}"
-                )
-            pts = np.array([t.points_by_drone_m[i] for i in ids], dtype=float)
-        return waypoints(pts, max_speed_mps=t.speed_mps)
-    raise ConfigError(f"shape: unknown trajectory shape {t.shape!r}")
-
-
-def build_mission(fleet: Any) -> MissionPlan:
-    """The mission reference of a fleet file (see the module docstring).
-
-    Raises
-    ------
-    ConfigError
-        Naming the file and ``mission.trajectory`` when the reference cannot be built, is
-        discontinuous (e.g. a circle with ``spin_s: 0`` starts at full speed) or leaves the
-        workspace.
-    """
-    source = fleet.source_path or "<fleet>"
-    ids = tuple(fleet.drone_ids)
-    p0 = np.array([d.initial_pos_m for d in fleet.drones], dtype=float)
-    ws = fleet.workspace
-    mission = fleet.mission
-    try:
-        up = takeoff(p0, mission.takeoff_height_m)
-        traj = _trajectory(fleet, up.end_pos_m)
-        parts = [up]
-        if np.max(np.abs(traj.start_pos_m - up.end_pos_m)) > 1e-6:
-            parts.append(setpoint(up.end_pos_m, traj.start_pos_m, name="transfer"))
-        parts.append(traj)
-        down = landing(traj.end_pos_m, ground_z_m=ws.lo_m[2]) if mission.land else None
-        if down is not None:
-            parts.append(down)
-        ref = concatenate([r.with_drone_ids(ids) for r in parts])
-        check_workspace(ref, ws.lo_m, ws.hi_m)
-    except (ConfigError, InfeasibleError) as exc:
-        raise ConfigError(f"{source}: mission.trajectory: {exc}") from None
-    end = ref.duration_s
-    phases = MissionPhases(
-        takeoff_end_s=up.duration_s,
-        landing_start_s=end - down.duration_s if down is not None else np.inf,
-        end_s=end,
-    )
-    return MissionPlan(ids, ref, phases, p0)
 
 
 # --- configuration of the step ----------------------------------------------------------------

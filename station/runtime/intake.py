@@ -1,0 +1,310 @@
+"""What reaches the station between two ticks: drone states, commands, status, liveliness.
+
+Bus callbacks run on Zenoh's threads: they only store (newest state per key, queues for the
+rest) and never block. The tick takes everything at once (``take_*``), validates it and counts
+what it drops (``Drops``): a malformed or foreign message costs itself, never the tick.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from station.errors import MessageError
+from station.io.bus import Bus, Handle, Latest
+from station.io.console import Console, names
+from station.messages import (
+    Command,
+    State,
+    Status,
+    command_key,
+    decode,
+    state_key,
+    station_alive_key,
+    status_key,
+    worker_alive_key,
+)
+from station.mission.modes import ModeCommand
+from station.mission.step import StateBatch
+from station.topology import WorkerSpec
+
+logger = logging.getLogger(__name__)
+
+Array = npt.NDArray[np.float64]
+
+Fresh = tuple[int, bytes, State]
+"""A state that arrived since the last take: (drone index, payload as received, message)."""
+
+
+class Drops:
+    """Messages dropped, per kind; logged at 1, 2, 4, 8, ... so a flood never floods the log."""
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+
+    def add(self, kind: str, why: str) -> None:
+        self.counts[kind] += 1
+        n = self.counts[kind]
+        if n & (n - 1) == 0:
+            logger.warning("dropped %d %s message(s) so far; latest: %s", n, kind, why)
+
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class StateIntake:
+    """The newest state of every drone, from ``swarm/<fleet>/*/state``.
+
+    Arrays (batch order of ``drone_ids``): ``pos_m``, ``vel_mps`` (n, 3) and ``yaw_rad`` (n,)
+    of the newest valid state, NaN before the first; ``recv_ns`` (n,) station clock when it
+    was taken, -1 before the first; ``stamp_ns`` (n,) the sender's stamp.
+    """
+
+    def __init__(self, bus: Bus, fleet: str, drone_ids: Sequence[str], drops: Drops) -> None:
+        self.ids = tuple(drone_ids)
+        self.drops = drops
+        n = len(self.ids)
+        self._index = {state_key(fleet, d): i for i, d in enumerate(self.ids)}
+        self.pos_m = np.full((n, 3), np.nan)
+        self.vel_mps = np.full((n, 3), np.nan)
+        self.yaw_rad = np.full(n, np.nan)
+        self.recv_ns = np.full(n, -1, dtype=np.int64)
+        self.stamp_ns = np.zeros(n, dtype=np.int64)
+        self.latest: Latest = bus.subscribe_latest(state_key(fleet, "*"), self._valid)
+
+    def _valid(self, key: str, payload: bytes) -> bool:
+        """Subscriber-thread filter: a state the tick would drop never hides a good one."""
+        i = self._index.get(key)
+        if i is None:
+            return False
+        try:
+            return decode(State, payload).drone == self.ids[i]
+        except MessageError:
+            return False
+
+    def take(self, now_ns: int) -> list[Fresh]:
+        """Every state that arrived since the last take, validated; the arrays updated."""
+        new: list[Fresh] = []
+        # refused payloads first: they are counted (and fail again), then the good ones
+        incoming = list(self.latest.take_rejected().items()) + list(self.latest.take().items())
+        for key, payload in incoming:
+            i = self._index.get(key)
+            if i is None:
+                self.drops.add("state", f"state on a key of no drone of the fleet: {key!r}")
+                continue
+            try:
+                msg = decode(State, payload)
+            except MessageError as exc:
+                self.drops.add("state", f"{key}: {exc}")
+                continue
+            if msg.drone != self.ids[i]:
+                self.drops.add("state", f"state of {msg.drone!r} on the key of {self.ids[i]!r}")
+                continue
+            self.pos_m[i] = msg.pos_m
+            self.vel_mps[i] = msg.vel_mps
+            self.yaw_rad[i] = msg.yaw_rad
+            self.recv_ns[i] = now_ns
+            self.stamp_ns[i] = msg.stamp_ns
+            new.append((i, payload, msg))
+        return new
+
+    def batch(self, now_ns: int, fresh: Sequence[Fresh]) -> StateBatch:
+        """What the step sees at ``now_ns``: copies of the newest states, ages, what is new."""
+        age_s = np.where(self.recv_ns >= 0, (now_ns - self.recv_ns) / 1e9, np.inf)
+        new = np.zeros(len(self.ids), dtype=bool)
+        new[[i for i, _, _ in fresh]] = True
+        return StateBatch(self.pos_m.copy(), self.vel_mps.copy(), self.yaw_rad.copy(), age_s, new)
+
+    def missing(self) -> list[str]:
+        """Drones never heard from."""
+        return [d for i, d in enumerate(self.ids) if self.recv_ns[i] < 0]
+
+
+class CommandInbox:
+    """``Command`` messages from the bus, stdin, signals and the runner itself, in order."""
+
+    def __init__(
+        self, drone_ids: Sequence[str], drops: Drops, wall_ns: Callable[[], int] = time.time_ns
+    ) -> None:
+        self.index = {d: i for i, d in enumerate(drone_ids)}
+        self.drops = drops
+        self.wall_ns = wall_ns
+        self._queue: queue.SimpleQueue[tuple[bytes, str]] = queue.SimpleQueue()
+        self._seq = 0
+
+    def put(self, payload: bytes, source: str) -> None:
+        """Thread-safe: a command payload as received, with where it came from."""
+        self._queue.put((payload, source))
+
+    def command(self, command: str, drone: str | None, source: str) -> None:
+        """Queue a command as if it came over the bus (thread-safe)."""
+        from station.messages import encode
+
+        self._seq += 1
+        msg = Command(seq=self._seq, stamp_ns=self.wall_ns(), command=command, drone=drone)  # type: ignore[arg-type]
+        self._queue.put((encode(msg), source))
+
+    def take(self) -> list[tuple[ModeCommand, bytes, Command, str]]:
+        """Every valid command queued: (command for the mode machine, payload, message, source)."""
+        out = []
+        while True:
+            try:
+                payload, source = self._queue.get_nowait()
+            except queue.Empty:
+                return out
+            try:
+                msg = decode(Command, payload)
+            except MessageError as exc:
+                self.drops.add("command", str(exc))
+                continue
+            if msg.drone is not None and msg.drone not in self.index:
+                self.drops.add("command", f"{msg.command} for unknown drone {msg.drone!r}")
+                continue
+            idx = None if msg.drone is None else self.index[msg.drone]
+            out.append((ModeCommand(msg.command, idx, source), payload, msg, source))
+
+
+class StatusInbox:
+    """Workers' ``Status`` messages (link, battery), validated, for the log."""
+
+    def __init__(
+        self, fleet: str, drone_ids: Sequence[str], drops: Drops,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> None:  # fmt: skip
+        self.ids = tuple(drone_ids)
+        self._index = {status_key(fleet, d): i for i, d in enumerate(self.ids)}
+        self.drops = drops
+        self.wall_ns = wall_ns
+        self._queue: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._queue.put((key, payload, self.wall_ns()))
+
+    def take(self) -> list[tuple[int, bytes, Status, int]]:
+        """(drone index, payload, message, wall time received) of every valid status."""
+        out = []
+        while True:
+            try:
+                key, payload, wall = self._queue.get_nowait()
+            except queue.Empty:
+                return out
+            i = self._index.get(key)
+            try:
+                msg = decode(Status, payload)
+            except MessageError as exc:
+                self.drops.add("status", f"{key}: {exc}")
+                continue
+            if i is None or msg.drone != self.ids[i]:
+                self.drops.add("status", f"status of {msg.drone!r} on {key!r}")
+                continue
+            out.append((i, payload, msg, wall))
+
+
+@dataclass
+class WorkerWatch:
+    """Workers' liveliness tokens: which drones lost their worker, and why.
+
+    ``lost`` (n,) is True for a drone whose expected worker's token disappeared after it was
+    seen; tokens of workers the station does not expect are only reported.
+    """
+
+    workers: Mapping[str, WorkerSpec]
+    index: Mapping[str, int]
+    console: Console
+    clock_ns: Callable[[], int] = time.monotonic_ns
+
+    def __post_init__(self) -> None:
+        self.alive: dict[str, bool] = {}
+        self.lost = np.zeros(len(self.index), dtype=bool)
+        self.lost_why: dict[int, str] = {}
+        self.lost_at_ns: dict[str, int] = {}
+        self._queue: queue.SimpleQueue[tuple[str, bool, int]] = queue.SimpleQueue()
+
+    def put(self, key: str, alive: bool) -> None:
+        name = key.rsplit("/", 1)[-1]
+        if name != "station":  # the station's own token matches @alive/* too
+            self._queue.put((name, alive, self.clock_ns()))
+
+    def take(self) -> None:
+        """Apply every liveliness change since the last take (reported on the console)."""
+        while True:
+            try:
+                name, alive, t_ns = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            was = self.alive.get(name)
+            self.alive[name] = alive
+            spec = self.workers.get(name)
+            if alive:
+                if was is not True:
+                    self.console.line(f"worker {name} is up" + ("" if spec else " (not expected)"))
+                continue
+            if was is not True:
+                continue
+            self.lost_at_ns[name] = t_ns
+            if spec is None:
+                self.console.line(f"worker {name} is gone (not one of this station's workers)")
+                continue
+            self.console.line(f"worker {name} lost: its drones {names(spec.drone_ids)} "
+                              "hold, then land")  # fmt: skip
+            for d in spec.drone_ids:
+                i = self.index[d]
+                if not self.lost[i]:
+                    self.lost[i] = True
+                    self.lost_why[i] = f"worker {name} lost"
+
+    def describe(self, drone: str) -> str:
+        """``cf1 (worker sim: token alive)``: for an error naming a silent drone."""
+        by_worker = {d: w.name for w in self.workers.values() for d in w.drone_ids}
+        w = by_worker.get(drone)
+        if w is None:
+            return f"{drone} (no worker known)"
+        seen = {True: "alive", False: "gone", None: "never seen"}[self.alive.get(w)]
+        return f"{drone} (worker {w}: token {seen})"
+
+
+class Intake:
+    """Every input of the station, subscribed on one bus (see the module docstring)."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        fleet: str,
+        drone_ids: Sequence[str],
+        workers: Sequence[WorkerSpec],
+        console: Console,
+        *,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        self.drops = Drops()
+        self.states = StateIntake(bus, fleet, drone_ids, self.drops)
+        self.commands = CommandInbox(drone_ids, self.drops, wall_ns)
+        self.status = StatusInbox(fleet, drone_ids, self.drops, wall_ns)
+        index = {d: i for i, d in enumerate(drone_ids)}
+        self.workers = WorkerWatch({w.name: w for w in workers}, index, console, clock_ns)
+        self._handles: list[Handle] = [
+            self.states.latest,
+            bus.subscribe(command_key(fleet), lambda _key, p: self.commands.put(p, "zenoh")),
+            bus.subscribe(status_key(fleet, "*"), self.status.put),
+            bus.watch_liveliness(worker_alive_key(fleet, "*"), self.workers.put),
+            bus.declare_token(station_alive_key(fleet)),
+        ]
+
+    def close(self) -> None:
+        """Undeclare the subscriptions and the station's token."""
+        from station.errors import StationError
+
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()
+            except StationError:
+                pass
+        self._handles.clear()

@@ -1,0 +1,311 @@
+"""Recording a run: the recorder child process and the per-tick record batches.
+
+The tick never writes a file: ``TickRecorder`` collects the records of one tick (states as
+received, poses, references, setpoints as sent, the controller's inputs, mode changes,
+commands, status, the tick's timing) and hands them to a ``RecordSink`` as one batch;
+``RecorderProcess`` is the sink of a real run (a ``station.io.recorder.Recorder`` in a child
+process), tests may pass a ``Recorder`` itself.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import signal
+import threading
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from station.errors import StationError
+from station.io import recorder as rec
+from station.mission.step import StepResult
+
+logger = logging.getLogger(__name__)
+
+Record = tuple[str, Any, int, str, "int | None"]
+"""``(topic, payload, log_time_ns, schema name, publish_time_ns)``: payload bytes or a dict."""
+
+
+class RecordSink(Protocol):
+    """Where a run's records go (``RecorderProcess``, or ``station.io.recorder.Recorder``)."""
+
+    @property
+    def path(self) -> str: ...
+
+    def write_batch(self, records: list[Record]) -> None:
+        """Take one tick's records; never blocks the tick."""
+        ...
+
+    def problems(self) -> list[str]:
+        """What went wrong with the recording so far (lost records, a dead writer)."""
+        ...
+
+
+MAX_PENDING_BATCHES = 50
+"""Ticks of records the recording process may fall behind before batches are dropped."""
+
+
+class RecorderProcess:
+    """A ``station.io.recorder.Recorder`` in a child process, fed one batch of records per tick.
+
+    Why: mcap's Python writer costs ~5 us per message and a fleet of 1000 drones writes
+    ~4000 messages per tick; in the station's process that work competes with the loop for
+    the GIL. Here a tick only queues its batch (``write_batch``: never blocks); a sender
+    thread pickles it down a pipe; the child writes it. A child that falls behind by more
+    than ``MAX_PENDING_BATCHES`` ticks costs whole batches (counted in ``dropped_batches``,
+    logged), never a deadline.
+
+    The child ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group: the
+    station decides) and finishes the file when the pipe closes: at ``close()``, or when the
+    station dies, even by SIGKILL. It is started with "spawn" (a fresh interpreter, ~1 s):
+    forking a process that runs Zenoh's threads is not safe.
+
+    Raises StationError if the file cannot be created.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        metadata: dict[str, dict[str, str]],
+        *,
+        start_timeout_s: float = 60.0,
+    ) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self.path = os.fspath(path)
+        reader, self._conn = ctx.Pipe(duplex=False)
+        ack_reader, ack_writer = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(
+            target=_recorder_main,
+            args=(self.path, metadata, reader, ack_writer),
+            name="station-recorder",
+        )
+        self._proc.start()
+        reader.close()  # the child's end: EOF reaches it once this process's end closes
+        ack_writer.close()
+        try:
+            if not ack_reader.poll(start_timeout_s):
+                raise StationError(f"the recording process did not start within "
+                                   f"{start_timeout_s:g} s")  # fmt: skip
+            answer = ack_reader.recv()
+        except EOFError:
+            answer = f"the recording process exited with status {self._proc.exitcode}"
+        except StationError:
+            self._proc.kill()
+            raise
+        finally:
+            ack_reader.close()
+        if answer != "ok":
+            self._conn.close()
+            self._proc.join(5.0)
+            raise StationError(f"cannot record to {self.path}: {answer}")
+        self.dropped_batches = 0
+        self.failed = False
+        self._queue: queue.Queue[list[Any] | None] = queue.Queue(MAX_PENDING_BATCHES)
+        self._sender = threading.Thread(target=self._send, name="recorder-send", daemon=True)
+        self._sender.start()
+        self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def __enter__(self) -> RecorderProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def write_batch(self, records: list[Record]) -> None:
+        """Queue records ``(topic, payload, log_time_ns, schema, publish_time_ns)``."""
+        if self._closed or self.failed:
+            return
+        try:
+            self._queue.put_nowait(records)
+        except queue.Full:
+            self.dropped_batches += 1
+            n = self.dropped_batches
+            if n & (n - 1) == 0:
+                logger.warning("recording falls behind: %d batch(es) of records dropped", n)
+
+    def problems(self) -> list[str]:
+        """Records lost so far, and whether the recording process died."""
+        out = []
+        if self.dropped_batches:
+            out.append(f"recording fell behind: {self.dropped_batches} ticks of records dropped")
+        if self.failed:
+            out.append("the recording process died: the log ends early")
+        return out
+
+    def _send(self) -> None:
+        import pickle
+
+        while True:
+            batch = self._queue.get()
+            if batch is None:
+                return
+            try:
+                self._conn.send_bytes(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+            except (OSError, ValueError):
+                self.failed = True
+                logger.error("the recording process is gone (exit status %s): recording "
+                             "stopped", self._proc.exitcode)  # fmt: skip
+                return
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Send what is queued, close the pipe, wait for the child to finish the file."""
+        if self._closed:
+            return
+        self._closed = True
+        try:  # a dead sender drains nothing: never wait on a full queue
+            self._queue.put(None, timeout=timeout_s if self._sender.is_alive() else 0.0)
+        except queue.Full:
+            logger.error("the recording process fell behind at the end: records lost")
+        self._sender.join(timeout_s)
+        self._conn.close()
+        self._proc.join(timeout_s)
+        if self._proc.exitcode is None:
+            logger.error("the recording process did not finish %s in %g s: killed",
+                         self.path, timeout_s)  # fmt: skip
+            self._proc.kill()
+            self._proc.join()
+        elif self._proc.exitcode != 0:
+            logger.error("the recording process exited with status %d", self._proc.exitcode)
+
+
+def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ack: Any) -> None:
+    """The recording process: write every batch received until the pipe closes."""
+    import pickle
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        recorder = rec.Recorder(path, metadata)
+    except Exception as exc:  # reported to the station, which refuses to start
+        ack.send(f"{type(exc).__name__}: {exc}")
+        return
+    ack.send("ok")
+    ack.close()
+    failures = 0
+    with recorder:
+        while True:
+            try:
+                data = conn.recv_bytes()
+            except (EOFError, OSError):
+                break
+            for record in pickle.loads(data):
+                try:
+                    recorder.write(*record)
+                except Exception:  # one bad record costs itself, not the rest of the log
+                    failures += 1
+                    if failures & (failures - 1) == 0:
+                        logger.exception("record on %s not written (%d so far)", record[0],
+                                         failures)  # fmt: skip
+
+
+# --- record payloads --------------------------------------------------------------------------
+# ``Recorder.write`` of a dict costs json.dumps (~5 us); a fleet of 1000 drones writes two such
+# records per drone per tick. These build the same JSON as ``station.io.recorder.pose_record`` /
+# ``reference_record`` with one format string (``%r`` of a finite float is its shortest exact
+# repr, valid JSON); a non-finite number falls back to the dict (stored as null, logged).
+
+_POSE = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":'
+    '{"x":%r,"y":%r,"z":%r},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}'
+)
+_REFERENCE = '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"acc_mps2":[%r,%r,%r]}'
+
+
+def pose_json(stamp_ns: int, pos_m: Sequence[float], yaw_rad: float) -> bytes | dict[str, Any]:
+    """``station.io.recorder.pose_record`` as JSON bytes (frame "world")."""
+    x, y, z = (float(c) for c in pos_m)
+    half = 0.5 * float(yaw_rad)
+    vals = (x, y, z, math.sin(half), math.cos(half))
+    if not all(math.isfinite(v) for v in vals):
+        return rec.pose_record(stamp_ns, pos_m, yaw_rad)
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return (_POSE % (sec, nsec, *vals)).encode()
+
+
+def reference_json(
+    stamp_ns: int, pos_m: Sequence[float], vel_mps: Sequence[float], acc_mps2: Sequence[float]
+) -> bytes | dict[str, Any]:
+    """``station.io.recorder.reference_record`` as JSON bytes."""
+    vals = (*pos_m, *vel_mps, *acc_mps2)
+    if not all(math.isfinite(v) for v in vals):
+        return rec.reference_record(stamp_ns, pos_m, vel_mps, acc_mps2)
+    return (_REFERENCE % (int(stamp_ns), *(float(v) for v in vals))).encode()
+
+
+class TickRecorder:
+    """The records of one run, collected per tick and handed to a sink as one batch.
+
+    Parameters
+    ----------
+    sink : where the batches go.
+    drone_ids : the fleet, in batch order (record ``i`` of every array is drone ``i``).
+    """
+
+    def __init__(self, sink: RecordSink, drone_ids: Sequence[str]) -> None:
+        self.sink = sink
+        self.topics = {
+            leaf: [rec.drone_topic(d, leaf) for d in drone_ids] for leaf in rec.DRONE_TOPIC_SCHEMAS
+        }
+        self._batch: list[Record] = []
+
+    def add(
+        self, topic: str, payload: Any, log_ns: int, schema: str, pub_ns: int | None = None
+    ) -> None:
+        """Queue one record for the current batch."""
+        self._batch.append((topic, payload, log_ns, schema, pub_ns))
+
+    def states(self, fresh: Sequence[tuple[int, bytes, Any]], wall_ns: int) -> None:
+        """States as received (verbatim payloads) and their poses, ``(index, payload, State)``."""
+        b = self._batch.append
+        topics_s, topics_p = self.topics["state"], self.topics["pose"]
+        for i, payload, msg in fresh:
+            b((topics_s[i], payload, wall_ns, "State", msg.stamp_ns))
+            b((topics_p[i], pose_json(msg.stamp_ns, msg.pos_m, msg.yaw_rad), wall_ns,
+               "foxglove.PoseInFrame", msg.stamp_ns))  # fmt: skip
+
+    def step(
+        self, r: StepResult, sent: Sequence[bytes], stamp_ns: int, state_stamp_ns: Sequence[int],
+        wall_ns: int,
+    ) -> None:  # fmt: skip
+        """One step's references, setpoints as sent, the controller's inputs, mode changes.
+
+        ``sent`` are the setpoint payloads published with stamp ``stamp_ns``; the inputs carry
+        that stamp so that ``station replay --check`` re-runs exactly this step (including a
+        dead-reckoned state, which no ``/<drone>/state`` message holds).
+        """
+        b = self._batch.append
+        ref_p, ref_v, ref_a = r.ref_pos_m.tolist(), r.ref_vel_mps.tolist(), r.ref_acc_mps2.tolist()
+        t_ref, t_sp, t_in = self.topics["reference"], self.topics["setpoint"], self.topics["input"]
+        pos, vel, yaw = r.pos_m.tolist(), r.vel_mps.tolist(), r.yaw_rad.tolist()
+        dead = r.dead_reckoned.tolist()
+        schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
+        for i, payload in enumerate(sent):
+            b((t_ref[i], reference_json(stamp_ns, ref_p[i], ref_v[i], ref_a[i]), wall_ns,
+               "Reference", None))  # fmt: skip
+            b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
+            b((t_in[i], rec.input_record(stamp_ns, pos[i], vel[i], yaw[i], dead[i],
+                                         state_stamp_ns[i]), wall_ns, schema_in, None))  # fmt: skip
+        t_mode = self.topics["mode"]
+        for e in r.events:
+            b((t_mode[e.drone], rec.mode_record(stamp_ns, e.new_name, e.reason), wall_ns, "Mode",
+               None))  # fmt: skip
+
+    def tick(self, stamp_ns: int, seq: int, tick_ms: float, overrun: bool, overruns: int,
+             n: int) -> None:  # fmt: skip
+        """The timing of one tick (``/station/tick``)."""
+        self.add(rec.TICK_TOPIC, rec.tick_record(stamp_ns, seq, tick_ms, overrun, overruns, n),
+                 stamp_ns, "Tick")  # fmt: skip
+
+    def flush(self) -> None:
+        """Hand the records queued since the last flush to the sink, as one batch."""
+        if self._batch:
+            batch, self._batch = self._batch, []
+            self.sink.write_batch(batch)

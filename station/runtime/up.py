@@ -1,0 +1,164 @@
+"""``station up``: start, fly and stop a fleet, end to end.
+
+    up(fleet, UpOptions(duration_s=30))     # what the CLI calls
+
+1. Builds the mission (``station.mission.planning``) and the tracking controller (explicit
+   laws from the cache, synthesized on a miss) before anything starts.
+2. Opens the fleet's Zenoh session (a router on loopback by default) and the recording
+   (``<log_dir>/<fleet>-<UTC time>.mcap``, written by a child process that finishes the file
+   even when the station is killed).
+3. Spawns the workers unless ``spawn=False`` (``station.topology`` names them; without
+   spawning, the station expects workers under the same names to notice a lost one).
+4. Waits until every drone's state has arrived (``state_timeout_s``, then a clear error that
+   names the missing drones and their workers).
+5. Runs the loop (``station.runtime.runner``), then stops its children by PID (SIGTERM, then
+   SIGKILL after 3 s) and finishes the recording.
+
+Exit status of :func:`up`: 0 when every drone landed without a fault, 1 when a drone faulted,
+was stopped or the run was cut short; a bad fleet file raises ``ConfigError`` (exit 2).
+
+Recorded per drone: ``/<drone>/state`` (as received), ``/<drone>/pose``,
+``/<drone>/reference``, ``/<drone>/setpoint`` (as sent), ``/<drone>/input``,
+``/<drone>/mode`` (on change, with the reason), ``/<drone>/status`` (as received); and
+``/station/tick``, ``/station/command``; metadata ``fleet`` (the file's text) and ``laws``
+(the law hashes and digests per axis).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO
+
+from station.config import Fleet
+from station.errors import StationError
+from station.io import recorder as rec
+from station.io.bus import ZenohBus
+from station.io.console import Console, names
+from station.mission.planning import build_controller, build_mission
+from station.runtime.recording import RecorderProcess
+from station.runtime.runner import StationRunner
+from station.runtime.summary import RunSummary
+from station.runtime.workers import Children
+from station.topology import plan_workers
+
+
+@dataclass
+class UpOptions:
+    """Options of ``station up`` (see ``station.cli.up``)."""
+
+    duration_s: float | None = None
+    log_dir: Path = Path("logs")
+    spawn: bool = True
+    wait_start: bool = False
+    sim_procs: int | None = None
+    state_timeout_s: float = 20.0
+    stdin: IO[str] | None = None
+    record: bool = True
+
+
+def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
+    """``<fleet>-<UTC time>``, made unique in ``log_dir``."""
+    stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+    stem = f"{fleet_name}-{stamp}"
+    k = 1
+    while (log_dir / f"{stem}.mcap").exists():
+        k += 1
+        stem = f"{fleet_name}-{stamp}-{k}"
+    return stem
+
+
+def stdin_usable(stream: IO[str] | None) -> bool:
+    """Reading a terminal from a background process would stop it (SIGTTIN): don't."""
+    if stream is None or stream.closed:
+        return False
+    try:
+        fd = stream.fileno()
+    except (OSError, ValueError):
+        return True  # not a real file (tests): readable
+    if not os.isatty(fd):
+        return True
+    try:
+        return os.tcgetpgrp(fd) == os.getpgrp()
+    except OSError:
+        return False
+
+
+def run_station(
+    fleet: Fleet, options: UpOptions, console: Console | None = None
+) -> tuple[RunSummary, StationRunner]:
+    """Start, fly and stop (see the module docstring); the summary and the runner (figures).
+
+    Raises ConfigError for a bad fleet file or mission and StationError (e.g. BusError, a
+    state timeout) for a failed start.
+    """
+    console = console or Console()
+    plan = build_mission(fleet)
+    controller = build_controller(fleet, plan, console.synthesizing)
+    workers = plan_workers(fleet, options.sim_procs)
+    fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else None
+    if options.spawn and fleet_path is None:
+        raise StationError("spawning workers needs a fleet loaded from a file")
+    log_dir = Path(options.log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stem = log_stem(fleet.name, log_dir)
+    laws = dict(zip("xyz", controller.law_keys, strict=True))
+    # the problem hashes name the problems, the digests the laws themselves (replay --check)
+    laws.update(
+        {f"{a}_digest": law.digest() for a, law in zip("xyz", controller.laws, strict=True)}
+    )
+    with ZenohBus(fleet.zenoh) as bus, Children(log_dir, stem) as children:
+        recorder = (
+            RecorderProcess(
+                log_dir / f"{stem}.mcap",
+                rec.run_metadata(fleet.source_text or "", laws, fleet.source_path),
+            )
+            if options.record
+            else None
+        )
+        try:
+            runner = StationRunner(
+                fleet, plan, controller, bus, recorder=recorder, workers=workers, console=console
+            )
+            console.line(
+                f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
+                f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
+                f"{plan.reference.duration_s:.1f} s; laws "
+                + " ".join(f"{a}:{k}" for a, k in laws.items())
+            )
+            if isinstance(recorder, RecorderProcess):
+                console.line(f"recording {recorder.path} (pid {recorder.pid})")
+            if options.spawn:
+                for w in workers:
+                    proc = children.start(w, fleet_path)  # type: ignore[arg-type]
+                    console.line(
+                        f"spawned {w.name} ({names(w.drone_ids)}) pid {proc.pid}, "
+                        f"log {log_dir / f'{stem}-{w.name}.log'}"
+                    )
+            runner.wait_for_states(options.state_timeout_s, children if options.spawn else None)
+            console.line(
+                f"all {plan.n} drones reported; "
+                + ("waiting for start" if options.wait_start else "taking off")
+            )
+            if stdin_usable(options.stdin):
+                runner.read_commands(options.stdin)  # type: ignore[arg-type]
+            summary = runner.run(duration_s=options.duration_s, wait_start=options.wait_start)
+            runner.close()
+        finally:
+            if recorder is not None:
+                recorder.close()
+    return summary, runner
+
+
+def up(fleet: Fleet, options: UpOptions, console: Console | None = None) -> int:
+    """``station up``: fly the fleet file's mission, print the closing summary.
+
+    Returns the exit status (0: every drone landed without a fault, else 1); raises
+    ConfigError for a bad fleet file or mission and StationError for a failed start.
+    """
+    console = console or Console()
+    summary, _ = run_station(fleet, options, console)
+    console.line(summary.text())
+    return 0 if summary.ok else 1

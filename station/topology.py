@@ -1,0 +1,76 @@
+"""Which worker processes serve which drones: the one naming rule both sides of the bus use.
+
+The station expects a worker's liveliness token under its name, and a worker started without
+``--worker`` names itself by the same rule, so both must agree:
+
+    sim              one simulator process serving every sim drone of the fleet
+    sim-<first id>   one of several simulator processes (contiguous groups of drones)
+    radio<k>         the cflib worker of Crazyradio ``k`` (``radio`` for non-radio URIs)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from station.config import CrazyflieDrone, Fleet, SimDrone
+
+MAX_SIM_PROCS = 4
+"""Default number of simulator processes for a fleet of many sim drones."""
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """One worker process: its liveliness name, kind and the drones it serves."""
+
+    name: str
+    kind: Literal["sim", "radio"]
+    drone_ids: tuple[str, ...]
+
+
+def radio_index(uri: str) -> int | None:
+    """The Crazyradio index of a ``radio://<index>/...`` URI, else None."""
+    if not uri.startswith("radio://"):
+        return None
+    head = uri[len("radio://") :].split("/", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
+def sim_worker_name(group: list[str] | tuple[str, ...], single: bool) -> str:
+    """``sim`` for the only simulator process, else ``sim-<first drone id>``."""
+    return "sim" if single else f"sim-{group[0]}"
+
+
+def radio_worker_name(index: int | None) -> str:
+    """``radio<index>``, or ``radio`` for a drone whose URI names no Crazyradio."""
+    return f"radio{index}" if index is not None else "radio"
+
+
+def plan_workers(fleet: Fleet, sim_procs: int | None = None) -> list[WorkerSpec]:
+    """The worker processes of a fleet.
+
+    Sim drones are split into ``sim_procs`` contiguous groups (default: one per drone up to
+    ``MAX_SIM_PROCS``, else that many); Crazyflies get one worker per Crazyradio.
+    """
+    sims = [d.id for d in fleet.drones if isinstance(d, SimDrone)]
+    specs: list[WorkerSpec] = []
+    if sims:
+        k = (
+            min(len(sims), MAX_SIM_PROCS)
+            if sim_procs is None
+            else max(1, min(sim_procs, len(sims)))
+        )
+        size, extra = divmod(len(sims), k)  # as numpy.array_split: the first groups are longer
+        start = 0
+        for g in range(k):
+            stop = start + size + (1 if g < extra else 0)
+            group = tuple(sims[start:stop])
+            specs.append(WorkerSpec(sim_worker_name(group, k == 1), "sim", group))
+            start = stop
+    radios: dict[int | None, list[str]] = {}
+    for d in fleet.drones:
+        if isinstance(d, CrazyflieDrone):
+            radios.setdefault(radio_index(d.radio_uri), []).append(d.id)
+    for index, ids in radios.items():
+        specs.append(WorkerSpec(radio_worker_name(index), "radio", tuple(ids)))
+    return specs

@@ -1,8 +1,31 @@
-"""Shared pytest options: tests marked ``hardware`` run only with ``--hardware``."""
+"""Shared pytest set-up.
+
+- Tests never touch the user's law cache: the whole session (and every process it starts,
+  which inherits the environment) caches laws in a temporary directory, removed at the end;
+  a test that needs an empty cache sets ``STATION_CACHE_DIR`` itself.
+- Tests marked ``hardware`` run only with ``--hardware``.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import pytest
+
+_SESSION_CACHE: str | None = None
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    global _SESSION_CACHE
+    _SESSION_CACHE = tempfile.mkdtemp(prefix="station-test-cache-")
+    os.environ["STATION_CACHE_DIR"] = _SESSION_CACHE
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _SESSION_CACHE is not None:
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -19,7 +19,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
-from station.analysis.logs import RunLog, limits_of
+from station.analysis.logs import RunLog
+from station.analysis.summary import limits_of
 
 Array = npt.NDArray[np.float64]
 

@@ -27,7 +27,9 @@ AXES = ("x", "y", "z")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from station.analysis.logs import check, default_controller, load_log, summarize
+    from station.analysis.check import check, default_controller
+    from station.analysis.logs import load_log
+    from station.analysis.summary import summarize
 
     if args.rate is not None and not args.rate >= 0:
         raise ConfigError(f"--rate must be >= 0 (0: as fast as possible), got {args.rate}")
@@ -56,7 +58,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def _publish(log: Any, args: argparse.Namespace) -> dict[str, Any]:
     from station import messages
-    from station.analysis.logs import publish
+    from station.analysis.publish import publish
     from station.config import ZenohSettings
     from station.io.bus import ZenohBus
 
@@ -221,7 +223,8 @@ def cmd_regions(args: argparse.Namespace) -> int:
 
     if args.fleet or args.log:
         # the tracking laws a fleet's mission is flown with (problems built by the controller)
-        from station.analysis.logs import default_controller, load_log
+        from station.analysis.check import default_controller
+        from station.analysis.logs import load_log
         from station.config import load_fleet
 
         fleet = load_fleet(args.fleet) if args.fleet else load_log(args.log).fleet()

@@ -12,11 +12,12 @@ import argparse
 import json
 import time
 
-from station.control.tracking import AXES, SCENARIOS
+from station.analysis.scenarios import SCENARIOS
+from station.control.tracking import AXES
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from station.control.tracking import run_scenario
+    from station.analysis.scenarios import run_scenario
 
     res = run_scenario(
         args.scenario,

@@ -33,7 +33,7 @@ from station.io.bus import (
     zenoh_config_dict,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FLEET = "t"
 TIMEOUT_S = 5.0
 

@@ -22,7 +22,10 @@ import numpy as np
 import pytest
 
 from station import messages as m
+from station.analysis import check as checking
 from station.analysis import logs as replay
+from station.analysis import publish as publishing
+from station.analysis import summary
 from station.cli.main import main
 from station.io import mcap_read
 from station.io import recorder as rec
@@ -315,7 +318,7 @@ def airborne_refs(truth: Truth, drone: str) -> list:
 
 def test_summary_numbers_match_an_independent_computation(honest):
     path, truth = honest
-    s = replay.summarize(replay.load_log(path))
+    s = summary.summarize(replay.load_log(path))
     assert s["fleet"] == "replaytest" and s["drones"] == list(DRONES)
     assert s["truncated"] is False and s["end_reason"] == "complete"
     assert s["messages"] == truth.n_messages
@@ -376,10 +379,10 @@ def test_interpolation_and_log_time_base():
         sp_mode=[],
         modes=[],
     )
-    t, err = replay.tracking_error(d, "stamp")
+    t, err = summary.tracking_error(d, "stamp")
     assert (t - BASE_NS).tolist() == [5, 20]
     np.testing.assert_allclose(err, [[0.5, 1.0, 1.5], [2, 4, 6]], rtol=0, atol=1e-15)
-    t, err = replay.tracking_error(d, "log")
+    t, err = summary.tracking_error(d, "log")
     assert t.tolist() == [10, 25]
     np.testing.assert_allclose(err, [[0.5, 1.0, 1.5], [2, 4, 6]], rtol=0, atol=1e-15)
 
@@ -389,7 +392,7 @@ def test_interpolation_and_log_time_base():
 
 def test_check_passes_on_an_honest_log(honest):
     path, truth = honest
-    res = replay.check(replay.load_log(path), factory=controller)
+    res = checking.check(replay.load_log(path), factory=controller)
     assert res.ok, res.problems
     assert res.laws_ok
     # every setpoint of a controlled mode: both drones, all ticks after the 2 waiting ones
@@ -406,7 +409,7 @@ def test_check_fails_on_altered_setpoints(cache, tmp_path):
 
     path = tmp_path / "altered.mcap"
     write_log(path, tamper=tamper)
-    res = replay.check(replay.load_log(path), factory=controller)
+    res = checking.check(replay.load_log(path), factory=controller)
     assert not res.ok and res.laws_ok and res.exceed == 1
     assert res.worst["drone"] == "cf2" and res.worst["quantity"] == "roll"
     assert res.max_abs["roll"] == pytest.approx(1e-6, rel=1e-6)  # the alteration, found
@@ -416,7 +419,7 @@ def test_check_fails_on_altered_setpoints(cache, tmp_path):
 def test_check_fails_when_the_law_hashes_differ(cache, tmp_path):
     path = tmp_path / "otherlaw.mcap"
     write_log(path, 1.0, laws={"x": "0" * 16, "y": "1" * 16, "z": "2" * 16})
-    res = replay.check(replay.load_log(path), factory=controller)
+    res = checking.check(replay.load_log(path), factory=controller)
     assert not res.ok and not res.laws_ok and res.exceed == 0
     assert any("law hashes differ" in p for p in res.problems)
 
@@ -431,7 +434,7 @@ def test_check_skips_dead_reckoned_setpoints_it_cannot_reproduce(cache, tmp_path
     path = tmp_path / "dead.mcap"
     truth = write_log(path, worker_dies=True)
     assert truth.dead_reckoned >= 3
-    res = replay.check(replay.load_log(path), factory=controller)
+    res = checking.check(replay.load_log(path), factory=controller)
     assert res.ok, res.problems
     assert res.skipped == truth.dead_reckoned and res.explicit == 0
     assert any("dead-reckoned" in n for n in res.notes) and not res.problems
@@ -443,7 +446,7 @@ def test_check_with_recorded_inputs_reproduces_dead_reckoned_setpoints(
 ):
     path = tmp_path / "inputs.mcap"
     truth = write_log(path, worker_dies=True, inputs=True)
-    res = replay.check(replay.load_log(path), factory=controller)
+    res = checking.check(replay.load_log(path), factory=controller)
     assert res.ok, res.problems
     assert res.skipped == 0 and res.compared == res.explicit == 2 * (truth.ticks - 2)
     assert max(res.max_abs.values()) == 0.0
@@ -454,7 +457,7 @@ def test_check_with_recorded_inputs_reproduces_dead_reckoned_setpoints(
         return sp
 
     write_log(path, worker_dies=True, inputs=True, tamper=tamper)
-    res = replay.check(replay.load_log(path), factory=controller)
+    res = checking.check(replay.load_log(path), factory=controller)
     assert not res.ok and res.exceed == 1 and res.worst["quantity"] == "thrust"
 
 
@@ -468,7 +471,7 @@ def test_truncated_log_is_summarized_and_says_where_it_ends(cache, tmp_path):
     data = full.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.6)])  # mid-chunk, summary and footer gone
     log = replay.load_log(cut)
-    s = replay.summarize(log)
+    s = summary.summarize(log)
     assert s["truncated"] is True and s["end_reason"] != "complete"
     assert 0 < s["messages"] < truth.n_messages
     assert truth.first_log_ns < s["last_message_ns"] < truth.last_log_ns
@@ -476,7 +479,7 @@ def test_truncated_log_is_summarized_and_says_where_it_ends(cache, tmp_path):
     # what is there is analysed: the drones, their error and their inputs
     assert s["drones"] == list(DRONES)
     assert all(s["per_drone"][d]["samples"] > 5 for d in DRONES)
-    assert replay.check(log, factory=controller).ok  # the complete records re-run exactly
+    assert checking.check(log, factory=controller).ok  # the complete records re-run exactly
     # the CLI says so, in text and JSON
     r = run_cli(["replay", str(cut)])
     assert r.returncode == 0, r.stderr
@@ -577,10 +580,10 @@ def test_publish_delivers_to_a_zenoh_subscriber(honest, capsys):
 
 
 def test_wire_keys():
-    assert replay.wire_key("f", "/cf1/state") == "swarm/f/cf1/state"
-    assert replay.wire_key("f", "/cf1/pose") == "swarm/f/cf1/pose"
-    assert replay.wire_key("f", "/station/tick") == "swarm/f/@station/tick"
-    assert replay.wire_key("f", "/odd topic/x") == "swarm/f/@replay/_/x"
+    assert publishing.wire_key("f", "/cf1/state") == "swarm/f/cf1/state"
+    assert publishing.wire_key("f", "/cf1/pose") == "swarm/f/cf1/pose"
+    assert publishing.wire_key("f", "/station/tick") == "swarm/f/@station/tick"
+    assert publishing.wire_key("f", "/odd topic/x") == "swarm/f/@replay/_/x"
 
 
 # --- a real short simulated run ------------------------------------------------------------
@@ -667,7 +670,7 @@ def test_real_run_summary_and_check(sim_log):
     c = s["check"]
     n_air = sum(1 for t, _, o in msgs if t.endswith("/setpoint") and o["mode"] in airborne)
     assert c["ok"] and c["laws_ok"] and c["compared"] == n_air and c["unmatched"] == 0
-    assert max(c["max_abs"].values()) <= replay.CHECK_ATOL
+    assert max(c["max_abs"].values()) <= checking.CHECK_ATOL
     assert s["ticks"]["count"] >= 25 and s["malformed"]["total"] == 0
     # what the run printed at its end: the same drones, ticks and overruns
     printed = (sim_log.parent.parent / "printed.txt").read_text()
@@ -721,8 +724,8 @@ def test_real_run_cut_short(sim_log, tmp_path):
     cut = tmp_path / "cut.mcap"
     data = sim_log.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    full = replay.summarize(replay.load_log(sim_log))
-    s = replay.summarize(replay.load_log(cut))
+    full = summary.summarize(replay.load_log(sim_log))
+    s = summary.summarize(replay.load_log(cut))
     assert s["truncated"] and not full["truncated"]
     assert 0 < s["messages"] < full["messages"]
     assert s["last_message_ns"] < full["last_message_ns"]
@@ -747,5 +750,5 @@ def test_recover_round_trip(honest, tmp_path):
     fixed = tmp_path / "fixed.mcap"
     report = mcap_read.recover(path, fixed)
     assert report.messages == truth.n_messages and not report.truncated
-    a, b = (replay.summarize(replay.load_log(p)) for p in (path, fixed))
+    a, b = (summary.summarize(replay.load_log(p)) for p in (path, fixed))
     assert a["per_drone"] == b["per_drone"] and a["ticks"] == b["ticks"]

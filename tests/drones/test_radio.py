@@ -19,15 +19,13 @@ import yaml
 from cflib.crazyflie.commander import Commander
 from cflib.utils.callbacks import Caller
 
+from drones.cflib_link import CrazyflieConnection, LinkError
 from drones.radio import (
     UNLOCK,
     CflibSetpoint,
-    CrazyflieConnection,
     DroneLink,
-    LinkError,
     RadioDrone,
     RadioWorker,
-    radio_index,
     setpoint_to_cflib,
 )
 from drones.thrust import PWM_MAX, PWM_MIN, ThrustModel
@@ -46,6 +44,7 @@ from station.messages import (
     status_key,
     worker_alive_key,
 )
+from station.topology import radio_index
 
 MS = 1_000_000  # ns
 MODEL = ThrustModel(mass_kg=0.032, hover_pwm=42000)
@@ -431,7 +430,7 @@ def test_cflib_setpoint_is_a_plain_value():
 
 @pytest.mark.integration
 def test_radio_process_without_a_radio_reports_lost_links_and_exits_cleanly(tmp_path):
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

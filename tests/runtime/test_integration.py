@@ -41,7 +41,7 @@ from station.messages import (
 
 pytestmark = pytest.mark.integration
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DRONES = ("cf1", "cf2", "cf3", "cf4")
 START = ([0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [-0.3, 0.0, 0.0], [0.0, -0.3, 0.0])
 

@@ -6,14 +6,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from station.analysis.scenarios import SCENARIOS, run_scenario, scenario_reference
 from station.control.flat import InputLimits, in_U, vc_tilde_halfspaces
-from station.control.tracking import (
-    AXES,
-    SCENARIOS,
-    TrackingController,
-    run_scenario,
-    scenario_reference,
-)
+from station.control.tracking import AXES, TrackingController
 from station.errors import InfeasibleError
 from trajectories import TrackingBox, circle, pontryagin_difference, setpoint, vref_box
 

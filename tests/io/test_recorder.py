@@ -22,7 +22,7 @@ from station.errors import StationError
 from station.io import mcap_read
 from station.io import recorder as rec
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 10.0
 METADATA = {"fleet": {"text": "name: t\ndrones: []\n"}, "laws": {"cf1": "sha256:abc"}}
 

@@ -52,7 +52,7 @@ from station.runtime.runner import StationRunner
 from station.runtime.workers import worker_argv
 from station.topology import WorkerSpec, plan_workers
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TS = 0.1
 
 

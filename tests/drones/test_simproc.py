@@ -31,7 +31,7 @@ from station.messages import (
     worker_alive_key,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 MS = 1_000_000
 
 

@@ -1,0 +1,91 @@
+"""Republishing a run log on Zenoh with its original timing (``station replay --publish``)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from station import messages
+from station.analysis.logs import NAME_RE, RunLog, split_topic
+
+# --- republishing -----------------------------------------------------------------------------
+
+
+def wire_key(fleet: str, topic: str) -> str:
+    """The Zenoh key a recorded topic is republished on.
+
+    ``/<drone>/state`` and ``/<drone>/setpoint`` go to their wire keys
+    (``swarm/<fleet>/<drone>/state``...); the other per-drone topics to
+    ``swarm/<fleet>/<drone>/<leaf>``; station topics (``/station/tick``) to
+    ``swarm/<fleet>/@station/<leaf>``; anything else under ``swarm/<fleet>/@replay/...``.
+    """
+    split = split_topic(topic)
+    prefix = messages.fleet_prefix(fleet)
+    if split is not None:
+        return f"{prefix}/{split[0]}/{split[1]}"
+    parts = [p for p in topic.split("/") if p]
+    if len(parts) == 2 and parts[0] == "station":
+        return f"{prefix}/@station/{parts[1]}"
+    safe = "/".join(p if NAME_RE.fullmatch(p) else "_" for p in parts) or "_"
+    return f"{prefix}/@replay/{safe}"
+
+
+@dataclass(frozen=True)
+class PublishReport:
+    published: int
+    keys: int
+    duration_s: float
+    stopped: bool
+
+
+def publish(
+    log: RunLog,
+    bus: Any,
+    fleet: str,
+    rate: float = 1.0,
+    *,
+    topics: Callable[[str], bool] | None = None,
+    stop: threading.Event | None = None,
+    on_message: Callable[[int, str], None] | None = None,
+) -> PublishReport:
+    """Put every recorded message on ``bus`` with its original timing scaled by ``1 / rate``.
+
+    Parameters
+    ----------
+    log : the log.  bus : a ``station.io.bus.Bus`` (e.g. ``ZenohBus``).
+    fleet : the key namespace (``swarm/<fleet>/...``).
+    rate : speed-up (2.0: twice as fast); ``math.inf`` publishes as fast as possible.
+    topics : a filter on the recorded topic names.  stop : set it to stop early.
+    on_message : called with (index, key) after each put.
+
+    Message ``i`` is put at ``t_start + (log_ns[i] - log_ns[0]) / rate`` on absolute deadlines
+    (``time.monotonic_ns``), so a slow put never accumulates as drift.
+    """
+    if not rate > 0:
+        raise ValueError(f"rate must be > 0, got {rate}")
+    stop = stop or threading.Event()
+    rows = [r for r in log.raw if topics is None or topics(r[1])]
+    keys: dict[str, str] = {}
+    t_start = time.monotonic_ns()
+    n = 0
+    base = rows[0][0] if rows else 0
+    for log_ns, topic, payload in rows:
+        if math.isfinite(rate):
+            due = t_start + int((log_ns - base) / rate)
+            delay = due - time.monotonic_ns()
+            if delay > 0 and stop.wait(delay * 1e-9):
+                break
+        if stop.is_set():
+            break
+        key = keys.get(topic)
+        if key is None:
+            key = keys[topic] = wire_key(fleet, topic)
+        bus.publish(key, payload)
+        if on_message is not None:
+            on_message(n, key)
+        n += 1
+    return PublishReport(n, len(keys), (time.monotonic_ns() - t_start) * 1e-9, stop.is_set())

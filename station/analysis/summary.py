@@ -1,0 +1,276 @@
+"""Summary statistics of a run log: tracking error, input use, modes, faults, ticks.
+
+    summary = summarize(load_log(path))     # JSON-ready dict (``station replay``)
+
+Matching by time. The tracking error of a drone is measured at each of its reference samples:
+the state position is interpolated linearly (per axis) at the reference's ``stamp_ns`` between
+the two state samples around it (by the states' ``stamp_ns``); references outside the span of
+the states are not counted. When the two clocks do not overlap at all (a state source stamping
+with another clock), the receive times (MCAP log times, the recorder's clock) are used instead;
+``time_base`` in the summary says which.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from station.analysis.logs import (
+    CONTROLLED_MODES,
+    FAULT_MODES,
+    Array,
+    DroneLog,
+    IntArray,
+    ModeChange,
+    RunLog,
+    TickLog,
+    seconds,
+)
+from station.control.flat import G_MPS2
+from station.errors import ConfigError
+
+# --- analysis ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Input limits the run's setpoints are measured against (from the recorded fleet)."""
+
+    tmax_mps2: float
+    eps_max_rad: float
+    source: str  # "fleet" or "paper defaults (no valid fleet record)"
+
+
+def limits_of(log: RunLog) -> Limits:
+    """Tmax = tmax_g * g and eps_max of the recorded fleet, else the paper's values."""
+    try:
+        ctrl = log.fleet().controller
+        return Limits(ctrl.tmax_g * G_MPS2, ctrl.eps_max_rad, "fleet")
+    except ConfigError:
+        return Limits(1.45 * G_MPS2, 0.1745, "paper defaults (no valid fleet record)")
+
+
+def tracking_error(
+    d: DroneLog, time_base: str = "stamp", airborne_only: bool = True
+) -> tuple[IntArray, Array]:
+    """Position minus reference at each reference sample inside the states' time span.
+
+    Parameters
+    ----------
+    d : one drone's log.
+    time_base : "stamp" (the messages' ``stamp_ns``) or "log" (MCAP log times).
+    airborne_only : leave out the references of ticks whose setpoint (same ``stamp_ns``) has
+        a motors-off mode: the station records the drone's own position as its reference
+        then, which would count zeros.
+
+    Returns
+    -------
+    t_ns : (m,) the reference times used.  err_m : (m, 3) state position (interpolated
+    linearly per axis at t_ns) minus reference position.
+    """
+    if time_base == "stamp":
+        ts, tr = d.state_t_ns, d.ref_t_ns
+    elif time_base == "log":
+        ts, tr = d.state_log_ns, d.ref_log_ns
+    else:
+        raise ValueError(f"time_base must be 'stamp' or 'log', got {time_base!r}")
+    if len(ts) == 0 or len(tr) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    s_order, r_order = np.argsort(ts, kind="stable"), np.argsort(tr, kind="stable")
+    ts, pos = ts[s_order], d.state_pos_m[s_order]
+    tr, ref = tr[r_order], d.ref_pos_m[r_order]
+    inside = (tr >= ts[0]) & (tr <= ts[-1])
+    if airborne_only:
+        off = [
+            int(t) for t, m in zip(d.sp_t_ns, d.sp_mode, strict=True) if m not in CONTROLLED_MODES
+        ]
+        if off:
+            inside &= ~np.isin(d.ref_t_ns[r_order], off)
+    t = tr[inside]
+    # offsets from the first state: ns since the epoch (~1.7e18) lose bits as float64
+    x, xq = (ts - ts[0]).astype(float), (t - ts[0]).astype(float)
+    p = np.column_stack([np.interp(xq, x, pos[:, k]) for k in range(3)])
+    return t, p - ref[inside]
+
+
+def _time_base(log: RunLog) -> str:
+    """'stamp' when every drone's state and reference stamps overlap, else 'log'."""
+    for d in log.drones.values():
+        if len(d.state_t_ns) and len(d.ref_t_ns):
+            lo = max(d.state_t_ns[0], d.ref_t_ns[0])
+            hi = min(d.state_t_ns[-1], d.ref_t_ns[-1])
+            if lo > hi:
+                return "log"
+    return "stamp"
+
+
+def mode_changes(d: DroneLog) -> list[ModeChange]:
+    """The drone's mode records; without any, the changes of the setpoints' ``mode`` field."""
+    if d.modes:
+        return list(d.modes)
+    out: list[ModeChange] = []
+    prev = None
+    for t, mode in zip(d.sp_t_ns, d.sp_mode, strict=True):
+        if mode != prev:
+            out.append(ModeChange(d.drone, int(t), mode, "(from setpoints)"))
+            prev = mode
+    return out
+
+
+def summarize(log: RunLog) -> dict[str, Any]:
+    """The run in one JSON-ready dict (times in s from the first message, errors in m).
+
+    Keys: path, fleet, drones, start_ns, duration_s, last_message_s, truncated, end_reason,
+    messages, topics, malformed, time_base, limits, per_drone (rms_m per axis, samples,
+    max_abs_m, input use as fractions of the limits with their times, modes), faults, ticks.
+    """
+    t0 = log.first_log_ns
+    lim = limits_of(log)
+    base = _time_base(log)
+    per_drone: dict[str, Any] = {}
+    faults: list[dict[str, Any]] = []
+    for name, d in log.drones.items():
+        t_err, err = tracking_error(d, base)
+        rms = np.sqrt(np.mean(err**2, axis=0)) if len(err) else np.full(3, np.nan)
+        use = _input_use(d, lim, t0)
+        changes = mode_changes(d)
+        modes = [{"t_s": seconds(c.t_ns, t0), "mode": c.mode, "reason": c.reason} for c in changes]
+        for c in changes:
+            if c.mode in FAULT_MODES:
+                faults.append(
+                    {"drone": name, "t_s": seconds(c.t_ns, t0), "mode": c.mode, "reason": c.reason}
+                )
+        for t_ns, link, detail in d.links:
+            if link == "lost":
+                faults.append(
+                    {
+                        "drone": name,
+                        "t_s": seconds(t_ns, t0),
+                        "mode": "link lost",
+                        "reason": detail,
+                    }
+                )
+        per_drone[name] = {
+            "rms_m": {a: _num(rms[i]) for i, a in enumerate("xyz")},
+            "max_abs_m": {
+                a: _num(np.abs(err[:, i]).max() if len(err) else np.nan)
+                for i, a in enumerate("xyz")
+            },
+            "samples": int(len(err)),
+            "states": int(len(d.state_t_ns)),
+            "references": int(len(d.ref_t_ns)),
+            "setpoints": int(len(d.sp_t_ns)),
+            "input_use": use,
+            "modes": modes,
+            "worker": _worker(d),
+            "links": [
+                {"t_s": seconds(t, t0), "link": link, "detail": detail}
+                for t, link, detail in d.links
+            ],
+        }
+    faults.sort(key=lambda f: f["t_s"])
+    fleet_name = None
+    try:
+        fleet_name = log.fleet().name
+    except ConfigError:
+        pass
+    return {
+        "path": log.path,
+        "fleet": fleet_name,
+        "drones": list(log.drones),
+        "start_ns": t0,
+        "duration_s": seconds(log.last_log_ns, t0),
+        "last_message_s": seconds(log.last_log_ns, t0),
+        "last_message_ns": log.last_log_ns,
+        "truncated": log.truncated,
+        "end_reason": log.end_reason,
+        "messages": log.n_messages,
+        "topics": dict(sorted(log.topic_counts.items())),
+        "malformed": {
+            "total": sum(log.malformed.values()),
+            "by_topic": dict(log.malformed),
+            "examples": list(log.malformed_examples),
+        },
+        "laws": dict(log.laws),
+        "time_base": base,
+        "limits": {
+            "tmax_mps2": lim.tmax_mps2,
+            "eps_max_rad": lim.eps_max_rad,
+            "source": lim.source,
+        },
+        "per_drone": per_drone,
+        "faults": faults,
+        "ticks": _tick_summary(log.ticks, t0),
+    }
+
+
+_COUNTER_RE = re.compile(r"\b([a-z_]+)=(\d+)\b")
+
+
+def _worker(d: DroneLog) -> dict[str, Any] | None:
+    """The drone worker's own counters (``dropped=3 overruns=0`` in its last Status detail:
+    setpoints it dropped as malformed, its overruns), its last link state and battery."""
+    if d.last_status is None:
+        return None
+    _, link, detail, battery = d.last_status
+    counters = {k: int(v) for k, v in _COUNTER_RE.findall(detail)}
+    return {"link": link, "battery_v": battery, "counters": counters, "detail": detail}
+
+
+def _num(x: float | np.floating) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _input_use(d: DroneLog, lim: Limits, t0: int) -> dict[str, Any]:
+    """Largest thrust / Tmax, |roll| / eps_max, |pitch| / eps_max over the setpoints."""
+    out: dict[str, Any] = {}
+    if len(d.sp_u) == 0:
+        return {k: None for k in ("thrust", "roll", "pitch")}
+    frac = np.column_stack([d.sp_u[:, 0] / lim.tmax_mps2, np.abs(d.sp_u[:, 1:]) / lim.eps_max_rad])
+    for i, k in enumerate(("thrust", "roll", "pitch")):
+        j = int(np.argmax(frac[:, i]))
+        out[k] = {
+            "max": float(frac[j, i]),
+            "t_s": seconds(d.sp_t_ns[j], t0),
+            "value": float(d.sp_u[j, i]),
+        }
+    return out
+
+
+def _tick_summary(ticks: TickLog, t0: int) -> dict[str, Any]:
+    n = len(ticks.t_ns)
+    if n == 0:
+        return {"count": 0}
+    gaps = np.diff(ticks.seq)
+    out: dict[str, Any] = {
+        "count": n,
+        "overruns": int(max(ticks.overruns_total.max(), ticks.overrun.sum())),
+        "overrun_ticks": int(ticks.overrun.sum()),
+        "missed_seq": int(np.maximum(gaps - 1, 0).sum()) if n > 1 else 0,
+        "compute_ms": {
+            "mean": float(ticks.compute_ms.mean()),
+            "p99": float(np.percentile(ticks.compute_ms, 99)),
+            "max": float(ticks.compute_ms.max()),
+        },
+        "max_period_s": float(np.diff(ticks.t_ns).max() * 1e-9) if n > 1 else None,
+        "first_s": seconds(ticks.t_ns[0], t0),
+        "last_s": seconds(ticks.t_ns[-1], t0),
+    }
+    # Diagnostic counters the station may add to its ticks (dropped, malformed, stale...):
+    # numbers are reported by their last value (totals) and their largest.
+    diag = {}
+    for k, values in ticks.extra.items():
+        nums = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        if nums:
+            diag[k] = {"last": nums[-1], "max": max(nums)}
+        elif values and all(isinstance(v, Mapping) for v in values):
+            diag[k] = {"last": values[-1]}
+    if diag:
+        out["diagnostics"] = diag
+    return out

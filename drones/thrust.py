@@ -81,7 +81,7 @@ class ThrustModel:
         if not np.all(np.isfinite(t)):
             raise ValueError(f"pwm_from_thrust: thrust must be finite, got {thrust_mps2!r}")
         pwm = np.rint(t * np.asarray(self.hover_pwm, dtype=float) / G_MPS2)
-        return np.clip(pwm, PWM_MIN, PWM_MAX).astype(np.int64)
+        return np.asarray(np.clip(pwm, PWM_MIN, PWM_MAX), dtype=np.int64)
 
     def thrust_from_pwm(self, pwm: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Normalized thrust (m/s^2) produced by a PWM command (the model's inverse).
@@ -95,8 +95,11 @@ class ThrustModel:
         (n,) float thrust in m/s^2, broadcast against hover_pwm.
         """
         p = np.asarray(pwm, dtype=float)
-        return G_MPS2 * p / np.asarray(self.hover_pwm, dtype=float)
+        return np.asarray(G_MPS2 * p / np.asarray(self.hover_pwm, dtype=float), dtype=float)
 
     def force_n(self, thrust_mps2: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Collective thrust force (N) for a normalized thrust (m/s^2)."""
-        return np.asarray(self.mass_kg, dtype=float) * np.asarray(thrust_mps2, dtype=float)
+        return np.asarray(
+            np.asarray(self.mass_kg, dtype=float) * np.asarray(thrust_mps2, dtype=float),
+            dtype=float,
+        )

@@ -65,7 +65,9 @@ class TrackingBox:
     def contains(self, d_v: npt.ArrayLike, tol: float = 0.0) -> npt.NDArray[np.bool_]:
         """Membership; d_v (n, 3) m/s^2, returns (n,) bool."""
         d = np.atleast_2d(np.asarray(d_v, dtype=float))
-        return np.all((d >= self.lo_mps2 - tol) & (d <= self.hi_mps2 + tol), axis=1)
+        return np.asarray(
+            np.all((d >= self.lo_mps2 - tol) & (d <= self.hi_mps2 + tol), axis=1), dtype=bool
+        )
 
 
 # --- sampling the reference -------------------------------------------------------------------

@@ -304,7 +304,7 @@ def square_offsets(side_m: float, n_drones: int = 4) -> Array:
     arc = 4.0 * np.arange(n_drones) / n_drones  # in units of sides
     k = np.floor(arc).astype(int)
     frac = (arc - k)[:, None]
-    return corners[k] + frac * (corners[(k + 1) % 4] - corners[k])
+    return np.asarray(corners[k] + frac * (corners[(k + 1) % 4] - corners[k]), dtype=float)
 
 
 def _rounded_square(side_m: float, ctrl_per_side: int = 4) -> BSpline:
@@ -368,7 +368,7 @@ def square_formation(
         rs = _rounded_square(size)
 
         def centre(phi: Array) -> Array:
-            return c + rs(np.mod(sign * phi / (2.0 * np.pi), 1.0))
+            return np.asarray(c + rs(np.mod(sign * phi / (2.0 * np.pi), 1.0)), dtype=float)
 
     else:
         raise ConfigError(f"path must be 'circle' or 'rounded_square', got {path!r}")

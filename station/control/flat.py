@@ -84,12 +84,13 @@ def inverse_map(v: npt.ArrayLike, yaw_rad: npt.ArrayLike, g_mps2: float = G_MPS2
 def in_U(u: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray[np.bool_]:
     """Membership in U (spec eq. 3). u: (n, 3). Returns (n,) bool."""
     u = np.atleast_2d(np.asarray(u, dtype=float))
-    return (
+    inside: npt.NDArray[np.bool_] = (
         (u[:, 0] >= -tol)
         & (u[:, 0] <= limits.tmax_mps2 + tol)
         & (np.abs(u[:, 1]) <= limits.eps_max_rad + tol)
         & (np.abs(u[:, 2]) <= limits.eps_max_rad + tol)
     )
+    return inside
 
 
 def in_Vc(v: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray[np.bool_]:
@@ -97,11 +98,12 @@ def in_Vc(v: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArra
     v = np.atleast_2d(np.asarray(v, dtype=float))
     vz = v[:, 2] + limits.g_mps2
     r2 = v[:, 0] ** 2 + v[:, 1] ** 2
-    return (
+    inside: npt.NDArray[np.bool_] = (
         (r2 + vz**2 <= limits.tmax_mps2**2 + tol)
         & (r2 <= vz**2 * np.tan(limits.eps_max_rad) ** 2 + tol)
         & (vz >= -tol)
     )
+    return inside
 
 
 def vc_tilde_vertices(limits: InputLimits, l1: int = 5, l2: int = 2) -> Array:

@@ -19,6 +19,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -94,7 +95,7 @@ class AxisProblem:
         )
 
     # ---- identity -------------------------------------------------------------------------
-    def params(self) -> dict:
+    def params(self) -> dict[str, Any]:
         """The parameters that define the problem (JSON-ready)."""
         d = asdict(self)
         d["q"] = list(self.q)
@@ -121,7 +122,9 @@ class AxisProblem:
     @cached_property
     def P(self) -> Array:
         """(2, 2) solution of the discrete algebraic Riccati equation of (A, B, Q, R)."""
-        return solve_discrete_are(self.A, self.B, self.Q, np.array([[self.r]]))
+        return np.asarray(
+            solve_discrete_are(self.A, self.B, self.Q, np.array([[self.r]])), dtype=float
+        )
 
     @cached_property
     def K(self) -> Array:

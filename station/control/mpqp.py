@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -349,7 +350,7 @@ def _relabel(verts: Array, lab: IntArray, parent: Region) -> IntArray:
     return out
 
 
-def _edge_groups(regions: list[Region]) -> tuple[list[tuple], list[list[int]]]:
+def _edge_groups(regions: list[Region]) -> tuple[list[tuple[Any, ...]], list[list[int]]]:
     """All edges, grouped by the line they lie on (collinear within 1e-7)."""
     edges = []
     for j, r in enumerate(regions):
@@ -381,7 +382,9 @@ def _edge_groups(regions: list[Region]) -> tuple[list[tuple], list[list[int]]]:
     return edges, groups
 
 
-def _overlaps(edges: list[tuple], a_i: int, grp: list[int]) -> list[tuple[int, float, float]]:
+def _overlaps(
+    edges: list[tuple[Any, ...]], a_i: int, grp: list[int]
+) -> list[tuple[int, float, float]]:
     """Neighbours of edge a_i along its line: (region, start, end) in its own arc length."""
     j, _, p0, p1, n, _ = edges[a_i]
     d = p1 - p0

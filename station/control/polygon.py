@@ -136,7 +136,7 @@ def edge_halfplanes(verts: Array) -> tuple[Array, Array]:
 
 def contains(a: Array, b: Array, points: Array, tol: float = 1e-9) -> npt.NDArray[np.bool_]:
     """Which of points (n, 2) satisfy every row of ``a x <= b + tol``."""
-    return np.all(points @ a.T <= b + tol, axis=1)
+    return np.asarray(np.all(points @ a.T <= b + tol, axis=1), dtype=bool)
 
 
 def intersection_area(p: Array, q: Array) -> float:

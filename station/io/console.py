@@ -8,8 +8,10 @@ from typing import IO, Protocol
 
 
 class _Problem(Protocol):
-    axis: str
-    horizon: int
+    @property
+    def axis(self) -> str: ...
+    @property
+    def horizon(self) -> int: ...
 
 
 class Console:

@@ -245,7 +245,7 @@ def axis_durations(
     """
     d = np.abs(np.asarray(dist_m, dtype=float))
     v = np.abs(np.asarray(v0_mps, dtype=float))
-    return np.maximum.reduce(
+    durations: Array = np.maximum.reduce(
         [
             _PEAK_VEL * d / speed_mps,
             np.sqrt(_PEAK_ACC * d / accel_mps2),
@@ -253,6 +253,7 @@ def axis_durations(
             np.full(d.shape, float(min_duration_s)),
         ]
     )
+    return durations
 
 
 def own_reference(state: ModeState, t_s: float) -> tuple[Array, Array, Array]:

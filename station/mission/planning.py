@@ -80,8 +80,9 @@ def _trajectory(fleet: Fleet, start_m: Array) -> Reference:
             ccw=t.direction == "ccw", spin_s=t.spin_s,
         )  # fmt: skip
     if t.shape == "setpoint":
+        by_drone = t.targets_m or {}  # the fleet file has one of target_m, targets_m
         target = np.array(
-            [t.target_m] if t.target_m is not None else [t.targets_m[i] for i in ids], dtype=float
+            [t.target_m] if t.target_m is not None else [by_drone[i] for i in ids], dtype=float
         )
         go = setpoint(start_m, target)
         return concatenate([go, hold(target, t.hold_s)])
@@ -89,13 +90,14 @@ def _trajectory(fleet: Fleet, start_m: Array) -> Reference:
         if t.points_m is not None:
             pts = np.array([t.points_m], dtype=float)
         else:
-            counts = {i: len(t.points_by_drone_m[i]) for i in ids}
+            points = t.points_by_drone_m or {}  # the fleet file has one of the two
+            counts = {i: len(points[i]) for i in ids}
             if len(set(counts.values())) > 1:
                 raise ConfigError(
                     f"points_by_drone_m: every drone needs the same number of waypoints "
                     f"(they share the knots), got {counts}"
                 )
-            pts = np.array([t.points_by_drone_m[i] for i in ids], dtype=float)
+            pts = np.array([points[i] for i in ids], dtype=float)
         return waypoints(pts, max_speed_mps=t.speed_mps)
     raise ConfigError(f"shape: unknown trajectory shape {t.shape!r}")
 

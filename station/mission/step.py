@@ -207,7 +207,7 @@ class StepResult:
 def _outside(pos: Array, config: StepConfig) -> BoolArray:
     lo = np.asarray(config.ws_lo_m) - config.ws_tol_m
     hi = np.asarray(config.ws_hi_m) + config.ws_tol_m
-    return np.any((pos < lo) | (pos > hi), axis=1)
+    return np.asarray(np.any((pos < lo) | (pos > hi), axis=1), dtype=bool)
 
 
 def _why(

@@ -153,7 +153,7 @@ class CommandInbox:
 
     def take(self) -> list[tuple[ModeCommand, bytes, Command, str]]:
         """Every valid command queued: (command for the mode machine, payload, message, source)."""
-        out = []
+        out: list[tuple[ModeCommand, bytes, Command, str]] = []
         while True:
             try:
                 payload, source = self._queue.get_nowait()
@@ -189,7 +189,7 @@ class StatusInbox:
 
     def take(self) -> list[tuple[int, bytes, Status, int]]:
         """(drone index, payload, message, wall time received) of every valid status."""
-        out = []
+        out: list[tuple[int, bytes, Status, int]] = []
         while True:
             try:
                 key, payload, wall = self._queue.get_nowait()

@@ -244,9 +244,9 @@ class StationRunner:
     def _take_inputs(self, now_ns: int, wall_ns: int) -> tuple[list[Fresh], list[ModeCommand]]:
         """States, liveliness, status and commands since the last tick (status, commands logged)."""
         self.intake.workers.take()
-        for i, payload, msg, wall in self.intake.status.take():
+        for i, payload, status, wall in self.intake.status.take():
             if self.records is not None:
-                self.records.add(f"/{self.ids[i]}/status", payload, wall, "Status", msg.stamp_ns)
+                self.records.add(f"/{self.ids[i]}/status", payload, wall, "Status", status.stamp_ns)
         fresh = self.intake.states.take(now_ns)
         commands = []
         for cmd, payload, msg, source in self.intake.commands.take():

@@ -180,7 +180,7 @@ class SimWorker:
             logger.warning("dropped %d setpoint(s) so far; latest: %s", self.dropped, why)
         return False
 
-    def _due_commands(self, now_ns: int) -> list[Commands]:
+    def due_commands(self, now_ns: int) -> list[Commands]:
         """Setpoints due by now as SimFleet deliveries: unlocks first, then the setpoints."""
         n = self.sim.n
         due: dict[int, tuple[float, float, float, float]] = {}
@@ -257,7 +257,7 @@ class SimWorker:
                 now = time.monotonic_ns()
                 for key, payload in latest.take().items():
                     self.accept(key, payload, now)
-                for c in self._due_commands(now):
+                for c in self.due_commands(now):
                     self.sim.deliver(c)
                 # simulated time follows the deadline grid, i.e. the wall clock
                 dt_s = (deadlines.next_ns - t0) / 1e9 - self.sim.t_s

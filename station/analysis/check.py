@@ -224,6 +224,46 @@ def _laws_agree(recorded: Mapping[str, str], rebuilt: Mapping[str, str]) -> bool
     return bool(recorded) and all(str(recorded.get(k)) == v for k, v in rebuilt.items())
 
 
+def _law_verdict(log: RunLog, ctrl: Any) -> tuple[bool, dict[str, str], list[str], list[str]]:
+    """Do the rebuilt laws equal the recorded ones? (ok, rebuilt keys, problems, notes)."""
+    problems: list[str] = []
+    notes: list[str] = []
+    rebuilt = _law_keys(ctrl)
+    digests = _law_digests(ctrl)
+    laws_ok = _laws_agree(log.laws, rebuilt) and all(
+        log.laws[k] == v for k, v in digests.items() if k in log.laws
+    )
+    rebuilt = {**rebuilt, **digests}
+    if not log.laws:
+        problems.append("the log has no 'laws' metadata record: cannot confirm the law")
+    elif not laws_ok:
+        problems.append(f"law hashes differ: recorded {log.laws}, rebuilt {rebuilt}")
+    if laws_ok and not any(k in log.laws for k in digests):
+        notes.append(
+            "the log records problem hashes only: a law synthesized differently for the same "
+            "problem would pass the hash check (the setpoint comparison still catches it)"
+        )
+    return laws_ok, rebuilt, problems, notes
+
+
+def _rerun(ctrl: Any, inp: TickInputs) -> tuple[Array, Array]:
+    """The controller stepped once per recorded tick, in time order: (u (k, 3), v (k, 3))."""
+    k = len(inp.index)
+    new_u, new_v = np.zeros((k, 3)), np.zeros((k, 3))
+    order = np.argsort(inp.tick_ns, kind="stable")
+    _, starts = np.unique(inp.tick_ns[order], return_index=True)
+    bounds = [*starts.tolist(), k]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        sel = order[a:b]
+        out = ctrl.step(
+            inp.pos_m[sel], inp.vel_mps[sel], inp.yaw_rad[sel],
+            inp.ref_pos_m[sel], inp.ref_vel_mps[sel], inp.ref_acc_mps2[sel],
+        )  # fmt: skip
+        new_u[sel] = np.asarray(out.u, dtype=float).reshape(-1, 3)
+        new_v[sel] = np.asarray(out.v_mps2, dtype=float).reshape(-1, 3)
+    return new_u, new_v
+
+
 def check(
     log: RunLog,
     factory: ControllerFactory | None = None,
@@ -240,25 +280,9 @@ def check(
     ConfigError
         The log holds no valid fleet file.
     """
-    problems: list[str] = []
     fleet = log.fleet()
     ctrl = (factory or default_controller)(fleet, list(log.drones))
-    rebuilt = _law_keys(ctrl)
-    digests = _law_digests(ctrl)
-    laws_ok = _laws_agree(log.laws, rebuilt) and all(
-        log.laws[k] == v for k, v in digests.items() if k in log.laws
-    )
-    rebuilt = {**rebuilt, **digests}
-    if not log.laws:
-        problems.append("the log has no 'laws' metadata record: cannot confirm the law")
-    elif not laws_ok:
-        problems.append(f"law hashes differ: recorded {log.laws}, rebuilt {rebuilt}")
-    notes: list[str] = []
-    if laws_ok and not any(k in log.laws for k in digests):
-        notes.append(
-            "the log records problem hashes only: a law synthesized differently for the same "
-            "problem would pass the hash check (the setpoint comparison still catches it)"
-        )
+    laws_ok, rebuilt, problems, notes = _law_verdict(log, ctrl)
     c = fleet.controller
     inp = inputs_of(log, stale_s=c.stale_state_s, ts_s=c.ts_s)
     k = len(inp.index)
@@ -266,22 +290,7 @@ def check(
     for row, (di, j) in enumerate(inp.index):
         d = log.drones[inp.drones[di]]
         rec_u[row], rec_v[row] = d.sp_u[j], d.sp_v_mps2[j]
-    new_u, new_v = np.zeros((k, 3)), np.zeros((k, 3))
-    order = np.argsort(inp.tick_ns, kind="stable")
-    _, starts = np.unique(inp.tick_ns[order], return_index=True)
-    bounds = [*starts.tolist(), k]
-    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        sel = order[a:b]
-        out = ctrl.step(
-            inp.pos_m[sel],
-            inp.vel_mps[sel],
-            inp.yaw_rad[sel],
-            inp.ref_pos_m[sel],
-            inp.ref_vel_mps[sel],
-            inp.ref_acc_mps2[sel],
-        )
-        new_u[sel] = np.asarray(out.u, dtype=float).reshape(-1, 3)
-        new_v[sel] = np.asarray(out.v_mps2, dtype=float).reshape(-1, 3)
+    new_u, new_v = _rerun(ctrl, inp)
     diff = np.column_stack([np.abs(rec_u - new_u), np.abs(rec_v - new_v).max(axis=1)])
     diff = np.where(np.isnan(diff), np.inf, diff)  # NaN is a difference, never agreement
     beyond = diff.max(axis=1) > tolerance if k else np.zeros(0, dtype=bool)

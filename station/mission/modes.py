@@ -35,7 +35,7 @@ is (then the motors go off: a Crazyflie survives a drop of a few centimetres).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -371,6 +371,59 @@ def _hold_own(
     b.own_segment(idx, start, to, T)
 
 
+def _start_refused(i: int, faults: Faults, pos: Array, init: Array, params: ModeParams) -> str:
+    """Why drone ``i`` may not take off now ("" when it may)."""
+    if faults.any[i]:
+        return faults.describe(i)
+    if not np.all(np.isfinite(pos[i])):
+        return "no state yet"
+    off = float(np.hypot(*(pos[i, :2] - init[i, :2])))
+    if off > params.start_tol_m:
+        return f"{off:.2f} m from its initial position (at most {params.start_tol_m:g} m)"
+    return ""
+
+
+def _apply(
+    cmd: ModeCommand,
+    b: _Builder,
+    t_s: float,
+    pos: Array,
+    init: Array,
+    faults: Faults,
+    params: ModeParams,
+    start_of: Callable[[npt.NDArray[np.intp]], tuple[Array, Array, Array]],
+) -> list[str]:
+    """Apply one operator command to the builder; returns the notices (refused, ignored)."""
+    targets = np.arange(b.mode.size) if cmd.drone is None else np.array([cmd.drone])
+    label = f"{cmd.command} command ({cmd.source})"
+    notices: list[str] = []
+    if cmd.command == "stop":
+        for i in targets:
+            b.set(int(i), STOPPED, label)
+    elif cmd.command == "land":
+        m = b.mode[targets]
+        for i in targets[m == WAITING]:
+            b.set(int(i), LANDED, label + " before take-off")
+        fly = targets[(m == TAKEOFF) | (m == TRACKING) | (m == HOLD)]
+        _land_own(b, fly, start_of(fly), params)
+        for i in fly:
+            b.set(int(i), LANDING, label)
+    else:  # start
+        for i in (int(j) for j in targets):
+            if b.mode[i] != WAITING:
+                if cmd.drone is not None:
+                    notices.append(f"drone {i}: start ignored, it is {MODES[b.mode[i]]}")
+                continue
+            why = _start_refused(i, faults, pos, init, params)
+            if why:
+                notices.append(f"drone {i}: start refused: {why}")
+                continue
+            b.mission_t0_s[i] = t_s
+            b.own[i] = False
+            b.set(i, TAKEOFF, label)
+    return notices
+
+
 def advance(
     state: ModeState,
     t_s: float,
@@ -407,7 +460,6 @@ def advance(
         ref = (pos, np.zeros_like(pos), np.zeros_like(pos))
     else:
         ref = tuple(np.asarray(x, dtype=float) for x in reference)  # type: ignore[assignment]
-    n = state.n
     b = _Builder(state, t_s)
     notices: list[str] = []
 
@@ -415,44 +467,7 @@ def advance(
         return ref[0][idx], ref[1][idx], ref[2][idx]
 
     for cmd in commands:
-        targets = np.arange(n) if cmd.drone is None else np.array([cmd.drone])
-        label = f"{cmd.command} command ({cmd.source})"
-        if cmd.command == "stop":
-            for i in targets:
-                b.set(int(i), STOPPED, label)
-        elif cmd.command == "land":
-            m = b.mode[targets]
-            for i in targets[m == WAITING]:
-                b.set(int(i), LANDED, label + " before take-off")
-            fly = targets[(m == TAKEOFF) | (m == TRACKING) | (m == HOLD)]
-            _land_own(b, fly, start_of(fly), params)
-            for i in fly:
-                b.set(int(i), LANDING, label)
-        else:  # start
-            for i in targets:
-                i = int(i)
-                if b.mode[i] != WAITING:
-                    if cmd.drone is not None:
-                        notices.append(f"drone {i}: start ignored, it is {MODES[b.mode[i]]}")
-                    continue
-                why = ""
-                if faults.any[i]:
-                    why = faults.describe(i)
-                elif not np.all(np.isfinite(pos[i])):
-                    why = "no state yet"
-                else:
-                    off = float(np.hypot(*(pos[i, :2] - init[i, :2])))
-                    if off > params.start_tol_m:
-                        why = (
-                            f"{off:.2f} m from its initial position (at most "
-                            f"{params.start_tol_m:g} m)"
-                        )
-                if why:
-                    notices.append(f"drone {i}: start refused: {why}")
-                    continue
-                b.mission_t0_s[i] = t_s
-                b.own[i] = False
-                b.set(i, TAKEOFF, label)
+        notices.extend(_apply(cmd, b, t_s, pos, init, faults, params, start_of))
 
     # faults: a drone taking off or tracking holds (latched); others keep their course
     hit = faults.any & ((b.mode == TAKEOFF) | (b.mode == TRACKING))

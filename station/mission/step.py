@@ -254,6 +254,38 @@ def references(
     return ref_pos, ref_vel, ref_acc
 
 
+def _dead_reckoned(
+    prev: LoopState, flying: BoolArray, t_s: float, floor_z_m: float
+) -> tuple[Array, Array]:
+    """Where each drone is by the model since the previous step: (pos (n, 3), vel (n, 3)).
+
+    The exact-linearized model (a double integrator per axis) advanced from the last used
+    state with the flat input actually sent; the floor is a hard stop (touchdown stops it).
+    """
+    dt = t_s - prev.t_s if np.isfinite(prev.t_s) else 0.0
+    dt = min(max(dt, 0.0), MAX_DEAD_RECKON_STEP_S)
+    fly_col = flying[:, None]
+    pos = prev.pos_m + np.where(fly_col, prev.vel_mps * dt + 0.5 * dt * dt * prev.v_mps2, 0.0)
+    vel = np.where(fly_col, prev.vel_mps + prev.v_mps2 * dt, 0.0)
+    below = pos[:, 2] < floor_z_m
+    pos[below, 2] = floor_z_m
+    vel[below] = 0.0
+    return pos, vel
+
+
+def _commanded(out: Any, flying: BoolArray, g_mps2: float) -> tuple[Array, Array, BoolArray]:
+    """(u (n, 3), v (n, 3), replaced (n,)): the controller's output where flying, motors off
+    (thrust 0, level, v = (0, 0, -g)) elsewhere; a non-finite output becomes level hover."""
+    u = np.array(out.u, dtype=float)
+    v_cmd = np.array(out.v_mps2, dtype=float)
+    replaced = flying & ~(np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(v_cmd), axis=1))
+    u[replaced] = (g_mps2, 0.0, 0.0)
+    v_cmd[replaced] = 0.0
+    u[~flying] = 0.0
+    v_cmd[~flying] = (0.0, 0.0, -g_mps2)
+    return u, v_cmd, replaced
+
+
 def control_step(
     t_s: float,
     states: StateBatch,
@@ -282,16 +314,7 @@ def control_step(
     """
     n = plan.n
     fly0 = airborne(prev.modes.mode)
-    dt = t_s - prev.t_s if np.isfinite(prev.t_s) else 0.0
-    dt = min(max(dt, 0.0), MAX_DEAD_RECKON_STEP_S)
-    fly_col = fly0[:, None]
-    pred_pos = prev.pos_m + np.where(fly_col, prev.vel_mps * dt + 0.5 * dt * dt * prev.v_mps2, 0.0)
-    pred_vel = np.where(fly_col, prev.vel_mps + prev.v_mps2 * dt, 0.0)
-    floor = config.params.ground_z_m
-    below = pred_pos[:, 2] < floor  # the floor is a hard stop: touchdown stops the drone
-    pred_pos[below, 2] = floor
-    pred_vel[below] = 0.0
-
+    pred_pos, pred_vel = _dead_reckoned(prev, fly0, t_s, config.params.ground_z_m)
     stale = ~(states.age_s <= config.stale_s)
     seen = np.all(np.isfinite(states.pos_m), axis=1) & np.all(np.isfinite(states.vel_mps), axis=1)
     dead = (~states.new | stale | ~seen) & fly0
@@ -316,14 +339,7 @@ def control_step(
     ref_pos, ref_vel, ref_acc = references(modes, t_s, plan, pos) if events else ref_before
 
     out = controller.step(pos, vel, yaw, ref_pos, ref_vel, ref_acc)
-    u = np.array(out.u, dtype=float)
-    v_cmd = np.array(out.v_mps2, dtype=float)
-    replaced = fly & ~(np.all(np.isfinite(u), axis=1) & np.all(np.isfinite(v_cmd), axis=1))
-    u[replaced] = (config.limits.g_mps2, 0.0, 0.0)
-    v_cmd[replaced] = 0.0
-    off = ~fly
-    u[off] = 0.0
-    v_cmd[off] = (0.0, 0.0, -config.limits.g_mps2)
+    u, v_cmd, replaced = _commanded(out, fly, config.limits.g_mps2)
 
     tracked = (mode == TAKEOFF) | (mode == TRACKING) | (mode == LANDING) | (mode == HOLD)
     fresh = tracked & ~stale & seen

@@ -140,12 +140,23 @@ class RecorderProcess:
             out.append("the recording process died: the log ends early")
         return out
 
+    def drain(self, timeout_s: float = 10.0) -> bool:
+        """Wait until every queued batch is in the child's pipe; False on timeout.
+
+        After this, the records survive this process dying (even by SIGKILL): the child reads
+        what is in the pipe and finishes the file.
+        """
+        done = self._queue.all_tasks_done
+        with done:
+            return done.wait_for(lambda: self._queue.unfinished_tasks == 0, timeout_s)
+
     def _send(self) -> None:
         import pickle
 
         while True:
             batch = self._queue.get()
             if batch is None:
+                self._queue.task_done()
                 return
             try:
                 self._conn.send_bytes(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
@@ -154,6 +165,8 @@ class RecorderProcess:
                 logger.error("the recording process is gone (exit status %s): recording "
                              "stopped", self._proc.exitcode)  # fmt: skip
                 return
+            finally:
+                self._queue.task_done()
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Send what is queued, close the pipe, wait for the child to finish the file."""

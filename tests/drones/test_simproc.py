@@ -84,7 +84,7 @@ def test_setpoints_reach_the_sim_through_the_pwm_model_unlock_first():
     assert w.sim.locked.all()  # never had a setpoint
     assert w.accept(setpoint_key("simtest", "a"), setpoint("a", 1, 1.2 * G_MPS2), 0)
     assert w.accept(setpoint_key("simtest", "b"), setpoint("b", 1, 12.0, mode="landed"), 0)
-    deliveries = w._due_commands(0)
+    deliveries = w.due_commands(0)
     assert len(deliveries) == 2  # the unlock, then the setpoints
     assert deliveries[0].fresh.tolist() == [True, True]
     assert deliveries[0].thrust_mps2.tolist() == [0.0, 0.0]
@@ -105,14 +105,14 @@ def test_malformed_and_foreign_setpoints_are_dropped_and_counted():
     assert not w.accept("swarm/simtest/setpoint", setpoint("a", 1, 9.0), 0)  # bad key
     assert not w.accept(setpoint_key("simtest", "zz"), b"whatever", 0)  # not ours: ignored
     assert w.dropped == 3
-    assert w._due_commands(0) == []
+    assert w.due_commands(0) == []
 
 
 def test_setpoint_latency_delays_delivery():
     w = worker(latency_s=0.05)
     w.accept(setpoint_key("simtest", "a"), setpoint("a", 1, 11.0), 0)
-    assert w._due_commands(49 * MS) == []
-    assert len(w._due_commands(50 * MS)) == 2
+    assert w.due_commands(49 * MS) == []
+    assert len(w.due_commands(50 * MS)) == 2
 
 
 def test_selecting_drones():

@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -525,32 +530,76 @@ def test_record_payloads_are_the_recorder_builders_json():
     assert isinstance(reference_json(stamp, (float("nan"), 0.0, 0.0), v, a), dict)
 
 
+_DYING_STATION = """
+import os, signal, sys
+from station.messages import Setpoint, encode
+from station.runtime.recording import RecorderProcess
+
+rp = RecorderProcess(sys.argv[1], {"fleet": {"text": "name: x"}, "laws": {"x": "k1"}})
+sp = encode(Setpoint(seq=1, stamp_ns=5, drone="a", thrust_mps2=9.81, roll_rad=0.0,
+                     pitch_rad=0.0, yawrate_rad_s=0.0, v_mps2=(0.0, 0.0, 0.0), mode="tracking"))
+rp.write_batch([("/a/setpoint", sp, 10, "Setpoint", 5)] * 3)
+rp.write_batch([("/a/mode", {"stamp_ns": 5, "mode": "hold", "reason": "r"}, 11, "Mode", None),
+                ("/a/bogus", b"{}", 12, "NoSuchSchema", None)])
+assert rp.drain(10.0)  # the records are in the pipe to the recording process
+print(rp.pid, flush=True)
+sys.stdin.readline()  # the test kills us here, with SIGKILL: no goodbye on the pipe
+"""
+
+
 def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies(tmp_path):
+    """A station killed by SIGKILL: its recording child still finishes the file."""
     from mcap.reader import make_reader
 
-    from station.runtime.recording import RecorderProcess
-
-    meta = {"fleet": {"text": "name: x"}, "laws": {"x": "k1"}}
-    rp = RecorderProcess(tmp_path / "a.mcap", meta)
-    sp = encode(Setpoint(seq=1, stamp_ns=5, drone="a", thrust_mps2=9.81, roll_rad=0.0,
-                         pitch_rad=0.0, yawrate_rad_s=0.0, v_mps2=(0.0, 0.0, 0.0),
-                         mode="tracking"))  # fmt: skip
-    rp.write_batch([("/a/setpoint", sp, 10, "Setpoint", 5)] * 3)
-    rp.write_batch([("/a/mode", {"stamp_ns": 5, "mode": "hold", "reason": "r"}, 11, "Mode", None),
-                    ("/a/bogus", b"{}", 12, "NoSuchSchema", None)])  # fmt: skip
-    # the station dies: its end of the pipe closes without a goodbye
-    rp._queue.put(None)
-    rp._sender.join(10.0)
-    rp._conn.close()
-    rp._proc.join(30.0)
-    assert rp._proc.exitcode == 0
-    with open(tmp_path / "a.mcap", "rb") as f:
+    out = tmp_path / "a.mcap"
+    station = subprocess.Popen(
+        [sys.executable, "-c", _DYING_STATION, str(out)], cwd=REPO,
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        child_pid = int(station.stdout.readline())  # the batches are in the recorder's pipe
+        station.kill()
+        station.wait(10.0)
+        assert _wait_until(lambda: not _alive(child_pid), 30.0)  # it finished and exited
+    finally:
+        if station.poll() is None:
+            station.kill()
+            station.wait(10.0)
+        station.stdin.close()
+        station.stdout.close()
+    with open(out, "rb") as f:
         assert make_reader(f).get_summary() is not None  # finished: summary and footer
-    got = [(t, m) for t, _, m in read_messages(tmp_path / "a.mcap")]
-    assert got[:3] == [("/a/setpoint", json.loads(sp))] * 3
+    sp = {"v": 1, "seq": 1, "stamp_ns": 5, "drone": "a", "thrust_mps2": 9.81, "roll_rad": 0.0,
+          "pitch_rad": 0.0, "yawrate_rad_s": 0.0, "v_mps2": [0.0, 0.0, 0.0],
+          "mode": "tracking"}  # fmt: skip
+    got = [(t, m) for t, _, m in read_messages(out)]
+    assert got[:3] == [("/a/setpoint", sp)] * 3
     assert got[3] == ("/a/mode", {"stamp_ns": 5, "mode": "hold", "reason": "r"})
     assert len(got) == 4  # the record with an unknown schema cost itself only
-    assert read_metadata(tmp_path / "a.mcap") == meta
+    assert read_metadata(out) == {"fleet": {"text": "name: x"}, "laws": {"x": "k1"}}
+
+
+def _wait_until(done: Callable[[], bool], timeout_s: float) -> bool:
+    """Poll ``done`` (every 20 ms) until it holds or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by its dead parent's init) counts as gone
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
 
 
 def test_recorder_process_refuses_a_path_it_cannot_write(tmp_path):

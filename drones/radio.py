@@ -56,6 +56,7 @@ import numpy as np
 from drones.cflib_link import CrazyflieConnection, LinkError
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
+from station.identity import SeqGuard, StationFollower
 from station.io.clock import Deadlines
 from station.messages import (
     MOTORS_OFF_MODES,
@@ -65,17 +66,19 @@ from station.messages import (
     decode,
     drone_of_key,
     encode,
+    new_sender_id,
     setpoint_key,
     state_key,
+    station_alive_key,
     status_key,
     worker_alive_key,
 )
-from station.topology import radio_index, radio_worker_name
+from station.topology import MOTORS_CUT_AFTER_S, radio_index, radio_worker_name
 
 logger = logging.getLogger(__name__)
 
 KEEPALIVE_S = 0.1
-STATION_TIMEOUT_S = 0.5
+STATION_TIMEOUT_S = MOTORS_CUT_AFTER_S["radio"]
 
 
 # --- conversion -------------------------------------------------------------------------------
@@ -175,7 +178,7 @@ class DroneLink:
         self.last_setpoint: Setpoint | None = None
         self._last_send_ns: int | None = None
         self._last_rx_ns: int | None = None
-        self._last_seq: int | None = None
+        self._seq = SeqGuard()
         self.sent = 0  # send_setpoint calls (resends included)
         self.resent = 0  # of which keep-alive resends
         self.dropped = 0  # payloads rejected: malformed, other drone, stale
@@ -199,16 +202,13 @@ class DroneLink:
         if sp.drone != self.drone:
             self.drop(f"setpoint for {sp.drone!r} reached the link of {self.drone!r}")
             return False
-        fresh_station = (
-            self._last_rx_ns is None or now_ns - self._last_rx_ns > self.station_timeout_ns
-        )
-        if not fresh_station and self._last_seq is not None and sp.seq <= self._last_seq:
-            self.drop(f"stale setpoint seq {sp.seq} <= {self._last_seq}")
+        why = self._seq.check(self.drone, sp.sender, sp.seq)  # seq counts per station session
+        if why:
+            self.drop(f"stale setpoint: {why}")
             return False
         if self.phase == "stopped":
             self.unlock(now_ns)  # the stop may have left thrust locked: unlock before flying
         self._last_rx_ns = now_ns
-        self._last_seq = sp.seq
         self.last_setpoint = sp
         self.phase = "flying"
         self._send(setpoint_to_cflib(sp, self.thrust), now_ns)
@@ -316,6 +316,8 @@ class RadioWorker:
         self._pending_unlock: set[str] = set()
         self._lock = threading.Lock()
         self._seq = 0
+        self.sender = new_sender_id()
+        self.follower = StationFollower()
         self.overruns = 0
 
     def _connect_loop(self, drone: RadioDrone, stop: threading.Event) -> None:
@@ -337,6 +339,7 @@ class RadioWorker:
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop`` is set; then stop motors, close links, drop the token."""
         token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
+        stations = self.bus.watch_liveliness(station_alive_key(self.fleet), self.follower.on_token)
         subs = {
             d.id: self.bus.subscribe_latest(setpoint_key(self.fleet, d.id)) for d in self.drones
         }
@@ -368,6 +371,7 @@ class RadioWorker:
             for conn in self.connections.values():
                 conn.close()
             self._publish_status()
+            stations.undeclare()
             token.undeclare()
 
     def _serve(self, subs: dict[str, Any], now: int) -> None:
@@ -394,7 +398,16 @@ class RadioWorker:
                 if target != drone.id:
                     link.drop(f"payload on unexpected key {key!r}")
                     continue
-                link.handle_payload(payload, now)
+                try:
+                    sp = decode(Setpoint, payload)
+                except MessageError as exc:
+                    link.drop(f"malformed setpoint: {exc}")
+                    continue
+                why = self.follower.accept(sp)
+                if why:
+                    link.drop(why)
+                    continue
+                link.on_setpoint(sp, now)
             link.tick(now)
             estimate = conn.take_estimate() if drone.pose_source == "onboard" else None
             if estimate is not None:
@@ -402,6 +415,7 @@ class RadioWorker:
                 self._seq += 1
                 msg = State(
                     seq=self._seq,
+                    sender=self.sender,
                     stamp_ns=time.time_ns(),
                     drone=drone.id,
                     pos_m=pos,
@@ -422,6 +436,7 @@ class RadioWorker:
             self._seq += 1
             msg = Status(
                 seq=self._seq,
+                sender=self.sender,
                 stamp_ns=time.time_ns(),
                 drone=drone.id,
                 link=link_state,

@@ -43,13 +43,14 @@ import numpy as np
 import numpy.typing as npt
 
 from station.control.flat import G_MPS2, input_map
+from station.topology import MOTORS_CUT_AFTER_S
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 LEVEL_AFTER_S = 0.5
 """Firmware watchdog: a setpoint older than this is replaced by a levelling one."""
-CUT_AFTER_S = 2.0
+CUT_AFTER_S = MOTORS_CUT_AFTER_S["sim"]
 """Firmware watchdog: a setpoint older than this cuts the motors and locks thrust."""
 
 

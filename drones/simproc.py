@@ -48,6 +48,7 @@ import numpy as np
 from drones.sim import Commands, SimFleet
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
+from station.identity import SeqGuard, StationFollower
 from station.io.clock import Deadlines
 from station.messages import (
     MOTORS_OFF_MODES,
@@ -57,8 +58,10 @@ from station.messages import (
     decode,
     drone_of_key,
     encode,
+    new_sender_id,
     setpoint_key,
     state_key,
+    station_alive_key,
     status_key,
     worker_alive_key,
 )
@@ -141,6 +144,9 @@ class SimWorker:
         self._keys = [state_key(fleet, i) for i in self.ids]
         self._status_keys = [status_key(fleet, i) for i in self.ids]
         self._seq = 0
+        self.sender = new_sender_id()
+        self.follower = StationFollower()
+        self._seqs = SeqGuard()
         self.dropped = 0
         self.overruns = 0
         self.ticks = 0
@@ -162,6 +168,9 @@ class SimWorker:
             return self._drop(f"malformed setpoint on {key}: {exc}")
         if sp.drone != drone:
             return self._drop(f"setpoint for {sp.drone!r} on the key of {drone!r}")
+        why = self.follower.accept(sp) or self._seqs.check(drone, sp.sender, sp.seq)
+        if why:
+            return self._drop(f"{drone}: {why}")
         if sp.mode in MOTORS_OFF_MODES:
             cmd = (0.0, 0.0, 0.0, 0.0)
         else:
@@ -214,6 +223,7 @@ class SimWorker:
             self._seq += 1
             msg = State(
                 seq=self._seq,
+                sender=self.sender,
                 stamp_ns=stamp,
                 drone=drone,
                 pos_m=tuple(pos[i]),
@@ -234,6 +244,7 @@ class SimWorker:
             self._seq += 1
             msg = Status(
                 seq=self._seq,
+                sender=self.sender,
                 stamp_ns=stamp,
                 drone=self.ids[i],
                 link=link,
@@ -248,6 +259,7 @@ class SimWorker:
         """Serve until ``stop`` is set; always withdraws the token and reports ``closed``."""
         token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
         latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
+        stations = self.bus.watch_liveliness(station_alive_key(self.fleet), self.follower.on_token)
         deadlines = Deadlines(self.period_ns)
         t0 = deadlines.start_ns
         next_status = t0
@@ -273,6 +285,7 @@ class SimWorker:
                 deadlines.sleep(stop)
         finally:
             latest.undeclare()
+            stations.undeclare()
             try:
                 self.publish_status("closed")
             except StationError:

@@ -20,7 +20,7 @@ never matches ``swarm/f/@alive/...``)::
 
     swarm/<fleet>/<drone>/state | setpoint | status
     swarm/<fleet>/@alive/<worker>          liveliness token of a worker process
-    swarm/<fleet>/@alive/station           liveliness token of the station
+    swarm/<fleet>/@alive/station/<id>      liveliness token of the station (its sender id)
     swarm/<fleet>/@command                 Command messages
 """
 
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import re
+import secrets
 from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import pydantic
@@ -61,6 +62,14 @@ FAULT_MODES: frozenset[Mode] = frozenset({"hold", "stopped"})
 
 Link = Literal["connecting", "up", "lost", "closed"]
 
+SenderId = Annotated[str, Field(pattern=r"^[0-9a-f]{0,32}$")]
+"""A process's session id on the wire: lowercase hex, at most 32 characters."""
+
+
+def new_sender_id() -> str:
+    """A fresh random session id for one process run (64 bits, 16 hex characters)."""
+    return secrets.token_hex(8)
+
 
 class _Message(BaseModel):
     # strict: no "1" -> 1, no True -> 1.0; allow_inf_nan=False: reject NaN/inf on every float.
@@ -70,6 +79,9 @@ class _Message(BaseModel):
     v: Literal[1] = SCHEMA_VERSION
     seq: int = Field(ge=0)
     stamp_ns: int = Field(ge=0)
+    sender: SenderId = ""
+    """The sending process's session id (``new_sender_id``): ``seq`` counts per sender, and a
+    worker follows the one station whose setpoints it serves. Empty in logs of older versions."""
 
 
 class State(_Message):
@@ -211,9 +223,15 @@ def worker_alive_key(fleet: str, worker: str) -> str:
     return f"{fleet_prefix(fleet)}/@alive/{worker}"
 
 
-def station_alive_key(fleet: str) -> str:
-    """``swarm/<fleet>/@alive/station``."""
-    return f"{fleet_prefix(fleet)}/@alive/station"
+def station_alive_key(fleet: str, station: str = "*") -> str:
+    """``swarm/<fleet>/@alive/station/<station id>`` (``"*"``: every station of the fleet).
+
+    Not matched by ``worker_alive_key(fleet, "*")`` (one chunk): workers' and stations' tokens
+    are watched apart.
+    """
+    if station != "*" and not re.fullmatch(r"[0-9a-f]{1,32}", station):
+        raise ValueError(f"a station id is 1-32 lowercase hex characters, got {station!r}")
+    return f"{fleet_prefix(fleet)}/@alive/station/{station}"
 
 
 def command_key(fleet: str) -> str:

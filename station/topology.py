@@ -18,6 +18,11 @@ from station.config import CrazyflieDrone, Fleet, SimDrone
 MAX_SIM_PROCS = 4
 """Default number of simulator processes for a fleet of many sim drones."""
 
+MOTORS_CUT_AFTER_S: dict[str, float] = {"sim": 2.0, "radio": 0.5}
+"""Station silence after which a worker's drones have their motors cut: the simulator models
+the firmware's watchdog (cut after 2 s), the radio worker stops a drone after 0.5 s. After a
+longer pause the station never re-lifts such a drone: it is ``stopped``."""
+
 
 @dataclass(frozen=True)
 class WorkerSpec:

@@ -189,7 +189,10 @@ def test_keys() -> None:
     assert m.status_key("lab", "cf_1") == "swarm/lab/cf_1/status"
     assert m.state_key("lab", "*") == "swarm/lab/*/state"
     assert m.worker_alive_key("lab", "sim-0") == "swarm/lab/@alive/sim-0"
-    assert m.station_alive_key("lab") == "swarm/lab/@alive/station"
+    assert m.station_alive_key("lab", "ab12") == "swarm/lab/@alive/station/ab12"
+    assert m.station_alive_key("lab") == "swarm/lab/@alive/station/*"
+    with pytest.raises(ValueError):
+        m.station_alive_key("lab", "Not-Hex")
     assert m.command_key("lab") == "swarm/lab/@command"
     assert m.drone_of_key("swarm/lab/cf1/state") == "cf1"
     with pytest.raises(MessageError):

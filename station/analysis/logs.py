@@ -22,7 +22,6 @@ import numpy as np
 import numpy.typing as npt
 import pydantic
 import yaml
-from mcap.exceptions import McapError
 
 from station import messages
 from station.errors import ConfigError, MessageError, StationError
@@ -220,19 +219,25 @@ def load_log(path: str | os.PathLike[str]) -> RunLog:
         if len(examples) < 5:
             examples.append(f"{topic}: {why}")
 
+    damage = ""
+    state: dict[str, Any] = {}
     try:
-        for topic, log_ns, obj in mcap_read.read_messages(path):
-            counts[topic] = counts.get(topic, 0) + 1
-            first = log_ns if first is None else min(first, log_ns)
-            last = log_ns if last is None else max(last, log_ns)
+        messages = list(mcap_read.iter_raw(path, state))
+    except mcap_read.DamagedLog as exc:  # a finished file with a bad chunk: read what is sound
+        damage = str(exc).split(": damaged: ", 1)[-1]
+        state = {}
+        messages = list(mcap_read.iter_raw(path, state, linear=True))
+    for topic, log_ns, data in messages:
+        counts[topic] = counts.get(topic, 0) + 1
+        first = log_ns if first is None else min(first, log_ns)
+        last = log_ns if last is None else max(last, log_ns)
+        try:
+            obj = json.loads(data)
             payload = json.dumps(obj, separators=(",", ":")).encode()
             raw.append((log_ns, topic, payload))
-            try:
-                _dispatch(topic, log_ns, obj, payload, collect, ticks)
-            except (MessageError, pydantic.ValidationError, KeyError, TypeError) as exc:
-                bad(topic, _short(exc))
-    except McapError as exc:  # a damaged complete file: the indexed reader gave up
-        raise StationError(f"{path}: cannot read the log: {exc}") from None
+            _dispatch(topic, log_ns, obj, payload, collect, ticks)
+        except (ValueError, MessageError, pydantic.ValidationError, KeyError, TypeError) as exc:
+            bad(topic, _short(exc))  # ValueError: undecodable bytes or JSON of one message
     raw.sort(key=lambda r: r[0])
     fleet = metadata.get("fleet", {})
     log = RunLog(
@@ -240,8 +245,15 @@ def load_log(path: str | os.PathLike[str]) -> RunLog:
         metadata=metadata,
         fleet_text=fleet.get("text"),
         laws=dict(metadata.get("laws", {})),
-        truncated=not complete,
-        end_reason="complete" if complete else mcap_read.end_reason(path),
+        truncated=bool(damage) or not complete,
+        end_reason=(
+            f"damaged ({damage}): read up to the first broken record"
+            f"{' (' + state['reason'] + ')' if state.get('reason') else ''}"
+            if damage
+            else "complete"
+            if complete
+            else mcap_read.end_reason(path)
+        ),
         first_log_ns=int(first or 0),
         last_log_ns=int(last or 0),
         topic_counts=counts,

@@ -112,7 +112,10 @@ def _f(x: float | None, fmt: str = ".3g") -> str:
 def _print_summary(s: dict[str, Any]) -> None:
     from station.cli.common import print_table
 
-    state = "CUT SHORT: no summary section" if s["truncated"] else "complete"
+    state = "complete"
+    if s["truncated"]:
+        damaged = s["end_reason"].startswith("damaged")
+        state = "DAMAGED: only the sound part is read" if damaged else "CUT SHORT: no summary"
     print(f"log       {s['path']}  ({state})")
     print(f"fleet     {s['fleet'] or '?'}: {len(s['drones'])} drone(s) {' '.join(s['drones'])}")
     print(f"duration  {s['duration_s']:.3f} s, {s['messages']} messages")

@@ -152,6 +152,10 @@ class Bus(Protocol):
 
     def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Handle: ...
 
+    def alive_tokens(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens alive now that match ``key_expr`` (a query)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -304,6 +308,16 @@ class ZenohBus(_BusBase):
         )
         return _CallbackHandle(sub.undeclare)
 
+    def alive_tokens(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens alive now matching ``key_expr`` (Zenoh's query:
+        it ends when every router and peer has answered, at most ``timeout_s``)."""
+        replies = self._alive().liveliness().get(_key_expr(key_expr), timeout=timeout_s)
+        keys = set()
+        for reply in replies:
+            if reply.ok is not None:
+                keys.add(str(reply.ok.key_expr))
+        return sorted(keys)
+
     def _declare(self, declare: Callable[[zenoh.Session], Any]) -> Any:
         with self._lock:
             session = self._alive()
@@ -414,6 +428,11 @@ class MemoryBus(_BusBase):
         for key in existing:
             self._guard.call(key_expr, callback, key, True)
         return _CallbackHandle(lambda: self._drop(self._watchers, wid))
+
+    def alive_tokens(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        ke = _key_expr(key_expr)
+        with self._lock:
+            return sorted({k for k in self._tokens.values() if ke.intersects(k)})
 
     def _drop(self, table: dict[int, Any], entry_id: int) -> None:
         with self._lock:

@@ -25,6 +25,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from station.errors import StationError
 from station.io.recorder import CHUNK_SIZE, MCAP_MAGIC, PROFILE, library_version
 
 logger = logging.getLogger(__name__)
@@ -55,7 +56,8 @@ def is_complete(path: str) -> bool:
 # friends, struct on a partial length field, the decompressors and the CRC check on a partial
 # chunk (ValueError subclasses or their own error types).
 def _truncation_errors() -> tuple[type[BaseException], ...]:
-    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError]
+    # MemoryError: a flipped length field asks the reader for a buffer of exabytes
+    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError, MemoryError]
     try:
         import zstandard
 
@@ -66,6 +68,9 @@ def _truncation_errors() -> tuple[type[BaseException], ...]:
 
 
 _TRUNCATION_ERRORS = _truncation_errors()
+_DAMAGE_ERRORS: tuple[type[BaseException], ...] = (*_TRUNCATION_ERRORS, KeyError, IndexError,
+                                                    TypeError)  # fmt: skip
+"""What a damaged index or chunk can raise in the indexed reader (bad offsets, lengths, bytes)."""
 
 
 def scan_records(f: IO[bytes], state: dict[str, Any]) -> Iterator[Any]:
@@ -83,31 +88,63 @@ def scan_records(f: IO[bytes], state: dict[str, Any]) -> Iterator[Any]:
         yield record
 
 
-def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """Yield ``(topic, log_time_ns, decoded JSON)`` for every message, in file order.
+class DamagedLog(StationError):
+    """A finished log whose indexed part cannot be read (a bad chunk CRC, a broken record)."""
 
-    Works on complete files (indexed reader) and on files cut short by a crash (linear scan up
-    to the last complete chunk; a warning names where it stopped).
+
+def iter_raw(
+    path: str | os.PathLike[str], state: dict[str, Any] | None = None, *, linear: bool = False
+) -> Iterator[tuple[str, int, bytes]]:
+    """Yield ``(topic, log_time_ns, message bytes)`` for every message, in file order.
+
+    A complete file is read by the indexed reader with chunk CRCs checked; anything it cannot
+    read raises ``DamagedLog`` naming the damage (then read it again with ``linear=True``). A
+    file cut short, or any file with ``linear=True``, is scanned record by record up to the
+    first broken one; ``state`` (if given) gets ``truncated`` and ``reason``.
     """
     path = os.fspath(path)
+    state = {} if state is None else state
+    state.setdefault("truncated", False)
+    state.setdefault("reason", "")
     with open(path, "rb") as f:
-        if is_complete(path):
-            reader = make_reader(f)
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                yield channel.topic, message.log_time, json.loads(message.data)
+        if not linear and is_complete(path):
+            try:
+                reader = make_reader(f, validate_crcs=True)
+                for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                    yield channel.topic, message.log_time, message.data
+            except _DAMAGE_ERRORS as exc:
+                raise DamagedLog(f"{path}: damaged: {_describe(exc)}") from None
             return
         channels: dict[int, Channel] = {}
-        state: dict[str, Any] = {"truncated": False, "reason": ""}
         for record in scan_records(f, state):
             if isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Message):
                 known = channels.get(record.channel_id)
                 if known is not None:
-                    yield known.topic, record.log_time, json.loads(record.data)
+                    yield known.topic, record.log_time, record.data
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0][:200] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """Yield ``(topic, log_time_ns, decoded JSON)`` for every message, in file order.
+
+    Works on complete files (indexed reader) and on files cut short by a crash (linear scan up
+    to the last complete chunk; a warning names where it stopped). Raises ``DamagedLog`` for a
+    complete file whose index or chunks are damaged (``station replay`` falls back to the
+    linear scan then).
+    """
+    state: dict[str, Any] = {}
+    for topic, log_ns, data in iter_raw(path, state):
+        yield topic, log_ns, json.loads(data)
+    if not is_complete(os.fspath(path)):
         logger.warning(
             "%s has no summary (the writer did not finish); read up to its last complete "
-            "chunk (%s). Use station.io.recorder.recover to rewrite it.",
+            "chunk (%s). Use station.io.mcap_read.recover to rewrite it.",
             path,
             state["reason"] or "clean end without footer",
         )
@@ -119,9 +156,13 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
     out: dict[str, dict[str, str]] = {}
     with open(path, "rb") as f:
         if is_complete(path):
-            for record in make_reader(f).iter_metadata():
-                out[record.name] = dict(record.metadata)
-            return out
+            try:
+                for record in make_reader(f).iter_metadata():
+                    out[record.name] = dict(record.metadata)
+                return out
+            except _DAMAGE_ERRORS:
+                out.clear()  # a damaged index: what the linear scan can read
+                f.seek(0)
         for record in scan_records(f, {}):
             if isinstance(record, Metadata):
                 out[record.name] = dict(record.metadata)

@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
-from station.errors import MessageError
+from station.errors import MessageError, StationError
+from station.identity import SeqGuard, freshness
 from station.io.bus import Bus, Handle, Latest
 from station.io.console import Console, names
 from station.messages import (
@@ -26,6 +28,7 @@ from station.messages import (
     Status,
     command_key,
     decode,
+    encode,
     state_key,
     station_alive_key,
     status_key,
@@ -44,19 +47,53 @@ Fresh = tuple[int, bytes, State]
 
 
 class Drops:
-    """Messages dropped, per kind; logged at 1, 2, 4, 8, ... so a flood never floods the log."""
+    """Messages dropped, per kind and per (kind, sender); logged at 1, 2, 4, 8, ... so that a
+    flood never floods the log. Thread-safe (bus callbacks count overflows too)."""
 
     def __init__(self) -> None:
         self.counts: Counter[str] = Counter()
+        self.by_sender: Counter[tuple[str, str]] = Counter()
+        self._lock = threading.Lock()
 
-    def add(self, kind: str, why: str) -> None:
-        self.counts[kind] += 1
-        n = self.counts[kind]
+    def add(self, kind: str, why: str, sender: str = "") -> None:
+        with self._lock:
+            self.counts[kind] += 1
+            self.by_sender[(kind, sender)] += 1
+            n = self.counts[kind]
         if n & (n - 1) == 0:
             logger.warning("dropped %d %s message(s) so far; latest: %s", n, kind, why)
 
     def total(self) -> int:
         return sum(self.counts.values())
+
+
+class Inbox:
+    """A bounded queue filled by bus callbacks: when full, the oldest entry is dropped, counted.
+
+    What a flood of one key can cost the tick is bounded by ``maxlen`` (and what it costs
+    memory); the callback only appends, never blocks.
+    """
+
+    def __init__(self, kind: str, maxlen: int, drops: Drops) -> None:
+        self.kind, self.drops = kind, drops
+        self._items: deque[tuple[str, bytes, int]] = deque()
+        self.maxlen = maxlen
+        self._lock = threading.Lock()
+
+    def put(self, key: str, payload: bytes, t_ns: int) -> None:
+        with self._lock:
+            self._items.append((key, payload, t_ns))
+            full = len(self._items) > self.maxlen
+            if full:
+                old_key = self._items.popleft()[0]
+        if full:
+            self.drops.add(self.kind, f"queue full ({self.maxlen}): oldest from {old_key} dropped")
+
+    def take(self) -> list[tuple[str, bytes, int]]:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+        return items
 
 
 class StateIntake:
@@ -67,9 +104,15 @@ class StateIntake:
     was taken, -1 before the first; ``stamp_ns`` (n,) the sender's stamp.
     """
 
-    def __init__(self, bus: Bus, fleet: str, drone_ids: Sequence[str], drops: Drops) -> None:
+    def __init__(
+        self, bus: Bus, fleet: str, drone_ids: Sequence[str], drops: Drops, *, stale_s: float,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> None:  # fmt: skip
         self.ids = tuple(drone_ids)
         self.drops = drops
+        self.stale_s = stale_s
+        self.wall_ns = wall_ns
+        self.seqs = SeqGuard()
         n = len(self.ids)
         self._index = {state_key(fleet, d): i for i, d in enumerate(self.ids)}
         self.pos_m = np.full((n, 3), np.nan)
@@ -85,35 +128,56 @@ class StateIntake:
         if i is None:
             return False
         try:
-            return decode(State, payload).drone == self.ids[i]
+            msg = decode(State, payload)
         except MessageError:
             return False
+        return msg.drone == self.ids[i] and not freshness(
+            msg.stamp_ns, self.wall_ns(), self.stale_s
+        )
 
     def take(self, now_ns: int) -> list[Fresh]:
         """Every state that arrived since the last take, validated; the arrays updated."""
         new: list[Fresh] = []
         # refused payloads first: they are counted (and fail again), then the good ones
         incoming = list(self.latest.take_rejected().items()) + list(self.latest.take().items())
+        wall = self.wall_ns()
         for key, payload in incoming:
-            i = self._index.get(key)
-            if i is None:
-                self.drops.add("state", f"state on a key of no drone of the fleet: {key!r}")
-                continue
             try:
-                msg = decode(State, payload)
-            except MessageError as exc:
-                self.drops.add("state", f"{key}: {exc}")
+                taken = self._take_one(key, payload, now_ns, wall)
+            except Exception as exc:  # one message costs itself, never the tick
+                logger.exception("state on %s not taken", key)
+                self.drops.add("state", f"{key}: {type(exc).__name__}: {exc}")
                 continue
-            if msg.drone != self.ids[i]:
-                self.drops.add("state", f"state of {msg.drone!r} on the key of {self.ids[i]!r}")
-                continue
-            self.pos_m[i] = msg.pos_m
-            self.vel_mps[i] = msg.vel_mps
-            self.yaw_rad[i] = msg.yaw_rad
-            self.recv_ns[i] = now_ns
-            self.stamp_ns[i] = msg.stamp_ns
-            new.append((i, payload, msg))
+            if taken is not None:
+                new.append(taken)
         return new
+
+    def _take_one(self, key: str, payload: bytes, now_ns: int, wall_ns: int) -> Fresh | None:
+        i = self._index.get(key)
+        if i is None:
+            self.drops.add("state", f"state on a key of no drone of the fleet: {key!r}")
+            return None
+        try:
+            msg = decode(State, payload)
+        except MessageError as exc:
+            self.drops.add("state", f"{key}: {exc}")
+            return None
+        if msg.drone != self.ids[i]:
+            self.drops.add("state", f"state of {msg.drone!r} on the key of {self.ids[i]!r}",
+                           msg.sender)  # fmt: skip
+            return None
+        why = freshness(msg.stamp_ns, wall_ns, self.stale_s) or self.seqs.check(
+            key, msg.sender, msg.seq
+        )
+        if why:
+            self.drops.add("state", f"{key}: {why}", msg.sender)
+            return None
+        self.stamp_ns[i] = msg.stamp_ns
+        self.pos_m[i] = msg.pos_m
+        self.vel_mps[i] = msg.vel_mps
+        self.yaw_rad[i] = msg.yaw_rad
+        self.recv_ns[i] = now_ns
+        return i, payload, msg
 
     def batch(self, now_ns: int, fresh: Sequence[Fresh]) -> StateBatch:
         """What the step sees at ``now_ns``: copies of the newest states, ages, what is new."""
@@ -127,48 +191,83 @@ class StateIntake:
         return [d for i, d in enumerate(self.ids) if self.recv_ns[i] < 0]
 
 
+COMMAND_MAX_AGE_S = 1.0
+"""A command from the bus stamped longer ago than this is refused (a replayed command)."""
+MAX_QUEUED_COMMANDS = 64
+"""Commands from the bus queued between two ticks at most (the oldest are dropped)."""
+MAX_QUEUED_LIVELINESS = 10_000
+"""Liveliness changes queued between two ticks at most (needs liveliness rights to flood)."""
+MAX_QUEUED_STATUS_PER_DRONE = 4
+"""Status messages queued per drone between two ticks at most (the oldest are dropped)."""
+
+
 class CommandInbox:
-    """``Command`` messages from the bus, stdin, signals and the runner itself, in order."""
+    """``Command`` messages from the bus, stdin, signals and the runner itself.
+
+    The station's own commands (stdin, Ctrl-C, the duration, the mission start) are applied
+    first, in order; commands from the bus are bounded (``MAX_QUEUED_COMMANDS``), must be
+    fresh (``COMMAND_MAX_AGE_S``) and new per sender (``SeqGuard``).
+    """
 
     def __init__(
-        self, drone_ids: Sequence[str], drops: Drops, wall_ns: Callable[[], int] = time.time_ns
-    ) -> None:
+        self, drone_ids: Sequence[str], drops: Drops, wall_ns: Callable[[], int] = time.time_ns,
+        sender: str = "",
+    ) -> None:  # fmt: skip
         self.index = {d: i for i, d in enumerate(drone_ids)}
         self.drops = drops
         self.wall_ns = wall_ns
-        self._queue: queue.SimpleQueue[tuple[bytes, str]] = queue.SimpleQueue()
+        self.sender = sender
+        self._local: queue.SimpleQueue[tuple[bytes, str]] = queue.SimpleQueue()
+        self._bus = Inbox("command", MAX_QUEUED_COMMANDS, drops)
+        self.seqs = SeqGuard()
         self._seq = 0
 
-    def put(self, payload: bytes, source: str) -> None:
-        """Thread-safe: a command payload as received, with where it came from."""
-        self._queue.put((payload, source))
+    def put(self, key: str, payload: bytes) -> None:
+        """Thread-safe (a bus callback): a command payload as received."""
+        self._bus.put(key, payload, 0)
 
     def command(self, command: str, drone: str | None, source: str) -> None:
-        """Queue a command as if it came over the bus (thread-safe)."""
-        from station.messages import encode
-
+        """Queue one of the station's own commands (thread-safe)."""
         self._seq += 1
-        msg = Command(seq=self._seq, stamp_ns=self.wall_ns(), command=command, drone=drone)  # type: ignore[arg-type]
-        self._queue.put((encode(msg), source))
+        msg = Command(seq=self._seq, stamp_ns=self.wall_ns(), command=command, drone=drone,  # type: ignore[arg-type]
+                      sender=self.sender)  # fmt: skip
+        self._local.put((encode(msg), source))
 
     def take(self) -> list[tuple[ModeCommand, bytes, Command, str]]:
         """Every valid command queued: (command for the mode machine, payload, message, source)."""
         out: list[tuple[ModeCommand, bytes, Command, str]] = []
         while True:
             try:
-                payload, source = self._queue.get_nowait()
+                payload, source = self._local.get_nowait()
             except queue.Empty:
-                return out
-            try:
-                msg = decode(Command, payload)
-            except MessageError as exc:
-                self.drops.add("command", str(exc))
-                continue
-            if msg.drone is not None and msg.drone not in self.index:
-                self.drops.add("command", f"{msg.command} for unknown drone {msg.drone!r}")
-                continue
-            idx = None if msg.drone is None else self.index[msg.drone]
-            out.append((ModeCommand(msg.command, idx, source), payload, msg, source))
+                break
+            self._accept(payload, source, out, check=False)
+        for _key, payload, _ in self._bus.take():
+            self._accept(payload, "zenoh", out, check=True)
+        return out
+
+    def _accept(
+        self, payload: bytes, source: str, out: list[tuple[ModeCommand, bytes, Command, str]],
+        check: bool,
+    ) -> None:  # fmt: skip
+        try:
+            msg = decode(Command, payload)
+        except MessageError as exc:
+            self.drops.add("command", str(exc))
+            return
+        if check:
+            why = freshness(msg.stamp_ns, self.wall_ns(), COMMAND_MAX_AGE_S) or self.seqs.check(
+                "command", msg.sender, msg.seq
+            )
+            if why:
+                self.drops.add("command", f"{msg.command}: {why}", msg.sender)
+                return
+            source = f"zenoh, sender {msg.sender or '-'}"
+        if msg.drone is not None and msg.drone not in self.index:
+            self.drops.add("command", f"{msg.command} for unknown drone {msg.drone!r}", msg.sender)
+            return
+        idx = None if msg.drone is None else self.index[msg.drone]
+        out.append((ModeCommand(msg.command, idx, source), payload, msg, source))
 
 
 class StatusInbox:
@@ -182,19 +281,15 @@ class StatusInbox:
         self._index = {status_key(fleet, d): i for i, d in enumerate(self.ids)}
         self.drops = drops
         self.wall_ns = wall_ns
-        self._queue: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
+        self._queue = Inbox("status", MAX_QUEUED_STATUS_PER_DRONE * len(self.ids) + 16, drops)
 
     def put(self, key: str, payload: bytes) -> None:
-        self._queue.put((key, payload, self.wall_ns()))
+        self._queue.put(key, payload, self.wall_ns())
 
     def take(self) -> list[tuple[int, bytes, Status, int]]:
         """(drone index, payload, message, wall time received) of every valid status."""
         out: list[tuple[int, bytes, Status, int]] = []
-        while True:
-            try:
-                key, payload, wall = self._queue.get_nowait()
-            except queue.Empty:
-                return out
+        for key, payload, wall in self._queue.take():
             i = self._index.get(key)
             try:
                 msg = decode(Status, payload)
@@ -202,9 +297,10 @@ class StatusInbox:
                 self.drops.add("status", f"{key}: {exc}")
                 continue
             if i is None or msg.drone != self.ids[i]:
-                self.drops.add("status", f"status of {msg.drone!r} on {key!r}")
+                self.drops.add("status", f"status of {msg.drone!r} on {key!r}", msg.sender)
                 continue
             out.append((i, payload, msg, wall))
+        return out
 
 
 @dataclass
@@ -225,20 +321,16 @@ class WorkerWatch:
         self.lost = np.zeros(len(self.index), dtype=bool)
         self.lost_why: dict[int, str] = {}
         self.lost_at_ns: dict[str, int] = {}
-        self._queue: queue.SimpleQueue[tuple[str, bool, int]] = queue.SimpleQueue()
+        self._queue: deque[tuple[str, bool, int]] = deque(maxlen=MAX_QUEUED_LIVELINESS)
 
     def put(self, key: str, alive: bool) -> None:
-        name = key.rsplit("/", 1)[-1]
-        if name != "station":  # the station's own token matches @alive/* too
-            self._queue.put((name, alive, self.clock_ns()))
+        """A liveliness callback for ``worker_alive_key(fleet, "*")``."""
+        self._queue.append((key.rsplit("/", 1)[-1], alive, self.clock_ns()))
 
     def take(self) -> None:
         """Apply every liveliness change since the last take (reported on the console)."""
-        while True:
-            try:
-                name, alive, t_ns = self._queue.get_nowait()
-            except queue.Empty:
-                return
+        while self._queue:
+            name, alive, t_ns = self._queue.popleft()
             was = self.alive.get(name)
             self.alive[name] = alive
             spec = self.workers.get(name)
@@ -281,27 +373,43 @@ class Intake:
         workers: Sequence[WorkerSpec],
         console: Console,
         *,
+        stale_s: float,
+        station_id: str,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
+        others = bus.alive_tokens(station_alive_key(fleet))
+        if others:
+            ids = ", ".join(k.rsplit("/", 1)[-1] for k in others)
+            raise StationError(
+                f"another station of fleet {fleet!r} is running (station {ids}): one station "
+                "per fleet; stop it first"
+            )
+        self.station_id = station_id
         self.drops = Drops()
-        self.states = StateIntake(bus, fleet, drone_ids, self.drops)
-        self.commands = CommandInbox(drone_ids, self.drops, wall_ns)
+        self.states = StateIntake(bus, fleet, drone_ids, self.drops, stale_s=stale_s,
+                                  wall_ns=wall_ns)  # fmt: skip
+        self.commands = CommandInbox(drone_ids, self.drops, wall_ns, sender=station_id)
         self.status = StatusInbox(fleet, drone_ids, self.drops, wall_ns)
+        self.other_stations: deque[tuple[str, bool]] = deque(maxlen=64)
         index = {d: i for i, d in enumerate(drone_ids)}
         self.workers = WorkerWatch({w.name: w for w in workers}, index, console, clock_ns)
         self._handles: list[Handle] = [
             self.states.latest,
-            bus.subscribe(command_key(fleet), lambda _key, p: self.commands.put(p, "zenoh")),
+            bus.subscribe(command_key(fleet), self.commands.put),
             bus.subscribe(status_key(fleet, "*"), self.status.put),
             bus.watch_liveliness(worker_alive_key(fleet, "*"), self.workers.put),
-            bus.declare_token(station_alive_key(fleet)),
+            bus.declare_token(station_alive_key(fleet, station_id)),
+            bus.watch_liveliness(station_alive_key(fleet), self._on_station),
         ]
+
+    def _on_station(self, key: str, alive: bool) -> None:
+        station = key.rsplit("/", 1)[-1]
+        if station != self.station_id:
+            self.other_stations.append((station, alive))
 
     def close(self) -> None:
         """Undeclare the subscriptions and the station's token."""
-        from station.errors import StationError
-
         for h in reversed(self._handles):
             try:
                 h.undeclare()

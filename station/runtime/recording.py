@@ -14,6 +14,7 @@ import math
 import os
 import queue
 import signal
+import sys
 import threading
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -42,6 +43,9 @@ class RecordSink(Protocol):
         """What went wrong with the recording so far (lost records, a dead writer)."""
         ...
 
+
+DISK_FAILED_EXIT = 3
+"""Exit status of the recording process when the disk refuses a write (full, gone)."""
 
 MAX_PENDING_BATCHES = 50
 """Ticks of records the recording process may fall behind before batches are dropped."""
@@ -137,7 +141,11 @@ class RecorderProcess:
         if self.dropped_batches:
             out.append(f"recording fell behind: {self.dropped_batches} ticks of records dropped")
         if self.failed:
-            out.append("the recording process died: the log ends early")
+            code = self._proc.exitcode
+            if code == DISK_FAILED_EXIT:
+                out.append(f"the disk refused the log {self.path} (full?): the log ends early")
+            else:
+                out.append(f"the recording process died (exit status {code}): the log ends early")
         return out
 
     def drain(self, timeout_s: float = 10.0) -> bool:
@@ -203,20 +211,31 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
     ack.send("ok")
     ack.close()
     failures = 0
-    with recorder:
-        while True:
-            try:
-                data = conn.recv_bytes()
-            except (EOFError, OSError):
-                break
-            for record in pickle.loads(data):
+    disk_error: OSError | None = None
+    try:
+        with recorder:
+            while disk_error is None:
                 try:
-                    recorder.write(*record)
-                except Exception:  # one bad record costs itself, not the rest of the log
-                    failures += 1
-                    if failures & (failures - 1) == 0:
-                        logger.exception("record on %s not written (%d so far)", record[0],
-                                         failures)  # fmt: skip
+                    data = conn.recv_bytes()
+                except (EOFError, OSError):
+                    break
+                for record in pickle.loads(data):
+                    try:
+                        recorder.write(*record)
+                    except OSError as exc:  # the disk: nothing more can be written
+                        disk_error = exc
+                        break
+                    except Exception:  # one bad record costs itself, not the rest of the log
+                        failures += 1
+                        if failures & (failures - 1) == 0:
+                            logger.exception("record on %s not written (%d so far)", record[0],
+                                             failures)  # fmt: skip
+    except OSError as exc:  # finishing the file failed too
+        disk_error = disk_error or exc
+    if disk_error is not None:
+        logger.error("cannot write %s (%s): recording stopped, the file ends here", path,
+                     disk_error)  # fmt: skip
+        sys.exit(DISK_FAILED_EXIT)
 
 
 # --- record payloads --------------------------------------------------------------------------

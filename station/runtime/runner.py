@@ -28,6 +28,7 @@ down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still u
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 import time
@@ -42,8 +43,8 @@ from station.errors import StationError
 from station.io.bus import Bus
 from station.io.clock import Deadlines
 from station.io.console import Console, names
-from station.messages import MODES, Setpoint, encode, setpoint_key
-from station.mission.modes import ModeCommand, mode_counts, terminal
+from station.messages import MODES, Setpoint, encode, new_sender_id, setpoint_key
+from station.mission.modes import ModeCommand, airborne, mode_counts, terminal
 from station.mission.planning import MissionPlan
 from station.mission.step import (
     Controller,
@@ -57,7 +58,9 @@ from station.runtime.intake import Fresh, Intake
 from station.runtime.recording import RecordSink, TickRecorder
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children, tail
-from station.topology import WorkerSpec
+from station.topology import MOTORS_CUT_AFTER_S, WorkerSpec
+
+logger = logging.getLogger(__name__)
 
 LAND_GRACE_S = 20.0
 """After ``duration_s``, how long the landing may take before the motors are stopped."""
@@ -65,6 +68,8 @@ LINGER_TICKS = 3
 """Motors-off setpoints sent after every drone is down, before the run ends."""
 STATUS_EVERY_TICKS = 5
 """The live status line is redrawn every this many ticks."""
+MAX_TICK_FAILURES = 3
+"""Ticks failing in a row after which the loop gives up (the first one lands everyone)."""
 WAIT_POLL_S = 0.05
 """How often ``wait_for_states`` looks for the first states."""
 
@@ -85,8 +90,9 @@ class SetpointSender:
     """
 
     def __init__(self, bus: Bus, fleet: str, drone_ids: Sequence[str],
-                 wall_ns: Callable[[], int]) -> None:  # fmt: skip
+                 wall_ns: Callable[[], int], sender: str) -> None:  # fmt: skip
         self.bus = bus
+        self.sender_id = sender
         self.ids = tuple(drone_ids)
         self.keys = [setpoint_key(fleet, d) for d in self.ids]
         self.wall_ns = wall_ns
@@ -100,7 +106,8 @@ class SetpointSender:
         for i, d in enumerate(self.ids):
             payload = encode(
                 Setpoint(
-                    seq=seq, stamp_ns=stamp, drone=d, thrust_mps2=thrust[i], roll_rad=roll[i],
+                    seq=seq, stamp_ns=stamp, sender=self.sender_id, drone=d,
+                    thrust_mps2=thrust[i], roll_rad=roll[i],
                     pitch_rad=pitch[i], yawrate_rad_s=yawrate[i], v_mps2=tuple(v[i]),
                     mode=modes[i],
                 )
@@ -167,9 +174,22 @@ class StationRunner:
         self.index = {d: i for i, d in enumerate(self.ids)}
         self.recorder = recorder
         self.records = TickRecorder(recorder, self.ids) if recorder is not None else None
+        self.station_id = new_sender_id()
+        """This run's session id: carried by every setpoint and command it sends."""
         self.intake = Intake(bus, self.name, self.ids, workers, self.console,
+                             stale_s=self.config.stale_s, station_id=self.station_id,
                              clock_ns=clock_ns, wall_ns=wall_ns)  # fmt: skip
-        self.sender = SetpointSender(bus, self.name, self.ids, wall_ns)
+        self.sender = SetpointSender(bus, self.name, self.ids, wall_ns, self.station_id)
+        kind = {d: w.kind for w in workers for d in w.drone_ids}
+        self.cut_after_s = np.array([MOTORS_CUT_AFTER_S.get(kind.get(d, ""), np.inf)
+                                     for d in self.ids])  # fmt: skip
+        """Per drone: station silence after which its worker has cut the motors (s)."""
+        self._last_tick_ns: int | None = None
+        self.tick_failures = 0
+        self._failures_in_row = 0
+        self._recording_lost = False
+        self.errors: list[str] = []
+        """What went wrong in the station itself (a failed tick, lost recording): exit 1."""
         self.loop = LoopState.initial(plan)
         self.stats = RunStats(self.n)
         self.times = TickTimes()
@@ -244,6 +264,19 @@ class StationRunner:
     def _take_inputs(self, now_ns: int, wall_ns: int) -> tuple[list[Fresh], list[ModeCommand]]:
         """States, liveliness, status and commands since the last tick (status, commands logged)."""
         self.intake.workers.take()
+        if self.recorder is not None and not self._recording_lost:
+            problems = self.recorder.problems()
+            if problems:  # flying on: a lost log never ends a flight (the exit status says it)
+                self._recording_lost = True
+                self.console.line(f"RECORDING LOST: {problems[-1]}; the fleet flies on")
+        while self.intake.other_stations:
+            station, alive = self.intake.other_stations.popleft()
+            what = (
+                "appeared: its setpoints are ignored by this fleet's workers" if alive else "gone"
+            )
+            self.console.line(f"another station of fleet {self.name}, {station}, {what}")
+            if alive:
+                self.notes.append(f"another station ({station}) appeared during the run")
         for i, payload, status, wall in self.intake.status.take():
             if self.records is not None:
                 self.records.add(f"/{self.ids[i]}/status", payload, wall, "Status", status.stamp_ns)
@@ -295,6 +328,7 @@ class StationRunner:
         wall = self.wall_ns()
         c0 = time.perf_counter()
         fresh, received = self._take_inputs(now_ns, wall)  # states recorded after the publish
+        received = [*self._after_pause(now_ns), *received]
         states = self.intake.states.batch(now_ns, fresh)
         t_s = now_ns / 1e9
         c1 = time.perf_counter()
@@ -320,6 +354,26 @@ class StationRunner:
         for name, s in zip(TickTimes.SECTIONS, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
             self.times.section_ms[name].append(s * 1e3)
         return r
+
+    def _after_pause(self, now_ns: int) -> list[ModeCommand]:
+        """Stop commands for the flying drones whose worker cut the motors during a pause.
+
+        A station that did not tick for longer than a worker's silence limit
+        (``MOTORS_CUT_AFTER_S``) finds those drones on the floor, motors off: they are
+        ``stopped`` and stay so (never re-lifted by a hold), whatever their last state says.
+        """
+        last, self._last_tick_ns = self._last_tick_ns, now_ns
+        if last is None:
+            return []
+        gap_s = (now_ns - last) / 1e9
+        cut = np.flatnonzero(airborne(self.loop.modes.mode) & (gap_s > self.cut_after_s))
+        if cut.size == 0:
+            return []
+        ids = [self.ids[i] for i in cut]
+        self.console.line(f"the station paused {gap_s:.1f} s: the workers of {names(ids)} have "
+                          "cut their motors; stopped, not re-lifted")  # fmt: skip
+        self.notes.append(f"paused {gap_s:.1f} s: {len(ids)} drone(s) stopped by their worker")
+        return [ModeCommand("stop", int(i), f"station paused {gap_s:.1f} s") for i in cut]
 
     def _measure_latency(self, r: StepResult, sent: Sent, tick_wall_ns: int) -> None:
         states = self.intake.states
@@ -361,6 +415,8 @@ class StationRunner:
         modes = " ".join(f"{m} {c}" for m, c in counts.items())
         line = f"{self._elapsed_s(t_s):6.1f} s | {modes} | worst error {worst}"
         line += f" | overruns {self.overruns}"
+        if self._recording_lost:
+            line += " | RECORDING LOST"
         return line + (f" | dropped {dropped}" if dropped else "")
 
     # -- the loop ------------------------------------------------------------------------------
@@ -389,7 +445,15 @@ class StationRunner:
                 now = self.clock_ns()
                 interrupted |= self._handle_interrupts()
                 ending.before_tick(now)
-                r = self.tick(now)
+                try:
+                    r = self.tick(now)
+                    self._failures_in_row = 0
+                except Exception as exc:  # the loop must outlive a bug: land, then give up
+                    if not self._tick_failed(exc):
+                        break
+                    deadlines.advance()
+                    deadlines.sleep()
+                    continue
                 if self.records is not None:
                     self.records.flush()  # this tick's records; its tick record goes with the next
                 missed = deadlines.advance()
@@ -416,6 +480,24 @@ class StationRunner:
                 signal.signal(sig, handler)
             self.console.close()
         return self.summary(interrupted, (self.clock_ns() - start_ns) / 1e9)
+
+    def _tick_failed(self, exc: Exception) -> bool:
+        """A tick raised: log it, land everyone; False once it failed ``MAX_TICK_FAILURES``
+        times in a row (the loop ends; the workers' failsafes take over)."""
+        self.tick_failures += 1
+        self._failures_in_row += 1
+        logger.exception("tick %d failed", self.ticks + 1)
+        self.console.line(f"tick failed ({type(exc).__name__}: {exc}): landing everyone")
+        if self._failures_in_row == 1:
+            self.errors.append(f"a tick failed: {type(exc).__name__}: {exc}")
+            self.command("land", None, "tick failure")
+        if self._failures_in_row < MAX_TICK_FAILURES:
+            return True
+        self.errors.append(
+            f"{MAX_TICK_FAILURES} ticks failed in a row: loop stopped, the drones still up are "
+            "left to their workers' failsafe (stop after station silence)"
+        )
+        return False
 
     def _handle_interrupts(self) -> bool:
         """Turn pending Ctrl-Cs into commands; True when there was one."""
@@ -448,8 +530,9 @@ class StationRunner:
         """The run's summary so far."""
         ticks = np.asarray(self.times.tick_ms) if self.times.tick_ms else np.zeros(1)
         notes = list(self.notes)
+        errors = list(self.errors)
         if self.recorder is not None:
-            notes.extend(self.recorder.problems())
+            errors.extend(self.recorder.problems())
         return RunSummary(
             fleet=self.name,
             drone_ids=self.ids,
@@ -466,6 +549,7 @@ class StationRunner:
             log_path=self.recorder.path if self.recorder is not None else None,
             interrupted=interrupted,
             notes=notes,
+            errors=errors,
         )
 
     def close(self) -> None:

@@ -28,11 +28,14 @@ class RunSummary:
     log_path: str | None
     interrupted: bool = False
     notes: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    """Failures of the station itself (a tick, the recording): the run is not ok."""
 
     @property
     def ok(self) -> bool:
         return (
             not self.interrupted
+            and not self.errors
             and all(m == "landed" for m in self.final_modes)
             and not any(self.faults)
         )
@@ -49,6 +52,7 @@ class RunSummary:
                                          self.final_modes, self.faults, strict=True)
             },
             "dropped": self.dropped, "log": self.log_path, "ok": self.ok,
+            "notes": self.notes, "errors": self.errors,
         }  # fmt: skip
 
     def text(self) -> str:
@@ -84,5 +88,7 @@ class RunSummary:
         lines.append(f"  malformed or foreign messages dropped: {dropped or 'none'}")
         for note in self.notes:
             lines.append(f"  {note}")
+        for error in self.errors:
+            lines.append(f"  ERROR: {error}")
         lines.append(f"  log {self.log_path or '(not recorded)'}")
         return "\n".join(lines)

@@ -41,6 +41,7 @@ from station.messages import (
     encode,
     setpoint_key,
     state_key,
+    station_alive_key,
     status_key,
     worker_alive_key,
 )
@@ -58,10 +59,12 @@ def sp(
     yawrate: float = 0.0,
     mode: str = "tracking",
     drone: str = "cf1",
+    sender: str = "5a",
 ) -> Setpoint:
     return Setpoint(
         seq=seq,
         stamp_ns=seq,
+        sender=sender,
         drone=drone,
         thrust_mps2=thrust,
         roll_rad=roll,
@@ -219,9 +222,9 @@ def test_safe_stop_after_station_silence_then_resume_unlocks_first():
     before, after = cf.commander.calls[:stop_at], cf.commander.calls[stop_at + 1 :]
     assert all(c[4] > 0 for c in before[1:])  # flying until the stop
     assert after and all(c == ("setpoint", 0.0, 0.0, 0.0, 0) for c in after)  # then off
-    # the station returns (restarted: its seq starts again at 0)
+    # the station returns (restarted: a new session, seq from 0)
     n = len(cf.commander.calls)
-    assert link.on_setpoint(sp(seq=0, thrust=11.0), 1100 * MS)
+    assert link.on_setpoint(sp(seq=0, thrust=11.0, sender="b0"), 1100 * MS)
     assert cf.commander.calls[n] == ("setpoint", 0.0, 0.0, 0.0, 0)  # unlock
     assert cf.commander.calls[n + 1][4] == MODEL.pwm_from_thrust(11.0)
     assert link.phase == "flying"
@@ -349,6 +352,9 @@ def wait_for(predicate, timeout_s: float = 5.0) -> bool:
     return predicate()
 
 
+MODEL_CF1_14 = int(ThrustModel(0.032, 42000).pwm_from_thrust(14.0))
+
+
 def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
     bus = MemoryBus()
     drones = [
@@ -365,6 +371,7 @@ def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
     states = bus.subscribe_latest(state_key("lab", "*"))
     alive: list[tuple[str, bool]] = []
     bus.watch_liveliness(worker_alive_key("lab", "*"), lambda k, a: alive.append((k, a)))
+    bus.declare_token(station_alive_key("lab", "5a"))  # the station the setpoints come from
     worker = RadioWorker("lab", "radio0", drones, bus, connection_factory=factory)
     stop = threading.Event()
     thread = threading.Thread(target=worker.run, args=(stop,))
@@ -385,6 +392,12 @@ def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
         assert wait_for(lambda: worker.links["cf2"].dropped == 1)
         assert cf1.calls[0] == ("setpoint", 0.0, 0.0, 0.0, 0)  # unlocked on connection
         assert all(c[4] == 0 for c in cf2.calls if c[0] == "setpoint")
+        # a second station (alive, its own session) cannot steer a drone this worker serves
+        bus.declare_token(station_alive_key("lab", "66"))
+        bus.publish(setpoint_key("lab", "cf1"), encode(sp(seq=99, thrust=14.0, sender="66")))
+        assert wait_for(lambda: worker.links["cf1"].dropped == 1)
+        assert worker.follower.station == "5a"
+        assert not any(c[0] == "setpoint" and c[4] == MODEL_CF1_14 for c in cf1.calls)
 
         seen: dict[str, bytes] = {}
         assert wait_for(lambda: seen.update(status.take()) or len(seen) == 2)

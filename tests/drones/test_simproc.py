@@ -27,6 +27,7 @@ from station.messages import (
     encode,
     setpoint_key,
     state_key,
+    station_alive_key,
     status_key,
     worker_alive_key,
 )
@@ -60,6 +61,7 @@ def setpoint(drone: str, seq: int, thrust: float, mode: str = "tracking", **kw: 
         Setpoint(
             seq=seq,
             stamp_ns=time.time_ns(),
+            sender=STATION,
             drone=drone,
             thrust_mps2=thrust,
             roll_rad=kw.get("roll", 0.0),
@@ -74,9 +76,14 @@ def setpoint(drone: str, seq: int, thrust: float, mode: str = "tracking", **kw: 
 # --- the loop's parts, in memory ------------------------------------------------------------
 
 
+STATION = "5a"  # the session id of the station the tests' setpoints come from
+
+
 def worker(**sim_drone: object) -> SimWorker:
     fleet = parse_fleet(fleet_doc(7447, **sim_drone))
-    return SimWorker("simtest", "sim", fleet.drones, MemoryBus(), state_rate_hz=100)
+    w = SimWorker("simtest", "sim", fleet.drones, MemoryBus(), state_rate_hz=100)
+    w.follower.on_token(station_alive_key("simtest", STATION), True)  # that station is alive
+    return w
 
 
 def test_setpoints_reach_the_sim_through_the_pwm_model_unlock_first():
@@ -172,10 +179,11 @@ class Watch:
 
 
 class Sender:
-    """Publishes one drone's setpoint at 20 Hz from a thread until stopped."""
+    """A station: its liveliness token, and one drone's setpoint at 20 Hz until stopped."""
 
     def __init__(self, bus: ZenohBus, drone: str, thrust: float) -> None:
         self.bus, self.drone, self.thrust = bus, drone, thrust
+        self.token = bus.declare_token(station_alive_key("simtest", STATION))
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -191,6 +199,7 @@ class Sender:
     def close(self) -> None:
         self.stop.set()
         self.thread.join(2.0)
+        self.token.undeclare()
 
 
 @pytest.fixture

@@ -382,7 +382,7 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
     out = st.text
     assert code == 1, out  # a drone faulted
     assert re.search(r"cf4: tracking -> hold \(stale state: none for 0\.\d+ s", out)
-    assert "command land all (zenoh)" in out
+    assert "command land all (zenoh, sender -)" in out
     summary = summary_of(out)
     assert re.search(r"cf4\s+landed .* stale state", summary), summary
     assert "final modes: landed 4" in summary

@@ -330,12 +330,15 @@ class SimClock:
 class Harness:
     """A runner, a MemoryBus, a flat plant publishing states, and what the runner sent."""
 
-    def __init__(self, tmp_path: Path | None = None, **mission: object) -> None:
+    def __init__(
+        self, tmp_path: Path | None = None, *, bus: MemoryBus | None = None,
+        controller: PD | None = None, **mission: object,
+    ) -> None:  # fmt: skip
         from station.io.recorder import Recorder, run_metadata
 
         self.fleet = parse_fleet(fleet_doc(**mission))
         self.plan = build_mission(self.fleet)
-        self.bus = MemoryBus()
+        self.bus = bus or MemoryBus()
         self.clock = SimClock()
         self.out = io.StringIO()
         self.recorder = None
@@ -345,7 +348,7 @@ class Harness:
         self.raw: list[bytes] = []
         self.bus.subscribe(setpoint_key("looptest", "*"), self._on_setpoint)
         self.runner = StationRunner(
-            self.fleet, self.plan, PD(), self.bus, recorder=self.recorder,
+            self.fleet, self.plan, controller or PD(), self.bus, recorder=self.recorder,
             workers=[WorkerSpec("sim-a", "sim", ("a",)), WorkerSpec("sim-b", "sim", ("b",))],
             console=Console(self.out, live=False), clock_ns=self.clock.monotonic,
             wall_ns=self.clock.wall, sleep=self.clock.sleep,
@@ -569,8 +572,8 @@ def test_recorder_process_round_trip_and_finishes_the_file_when_its_station_dies
         station.stdout.close()
     with open(out, "rb") as f:
         assert make_reader(f).get_summary() is not None  # finished: summary and footer
-    sp = {"v": 1, "seq": 1, "stamp_ns": 5, "drone": "a", "thrust_mps2": 9.81, "roll_rad": 0.0,
-          "pitch_rad": 0.0, "yawrate_rad_s": 0.0, "v_mps2": [0.0, 0.0, 0.0],
+    sp = {"v": 1, "seq": 1, "stamp_ns": 5, "sender": "", "drone": "a", "thrust_mps2": 9.81,
+          "roll_rad": 0.0, "pitch_rad": 0.0, "yawrate_rad_s": 0.0, "v_mps2": [0.0, 0.0, 0.0],
           "mode": "tracking"}  # fmt: skip
     got = [(t, m) for t, _, m in read_messages(out)]
     assert got[:3] == [("/a/setpoint", sp)] * 3
@@ -608,3 +611,44 @@ def test_recorder_process_refuses_a_path_it_cannot_write(tmp_path):
 
     with pytest.raises(StationError, match="cannot record to .*nope"):
         RecorderProcess(tmp_path / "nope" / "a.mcap", {})
+
+
+def test_a_disk_that_refuses_the_log_at_the_start_refuses_the_run():
+    """/dev/full: every write fails with ENOSPC, as on a full disk."""
+    from station.errors import StationError
+    from station.runtime.recording import RecorderProcess
+
+    with pytest.raises(StationError, match="cannot record to /dev/full: .*No space left"):
+        RecorderProcess("/dev/full", {"fleet": {"text": "name: x"}})
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 256 KiB tmpfs: a disk that fills during a run (needs root, as CI has)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)],
+                       capture_output=True, text=True)  # fmt: skip
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=True)
+
+
+def test_a_disk_that_fills_stops_the_recording_not_the_run(small_disk):
+    from station.runtime.recording import RecorderProcess
+
+    rp = RecorderProcess(small_disk / "run.mcap", {"fleet": {"text": "name: x"}})
+    try:
+        for k in range(2000):  # ~20 kB per batch, incompressible: 256 KiB fill at once
+            payload = {"stamp_ns": 1, "mode": "hold", "reason": os.urandom(1000).hex()}
+            rp.write_batch([("/a/mode", payload, k, "Mode", None)] * 10)
+            if _wait_until(lambda: bool(rp.problems()), 0.01):
+                break
+        assert _wait_until(lambda: bool(rp.problems()) and "disk" in rp.problems()[0], 10.0)
+        assert "the disk refused the log" in rp.problems()[0]
+        rp.write_batch([("/a/mode", payload, 0, "Mode", None)])  # ignored, never blocks
+    finally:
+        rp.close(timeout_s=10.0)

@@ -1,0 +1,91 @@
+"""Who sent a message, and is it new: sender sessions, sequence numbers, freshness.
+
+Every message carries ``sender`` (a random session id per process run, ``new_sender_id``) and
+``seq`` (counting per sender). Used on both sides of the bus:
+
+- ``SeqGuard``: per key, a message is new only with a higher ``seq`` than the last one from the
+  same sender; a different sender (a restarted worker) starts its own count.
+- ``freshness``: a stamp older than the stale limit or ahead of the receiver's clock by more
+  than ``FUTURE_TOL_S`` is refused (sender and receiver share a clock: one machine, or hosts
+  kept within that tolerance by NTP/PTP).
+- ``StationFollower``: a worker obeys one station, the first whose setpoints arrive while its
+  liveliness token is alive, until that token disappears; setpoints of any other sender are
+  refused. A second station of the same fleet can therefore not steer or stop the drones.
+"""
+
+from __future__ import annotations
+
+from station.messages import Setpoint
+
+FUTURE_TOL_S = 0.5
+"""How far a stamp may lie ahead of the receiver's wall clock (s) before it is refused."""
+
+MAX_KEYS = 100_000
+"""Keys a ``SeqGuard`` remembers at most (a flood of new keys cannot grow it without bound)."""
+
+
+class SeqGuard:
+    """Per key, the last sender and its last ``seq`` (see the module docstring)."""
+
+    def __init__(self, max_keys: int = MAX_KEYS) -> None:
+        self._last: dict[str, tuple[str, int]] = {}
+        self.max_keys = max_keys
+
+    def check(self, key: str, sender: str, seq: int) -> str:
+        """ "" and remember, when the message is new; else why it is not."""
+        last = self._last.get(key)
+        if last is not None and last[0] == sender and seq <= last[1]:
+            what = "repeated" if seq == last[1] else "older"
+            return f"{what} seq {seq} (last {last[1]} from sender {sender or '-'})"
+        if last is None and len(self._last) >= self.max_keys:
+            return f"too many keys ({self.max_keys})"
+        self._last[key] = (sender, seq)
+        return ""
+
+    def forget(self, key: str) -> None:
+        self._last.pop(key, None)
+
+
+def freshness(
+    stamp_ns: int, now_ns: int, max_age_s: float, future_tol_s: float = FUTURE_TOL_S
+) -> str:
+    """ "" when ``stamp_ns`` (wall clock) is neither too old nor too far ahead of ``now_ns``."""
+    age_s = (now_ns - stamp_ns) / 1e9
+    if age_s > max_age_s:
+        return f"stamped {age_s:.3g} s ago (limit {max_age_s:g} s)"
+    if -age_s > future_tol_s:
+        return f"stamped {-age_s:.3g} s in the future (tolerance {future_tol_s:g} s)"
+    return ""
+
+
+class StationFollower:
+    """Which station a worker obeys (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.station: str | None = None
+        """The station followed, None before the first setpoint or after it went away."""
+        self.alive: set[str] = set()
+        self.refused = 0
+
+    def on_token(self, key: str, alive: bool) -> None:
+        """A liveliness callback for ``station_alive_key(fleet)``: a station came or went."""
+        station = key.rsplit("/", 1)[-1]
+        if alive:
+            self.alive.add(station)
+            return
+        self.alive.discard(station)
+        if station == self.station:
+            self.station = None  # gone: the next station to speak may be followed
+
+    def accept(self, sp: Setpoint) -> str:
+        """ "" when ``sp`` comes from the station followed (adopting one if none); else why not."""
+        if self.station is None:
+            if sp.sender not in self.alive:
+                self.refused += 1
+                return f"setpoint from {sp.sender or 'an anonymous sender'}, not a live station"
+            self.station = sp.sender
+            return ""
+        if sp.sender != self.station:
+            self.refused += 1
+            return f"setpoint from station {sp.sender or '-'}: this worker follows {self.station}"
+        return ""

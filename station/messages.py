@@ -5,6 +5,13 @@ Every message carries ``v`` (the schema version, currently 1), ``seq`` (a per-se
 ``drone`` it concerns. Models are strict: a wrong type, a missing or extra field, a NaN or an
 infinity is rejected, never coerced.
 
+Everything a sender controls is bounded, so that no payload can make a receiver overflow or
+grow without limit: ``seq`` and ``stamp_ns`` lie in ``[0, 2**63 - 1]`` (``MAX_INT``: they fit
+an int64 and ``time.monotonic_ns()`` arithmetic), text fields have a maximal length, and
+``decode`` refuses payloads over ``MAX_PAYLOAD_BYTES`` (64 KiB) before parsing them; JSON
+nested deeper than the parser's limit is refused too. ``decode`` raises ``MessageError`` and
+nothing else for any input.
+
     State     worker  -> station   position, velocity, yaw of one drone
     Setpoint  station -> worker    attitude/thrust input (and the flat input v) + the mode
     Status    worker  -> station   link state, battery, free text
@@ -50,6 +57,17 @@ Mode = Literal["waiting", "takeoff", "tracking", "hold", "landing", "landed", "s
 
 Link = Literal["connecting", "up", "lost", "closed"]
 
+MAX_INT = 2**63 - 1
+"""Largest ``seq`` or ``stamp_ns`` (int64): 2**63 ns is 292 years, any real clock stays below."""
+
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""Largest payload ``decode`` parses; real messages are 150-400 bytes."""
+
+MAX_DETAIL_CHARS = 1000
+"""Longest ``Status.detail`` text."""
+
+WireInt = Annotated[int, Field(ge=0, le=MAX_INT)]
+
 
 class _Message(BaseModel):
     # strict: no "1" -> 1, no True -> 1.0; allow_inf_nan=False: reject NaN/inf on every float.
@@ -57,8 +75,8 @@ class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
 
     v: Literal[1] = SCHEMA_VERSION
-    seq: int = Field(ge=0)
-    stamp_ns: int = Field(ge=0)
+    seq: WireInt
+    stamp_ns: WireInt
 
 
 class State(_Message):
@@ -92,7 +110,7 @@ class Status(_Message):
     drone: Name
     link: Link
     battery_v: float | None = None
-    detail: str = ""
+    detail: str = Field(default="", max_length=MAX_DETAIL_CHARS)
 
 
 class Command(_Message):
@@ -118,9 +136,17 @@ def decode(cls: type[M], payload: bytes) -> M:
     Raises
     ------
     MessageError
-        On any malformed input: not bytes, bad JSON, wrong version, missing or extra field,
-        wrong type, out-of-range or non-finite number. The message names the type and fields.
+        On any malformed input: not bytes, over ``MAX_PAYLOAD_BYTES``, bad JSON (nesting too
+        deep included), wrong version, missing or extra field, wrong type, out-of-range or
+        non-finite number. The message names the type and fields.
     """
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError(f"{cls.__name__}: payload must be bytes, not {type(payload).__name__}")
+    size = memoryview(payload).nbytes
+    if size > MAX_PAYLOAD_BYTES:
+        raise MessageError(
+            f"{cls.__name__}: payload of {size} bytes is over the limit of {MAX_PAYLOAD_BYTES}"
+        )
     try:
         return cls.model_validate_json(payload)
     except pydantic.ValidationError as exc:

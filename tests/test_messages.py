@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from station import messages as m
@@ -221,3 +221,130 @@ def test_json_schemas() -> None:
     assert state["additionalProperties"] is False
     assert {"seq", "stamp_ns", "drone", "pos_m", "vel_mps", "yaw_rad"} <= set(state["required"])
     assert json.loads(m.json_schema_bytes(m.Setpoint))["title"] == "Setpoint"
+
+
+# --- property tests: any bytes, any JSON, edge values -----------------------------------------
+#
+# Every key of the fleet's namespace carries one of these types, and anyone who can publish on a
+# key can send anything: ``decode`` must return a valid message or raise MessageError, for every
+# input, and an accepted message must be inside every bound.
+
+_VALID: dict[type[m._Message], dict[str, object]] = {
+    m.State: json.loads(m.encode(_state())),
+    m.Setpoint: {
+        "v": 1, "seq": 0, "stamp_ns": 0, "drone": "cf1", "thrust_mps2": 9.81, "roll_rad": 0.0,
+        "pitch_rad": 0.0, "yawrate_rad_s": 0.0, "v_mps2": [0.0, 0.0, 0.0], "mode": "hold",
+    },
+    m.Status: {"v": 1, "seq": 0, "stamp_ns": 0, "drone": "cf1", "link": "up", "battery_v": 3.7},
+    m.Command: {"v": 1, "seq": 0, "stamp_ns": 0, "command": "stop", "drone": None},
+}  # fmt: skip
+
+message_type = st.sampled_from(m.MESSAGE_TYPES)
+edge_int = st.sampled_from([-1, 0, 1, 2**31, 2**53 + 1, 2**63 - 1, 2**63, 2**64, 10**30, -(2**63)])
+edge_float = st.sampled_from(
+    [math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0, 1.7976931348623157e308]
+)
+json_scalar = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=50)
+json_value = st.recursive(
+    json_scalar | edge_int | edge_float,
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=10), inner),
+    max_leaves=20,
+)
+_PROPERTY = settings(deadline=None, max_examples=150, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _check_decoded(cls: type[m._Message], payload: bytes) -> None:
+    """``decode`` either raises MessageError or returns a message inside every bound."""
+    try:
+        msg = m.decode(cls, payload)
+    except MessageError:
+        return
+    assert isinstance(msg, cls)
+    assert 0 <= msg.seq <= m.MAX_INT and 0 <= msg.stamp_ns <= m.MAX_INT
+    for value in msg.model_dump().values():
+        for x in value if isinstance(value, (tuple, list)) else [value]:
+            if isinstance(x, float):
+                assert math.isfinite(x)
+    assert m.decode(cls, m.encode(msg)) == msg  # what was accepted survives a round trip
+
+
+@_PROPERTY
+@given(cls=message_type, payload=st.binary(max_size=512))
+def test_decode_any_bytes(cls: type[m._Message], payload: bytes) -> None:
+    _check_decoded(cls, payload)
+
+
+@_PROPERTY
+@given(cls=message_type, doc=json_value)
+def test_decode_any_json(cls: type[m._Message], doc: object) -> None:
+    _check_decoded(cls, json.dumps(doc).encode())
+
+
+@_PROPERTY
+@given(cls=message_type, data=st.data())
+def test_decode_valid_message_with_one_field_replaced(
+    cls: type[m._Message], data: st.DataObject
+) -> None:
+    doc = dict(_VALID[cls])
+    field = data.draw(st.sampled_from(sorted(doc)))
+    doc[field] = data.draw(edge_int | edge_float | json_value | st.text(min_size=1000))
+    _check_decoded(cls, json.dumps(doc).encode())
+
+
+@pytest.mark.parametrize("cls", m.MESSAGE_TYPES, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("field", ["seq", "stamp_ns"])
+@pytest.mark.parametrize("value", [-1, -(2**63), 2**63, 2**64, 10**30])
+def test_integers_out_of_int64_are_refused(cls: type[m._Message], field: str, value: int) -> None:
+    doc = dict(_VALID[cls], **{field: value})
+    with pytest.raises(MessageError, match=field):
+        m.decode(cls, json.dumps(doc).encode())
+
+
+@pytest.mark.parametrize("cls", m.MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_integer_edges_that_are_valid(cls: type[m._Message]) -> None:
+    doc = dict(_VALID[cls], seq=m.MAX_INT, stamp_ns=m.MAX_INT)
+    msg = m.decode(cls, json.dumps(doc).encode())
+    assert msg.seq == msg.stamp_ns == 2**63 - 1
+    with pytest.raises(ValueError):
+        cls.model_validate(dict(_VALID[cls], seq=2**63))  # construction has the same bound
+
+
+@pytest.mark.parametrize("cls", m.MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_payload_size_is_capped(cls: type[m._Message]) -> None:
+    doc = dict(_VALID[cls])
+    padded = json.dumps(doc).encode()
+    padded = padded[:-1] + b" " * (m.MAX_PAYLOAD_BYTES - len(padded)) + b"}"
+    assert len(padded) == m.MAX_PAYLOAD_BYTES
+    m.decode(cls, padded)  # whitespace up to the limit is still a valid message
+    with pytest.raises(MessageError, match="over the limit"):
+        m.decode(cls, padded + b" ")
+    with pytest.raises(MessageError, match="over the limit"):
+        m.decode(cls, bytearray(10 * 2**20))
+
+
+@pytest.mark.parametrize("cls", m.MESSAGE_TYPES, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("depth", [1000, 30_000, 100_000])
+def test_deep_nesting_is_a_message_error_not_recursion(cls: type[m._Message], depth: int) -> None:
+    for doc in (b"[" * depth + b"]" * depth, b'{"a":' * depth + b"1" + b"}" * depth):
+        with pytest.raises(MessageError):
+            m.decode(cls, doc)
+        inside = json.dumps(dict(_VALID[cls], drone="X")).encode()
+        with pytest.raises(MessageError):
+            m.decode(cls, inside.replace(b'"X"', doc))  # deep inside a valid message
+
+
+def test_status_detail_length_is_bounded() -> None:
+    doc = dict(_VALID[m.Status], detail="x" * m.MAX_DETAIL_CHARS)
+    assert len(m.decode(m.Status, json.dumps(doc).encode()).detail) == m.MAX_DETAIL_CHARS
+    doc["detail"] = "x" * (m.MAX_DETAIL_CHARS + 1)
+    with pytest.raises(MessageError, match="detail"):
+        m.decode(m.Status, json.dumps(doc).encode())
+
+
+def test_huge_finite_floats_are_accepted_and_overflowing_ones_refused() -> None:
+    # 1e308 is a finite float: bounds on positions are the station's (workspace), not the wire's;
+    # 1e309 parses as infinity and is refused like any non-finite number.
+    doc = dict(_VALID[m.State], yaw_rad=1e308)
+    assert m.decode(m.State, json.dumps(doc).encode()).yaw_rad == 1e308
+    with pytest.raises(MessageError, match="yaw_rad"):
+        m.decode(m.State, json.dumps(doc).encode().replace(b"1e+308", b"1e309"))

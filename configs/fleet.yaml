@@ -5,6 +5,12 @@
 # Units are SI and in the field names: _m metres, _s seconds, _mps m/s, _rad radians.
 # Positions are in the motion-capture (world) frame, z up. Unknown keys are an error:
 # a misspelt key stops the station instead of being silently ignored.
+#
+# Limits (station/config.py): at most 1000 drones (MAX_DRONES), 100 laps (MAX_LAPS), 600 s per
+# lap period, spin or other single duration (MAX_PERIOD_S), a trajectory of at most 3600 s
+# (MAX_MISSION_S), 1000 waypoints per drone, workspace coordinates within +-100 m. The file must
+# be a regular file of at most 1 MiB, nested at most 32 levels deep. YAML anchors and merge keys
+# (<<: *anchor) work; a key written twice in one mapping is an error.
 
 name: sim4                      # fleet name: the Zenoh key namespace swarm/<name>/...
 
@@ -41,7 +47,7 @@ mission:
     altitude_m: 1.0
     period_s: 10.0              # 0.38 m/s, 0.24 m/s^2 centripetal: well inside the limits
     direction: ccw
-    laps: 2
+    laps: 2                     # at most 100; laps x period_s + 2 spin_s at most 3600 s
     spin_s: 2.0                 # smooth spin-up from rest, and spin-down after the laps
   land: true                    # land where the trajectory ends
 

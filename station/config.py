@@ -15,6 +15,14 @@ Structure (see ``configs/fleet.yaml`` for a commented example)::
     mission     take-off height, a trajectory (circle | square | setpoint | waypoints), land
     sim         settings of the simulator process (only used by sim drones)
     drones      list of sim or crazyflie drones, discriminated by ``kind``
+
+Limits: whatever a fleet file says must be something a laptop can plan and fly, so sizes are
+bounded (``MAX_DRONES``, ``MAX_LAPS``, ``MAX_PERIOD_S``, ``MAX_MISSION_S``, ``MAX_WORKSPACE_M``,
+...), and the file itself must be a regular file of at most ``MAX_FLEET_FILE_BYTES`` nested at
+most ``MAX_YAML_DEPTH`` levels deep (checked before it is opened or while it is parsed, so a
+FIFO, ``/dev/zero`` or a 100k-deep document is a ``ConfigError``, never a hang or a
+traceback). YAML merge keys (``<<: *anchor``) work; a key written twice in one mapping is an
+error.
 """
 
 from __future__ import annotations
@@ -22,8 +30,8 @@ from __future__ import annotations
 import math
 import os
 import re
+import stat
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import yaml
@@ -57,6 +65,32 @@ PWM_MAX = 60000
 
 ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws")
 
+# Sizes: each limit is far beyond any real flight (a Crazyflie battery lasts ~7 minutes) and
+# low enough that planning the mission stays a matter of seconds and megabytes.
+MAX_DRONES = 1000
+"""Most drones in one fleet (the station loop is benchmarked up to 1000)."""
+MAX_LAPS = 100.0
+"""Most laps of a circle or square trajectory."""
+MAX_PERIOD_S = 600.0
+"""Longest lap period, spin-up, hold or other single duration in a trajectory (s)."""
+MAX_MISSION_S = 3600.0
+"""Longest trajectory (laps x period + spin-up and down, hold, or waypoint path / speed) (s)."""
+MAX_WAYPOINTS = 1000
+"""Most waypoints per drone."""
+MAX_WORKSPACE_M = 100.0
+"""Largest absolute workspace coordinate (m)."""
+MIN_WAYPOINT_SPEED_MPS = 0.01
+"""Slowest waypoint cruise speed (m/s)."""
+MAX_FLEET_FILE_BYTES = 1024 * 1024
+"""Largest fleet (or credentials) file read (1 MiB)."""
+MAX_YAML_DEPTH = 32
+"""Deepest nesting of mappings and lists in a fleet file (real ones use 5)."""
+MAX_YAML_NODES = 200_000
+"""Most YAML nodes in a fleet file, counting every alias at the size of what it repeats."""
+
+Coordinate = Annotated[float, Field(ge=-MAX_WORKSPACE_M, le=MAX_WORKSPACE_M)]
+Duration = Annotated[float, Field(gt=0.0, le=MAX_PERIOD_S)]
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
@@ -81,7 +115,7 @@ class ZenohSettings(BaseModel):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=list)
     lease_ms: int = Field(default=1000, ge=100, le=600_000)
-    connect_timeout_ms: int = Field(default=5000, ge=-1)
+    connect_timeout_ms: int = Field(default=5000, ge=-1, le=600_000)
 
     @field_validator("listen", "connect")
     @classmethod
@@ -114,7 +148,6 @@ class ZenohSettings(BaseModel):
             lease_ms=self.lease_ms,
             connect_timeout_ms=self.connect_timeout_ms,
         )
-
 
 
 # --- controller, workspace --------------------------------------------------------------------
@@ -162,8 +195,8 @@ class ControllerSettings(_Strict):
 class Workspace(_Strict):
     """The axis-aligned box (m, motion-capture frame, z up) the fleet must stay in."""
 
-    lo_m: Vec3 = (-2.0, -2.0, 0.0)
-    hi_m: Vec3 = (2.0, 2.0, 2.5)
+    lo_m: tuple[Coordinate, Coordinate, Coordinate] = (-2.0, -2.0, 0.0)
+    hi_m: tuple[Coordinate, Coordinate, Coordinate] = (2.0, 2.0, 2.5)
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -196,10 +229,12 @@ class CircleTrajectory(_Strict):
     center_m: Vec2 = (0.0, 0.0)
     radius_m: float = Field(gt=0.0)
     altitude_m: float = Field(gt=0.0)
-    period_s: float = Field(gt=0.0, description="one lap at cruise speed")
+    period_s: Duration = Field(description="one lap at cruise speed")
     direction: Literal["cw", "ccw"] = "ccw"
-    laps: float = Field(default=2.0, gt=0.0)
-    spin_s: float = Field(default=2.0, ge=0.0, description="smooth spin-up/down from rest")
+    laps: float = Field(default=2.0, gt=0.0, le=MAX_LAPS)
+    spin_s: float = Field(
+        default=2.0, ge=0.0, le=MAX_PERIOD_S, description="smooth spin-up/down from rest"
+    )
 
 
 class SquareTrajectory(_Strict):
@@ -210,10 +245,10 @@ class SquareTrajectory(_Strict):
     side_m: float = Field(gt=0.0, description="side of the formation square")
     path_radius_m: float = Field(gt=0.0, description="radius of the formation centre's circle")
     altitude_m: float = Field(gt=0.0)
-    period_s: float = Field(gt=0.0)
+    period_s: Duration
     direction: Literal["cw", "ccw"] = "ccw"
-    laps: float = Field(default=1.0, gt=0.0)
-    spin_s: float = Field(default=2.0, ge=0.0)
+    laps: float = Field(default=1.0, gt=0.0, le=MAX_LAPS)
+    spin_s: float = Field(default=2.0, ge=0.0, le=MAX_PERIOD_S)
 
 
 class SetpointTrajectory(_Strict):
@@ -222,7 +257,7 @@ class SetpointTrajectory(_Strict):
     shape: Literal["setpoint"]
     target_m: Vec3 | None = None
     targets_m: dict[Name, Vec3] | None = None
-    hold_s: float = Field(default=10.0, gt=0.0)
+    hold_s: float = Field(default=10.0, gt=0.0, le=MAX_MISSION_S)
 
     @model_validator(mode="after")
     def _one_target_form(self) -> Self:
@@ -235,9 +270,11 @@ class WaypointsTrajectory(_Strict):
     """Rest-to-rest path through waypoints: ``points_m`` (one drone) or ``points_by_drone_m``."""
 
     shape: Literal["waypoints"]
-    points_m: list[Vec3] | None = Field(default=None, min_length=2)
-    points_by_drone_m: dict[Name, Annotated[list[Vec3], Field(min_length=2)]] | None = None
-    speed_mps: float = Field(default=0.5, gt=0.0, le=3.0)
+    points_m: list[Vec3] | None = Field(default=None, min_length=2, max_length=MAX_WAYPOINTS)
+    points_by_drone_m: (
+        dict[Name, Annotated[list[Vec3], Field(min_length=2, max_length=MAX_WAYPOINTS)]] | None
+    ) = None
+    speed_mps: float = Field(default=0.5, ge=MIN_WAYPOINT_SPEED_MPS, le=3.0)
 
     @model_validator(mode="after")
     def _one_points_form(self) -> Self:
@@ -309,7 +346,7 @@ class SimSettings(_Strict):
 
     state_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
     physics_substeps: int = Field(default=10, ge=1, le=1000, description="physics steps per state")
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
 
 
 # --- fleet ------------------------------------------------------------------------------------
@@ -324,7 +361,7 @@ class Fleet(_Strict):
     workspace: Workspace = Field(default_factory=lambda: Workspace())
     mission: Mission
     sim: SimSettings = Field(default_factory=lambda: SimSettings())
-    drones: list[Drone] = Field(min_length=1)
+    drones: list[Drone] = Field(min_length=1, max_length=MAX_DRONES)
 
     _source_path: str | None = PrivateAttr(None)
     _source_text: str | None = PrivateAttr(None)
@@ -416,6 +453,12 @@ class Fleet(_Strict):
                     "collide; give one per drone"
                 )
 
+        duration_s = _trajectory_duration_s(t)
+        if duration_s > MAX_MISSION_S:
+            raise ValueError(
+                f"{path}: the trajectory would last about {duration_s:.3g} s, over the limit "
+                f"of {MAX_MISSION_S:g} s (MAX_MISSION_S)"
+            )
         if isinstance(t, (CircleTrajectory, SquareTrajectory)):
             reach = (
                 t.radius_m
@@ -445,27 +488,102 @@ class Fleet(_Strict):
                         inside(f"points_by_drone_m.{drone_id}[{k}]", p)
 
 
+def _trajectory_duration_s(t: CircleTrajectory | SquareTrajectory | SetpointTrajectory |
+                           WaypointsTrajectory) -> float:  # fmt: skip
+    """A lower estimate of how long ``t`` lasts (s): enough to refuse an absurd mission."""
+    if isinstance(t, (CircleTrajectory, SquareTrajectory)):
+        return t.laps * t.period_s + 2.0 * t.spin_s
+    if isinstance(t, SetpointTrajectory):
+        return t.hold_s
+    paths = [t.points_m] if t.points_m is not None else list((t.points_by_drone_m or {}).values())
+    longest_m = max(
+        (sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False)) for pts in paths),
+        default=0.0,
+    )
+    return longest_m / t.speed_mps
+
+
 # --- loading ----------------------------------------------------------------------------------
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
     """``yaml.SafeLoader`` that rejects a key repeated in one mapping (safe_load keeps the
-    last one silently, which hides typos as surely as an unknown key would)."""
+    last one silently, which hides typos as surely as an unknown key would), and that refuses
+    documents nested deeper than ``MAX_YAML_DEPTH`` or larger than ``MAX_YAML_NODES`` nodes
+    (aliases counted at the size of what they repeat: no "billion laughs").
+
+    PyYAML's composer and constructor recurse once per nesting level, so a 100k-deep document
+    would end in ``RecursionError``; the depth is checked as each node is composed, before the
+    recursion gets anywhere near Python's limit.
+    """
+
+    def __init__(self, stream: Any) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0
+        self._size_of: dict[int, int] = {}  # id(node) -> expanded size, for aliases to it
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        alias = self.check_event(yaml.AliasEvent)
+        mark = self.peek_event().start_mark
+        if self._depth >= MAX_YAML_DEPTH:
+            raise yaml.composer.ComposerError(
+                None, None, f"nested deeper than {MAX_YAML_DEPTH} levels (MAX_YAML_DEPTH)", mark
+            )
+        before = self._nodes
+        self._depth += 1
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+        if alias:
+            self._nodes += self._size_of.get(id(node), 1)
+        else:
+            self._nodes += 1
+            self._size_of[id(node)] = self._nodes - before
+        if self._nodes > MAX_YAML_NODES:
+            raise yaml.composer.ComposerError(
+                None, None, f"more than {MAX_YAML_NODES} nodes (MAX_YAML_NODES)", mark
+            )
+        return node
 
 
 def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[Any, Any]:
-    loader.flatten_mapping(node)
-    out: dict[Any, Any] = {}
-    for key_node, value_node in node.value:
+    # Duplicates are looked for among the keys written in this mapping only: keys brought in by
+    # a merge key (``<<: *base``) are meant to be overridden by the ones written next to it.
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        if key_node.tag == _MERGE_TAG:
+            continue
         key = loader.construct_object(key_node, deep=True)
-        if key in out:
+        try:
+            duplicate = key in seen
+        except TypeError:  # an unhashable key (a list or mapping): refused below by pydantic
+            continue
+        if duplicate:
             raise yaml.constructor.ConstructorError(
                 "while constructing a mapping",
                 node.start_mark,
                 f"found duplicate key {key!r}",
                 key_node.start_mark,
             )
-        out[key] = loader.construct_object(value_node, deep=True)
+        seen.add(key)
+    loader.flatten_mapping(node)  # merged pairs first, then this mapping's own: last one wins
+    out: dict[Any, Any] = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            out[key] = loader.construct_object(value_node, deep=True)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                "while constructing a mapping",
+                node.start_mark,
+                f"found an unhashable key {key!r}",
+                key_node.start_mark,
+            ) from None
     return out
 
 
@@ -542,6 +660,68 @@ def parse_fleet(data: Any, source: str = "<fleet>") -> Fleet:
         raise ConfigError(format_validation_error(source, exc)) from None
 
 
+def _file_kind(mode: int) -> str:
+    for test, kind in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def read_small_text_file(
+    path: str | os.PathLike[str],
+    what: str,
+    max_bytes: int = MAX_FLEET_FILE_BYTES,
+    private: bool = False,
+) -> str:
+    """The UTF-8 text of a regular file of at most ``max_bytes``, never blocking.
+
+    The file is checked with ``os.stat`` before it is opened (a FIFO would block ``open``;
+    ``/dev/zero`` would never end), opened with ``O_NONBLOCK`` and checked again on the open
+    descriptor (the path may have been swapped in between), and read up to ``max_bytes + 1``.
+    With ``private``, a file that its group or others can read or write is refused (it holds
+    secrets). Raises ``ConfigError`` naming the file and ``what`` it is.
+    """
+    source = os.fspath(path)
+
+    def refuse(reason: str) -> ConfigError:
+        return ConfigError(f"{source}: cannot read the {what}: {reason}")
+
+    def check(st: os.stat_result) -> None:
+        if not stat.S_ISREG(st.st_mode):
+            raise refuse(f"it is {_file_kind(st.st_mode)}, not a regular file")
+        if st.st_size > max_bytes:
+            raise refuse(f"{st.st_size} bytes, over the limit of {max_bytes}")
+        if private and st.st_mode & 0o077:
+            raise refuse(
+                f"its permissions are {stat.filemode(st.st_mode)}: it holds passwords, so "
+                f"only its owner may read it (chmod 600 {source})"
+            )
+
+    try:
+        check(os.stat(source))
+        fd = os.open(source, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise refuse(exc.strerror or str(exc)) from None
+    try:
+        with os.fdopen(fd, "rb") as f:
+            check(os.fstat(f.fileno()))
+            data = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise refuse(exc.strerror or str(exc)) from None
+    if len(data) > max_bytes:
+        raise refuse(f"over the limit of {max_bytes} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise refuse(f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
 def load_fleet(path: str | os.PathLike[str]) -> Fleet:
     """Read, parse and validate a fleet file.
 
@@ -553,14 +733,13 @@ def load_fleet(path: str | os.PathLike[str]) -> Fleet:
         several errors, one per line.
     """
     source = os.fspath(path)
-    try:
-        text = Path(source).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{source}: cannot read the fleet file: {exc}") from None
+    text = read_small_text_file(source, "fleet file")
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {exc}") from None
+    except RecursionError:  # a backstop: MAX_YAML_DEPTH is checked long before
+        raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
     fleet = parse_fleet(data, source)
     fleet._source_path = source
     fleet._source_text = text

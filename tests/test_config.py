@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import copy
+import os
 import re
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +14,14 @@ import pytest
 import yaml
 
 from station.config import (
+    MAX_DRONES,
+    MAX_FLEET_FILE_BYTES,
+    MAX_LAPS,
+    MAX_MISSION_S,
+    MAX_PERIOD_S,
+    MAX_WAYPOINTS,
+    MAX_YAML_DEPTH,
+    MIN_WAYPOINT_SPEED_MPS,
     CrazyflieDrone,
     Fleet,
     SimDrone,
@@ -341,3 +352,182 @@ def test_missing_file(tmp_path: Path) -> None:
 def test_built_in_code_without_a_file() -> None:
     fleet = Fleet.model_validate(copy.deepcopy(MINIMAL))
     assert fleet.source_path is None and fleet.source_text is None
+
+
+# --- fleet-file edges: absurd sizes, deep nesting, special files, merge keys -----------------
+
+
+def _circle(**kw: Any) -> dict[str, Any]:
+    doc = copy.deepcopy(MINIMAL)
+    doc["mission"]["trajectory"].update(kw)
+    return doc
+
+
+@pytest.mark.parametrize(
+    "doc, path",
+    [
+        (_circle(laps=1e9), "mission.trajectory.laps"),
+        (_circle(laps=MAX_LAPS * 1.01), "mission.trajectory.laps"),
+        (_circle(period_s=1e12), "mission.trajectory.period_s"),
+        (_circle(spin_s=1e12), "mission.trajectory.spin_s"),
+        (_circle(laps=MAX_LAPS, period_s=MAX_PERIOD_S), "mission.trajectory"),
+        ({**MINIMAL, "workspace": {"lo_m": [-1e300, -2, 0], "hi_m": [2, 2, 2]}},
+         "workspace.lo_m[0]"),
+        ({**MINIMAL, "zenoh": {"connect_timeout_ms": 10**15}}, "zenoh.connect_timeout_ms"),
+        ({**MINIMAL, "sim": {"seed": 10**40}}, "sim.seed"),
+    ],
+)  # fmt: skip
+def test_absurd_sizes_are_config_errors(tmp_path: Path, doc: Any, path: str) -> None:
+    message = error_of(tmp_path, doc)
+    assert f": {path}: " in message, message
+
+
+def test_mission_duration_limit_is_stated(tmp_path: Path) -> None:
+    message = error_of(tmp_path, _circle(laps=MAX_LAPS, period_s=MAX_PERIOD_S))
+    assert "MAX_MISSION_S" in message and f"{MAX_MISSION_S:g} s" in message
+    load_fleet(write(tmp_path, _circle(laps=MAX_LAPS, period_s=30.0, spin_s=2.0)))
+
+
+def test_setpoint_and_waypoint_durations_are_bounded(tmp_path: Path) -> None:
+    one = {**copy.deepcopy(MINIMAL), "drones": MINIMAL["drones"][:1]}
+    one["mission"] = {"trajectory": {"shape": "setpoint", "target_m": [0, 0, 1], "hold_s": 1e9}}
+    assert ": mission.trajectory.hold_s: " in error_of(tmp_path, one)
+    one["mission"] = {
+        "trajectory": {"shape": "waypoints", "points_m": [[0, 0, 1], [1, 0, 1]], "speed_mps": 1e-9}
+    }
+    assert ": mission.trajectory.speed_mps: " in error_of(tmp_path, one)
+    one["mission"]["trajectory"].update(speed_mps=MIN_WAYPOINT_SPEED_MPS,
+                                        points_m=[[-1.9, 0, 1], [1.9, 0, 1]] * 10)  # fmt: skip
+    assert "MAX_MISSION_S" in error_of(tmp_path, one)  # 72 m at 1 cm/s: two hours
+    one["mission"]["trajectory"]["points_m"] = [[0, 0, 1]] * (MAX_WAYPOINTS + 1)
+    assert ": mission.trajectory.points_m: " in error_of(tmp_path, one)
+
+
+def test_drone_count_is_bounded(tmp_path: Path) -> None:
+    doc = copy.deepcopy(MINIMAL)
+    doc["drones"] = [
+        {"kind": "sim", "id": f"d{i}", "initial_pos_m": [-1.9 + 0.25 * (i % 16), 0.0, 0.0]}
+        for i in range(MAX_DRONES + 1)
+    ]
+    message = error_of(tmp_path, doc)
+    assert ": drones: " in message and str(MAX_DRONES) in message
+
+
+def _loads_within(path: Path, seconds: float = 10.0) -> str:
+    """The ConfigError message of load_fleet(path), failing (not hanging) if it blocks."""
+    out: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            load_fleet(path)
+        except BaseException as exc:  # noqa: BLE001 (reported to the test thread)
+            out.append(exc)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), f"load_fleet({path}) still running after {seconds} s"
+    assert out and isinstance(out[0], ConfigError), out
+    message = str(out[0])
+    assert str(path) in message, message
+    return message
+
+
+def test_deep_flow_nesting_is_refused_quickly(tmp_path: Path) -> None:
+    depth = 100_000
+    path = write(tmp_path, "name: " + "[" * depth + "]" * depth + "\n")
+    t0 = time.monotonic()
+    message = _loads_within(path)
+    assert "nested deeper than" in message and "MAX_YAML_DEPTH" in message
+    assert "Traceback" not in message
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_deep_block_nesting_is_refused(tmp_path: Path) -> None:
+    lines = [("  " * i) + "a:" for i in range(MAX_YAML_DEPTH + 5)]
+    path = write(tmp_path, "\n".join(lines) + " 1\n")
+    assert "nested deeper than" in _loads_within(path)
+
+
+def test_nesting_at_the_limit_is_yaml_not_a_depth_error(tmp_path: Path) -> None:
+    depth = MAX_YAML_DEPTH - 2  # the document mapping and the value's own level
+    path = write(tmp_path, "name: " + "[" * depth + "]" * depth + "\n")
+    message = _loads_within(path)
+    assert "nested deeper" not in message and ": name: " in message
+
+
+def test_alias_bomb_is_refused(tmp_path: Path) -> None:
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    for i in range(1, 9):
+        lines.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]")
+    path = write(tmp_path, "\n".join(lines) + "\n")  # 10**9 strings once expanded
+    assert "MAX_YAML_NODES" in _loads_within(path)
+
+
+def test_fifo_does_not_hang(tmp_path: Path) -> None:
+    fifo = tmp_path / "fleet.yaml"
+    os.mkfifo(fifo)
+    assert "a FIFO" in _loads_within(fifo)
+
+
+def test_directory_and_devices_are_refused(tmp_path: Path) -> None:
+    assert "a directory" in _loads_within(tmp_path)
+    if os.path.exists("/dev/zero"):
+        assert "a character device" in _loads_within(Path("/dev/zero"))
+
+
+def test_file_size_is_capped(tmp_path: Path) -> None:
+    path = tmp_path / "big.yaml"
+    path.write_bytes(b"# " + b"x" * MAX_FLEET_FILE_BYTES + b"\n")
+    message = _loads_within(path)
+    assert "over the limit" in message and str(MAX_FLEET_FILE_BYTES) in message
+
+
+def test_binary_file_is_a_clear_error(tmp_path: Path) -> None:
+    path = tmp_path / "bin.yaml"
+    path.write_bytes(b"name: \xff\xfe\n")
+    assert "not UTF-8" in _loads_within(path)
+
+
+MERGE = """
+name: t
+mission:
+  trajectory: {shape: circle, radius_m: 0.5, altitude_m: 1.0, period_s: 8.0}
+x-drone: &drone
+  kind: sim
+  mass_kg: 0.034
+  noise_pos_m: 0.002
+drones:
+  - <<: *drone
+    id: cf1
+    initial_pos_m: [0.5, 0.0, 0.0]
+  - <<: *drone
+    id: cf2
+    mass_kg: 0.030
+    initial_pos_m: [-0.5, 0.0, 0.0]
+"""
+
+
+def test_yaml_merge_keys_work(tmp_path: Path) -> None:
+    # The fleet model forbids unknown keys: the anchor lives inside a drone here.
+    text = MERGE.replace("x-drone: &drone\n  kind: sim\n  mass_kg: 0.034\n  noise_pos_m: 0.002\n",
+                         "")  # fmt: skip
+    text = text.replace(
+        "  - <<: *drone\n    id: cf1\n",
+        "  - &drone\n    kind: sim\n    mass_kg: 0.034\n    noise_pos_m: 0.002\n    id: cf1\n",
+        1,
+    )
+    fleet = load_fleet(write(tmp_path, text))
+    cf1, cf2 = fleet.drones
+    assert (cf1.id, cf1.mass_kg, cf2.id, cf2.mass_kg) == ("cf1", 0.034, "cf2", 0.030)
+    assert isinstance(cf2, SimDrone) and cf2.noise_pos_m == 0.002
+    assert cf2.initial_pos_m == (-0.5, 0.0, 0.0)  # the mapping's own key overrides the merge
+
+
+def test_merge_key_with_unknown_anchor_key_is_still_unknown(tmp_path: Path) -> None:
+    assert ": x-drone: unknown key" in error_of(tmp_path, MERGE)
+
+
+def test_duplicates_next_to_a_merge_key_are_still_errors(tmp_path: Path) -> None:
+    text = MERGE.replace("    id: cf2\n", "    id: cf2\n    id: cf3\n")
+    assert "duplicate key 'id'" in error_of(tmp_path, text)

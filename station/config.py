@@ -14,7 +14,12 @@ Structure (see ``configs/fleet.yaml`` for a commented example)::
     workspace   the box every reference and every drone must stay in
     mission     take-off height, a trajectory (circle | square | setpoint | waypoints), land
     sim         settings of the simulator process (only used by sim drones)
+    security    optional: credentials file, TLS, remote access (see ``SecuritySettings``)
     drones      list of sim or crazyflie drones, discriminated by ``kind``
+
+Network exposure: ``zenoh.listen`` endpoints must be on the loopback interface unless the file
+has a ``security`` section with ``allow_remote: true`` and TLS; ``0.0.0.0`` or a LAN address
+without them is a ``ConfigError`` naming ``zenoh.listen``.
 
 Limits: whatever a fleet file says must be something a laptop can plan and fly, so sizes are
 bounded (``MAX_DRONES``, ``MAX_LAPS``, ``MAX_PERIOD_S``, ``MAX_MISSION_S``, ``MAX_WORKSPACE_M``,
@@ -27,6 +32,7 @@ error.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
 import re
@@ -41,12 +47,13 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
 
 from station.errors import ConfigError
-from station.messages import Name
+from station.messages import NAME_PATTERN, Name
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -87,6 +94,13 @@ MAX_YAML_DEPTH = 32
 """Deepest nesting of mappings and lists in a fleet file (real ones use 5)."""
 MAX_YAML_NODES = 200_000
 """Most YAML nodes in a fleet file, counting every alias at the size of what it repeats."""
+
+MIN_PASSWORD_CHARS = 12
+"""Shortest password accepted in a credentials file."""
+PASSWORD_PATTERN = r"^[!-9;-~]+$"
+"""Passwords: printable ASCII without spaces or ':' (the separator of Zenoh's dictionary)."""
+RESERVED_USERS = ("station",)
+"""User names with a fixed role: the station itself."""
 
 Coordinate = Annotated[float, Field(ge=-MAX_WORKSPACE_M, le=MAX_WORKSPACE_M)]
 Duration = Annotated[float, Field(gt=0.0, le=MAX_PERIOD_S)]
@@ -138,16 +152,115 @@ class ZenohSettings(BaseModel):
         return self
 
     def client_of(self) -> ZenohSettings:
-        """Settings for a worker process that connects as a client to this (router) session."""
+        """Settings for a worker process that connects as a client to this (router) session.
+
+        A worker runs on the station's machine: when the session also listens on loopback,
+        the worker connects there only (never through a remote-facing endpoint).
+        """
         if not self.listen:
             raise ValueError("this session listens nowhere: there is nothing to connect to")
+        local = [e for e in self.listen if is_loopback_endpoint(e)]
         return ZenohSettings(
             mode="client",
             listen=[],
-            connect=list(self.listen),
+            connect=local or list(self.listen),
             lease_ms=self.lease_ms,
             connect_timeout_ms=self.connect_timeout_ms,
         )
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint can only be reached from this machine.
+
+    ``tcp/127.0.0.1:7447``, ``tls/[::1]:7447``, ``tcp/localhost:7447`` and unix sockets are;
+    ``0.0.0.0``, ``[::]``, a LAN address or any other host name are not (a name could resolve
+    to anything, so it counts as remote).
+    """
+    proto, _, addr = endpoint.partition("/")
+    if proto == "unixsock-stream":
+        return True
+    addr = re.split(r"[#?]", addr, maxsplit=1)[0]  # drop Zenoh's endpoint config / metadata
+    host = addr.rsplit(":", 1)[0] if ":" in addr else addr
+    host = host.strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+# --- security ---------------------------------------------------------------------------------
+
+
+def _resolve(value: str, info: ValidationInfo) -> str:
+    """A path from the fleet file, made absolute against the fleet file's directory."""
+    if not value:
+        raise ValueError("must be a path to a file")
+    base = (info.context or {}).get("base_dir")
+    if base is None or os.path.isabs(value):
+        return value
+    return os.path.normpath(os.path.join(base, value))
+
+
+class TlsSettings(_Strict):
+    """TLS on the fleet's Zenoh links (endpoints ``tls/<host>:<port>``), PEM files.
+
+    Paths are relative to the fleet file. ``key_file`` holds a private key: like the
+    credentials file it must not be readable by group or others. With ``mutual`` (default) a
+    client must present a certificate signed by ``ca_file`` too, on top of its password.
+    """
+
+    ca_file: str = Field(description="CA certificate that signed the certificates")
+    cert_file: str = Field(description="this machine's certificate")
+    key_file: str = Field(description="its private key (mode 0600)")
+    mutual: bool = True
+
+    @field_validator("ca_file", "cert_file", "key_file")
+    @classmethod
+    def _paths(cls, value: str, info: ValidationInfo) -> str:
+        return _resolve(value, info)
+
+
+class SecuritySettings(_Strict):
+    """Who may join the fleet's Zenoh network, and from where.
+
+    Without this section the station still runs authenticated, with credentials made for the
+    run (see ``station.io.security``). With it, every process authenticates with a user name
+    and password from ``credentials_file`` (lines ``user:password``; ``#`` comments and blank
+    lines allowed; the file must not be readable by group or others). User names are roles:
+
+    - ``station``: the station (its session is the router, which admits the others);
+    - a worker's name (``sim``, ``sim-<first drone id>``, ``radio<k>``): that worker, which may
+      only publish its own drones' state and status and only receives their setpoints;
+    - each name in ``operators``: may send commands and read everything;
+    - each name in ``monitors``: may only read (dashboards, recorders, replays).
+
+    ``allow_remote: true`` (with ``tls``) lets ``zenoh.listen`` bind beyond loopback.
+    """
+
+    credentials_file: str = Field(description="user:password lines, mode 0600")
+    tls: TlsSettings | None = None
+    allow_remote: bool = False
+    operators: list[Name] = Field(default_factory=lambda: ["operator"], max_length=100)
+    monitors: list[Name] = Field(default_factory=lambda: ["monitor"], max_length=100)
+
+    @field_validator("credentials_file")
+    @classmethod
+    def _path(cls, value: str, info: ValidationInfo) -> str:
+        return _resolve(value, info)
+
+    @model_validator(mode="after")
+    def _distinct_roles(self) -> Self:
+        seen: dict[str, str] = {}
+        for role, names in (("operators", self.operators), ("monitors", self.monitors)):
+            for name in names:
+                if name in RESERVED_USERS:
+                    raise ValueError(f"{role}: {name!r} is reserved for the station itself")
+                if name in seen:
+                    raise ValueError(f"{role}: {name!r} is also in {seen[name]}")
+                seen[name] = role
+        return self
 
 
 # --- controller, workspace --------------------------------------------------------------------
@@ -361,6 +474,7 @@ class Fleet(_Strict):
     workspace: Workspace = Field(default_factory=lambda: Workspace())
     mission: Mission
     sim: SimSettings = Field(default_factory=lambda: SimSettings())
+    security: SecuritySettings | None = None
     drones: list[Drone] = Field(min_length=1, max_length=MAX_DRONES)
 
     _source_path: str | None = PrivateAttr(None)
@@ -388,9 +502,36 @@ class Fleet(_Strict):
 
     @model_validator(mode="after")
     def _fleet_rules(self) -> Self:
+        self._check_network()
         self._check_drones()
         self._check_mission()
         return self
+
+    def _check_network(self) -> None:
+        sec = self.security
+        for i, endpoint in enumerate(self.zenoh.listen):
+            where = f"zenoh.listen[{i}]"
+            if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
+                raise ValueError(f"{where}: {endpoint!r} is a TLS endpoint: set security.tls")
+            if is_loopback_endpoint(endpoint):
+                continue
+            if sec is None or not sec.allow_remote:
+                raise ValueError(
+                    f"{where}: {endpoint!r} is reachable from other machines; binding beyond "
+                    "loopback needs a security section with allow_remote: true and tls "
+                    "(or listen on tcp/127.0.0.1:<port>)"
+                )
+            if not endpoint.startswith(("tls/", "quic/")) or sec.tls is None:
+                raise ValueError(
+                    f"{where}: {endpoint!r} is reachable from other machines: it must be a "
+                    "tls/ (or quic/) endpoint with security.tls set, or the fleet's traffic "
+                    "could be read and altered on the network"
+                )
+        for i, endpoint in enumerate(self.zenoh.connect):
+            if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
+                raise ValueError(
+                    f"zenoh.connect[{i}]: {endpoint!r} is a TLS endpoint: set security.tls"
+                )
 
     def _check_drones(self) -> None:
         seen_id: dict[str, int] = {}
@@ -649,15 +790,94 @@ def format_validation_error(source: str, exc: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def parse_fleet(data: Any, source: str = "<fleet>") -> Fleet:
-    """Validate an already-parsed fleet document (a dict); ``source`` names it in errors."""
+def parse_fleet(data: Any, source: str = "<fleet>", base_dir: str | None = None) -> Fleet:
+    """Validate an already-parsed fleet document (a dict); ``source`` names it in errors.
+
+    ``base_dir``: the directory relative paths in the document (``security.credentials_file``,
+    TLS files) are relative to; None leaves them as written.
+    """
     if not isinstance(data, dict):
         kind = "empty" if data is None else f"a {type(data).__name__}, not a mapping"
         raise ConfigError(f"{source}: the fleet file is {kind}")
     try:
-        return Fleet.model_validate(data)
+        return Fleet.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
         raise ConfigError(format_validation_error(source, exc)) from None
+
+
+# --- credentials --------------------------------------------------------------------------------
+
+
+def parse_credentials(text: str, source: str) -> dict[str, str]:
+    """``{user: password}`` from credentials text: ``user:password`` lines, ``#`` comments.
+
+    Raises ``ConfigError`` naming ``source`` and the line for a malformed line, a bad user
+    name, a short or unusable password, or a user given twice. Passwords never appear in
+    messages.
+    """
+    out: dict[str, str] = {}
+    for n, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        user, sep, password = line.partition(":")
+        where = f"{source}: line {n}"
+        if not sep:
+            raise ConfigError(f"{where}: expected 'user:password'")
+        if not re.fullmatch(NAME_PATTERN, user) or len(user) > 64:
+            raise ConfigError(
+                f"{where}: user name {user!r} is not 1-64 letters, digits, '_' or '-'"
+            )
+        if len(password) < MIN_PASSWORD_CHARS:
+            raise ConfigError(
+                f"{where}: the password of {user!r} is shorter than {MIN_PASSWORD_CHARS} characters"
+            )
+        if not re.fullmatch(PASSWORD_PATTERN, password):
+            raise ConfigError(
+                f"{where}: the password of {user!r} may only hold printable ASCII without "
+                "spaces or ':'"
+            )
+        if user in out:
+            raise ConfigError(f"{where}: user {user!r} is given twice")
+        out[user] = password
+    if not out:
+        raise ConfigError(f"{source}: no 'user:password' line")
+    return out
+
+
+def read_credentials_file(path: str | os.PathLike[str]) -> dict[str, str]:
+    """``{user: password}`` from a credentials file that only its owner can read.
+
+    Raises ``ConfigError`` naming the file when it is not a regular file, is readable or
+    writable by its group or others, is over ``MAX_FLEET_FILE_BYTES`` or is malformed.
+    """
+    source = os.fspath(path)
+    return parse_credentials(read_small_text_file(source, "credentials file", private=True), source)
+
+
+def check_security_files(fleet: Fleet, source: str) -> None:
+    """Check the files a fleet's ``security`` section names (exist, private where secret).
+
+    Raises ``ConfigError`` naming ``source``, the field and the file.
+    """
+    sec = fleet.security
+    if sec is None:
+        return
+
+    def check(field: str, path: str, what: str, private: bool) -> None:
+        try:
+            if what == "credentials file":
+                read_credentials_file(path)
+            else:
+                read_small_text_file(path, what, private=private)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: security.{field}: {exc}") from None
+
+    check("credentials_file", sec.credentials_file, "credentials file", True)
+    if sec.tls is not None:
+        check("tls.ca_file", sec.tls.ca_file, "CA certificate", False)
+        check("tls.cert_file", sec.tls.cert_file, "certificate", False)
+        check("tls.key_file", sec.tls.key_file, "private key", True)
 
 
 def _file_kind(mode: int) -> str:
@@ -740,7 +960,8 @@ def load_fleet(path: str | os.PathLike[str]) -> Fleet:
         raise ConfigError(f"{source}: not valid YAML: {exc}") from None
     except RecursionError:  # a backstop: MAX_YAML_DEPTH is checked long before
         raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
-    fleet = parse_fleet(data, source)
+    fleet = parse_fleet(data, source, base_dir=os.path.dirname(os.path.abspath(source)))
+    check_security_files(fleet, source)
     fleet._source_path = source
     fleet._source_text = text
     return fleet

@@ -25,8 +25,10 @@ from station.config import (
     CrazyflieDrone,
     Fleet,
     SimDrone,
+    is_loopback_endpoint,
     load_fleet,
     parse_fleet,
+    read_credentials_file,
 )
 from station.errors import ConfigError
 
@@ -531,3 +533,146 @@ def test_merge_key_with_unknown_anchor_key_is_still_unknown(tmp_path: Path) -> N
 def test_duplicates_next_to_a_merge_key_are_still_errors(tmp_path: Path) -> None:
     text = MERGE.replace("    id: cf2\n", "    id: cf2\n    id: cf3\n")
     assert "duplicate key 'id'" in error_of(tmp_path, text)
+
+
+# --- security section and network exposure ----------------------------------------------------
+
+GOOD_CREDENTIALS = """\
+# fleet t
+station:station-password-1
+sim:sim-password-0001
+
+operator:operator-password
+"""
+
+
+def _secure(tmp_path: Path, doc: dict[str, Any], creds: str = GOOD_CREDENTIALS,
+            mode: int = 0o600) -> Path:  # fmt: skip
+    cred = tmp_path / "fleet.credentials"
+    cred.write_text(creds, encoding="utf-8")
+    cred.chmod(mode)
+    doc = {**copy.deepcopy(doc), "security": {"credentials_file": "fleet.credentials",
+                                              **doc.get("security", {})}}  # fmt: skip
+    return write(tmp_path, doc)
+
+
+def test_security_section_loads_with_paths_relative_to_the_fleet_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = _secure(tmp_path, MINIMAL)
+    monkeypatch.chdir("/")
+    fleet = load_fleet(path)
+    assert fleet.security is not None
+    assert fleet.security.credentials_file == str(tmp_path / "fleet.credentials")
+    assert fleet.security.operators == ["operator"] and fleet.security.monitors == ["monitor"]
+    assert read_credentials_file(fleet.security.credentials_file)["sim"] == "sim-password-0001"
+    assert load_fleet(write(tmp_path, MINIMAL, "plain.yaml")).security is None
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o644, 0o660, 0o602])
+def test_credentials_readable_by_others_are_refused(tmp_path: Path, mode: int) -> None:
+    path = _secure(tmp_path, MINIMAL, mode=mode)
+    with pytest.raises(ConfigError) as info:
+        load_fleet(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: security.credentials_file: ")
+    assert "fleet.credentials" in message and "chmod 600" in message
+
+
+@pytest.mark.parametrize(
+    "creds, needle",
+    [
+        ("", "no 'user:password' line"),
+        ("station\n", "line 1: expected 'user:password'"),
+        ("sta tion:long-enough-password\n", "user name"),
+        ("station:short\n", "shorter than"),
+        ("station:has a space in it\n", "printable ASCII"),
+        ("station:long-enough-pw:with-colon\n", "printable ASCII"),
+        ("station:long-enough-password\nstation:long-enough-password2\n", "given twice"),
+    ],
+)
+def test_malformed_credentials(tmp_path: Path, creds: str, needle: str) -> None:
+    path = _secure(tmp_path, MINIMAL, creds=creds)
+    with pytest.raises(ConfigError) as info:
+        load_fleet(path)
+    message = str(info.value)
+    assert "security.credentials_file" in message and needle in message, message
+    assert "long-enough" not in message, "a password must never be printed"
+
+
+def test_missing_or_special_credentials_file(tmp_path: Path) -> None:
+    doc = {**MINIMAL, "security": {"credentials_file": "nope.txt"}}
+    assert "security.credentials_file" in error_of(tmp_path, doc)
+    os.mkfifo(tmp_path / "fifo")
+    doc = {**MINIMAL, "security": {"credentials_file": "fifo"}}
+    assert "a FIFO" in _loads_within(write(tmp_path, doc))
+
+
+def test_security_section_is_strict(tmp_path: Path) -> None:
+    doc = {**MINIMAL, "security": {"credentials_file": "c", "password": "x"}}
+    assert ": security.password: unknown key" in error_of(tmp_path, doc)
+    doc = {**MINIMAL, "security": {"credentials_file": "c", "operators": ["station"]}}
+    assert "reserved" in error_of(tmp_path, doc)
+    doc = {**MINIMAL, "security": {"credentials_file": "c", "monitors": ["operator"]}}
+    assert "also in operators" in error_of(tmp_path, doc)
+
+
+@pytest.mark.parametrize(
+    "endpoint, loopback",
+    [
+        ("tcp/127.0.0.1:7447", True),
+        ("tcp/127.0.0.2:7447", True),
+        ("tcp/[::1]:7447", True),
+        ("tls/localhost:7447", True),
+        ("tcp/127.0.0.1:7447#iface=lo", True),
+        ("unixsock-stream//tmp/zenoh.sock", True),
+        ("tcp/0.0.0.0:7447", False),
+        ("tcp/[::]:7447", False),
+        ("tcp/192.168.1.10:7447", False),
+        ("tls/station.lab:7447", False),
+    ],
+)
+def test_is_loopback_endpoint(endpoint: str, loopback: bool) -> None:
+    assert is_loopback_endpoint(endpoint) is loopback
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7447", "tcp/192.168.1.10:7447", "tcp/[::]:1"])
+def test_listening_beyond_loopback_needs_security(tmp_path: Path, endpoint: str) -> None:
+    doc = {**MINIMAL, "zenoh": {"listen": ["tcp/127.0.0.1:7447", endpoint]}}
+    message = error_of(tmp_path, doc)
+    assert ": zenoh.listen[1]: " in message and "allow_remote" in message
+    message = str(pytest.raises(ConfigError, load_fleet, _secure(tmp_path, doc)).value)
+    assert ": zenoh.listen[1]: " in message and "allow_remote: true" in message
+    doc["security"] = {"allow_remote": True}
+    message = str(pytest.raises(ConfigError, load_fleet, _secure(tmp_path, doc)).value)
+    assert ": zenoh.listen[1]: " in message and "tls/" in message
+
+
+def _tls_files(tmp_path: Path) -> dict[str, str]:
+    for name in ("ca.pem", "cert.pem", "key.pem"):
+        (tmp_path / name).write_text("-----BEGIN PLACEHOLDER-----\n", encoding="utf-8")
+    (tmp_path / "key.pem").chmod(0o600)
+    return {"ca_file": "ca.pem", "cert_file": "cert.pem", "key_file": "key.pem"}
+
+
+def test_remote_tls_listen_with_allow_remote_loads(tmp_path: Path) -> None:
+    doc = {
+        **MINIMAL,
+        "zenoh": {"listen": ["tcp/127.0.0.1:7447", "tls/0.0.0.0:7448"]},
+        "security": {"allow_remote": True, "tls": _tls_files(tmp_path)},
+    }
+    fleet = load_fleet(_secure(tmp_path, doc))
+    assert fleet.security is not None and fleet.security.tls is not None
+    assert fleet.security.tls.key_file == str(tmp_path / "key.pem")
+    # workers run on the station's machine: they connect through loopback only
+    assert fleet.zenoh.client_of().connect == ["tcp/127.0.0.1:7447"]
+
+
+def test_tls_endpoint_needs_tls_settings_and_a_private_key(tmp_path: Path) -> None:
+    doc = {**MINIMAL, "zenoh": {"listen": ["tls/127.0.0.1:7448"]}}
+    assert ": zenoh.listen[0]: " in error_of(tmp_path, doc)
+    doc["security"] = {"tls": _tls_files(tmp_path)}
+    load_fleet(_secure(tmp_path, doc))
+    (tmp_path / "key.pem").chmod(0o644)
+    message = str(pytest.raises(ConfigError, load_fleet, _secure(tmp_path, doc)).value)
+    assert "security.tls.key_file" in message and "key.pem" in message

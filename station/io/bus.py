@@ -36,6 +36,7 @@ import zenoh
 
 from station.config import ZenohSettings
 from station.errors import StationError
+from station.io.security import SessionSecurity, merge_config
 
 logger = logging.getLogger(__name__)
 
@@ -50,9 +51,16 @@ class BusError(StationError):
 # --- settings (the model lives in station.config: a fleet file loads without zenoh) -----------
 
 
-def zenoh_config_dict(settings: ZenohSettings) -> dict[str, Any]:
-    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh."""
-    return {
+def zenoh_config_dict(
+    settings: ZenohSettings, security: SessionSecurity | None = None
+) -> dict[str, Any]:
+    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh.
+
+    ``security`` (``station.io.security``): credentials, and for the router the users it
+    admits and their access rules, merged in. Without it the session asks for nothing and
+    presents nothing (today's tests and tools; ``station up`` always passes one).
+    """
+    base = {
         "mode": settings.mode,
         # Multicast scouting would send traffic off the machine; gossip would make sessions
         # discover each other beyond the endpoints we list. Both off, always.
@@ -66,11 +74,12 @@ def zenoh_config_dict(settings: ZenohSettings) -> dict[str, Any]:
         },
         "transport": {"link": {"tx": {"lease": settings.lease_ms}}},
     }
+    return base if security is None else merge_config(base, security.config_fragment())
 
 
-def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+def zenoh_config(settings: ZenohSettings, security: SessionSecurity | None = None) -> zenoh.Config:
     """A ``zenoh.Config`` for ``settings`` (multicast and gossip scouting off)."""
-    return zenoh.Config.from_json5(json.dumps(zenoh_config_dict(settings)))
+    return zenoh.Config.from_json5(json.dumps(zenoh_config_dict(settings, security)))
 
 
 # --- handles ----------------------------------------------------------------------------------
@@ -214,17 +223,22 @@ class ZenohBus(_BusBase):
     """A ``Bus`` over one Zenoh session. Use as a context manager; ``close()`` is idempotent.
 
     Raises ``BusError`` if the session cannot be opened (e.g. a client finds no router within
-    ``connect_timeout_ms``).
+    ``connect_timeout_ms``, or the router refused its credentials: Zenoh reports both alike).
+
+    ``security``: see ``zenoh_config_dict``.
     """
 
-    def __init__(self, settings: ZenohSettings) -> None:
+    def __init__(self, settings: ZenohSettings, security: SessionSecurity | None = None) -> None:
         self.settings = settings
+        self.security = security
         try:
-            self._session = zenoh.open(zenoh_config(settings))
+            self._session = zenoh.open(zenoh_config(settings, security))
         except zenoh.ZError as exc:
+            who = f" as user {security.user!r}" if security is not None else ""
+            hint = " (or the router refused the credentials)" if security is not None else ""
             raise BusError(
-                f"cannot open Zenoh {settings.mode} session "
-                f"(listen={settings.listen}, connect={settings.connect}): {exc}"
+                f"cannot open Zenoh {settings.mode} session{who} "
+                f"(listen={settings.listen}, connect={settings.connect}): {exc}{hint}"
             ) from None
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}

@@ -1,0 +1,571 @@
+"""Authentication and access control of the fleet's Zenoh network.
+
+Unit tests check the generated configuration and the credential files; integration tests open
+a real router (the station, with ``station_security``) and clients on 127.0.0.1 and try what
+an outsider, a worker, an operator and a monitor can do. Zenoh's access control is silent: a
+denied message just does not arrive. "Does not arrive" is therefore shown by sending, on the
+same session and after the denied message, a sentinel that is allowed, and waiting for the
+sentinel: messages of one session reach the router in order, so once the sentinel is in, the
+denied message would have been too. No test sleeps a fixed time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import stat
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from station import messages as m
+from station.config import Fleet, TlsSettings, ZenohSettings
+from station.errors import ConfigError
+from station.io.bus import BusError, ZenohBus, zenoh_config, zenoh_config_dict
+from station.io.security import (
+    RunCredentials,
+    SessionSecurity,
+    acl_rules,
+    client_security,
+    create_run_credentials,
+    fleet_credentials,
+    join_instructions,
+    read_credentials_file,
+    remove_run_credentials,
+    station_security,
+    worker_security,
+    write_secret_file,
+)
+
+FLEET = "t"
+TIMEOUT_S = 5.0
+WORKERS = {"sim-cf1": ("cf1", "cf2"), "sim-cf3": ("cf3",)}
+ACL_MESSAGES = {
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+}  # fmt: skip  (the kinds Zenoh 1.10 accepts)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def fleet_doc(listen: str, **extra: Any) -> dict[str, Any]:
+    return {
+        "name": FLEET,
+        "zenoh": {"mode": "router", "listen": [listen], "connect_timeout_ms": 1000},
+        "mission": {
+            "trajectory": {"shape": "circle", "radius_m": 0.5, "altitude_m": 1.0, "period_s": 8}
+        },
+        "drones": [
+            {"kind": "sim", "id": f"cf{i}", "initial_pos_m": [0.5 * i - 1.0, 0.0, 0.0]}
+            for i in (1, 2, 3)
+        ],
+        **extra,
+    }
+
+
+def state(drone: str, seq: int) -> bytes:
+    return m.encode(
+        m.State(
+            seq=seq,
+            stamp_ns=seq,
+            drone=drone,
+            pos_m=(0.0, 0.0, 1.0),
+            vel_mps=(0.0, 0.0, 0.0),
+            yaw_rad=0.0,
+        )  # fmt: skip
+    )
+
+
+def setpoint(drone: str, seq: int) -> bytes:
+    return m.encode(
+        m.Setpoint(seq=seq, stamp_ns=seq, drone=drone, thrust_mps2=9.81, roll_rad=0.0,
+                   pitch_rad=0.0, yawrate_rad_s=0.0, v_mps2=(0.0, 0.0, 0.0), mode="hold")
+    )  # fmt: skip
+
+
+def command(what: str, seq: int = 0) -> bytes:
+    return m.encode(m.Command(seq=seq, stamp_ns=seq, command=what))  # type: ignore[arg-type]
+
+
+class Inbox:
+    """Every (key, payload) a subscription or liveliness watch delivered, waitable."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self.items: list[tuple[str, Any]] = []
+
+    def __call__(self, key: str, value: Any) -> None:
+        with self._cond:
+            self.items.append((key, value))
+            self._cond.notify_all()
+
+    def keys(self) -> list[str]:
+        with self._cond:
+            return [k for k, _ in self.items]
+
+    def wait(
+        self, predicate: Callable[[list[tuple[str, Any]]], bool], timeout_s: float = TIMEOUT_S
+    ) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not predicate(self.items):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def wait_key(self, key: str, timeout_s: float = TIMEOUT_S) -> bool:
+        return self.wait(lambda items: any(k == key for k, _ in items), timeout_s)
+
+
+RETRY_S = 0.05
+
+
+def keep_sending(send: Callable[[], None], arrived: Callable[[], bool]) -> None:
+    """Send until ``arrived()``: a new subscription takes a moment to reach the router.
+
+    ``arrived`` waits on its event for at most ``RETRY_S`` before the next send.
+    """
+    deadline = time.monotonic() + TIMEOUT_S
+    while True:
+        send()
+        if arrived():
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError("the sentinel never arrived")
+
+
+# --- unit: generated configuration ------------------------------------------------------------
+
+
+def test_acl_rules_shape() -> None:
+    acl = acl_rules(FLEET, WORKERS)
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    ids = [r["id"] for r in acl["rules"]]
+    assert len(ids) == len(set(ids))
+    for rule in acl["rules"]:
+        assert set(rule["messages"]) <= ACL_MESSAGES, rule
+        assert rule["permission"] == "allow" and rule["flows"] in (["ingress"], ["egress"])
+        assert all(k.startswith("swarm/t/") for k in rule["key_exprs"])
+    for policy in acl["policies"]:
+        assert set(policy["rules"]) <= set(ids)
+    users = {u for s in acl["subjects"] for u in s["usernames"]}
+    assert users == {"station", "sim-cf1", "sim-cf3", "operator", "monitor"}
+
+    def allowed(user: str, message: str, flow: str) -> set[str]:
+        sids = {s["id"] for s in acl["subjects"] if user in s["usernames"]}
+        rids = {r for p in acl["policies"] if set(p["subjects"]) & sids for r in p["rules"]}
+        return {
+            k
+            for r in acl["rules"]
+            if r["id"] in rids and message in r["messages"] and flow in r["flows"]
+            for k in r["key_exprs"]
+        }
+
+    assert allowed("sim-cf3", "put", "ingress") == {"swarm/t/cf3/state", "swarm/t/cf3/status"}
+    assert allowed("sim-cf3", "put", "egress") == {"swarm/t/cf3/setpoint"}
+    assert allowed("sim-cf3", "liveliness_token", "ingress") == {"swarm/t/@alive/sim-cf3"}
+    assert allowed("operator", "put", "ingress") == {"swarm/t/@command"}
+    assert allowed("monitor", "put", "ingress") == set()
+    assert allowed("monitor", "liveliness_token", "ingress") == set()
+    assert allowed("station", "put", "ingress") == {"swarm/t/*/setpoint"}
+
+
+@pytest.mark.parametrize(
+    "workers, kw, needle",
+    [
+        ({"a": ["cf1"], "b": ["cf1"]}, {}, "served by both"),
+        ({"station": ["cf1"]}, {}, "both station and worker"),
+        ({"a": ["cf1"]}, {"operators": ["a"]}, "both worker and operator"),
+        ({"a": ["cf1"]}, {"monitors": ["operator"]}, "both operator and monitor"),
+        ({"a/b": ["cf1"]}, {}, "worker user name"),
+        ({"a": ["*"]}, {}, "drone id"),
+    ],
+)
+def test_acl_rules_refuse_ambiguous_roles(
+    workers: dict[str, list[str]], kw: dict[str, Any], needle: str
+) -> None:
+    with pytest.raises(ValueError, match=needle):
+        acl_rules(FLEET, workers, **kw)
+
+
+def test_zenoh_accepts_the_generated_router_and_client_configs(tmp_path: Path) -> None:
+    fleet = Fleet.model_validate(fleet_doc("tcp/127.0.0.1:7447"))
+    creds = create_run_credentials(["station", *WORKERS, "operator", "monitor"], tmp_path / "c")
+    sec = station_security(fleet, WORKERS, creds)
+    conf = zenoh_config(fleet.zenoh, sec)  # Zenoh parses and checks the whole block
+    assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == str(
+        creds.dictionary_file
+    )
+    worker = worker_security(fleet, "sim-cf3", creds.files["sim-cf3"])
+    client = zenoh_config_dict(fleet.zenoh.client_of(), worker)
+    assert client["transport"]["auth"]["usrpwd"]["user"] == "sim-cf3"
+    assert client["transport"]["link"]["tx"]["lease"] == fleet.zenoh.lease_ms  # merged, kept
+    assert client["scouting"]["multicast"]["enabled"] is False
+    assert "access_control" not in client
+    assert zenoh_config_dict(fleet.zenoh) == zenoh_config_dict(fleet.zenoh, None)
+    assert "auth" not in zenoh_config_dict(fleet.zenoh)["transport"]
+
+
+def test_session_security_hides_the_password() -> None:
+    sec = SessionSecurity(user="sim", password="very-secret-password")
+    assert "very-secret" not in repr(sec) and "sim" in repr(sec)
+
+
+# --- unit: credential files -------------------------------------------------------------------
+
+
+def _mode(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def test_run_credentials_are_private_and_random(tmp_path: Path) -> None:
+    users = ["station", "sim", "operator", "monitor"]
+    creds = create_run_credentials(users, tmp_path / "run")
+    assert _mode(creds.directory) == 0o700
+    assert _mode(creds.dictionary_file) == 0o600
+    assert read_credentials_file(creds.dictionary_file) == creds.passwords
+    assert set(creds.files) == set(users)
+    for user, path in creds.files.items():
+        assert _mode(path) == 0o600
+        assert read_credentials_file(path) == {user: creds.passwords[user]}
+    assert len(set(creds.passwords.values())) == len(users)
+    assert all(len(p) >= 32 for p in creds.passwords.values())
+    other = create_run_credentials(users)  # default: a fresh temporary directory
+    try:
+        assert _mode(other.directory) == 0o700
+        assert set(other.passwords.values()).isdisjoint(creds.passwords.values())
+    finally:
+        remove_run_credentials(other)
+    assert not other.directory.exists()
+    with pytest.raises(FileExistsError):
+        create_run_credentials(users, tmp_path / "run")  # never reuses a directory
+
+
+def test_write_secret_file_never_overwrites_or_follows_links(tmp_path: Path) -> None:
+    path = write_secret_file(tmp_path / "s", "a:b\n")
+    assert _mode(path) == 0o600 and path.read_text() == "a:b\n"
+    with pytest.raises(FileExistsError):
+        write_secret_file(path, "x")
+    target = tmp_path / "target"
+    target.write_text("untouched")
+    (tmp_path / "link").symlink_to(target)
+    with pytest.raises(FileExistsError):
+        write_secret_file(tmp_path / "link", "x")
+    assert target.read_text() == "untouched"
+
+
+def test_fleet_credentials_from_a_credentials_file(tmp_path: Path) -> None:
+    cred = tmp_path / "creds"
+    cred.write_text("station:station-password\nsim-cf1:worker-password-1\n# no sim-cf3\n")
+    cred.chmod(0o600)
+    fleet = Fleet.model_validate(fleet_doc("tcp/127.0.0.1:7447", security={
+        "credentials_file": str(cred)}))  # fmt: skip
+    with pytest.raises(ConfigError) as info:
+        fleet_credentials(fleet, WORKERS, tmp_path / "run")
+    assert str(cred) in str(info.value) and "sim-cf3" in str(info.value)
+    assert "password-1" not in str(info.value)
+    cred.write_text(cred.read_text() + "sim-cf3:worker-password-3\nalice:operator-password\n")
+    creds = fleet_credentials(fleet, WORKERS, tmp_path / "run2")
+    assert set(creds.files) == {"station", "sim-cf1", "sim-cf3"}  # operators keep their own
+    assert read_credentials_file(creds.dictionary_file)["alice"] == "operator-password"
+    cred.chmod(0o644)
+    with pytest.raises(ConfigError, match="chmod 600"):
+        fleet_credentials(fleet, WORKERS, tmp_path / "run3")
+
+
+def test_client_security_picks_the_user(tmp_path: Path) -> None:
+    creds = create_run_credentials(["station", "sim"], tmp_path / "run")
+    assert client_security(creds.files["sim"]).user == "sim"
+    with pytest.raises(ConfigError, match="say which one"):
+        client_security(creds.dictionary_file)
+    with pytest.raises(ConfigError, match="no password for user 'nobody'"):
+        client_security(creds.dictionary_file, "nobody")
+    assert client_security(creds.dictionary_file, "station").password == creds.passwords["station"]
+
+
+# --- integration: a secured router and its clients on 127.0.0.1 ---------------------------------
+
+
+@dataclass
+class Net:
+    fleet: Fleet
+    creds: RunCredentials
+    station: ZenohBus
+
+    def join(self, user: str, password: str | None = None) -> ZenohBus:
+        """A client session authenticated as ``user`` (its run password unless given)."""
+        sec = SessionSecurity(user=user, password=password or self.creds.password(user))
+        return ZenohBus(self.fleet.zenoh.client_of(), sec)
+
+
+@pytest.fixture
+def net(tmp_path: Path) -> Iterator[Net]:
+    fleet = Fleet.model_validate(fleet_doc(f"tcp/127.0.0.1:{free_port()}"))
+    creds = fleet_credentials(fleet, WORKERS, tmp_path / "run")
+    with ZenohBus(fleet.zenoh, station_security(fleet, WORKERS, creds)) as station:
+        yield Net(fleet, creds, station)
+
+
+@pytest.mark.integration
+def test_no_or_wrong_credentials_cannot_connect(net: Net) -> None:
+    anonymous = net.fleet.zenoh.client_of()
+    with pytest.raises(BusError):
+        ZenohBus(anonymous).close()
+    with pytest.raises(BusError, match="as user 'sim-cf1'.*refused the credentials"):
+        net.join("sim-cf1", "not-the-password").close()
+    with pytest.raises(BusError):
+        net.join("nobody", "some-long-password").close()
+    with pytest.raises(BusError):  # another user's password
+        net.join("operator", net.creds.password("monitor")).close()
+    with net.join("sim-cf1"):
+        pass  # the right one does
+
+
+@pytest.mark.integration
+def test_worker_puts_its_own_state_only(net: Net) -> None:
+    station, monitor_inbox = Inbox(), Inbox()
+    for ke in ("swarm/t/**", m.command_key(FLEET)):
+        net.station.subscribe(ke, station)
+    with net.join("monitor") as monitor, net.join("sim-cf1") as worker:
+        for ke in ("swarm/t/**", m.command_key(FLEET)):
+            monitor.subscribe(ke, monitor_inbox)
+        own = m.state_key(FLEET, "cf1")
+        keep_sending(  # the station and the monitor hear the worker's own state
+            lambda: worker.publish(own, state("cf1", 0)),
+            lambda: station.wait_key(own, RETRY_S) and monitor_inbox.wait_key(own, RETRY_S),
+        )
+        forbidden = [
+            (m.setpoint_key(FLEET, "cf1"), setpoint("cf1", 10**12)),  # take over its own drone
+            (m.setpoint_key(FLEET, "cf3"), setpoint("cf3", 1)),
+            (m.command_key(FLEET), command("stop")),
+            (m.state_key(FLEET, "cf3"), state("cf3", 1)),  # another worker's drone
+            (m.status_key(FLEET, "cf3"), b"{}"),
+        ]
+        for key, payload in forbidden:
+            worker.publish(key, payload)
+        sentinel = m.status_key(FLEET, "cf2")  # its own too: allowed, sent last
+        worker.publish(sentinel, b"sentinel")
+        assert station.wait_key(sentinel) and monitor_inbox.wait_key(sentinel)
+        for key, _ in forbidden:
+            assert key not in station.keys() and key not in monitor_inbox.keys(), key
+
+
+@pytest.mark.integration
+def test_subscriptions_declared_after_a_worker_connected_hear_it(net: Net) -> None:
+    # A Zenoh client only sends where it knows of a subscriber: the rules must let the router
+    # tell publishers of later subscriptions (they did not at first: nothing ever arrived).
+    with net.join("sim-cf3") as worker, net.join("operator") as operator:
+        key = m.state_key(FLEET, "cf3")
+        worker.publish(key, state("cf3", 0))  # connected and publishing, nobody listening yet
+        operator.publish(m.command_key(FLEET), command("start"))
+        station, station_cmd = Inbox(), Inbox()
+        net.station.subscribe(m.state_key(FLEET, "*"), station)
+        net.station.subscribe(m.command_key(FLEET), station_cmd)
+        keep_sending(lambda: worker.publish(key, state("cf3", 1)),
+                     lambda: station.wait_key(key, RETRY_S))  # fmt: skip
+        keep_sending(lambda: operator.publish(m.command_key(FLEET), command("land")),
+                     lambda: station_cmd.wait_key(m.command_key(FLEET), RETRY_S))  # fmt: skip
+        with net.join("monitor") as monitor:
+            late = Inbox()
+            monitor.subscribe("swarm/t/**", late)
+            keep_sending(lambda: worker.publish(key, state("cf3", 2)),
+                         lambda: late.wait_key(key, RETRY_S))  # fmt: skip
+
+
+@pytest.mark.integration
+def test_worker_receives_only_its_own_setpoints(net: Net) -> None:
+    with net.join("sim-cf3") as cf3_worker, net.join("sim-cf1") as cf1_worker:
+        inbox3, inbox1 = Inbox(), Inbox()
+        # drones.simproc subscribes with a wildcard: the router still filters per drone
+        cf3_worker.subscribe(m.setpoint_key(FLEET, "*"), inbox3)
+        cf3_worker.subscribe(m.setpoint_key(FLEET, "cf1"), inbox3)  # refused outright
+        cf1_worker.subscribe(m.setpoint_key(FLEET, "cf1"), inbox1)
+        theirs, own = m.setpoint_key(FLEET, "cf1"), m.setpoint_key(FLEET, "cf3")
+        seq = iter(range(10**6))
+
+        def send() -> None:  # the station's own session: no rule applies to it
+            n = next(seq)
+            net.station.publish(theirs, setpoint("cf1", n))
+            net.station.publish(own, setpoint("cf3", n))
+
+        keep_sending(
+            send, lambda: inbox3.wait_key(own, RETRY_S) and inbox1.wait_key(theirs, RETRY_S)
+        )
+        assert theirs not in inbox3.keys()
+        assert set(inbox1.keys()) == {theirs}
+
+
+@pytest.mark.integration
+def test_only_the_station_holds_the_station_token(net: Net) -> None:
+    station_watch = Inbox()
+    net.station.watch_liveliness(m.worker_alive_key(FLEET, "*"), station_watch)
+    with net.join("sim-cf1") as worker:
+        worker.declare_token(m.station_alive_key(FLEET))  # impersonation: refused
+        worker.declare_token(m.worker_alive_key(FLEET, "sim-cf3"))  # another worker's: refused
+        worker.declare_token(m.worker_alive_key(FLEET, "sim-cf1"))  # its own: the sentinel
+        assert station_watch.wait_key(m.worker_alive_key(FLEET, "sim-cf1"))
+        assert station_watch.keys() == [m.worker_alive_key(FLEET, "sim-cf1")]
+        # the station's own token reaches the worker, and the worker's loss reaches the station
+        worker_watch = Inbox()
+        worker.watch_liveliness(m.station_alive_key(FLEET), worker_watch)
+        net.station.declare_token(m.station_alive_key(FLEET))
+        assert worker_watch.wait(lambda items: (m.station_alive_key(FLEET), True) in items)
+    assert station_watch.wait(lambda items: (m.worker_alive_key(FLEET, "sim-cf1"), False) in items)
+
+
+@pytest.mark.integration
+def test_operator_commands_reach_the_station(net: Net) -> None:
+    station = Inbox()
+    net.station.subscribe(m.command_key(FLEET), station)
+    net.station.subscribe(m.setpoint_key(FLEET, "*"), station)
+    with net.join("operator") as operator:
+        operator.publish(m.setpoint_key(FLEET, "cf1"), setpoint("cf1", 1))  # refused
+        keep_sending(
+            lambda: operator.publish(m.command_key(FLEET), command("land")),
+            lambda: station.wait_key(m.command_key(FLEET), RETRY_S),
+        )
+        assert m.setpoint_key(FLEET, "cf1") not in station.keys()
+        # an operator reads everything, like a monitor
+        inbox = Inbox()
+        operator.subscribe(m.state_key(FLEET, "*"), inbox)
+        keep_sending(
+            lambda: net.station.publish(m.state_key(FLEET, "cf2"), state("cf2", 0)),
+            lambda: inbox.wait_key(m.state_key(FLEET, "cf2"), RETRY_S),
+        )
+
+
+@pytest.mark.integration
+def test_monitor_reads_and_cannot_put(net: Net) -> None:
+    station = Inbox()
+    for ke in ("swarm/t/**", m.command_key(FLEET)):
+        net.station.subscribe(ke, station)
+    with net.join("monitor") as monitor, net.join("sim-cf3") as worker:
+        states = Inbox()
+        monitor.subscribe(m.state_key(FLEET, "*"), states)
+        keep_sending(
+            lambda: worker.publish(m.state_key(FLEET, "cf3"), state("cf3", 0)),
+            lambda: states.wait_key(m.state_key(FLEET, "cf3"), RETRY_S),
+        )
+        forbidden = [
+            m.command_key(FLEET), m.setpoint_key(FLEET, "cf1"), m.state_key(FLEET, "cf1"),
+            m.status_key(FLEET, "cf2"),
+        ]  # fmt: skip
+        for key in forbidden:
+            monitor.publish(key, b"{}")
+        # A monitor may put nothing, so its sentinel is a subscription declared after the puts:
+        # once the station's publication reaches it, the router has handled the puts before.
+        late = Inbox()
+        monitor.subscribe(m.status_key(FLEET, "cf3"), late)
+        keep_sending(
+            lambda: net.station.publish(m.status_key(FLEET, "cf3"), b"sentinel"),
+            lambda: late.wait_key(m.status_key(FLEET, "cf3"), RETRY_S),
+        )
+        for key in forbidden:
+            assert key not in [k for k, v in station.items if v == b"{}"], key
+
+
+@pytest.mark.integration
+def test_an_outside_monitor_joins_with_the_written_config(net: Net) -> None:
+    lines = join_instructions(net.fleet, net.creds)
+    assert len(lines) == 2 and "monitor.json5" in lines[0] and "operator.json5" in lines[1]
+    path = net.creds.directory / "monitor.json5"
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    got = threading.Event()
+    session = zenoh.open(zenoh.Config.from_file(str(path)))
+    try:
+        session.declare_subscriber(m.state_key(FLEET, "*"), lambda _s: got.set())
+        keep_sending(
+            lambda: net.station.publish(m.state_key(FLEET, "cf1"), state("cf1", 0)),
+            lambda: got.wait(RETRY_S),
+        )
+    finally:
+        session.close()
+
+
+# --- integration: TLS ---------------------------------------------------------------------------
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+
+
+def make_tls(directory: Path) -> TlsSettings:
+    """A test CA and one certificate for 127.0.0.1 signed by it (openssl command line)."""
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    _openssl("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+             "-subj", "/CN=test-ca", cwd=directory)  # fmt: skip
+    _openssl("req", *ec, "-keyout", "key.pem", "-out", "cert.csr", "-subj", "/CN=station",
+             cwd=directory)  # fmt: skip
+    (directory / "ext.cnf").write_text(
+        "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
+        "extendedKeyUsage=serverAuth,clientAuth\n"
+    )
+    _openssl("x509", "-req", "-in", "cert.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+             "-CAcreateserial", "-out", "cert.pem", "-days", "2", "-extfile", "ext.cnf",
+             cwd=directory)  # fmt: skip
+    os.chmod(directory / "key.pem", 0o600)
+    return TlsSettings(
+        ca_file=str(directory / "ca.pem"),
+        cert_file=str(directory / "cert.pem"),
+        key_file=str(directory / "key.pem"),
+    )
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
+def test_mutual_tls_with_credentials(tmp_path: Path) -> None:
+    tls = make_tls(tmp_path)
+    cred = tmp_path / "creds"
+    creds0 = create_run_credentials(["station", *WORKERS, "operator", "monitor"], tmp_path / "r")
+    cred.write_text(creds0.dictionary_file.read_text())
+    cred.chmod(0o600)
+    security = {"credentials_file": str(cred), "tls": tls.model_dump()}
+    fleet = Fleet.model_validate(fleet_doc(f"tls/127.0.0.1:{free_port()}", security=security))
+    creds = fleet_credentials(fleet, WORKERS, tmp_path / "run")
+    with ZenohBus(fleet.zenoh, station_security(fleet, WORKERS, creds)) as station:
+        inbox = Inbox()
+        station.subscribe(m.state_key(FLEET, "*"), inbox)
+        client = fleet.zenoh.client_of()
+        with ZenohBus(client, worker_security(fleet, "sim-cf3", creds.files["sim-cf3"])) as w:
+            keep_sending(
+                lambda: w.publish(m.state_key(FLEET, "cf3"), state("cf3", 0)),
+                lambda: inbox.wait_key(m.state_key(FLEET, "cf3"), RETRY_S),
+            )
+        # the right password but no client certificate: refused by mutual TLS
+        no_cert = SessionSecurity(user="sim-cf3", password=creds.password("sim-cf3"))
+        with pytest.raises(BusError):
+            ZenohBus(client, no_cert).close()
+        # a certificate but the wrong password: refused by usrpwd
+        wrong = SessionSecurity(user="sim-cf3", password="x" * 20, tls=tls)
+        with pytest.raises(BusError):
+            ZenohBus(client, wrong).close()
+
+
+def test_settings_without_security_are_unchanged() -> None:
+    s = ZenohSettings(mode="router", listen=["tcp/127.0.0.1:7447"])
+    d = zenoh_config_dict(s)
+    assert set(d) == {"mode", "scouting", "listen", "connect", "transport"}
+    assert d["transport"] == {"link": {"tx": {"lease": 1000}}}

@@ -25,6 +25,8 @@ from station import messages as m
 from station.config import ZenohSettings
 from station.errors import MessageError
 from station.io.bus import (
+    MAX_COUNTED_KEYS,
+    MAX_MESSAGE_BYTES,
     Bus,
     BusError,
     MemoryBus,
@@ -32,6 +34,7 @@ from station.io.bus import (
     zenoh_config,
     zenoh_config_dict,
 )
+from station.messages import MAX_PAYLOAD_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEET = "t"
@@ -275,6 +278,48 @@ def test_malformed_payload_does_not_break_subscription(
     assert station.callback_errors - errors0 == 5  # type: ignore[attr-defined]
     assert any("bus callback" in r.message for r in caplog.records)
     assert any(isinstance(r.exc_info[1], MessageError) for r in caplog.records if r.exc_info)
+
+
+def test_oversized_payloads_are_dropped_and_counted(trio: tuple[Bus, Bus, Bus]) -> None:
+    station, a, _ = trio
+    got: list[bytes] = []
+    arrived = threading.Event()
+
+    def on_state(key: str, payload: bytes) -> None:
+        got.append(payload)
+        arrived.set()
+
+    station.subscribe(m.state_key(FLEET, "*"), on_state)
+    latest = station.subscribe_latest(m.state_key(FLEET, "*"))
+    key = m.state_key(FLEET, "cf1")
+    publish_until(a, key, b"first", arrived)
+    for size in (MAX_PAYLOAD_BYTES + 1, 4 * MAX_MESSAGE_BYTES):  # the bus's cap, Zenoh's
+        a.publish(key, b"x" * size)
+    a.publish(key, b"sentinel")  # after the big ones, on the same session and key
+    assert wait_for(lambda: b"sentinel" in got)
+    assert all(len(p) <= MAX_PAYLOAD_BYTES for p in got)
+    assert latest.take()[key] == b"sentinel"
+    dropped = station.oversized  # type: ignore[attr-defined]
+    # one per subscription (callback and Latest) for the payload the transport let through;
+    # Zenoh drops the one over MAX_MESSAGE_BYTES itself, the memory bus counts it too
+    assert dropped[key] in (2, 4), dropped
+    a.publish(key, b"x" * MAX_PAYLOAD_BYTES)  # at the limit: delivered
+    assert wait_for(lambda: len(got[-1]) == MAX_PAYLOAD_BYTES)
+
+
+def test_oversized_counts_are_bounded_in_keys() -> None:
+    with MemoryBus() as bus:
+        bus.subscribe("swarm/t/*/state", lambda k, p: None)
+        for i in range(MAX_COUNTED_KEYS + 50):
+            bus.publish(m.state_key(FLEET, f"d{i}"), b"x" * (MAX_PAYLOAD_BYTES + 1))
+        counts = bus.oversized
+        assert len(counts) == MAX_COUNTED_KEYS + 1 and counts["*"] == 50
+
+
+def test_zenoh_config_caps_the_message_size() -> None:
+    d = zenoh_config_dict(ZenohSettings())
+    assert d["transport"]["link"]["rx"]["max_message_size"] == MAX_MESSAGE_BYTES
+    assert json.loads(zenoh_config(ZenohSettings()).get_json("transport/link/rx/max_message_size"))
 
 
 def test_bad_keys_raise_bus_error(trio: tuple[Bus, Bus, Bus]) -> None:

@@ -20,6 +20,11 @@ command is worse than a late one. Blocking is bounded: at our rates (a few hundr
 when its lease expires (``lease_ms``, 1 s by default) or after Zenoh's ``wait_before_close``
 (5 s), whichever comes first.
 
+Sizes: a received payload over ``station.messages.MAX_PAYLOAD_BYTES`` never reaches a callback
+or a ``Latest``: it is dropped and counted per key (``oversized``); the transport itself drops
+any message over ``MAX_MESSAGE_BYTES`` before reassembling it (Zenoh's
+``transport/link/rx/max_message_size``), so no peer can make a session buffer megabytes.
+
 Logging: Zenoh's own log output goes to stdout, but only once
 ``zenoh.init_log_from_env_or(level)`` has been called; this module never calls it.
 """
@@ -37,6 +42,7 @@ import zenoh
 from station.config import ZenohSettings
 from station.errors import StationError
 from station.io.security import SessionSecurity, merge_config
+from station.messages import MAX_PAYLOAD_BYTES
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +52,13 @@ LivelinessCallback = Callable[[str, bool], None]
 
 class BusError(StationError):
     """A bus operation failed: session could not open, bad key expression, bus closed."""
+
+
+MAX_MESSAGE_BYTES = 2 * MAX_PAYLOAD_BYTES
+"""Largest message a session's transport reassembles (larger ones are dropped by Zenoh)."""
+
+MAX_COUNTED_KEYS = 1000
+"""Distinct keys counted one by one in ``oversized``; further ones are summed under '*'."""
 
 
 # --- settings (the model lives in station.config: a fleet file loads without zenoh) -----------
@@ -72,7 +85,12 @@ def zenoh_config_dict(
             # Zenoh's default backoff (1 s doubling to 4 s) makes a reconnect take seconds.
             "retry": {"period_init_ms": 200, "period_max_ms": 200, "period_increase_factor": 1.0},
         },
-        "transport": {"link": {"tx": {"lease": settings.lease_ms}}},
+        "transport": {
+            "link": {
+                "tx": {"lease": settings.lease_ms},
+                "rx": {"max_message_size": MAX_MESSAGE_BYTES},
+            }
+        },
     }
     return base if security is None else merge_config(base, security.config_fragment())
 
@@ -199,15 +217,45 @@ def _key_expr(key_expr: str) -> zenoh.KeyExpr:
 # --- Zenoh ------------------------------------------------------------------------------------
 
 
+class _Oversized:
+    """Payloads dropped for their size, per key (a bounded table: keys come from the network)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+
+    def drop(self, key: str, size: int) -> None:
+        with self._lock:
+            if key not in self._counts and len(self._counts) >= MAX_COUNTED_KEYS:
+                key = "*"
+            n = self._counts[key] = self._counts.get(key, 0) + 1
+        if n & (n - 1) == 0:  # 1, 2, 4, 8...: visible, but a flood cannot flood the log
+            logger.warning(
+                "dropped a %d-byte payload on %s (over %d bytes; %d so far on this key)",
+                size, key, MAX_PAYLOAD_BYTES, n,
+            )  # fmt: skip
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+
 class _BusBase:
-    """What both adapters share: a context manager that closes, and the callback error count."""
+    """What both adapters share: a context manager that closes, the callback error count and
+    the count of payloads dropped for their size."""
 
     _guard: _Guard
+    _oversized: _Oversized
 
     @property
     def callback_errors(self) -> int:
         """How many subscriber/liveliness callbacks raised (each was logged)."""
         return self._guard.errors
+
+    @property
+    def oversized(self) -> dict[str, int]:
+        """``{key: payloads dropped}`` for payloads over ``MAX_PAYLOAD_BYTES`` received."""
+        return self._oversized.counts()
 
     def __enter__(self) -> Self:
         return self
@@ -244,6 +292,7 @@ class ZenohBus(_BusBase):
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._guard = _Guard()
+        self._oversized = _Oversized()
         self._closed = False
 
     def _alive(self) -> zenoh.Session:
@@ -277,9 +326,14 @@ class ZenohBus(_BusBase):
         latest = Latest(accept)  # exists before declare: the callback may fire before it returns
         put = latest._put
         put_kind = zenoh.SampleKind.PUT
+        oversized = self._oversized
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == put_kind:
+                size = len(sample.payload)
+                if size > MAX_PAYLOAD_BYTES:
+                    oversized.drop(str(sample.key_expr), size)
+                    return
                 put(str(sample.key_expr), sample.payload.to_bytes())
 
         sub = self._declare(lambda s: s.declare_subscriber(_key_expr(key_expr), on_sample))
@@ -290,9 +344,14 @@ class ZenohBus(_BusBase):
         """Call ``callback(key, payload)`` on Zenoh's thread for each sample; must not block."""
         guard = self._guard
         put_kind = zenoh.SampleKind.PUT
+        oversized = self._oversized
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == put_kind:
+                size = len(sample.payload)
+                if size > MAX_PAYLOAD_BYTES:
+                    oversized.drop(str(sample.key_expr), size)
+                    return
                 guard.call(key_expr, callback, str(sample.key_expr), sample.payload.to_bytes())
 
         sub = self._declare(lambda s: s.declare_subscriber(_key_expr(key_expr), on_sample))
@@ -357,6 +416,7 @@ class MemoryBus(_BusBase):
         self._tokens: dict[int, str] = {}
         self._next_id = 0
         self._guard = _Guard()
+        self._oversized = _Oversized()
         self._closed = False
         self.published: dict[str, int] = {}  # messages published per key (for tests)
 
@@ -376,7 +436,10 @@ class MemoryBus(_BusBase):
                 raise BusError("the bus is closed")
             self.published[key] = self.published.get(key, 0) + 1
             targets = [cb for ke, cb in self._subs.values() if ke.intersects(key)]
-        for cb in targets:
+        for cb in targets:  # as ZenohBus: each receiving subscription drops and counts
+            if len(payload) > MAX_PAYLOAD_BYTES:
+                self._oversized.drop(key, len(payload))
+                continue
             self._guard.call(key, cb, key, payload)
 
     def subscribe_latest(

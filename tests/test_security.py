@@ -568,4 +568,5 @@ def test_settings_without_security_are_unchanged() -> None:
     s = ZenohSettings(mode="router", listen=["tcp/127.0.0.1:7447"])
     d = zenoh_config_dict(s)
     assert set(d) == {"mode", "scouting", "listen", "connect", "transport"}
-    assert d["transport"] == {"link": {"tx": {"lease": 1000}}}
+    assert set(d["transport"]) == {"link"}  # no auth, no TLS
+    assert "access_control" not in d

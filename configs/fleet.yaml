@@ -21,6 +21,17 @@ zenoh:
   listen: ["tcp/127.0.0.1:7447"]
   lease_ms: 1000                # a frozen worker is noticed after ~1 s
 
+# Authentication and access rules (README "Security"). Without this section the station makes
+# credentials for each run. Listening beyond loopback (0.0.0.0, a LAN address) is refused
+# unless this section sets allow_remote: true and the endpoint is tls/ with tls set.
+# security:
+#   credentials_file: fleet.credentials   # user:password lines (station, each worker,
+#                                         # operators, monitors); chmod 600, else refused
+#   operators: [operator]                 # may send commands; read everything
+#   monitors: [monitor]                   # read-only
+#   allow_remote: false
+#   tls: {ca_file: ca.pem, cert_file: station.pem, key_file: station.key}
+
 # Explicit MPC, one law per axis (values of the paper; see station/config.py).
 controller:
   horizon: 30                   # Np, prediction steps

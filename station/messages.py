@@ -236,6 +236,25 @@ def command_key(fleet: str) -> str:
     return f"{fleet_prefix(fleet)}/@command"
 
 
+_LEAF_TYPES: dict[str, type[_Message]] = {"state": State, "setpoint": Setpoint, "status": Status}
+
+
+def message_type_of_key(key: str) -> type[_Message]:
+    """The message type a fleet key carries: ``.../<drone>/state`` -> ``State``,
+    ``setpoint`` -> ``Setpoint``, ``status`` -> ``Status``, ``swarm/<fleet>/@command`` ->
+    ``Command``.
+
+    Raises ``MessageError`` for any other key (e.g. a liveliness key).
+    """
+    parts = key.split("/") if isinstance(key, str) else []
+    if len(parts) >= 3 and parts[0] == "swarm" and _NAME_RE.fullmatch(parts[1]):
+        if len(parts) == 3 and parts[2] == "@command":
+            return Command
+        if len(parts) == 4 and _NAME_RE.fullmatch(parts[2]) and parts[3] in _LEAF_TYPES:
+            return _LEAF_TYPES[parts[3]]
+    raise MessageError(f"no message type is carried on {key!r}")
+
+
 def drone_of_key(key: str) -> str:
     """The drone segment of a ``swarm/<fleet>/<drone>/<leaf>`` key.
 

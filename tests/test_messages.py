@@ -12,6 +12,9 @@ from hypothesis import strategies as st
 
 from station import messages as m
 from station.errors import MessageError
+from station.io.bus import MemoryBus
+
+FLEET_T = "t"
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 vec3 = st.tuples(finite, finite, finite)
@@ -348,3 +351,60 @@ def test_huge_finite_floats_are_accepted_and_overflowing_ones_refused() -> None:
     assert m.decode(m.State, json.dumps(doc).encode()).yaw_rad == 1e308
     with pytest.raises(MessageError, match="yaw_rad"):
         m.decode(m.State, json.dumps(doc).encode().replace(b"1e+308", b"1e309"))
+
+
+# --- every key of a fleet, arbitrary payloads, through the bus --------------------------------
+
+_KEYS = [
+    *(f(FLEET_T, d) for f in (m.state_key, m.setpoint_key, m.status_key) for d in ("cf1", "cf2")),
+    m.command_key(FLEET_T),
+]
+_EDGE_DOCS = st.builds(
+    lambda cls, field, value: json.dumps(dict(_VALID[cls], **{field: value})).encode(),
+    message_type,
+    st.sampled_from(["seq", "stamp_ns", "drone", "pos_m", "thrust_mps2", "detail", "command"]),
+    edge_int | edge_float | json_value,
+)
+_PAYLOADS = (
+    st.binary(max_size=256)
+    | json_value.map(lambda d: json.dumps(d).encode())
+    | _EDGE_DOCS
+    | st.sampled_from([b"[" * 100_000, b"{" * 70_000, b" " * (m.MAX_PAYLOAD_BYTES + 1)])
+)
+
+
+def test_message_type_of_key() -> None:
+    assert m.message_type_of_key("swarm/t/cf1/state") is m.State
+    assert m.message_type_of_key("swarm/t/cf1/setpoint") is m.Setpoint
+    assert m.message_type_of_key("swarm/t/cf1/status") is m.Status
+    assert m.message_type_of_key("swarm/t/@command") is m.Command
+    for bad in ("swarm/t/@alive/sim", "swarm/t/cf1/other", "swarm/t/cf1", "x/t/cf1/state", ""):
+        with pytest.raises(MessageError):
+            m.message_type_of_key(bad)
+
+
+@_PROPERTY
+@given(sends=st.lists(st.tuples(st.sampled_from(_KEYS), _PAYLOADS), min_size=1, max_size=20))
+def test_every_key_with_arbitrary_payloads_only_message_errors(
+    sends: list[tuple[str, bytes]],
+) -> None:
+    outcomes: list[str] = []
+
+    def receive(key: str, payload: bytes) -> None:
+        try:
+            msg = m.decode(m.message_type_of_key(key), payload)
+        except MessageError:
+            outcomes.append("dropped")
+            return
+        assert 0 <= msg.seq <= m.MAX_INT and 0 <= msg.stamp_ns <= m.MAX_INT
+        outcomes.append("ok")
+
+    with MemoryBus() as bus:
+        bus.subscribe(f"swarm/{FLEET_T}/**", receive)
+        bus.subscribe(m.command_key(FLEET_T), receive)
+        for key, payload in sends:
+            bus.publish(key, payload)
+        assert bus.callback_errors == 0  # nothing but MessageError was ever raised
+        n_over = sum(len(p) > m.MAX_PAYLOAD_BYTES for _, p in sends)
+        assert len(outcomes) == len(sends) - n_over  # oversized ones never reach a callback
+        assert sum(bus.oversized.values()) == n_over

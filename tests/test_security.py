@@ -505,6 +505,46 @@ def test_an_outside_monitor_joins_with_the_written_config(net: Net) -> None:
         session.close()
 
 
+@pytest.mark.integration
+def test_a_real_sim_worker_runs_under_the_rules(net: Net) -> None:
+    """drones.simproc's worker, unchanged, on a session authenticated as its worker name."""
+    from drones.simproc import SimWorker
+
+    states, status, alive = Inbox(), Inbox(), Inbox()
+    net.station.subscribe(m.state_key(FLEET, "*"), states)
+    net.station.subscribe(m.status_key(FLEET, "*"), status)
+    net.station.watch_liveliness(m.worker_alive_key(FLEET, "*"), alive)
+    drones = [net.fleet.drone("cf1"), net.fleet.drone("cf2")]
+    security = worker_security(net.fleet, "sim-cf1", net.creds.files["sim-cf1"])
+    stop = threading.Event()
+    token = m.worker_alive_key(FLEET, "sim-cf1")
+    with ZenohBus(net.fleet.zenoh.client_of(), security) as bus:
+        worker = SimWorker(FLEET, "sim-cf1", drones, bus, state_rate_hz=50.0,
+                           physics_substeps=2, seed=0)  # fmt: skip
+        thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            assert alive.wait(lambda items: (token, True) in items)
+            for d in ("cf1", "cf2"):
+                assert states.wait_key(m.state_key(FLEET, d))
+            for n in range(20):  # the station's setpoints pass its wildcard subscription
+                net.station.publish(m.setpoint_key(FLEET, "cf1"), setpoint("cf1", n))
+        finally:
+            stop.set()
+            thread.join(TIMEOUT_S)
+        assert not thread.is_alive()
+        assert worker.dropped == 0
+
+    def closed(items: list[tuple[str, Any]]) -> bool:
+        return any(
+            k == m.status_key(FLEET, "cf1") and m.decode(m.Status, p).link == "closed"
+            for k, p in items
+        )
+
+    assert status.wait(closed)  # its last word, on its own key, passed the rules too
+    assert alive.wait(lambda items: (token, False) in items)
+
+
 # --- integration: TLS ---------------------------------------------------------------------------
 
 

@@ -501,6 +501,11 @@ def test_an_outside_monitor_joins_with_the_written_config(net: Net) -> None:
             lambda: net.station.publish(m.state_key(FLEET, "cf1"), state("cf1", 0)),
             lambda: got.wait(RETRY_S),
         )
+        # a liveliness query (who is alive now?) is answered too
+        net.station.declare_token(m.station_alive_key(FLEET))
+        replies = session.liveliness().get(m.worker_alive_key(FLEET, "*"), timeout=TIMEOUT_S)
+        keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        assert keys == [m.station_alive_key(FLEET)]
     finally:
         session.close()
 

@@ -80,7 +80,8 @@ STATION_USER = RESERVED_USERS[0]
 PASSWORD_BYTES = 24
 """Random bytes per generated password (32 URL-safe characters, over MIN_PASSWORD_CHARS)."""
 
-# The message kinds Zenoh's access control knows (anything else is a config error).
+# Watching liveliness: a subscriber, and a query for the tokens alive now (measured: without
+# liveliness_query a get() gets no reply; the replies need no egress "reply" rule).
 _READ_ONLY_LIVELINESS = ("declare_liveliness_subscriber", "liveliness_query")
 
 
@@ -189,7 +190,7 @@ def acl_rules(
             ),
             allow("station-receive", ["put"], "egress", [f"{p}/*/state", f"{p}/*/status", command]),
             allow("station-watch", _READ_ONLY_LIVELINESS, "ingress", [alive_all]),
-            allow("station-tokens", ["liveliness_token", "reply"], "egress", [alive_all]),
+            allow("station-tokens", ["liveliness_token"], "egress", [alive_all]),
             announce,
         ],
     )
@@ -232,7 +233,7 @@ def acl_rules(
         allow("read-subscribe", ["declare_subscriber"], "ingress", everything),
         allow("read-receive", ["put"], "egress", everything),
         allow("read-watch", _READ_ONLY_LIVELINESS, "ingress", [alive_all]),
-        allow("read-tokens", ["liveliness_token", "reply"], "egress", [alive_all]),
+        allow("read-tokens", ["liveliness_token"], "egress", [alive_all]),
     ]
     send = allow("operator-command", ["put"], "ingress", [command])
     subject("operators", list(operators), [send, announce, *read])

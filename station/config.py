@@ -263,6 +263,43 @@ class SecuritySettings(_Strict):
         return self
 
 
+def check_exposure(
+    zenoh: ZenohSettings, security: SecuritySettings | None, prefix: str = "zenoh."
+) -> None:
+    """Refuse endpoints that expose the fleet beyond what ``security`` allows.
+
+    A ``listen`` endpoint beyond loopback needs ``security.allow_remote`` and must be
+    ``tls/`` (or ``quic/``) with ``security.tls``; a ``tls/`` endpoint needs ``security.tls``.
+    For a fleet file this runs at load time; a command line that builds its own
+    ``ZenohSettings`` calls it with ``prefix="--"`` (errors then name ``--listen[i]``).
+    Raises ``ValueError`` naming ``<prefix>listen[i]`` (or ``connect[i]``) and the endpoint.
+    """
+    sec = security
+    for i, endpoint in enumerate(zenoh.listen):
+        where = f"{prefix}listen[{i}]"
+        if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
+            raise ValueError(f"{where}: {endpoint!r} is a TLS endpoint: set security.tls")
+        if is_loopback_endpoint(endpoint):
+            continue
+        if sec is None or not sec.allow_remote:
+            raise ValueError(
+                f"{where}: {endpoint!r} is reachable from other machines; binding beyond "
+                "loopback needs a security section with allow_remote: true and tls "
+                "(or listen on tcp/127.0.0.1:<port>)"
+            )
+        if not endpoint.startswith(("tls/", "quic/")) or sec.tls is None:
+            raise ValueError(
+                f"{where}: {endpoint!r} is reachable from other machines: it must be a "
+                "tls/ (or quic/) endpoint with security.tls set, or the fleet's traffic "
+                "could be read and altered on the network"
+            )
+    for i, endpoint in enumerate(zenoh.connect):
+        if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
+            raise ValueError(
+                f"{prefix}connect[{i}]: {endpoint!r} is a TLS endpoint: set security.tls"
+            )
+
+
 # --- controller, workspace --------------------------------------------------------------------
 
 
@@ -508,30 +545,7 @@ class Fleet(_Strict):
         return self
 
     def _check_network(self) -> None:
-        sec = self.security
-        for i, endpoint in enumerate(self.zenoh.listen):
-            where = f"zenoh.listen[{i}]"
-            if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
-                raise ValueError(f"{where}: {endpoint!r} is a TLS endpoint: set security.tls")
-            if is_loopback_endpoint(endpoint):
-                continue
-            if sec is None or not sec.allow_remote:
-                raise ValueError(
-                    f"{where}: {endpoint!r} is reachable from other machines; binding beyond "
-                    "loopback needs a security section with allow_remote: true and tls "
-                    "(or listen on tcp/127.0.0.1:<port>)"
-                )
-            if not endpoint.startswith(("tls/", "quic/")) or sec.tls is None:
-                raise ValueError(
-                    f"{where}: {endpoint!r} is reachable from other machines: it must be a "
-                    "tls/ (or quic/) endpoint with security.tls set, or the fleet's traffic "
-                    "could be read and altered on the network"
-                )
-        for i, endpoint in enumerate(self.zenoh.connect):
-            if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
-                raise ValueError(
-                    f"zenoh.connect[{i}]: {endpoint!r} is a TLS endpoint: set security.tls"
-                )
+        check_exposure(self.zenoh, self.security)
 
     def _check_drones(self) -> None:
         seen_id: dict[str, int] = {}

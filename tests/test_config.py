@@ -25,6 +25,8 @@ from station.config import (
     CrazyflieDrone,
     Fleet,
     SimDrone,
+    ZenohSettings,
+    check_exposure,
     is_loopback_endpoint,
     load_fleet,
     parse_fleet,
@@ -676,3 +678,10 @@ def test_tls_endpoint_needs_tls_settings_and_a_private_key(tmp_path: Path) -> No
     (tmp_path / "key.pem").chmod(0o644)
     message = str(pytest.raises(ConfigError, load_fleet, _secure(tmp_path, doc)).value)
     assert "security.tls.key_file" in message and "key.pem" in message
+
+
+def test_check_exposure_for_command_line_settings() -> None:
+    settings = ZenohSettings(mode="router", listen=["tcp/0.0.0.0:7447"])
+    with pytest.raises(ValueError, match=r"^--listen\[0\]: 'tcp/0\.0\.0\.0:7447'"):
+        check_exposure(settings, None, prefix="--")
+    check_exposure(ZenohSettings(mode="router", listen=["tcp/127.0.0.1:7447"]), None)

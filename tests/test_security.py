@@ -296,6 +296,18 @@ def test_fleet_credentials_from_a_credentials_file(tmp_path: Path) -> None:
         fleet_credentials(fleet, WORKERS, tmp_path / "run3")
 
 
+def test_join_instructions_with_a_credentials_file(tmp_path: Path) -> None:
+    cred = tmp_path / "creds"
+    cred.write_text("station:station-password\nsim-cf1:worker-password-1\nsim-cf3:worker-pw-0003\n")
+    cred.chmod(0o600)
+    fleet = Fleet.model_validate(fleet_doc("tcp/127.0.0.1:7447", security={
+        "credentials_file": str(cred), "monitors": ["dash"]}))  # fmt: skip
+    creds = fleet_credentials(fleet, WORKERS, tmp_path / "run")
+    (line,) = join_instructions(fleet, creds)
+    assert "operator, dash" in line and str(cred) in line
+    assert not list(creds.directory.glob("*.json5"))  # nothing written for them
+
+
 def test_client_security_picks_the_user(tmp_path: Path) -> None:
     creds = create_run_credentials(["station", "sim"], tmp_path / "run")
     assert client_security(creds.files["sim"]).user == "sim"

@@ -520,10 +520,17 @@ def join_instructions(fleet: Fleet, creds: RunCredentials) -> list[str]:
     """How an outside process joins this run: one line per monitor and operator user.
 
     For each such user with a credentials file in ``creds`` (per-run credentials), a client
-    configuration ``<user>.json5`` (0600) is written next to it; the line names both.
+    configuration ``<user>.json5`` (0600) is written next to it; the line names both. With a
+    ``security`` section, operators and monitors have their own credentials: one line says so.
     """
     operators, monitors = _roles(fleet)
     tls = fleet.security.tls if fleet.security is not None else None
+    if fleet.security is not None:
+        return [
+            f"join as one of {', '.join(operators + monitors) or '(no operator or monitor)'} "
+            f"with its line of {fleet.security.credentials_file}: "
+            "station.io.security.client_security(FILE, USER) for a ZenohBus"
+        ]
     lines = []
     for user, role in [(u, "read-only") for u in monitors] + [
         (u, "may send commands") for u in operators

@@ -71,7 +71,8 @@ def zenoh_config_dict(
 
     ``security`` (``station.io.security``): credentials, and for the router the users it
     admits and their access rules, merged in. Without it the session asks for nothing and
-    presents nothing (today's tests and tools; ``station up`` always passes one).
+    presents nothing: that is for tests and tools; the station and its workers are to pass
+    ``station_security(...)`` / ``worker_security(...)``.
     """
     base = {
         "mode": settings.mode,

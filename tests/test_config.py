@@ -12,6 +12,8 @@ from typing import Any
 
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from station.config import (
     MAX_DRONES,
@@ -685,3 +687,45 @@ def test_check_exposure_for_command_line_settings() -> None:
     with pytest.raises(ValueError, match=r"^--listen\[0\]: 'tcp/0\.0\.0\.0:7447'"):
         check_exposure(settings, None, prefix="--")
     check_exposure(ZenohSettings(mode="router", listen=["tcp/127.0.0.1:7447"]), None)
+
+
+# --- property: any document is a Fleet or a ConfigError, never another exception --------------
+
+_yaml_scalar = (
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20)
+    | st.sampled_from([10**40, -(10**40), 1e308, float("nan"), float("inf"), "0.0.0.0", "<<"])
+)  # fmt: skip
+_yaml_value = st.recursive(
+    _yaml_scalar,
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.text(max_size=10) | st.integers(), inner, max_size=4)
+    ),
+    max_leaves=15,
+)
+_FIELDS = ["name", "zenoh", "controller", "workspace", "mission", "sim", "security", "drones"]
+
+
+@settings(deadline=None, max_examples=150, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_any_document_is_a_fleet_or_a_config_error(tmp_path_factory: Any, data: Any) -> None:
+    doc = copy.deepcopy(MINIMAL)
+    for _ in range(data.draw(st.integers(1, 3))):
+        doc[data.draw(st.sampled_from(_FIELDS))] = data.draw(_yaml_value)
+    path = tmp_path_factory.mktemp("prop") / "fleet.yaml"
+    path.write_text(yaml.safe_dump(doc, allow_unicode=True), encoding="utf-8")
+    try:
+        load_fleet(path)
+    except ConfigError as exc:
+        assert str(path) in str(exc)
+
+
+@settings(deadline=None, max_examples=150, suppress_health_check=[HealthCheck.too_slow])
+@given(text=st.text(max_size=300) | st.binary(max_size=300).map(lambda b: b.decode("latin-1")))
+def test_any_text_is_a_fleet_or_a_config_error(tmp_path_factory: Any, text: str) -> None:
+    path = tmp_path_factory.mktemp("prop") / "fleet.yaml"
+    path.write_text(text, encoding="utf-8", errors="surrogatepass")
+    try:
+        load_fleet(path)
+    except ConfigError as exc:
+        assert str(path) in str(exc)

@@ -488,6 +488,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--fleet", required=True, help="fleet YAML file")
     parser.add_argument("--drones", help="comma-separated drone ids (default: all crazyflies)")
     parser.add_argument("--worker", help="worker name (default: radio<index>)")
+    parser.add_argument("--credentials", help="this worker's credentials file (user:password)")
     parser.add_argument("--connect-timeout", type=float, default=10.0, help="seconds")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
@@ -503,12 +504,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         index = radios.pop()
         worker = args.worker or radio_worker_name(index)
+        from station.config import load_fleet
         from station.io.bus import ZenohBus
+        from station.io.security import worker_session_security
 
+        security = worker_session_security(load_fleet(args.fleet), worker, args.credentials)
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
-        with ZenohBus(zenoh_settings) as bus:
+        with ZenohBus(zenoh_settings, security) as bus:
             RadioWorker(
                 fleet_name, worker, drones, bus, connect_timeout_s=args.connect_timeout
             ).run(stop)

@@ -315,13 +315,19 @@ def run(
     stop_event: threading.Event,
     *,
     worker: str | None = None,
+    credentials: str | None = None,
 ) -> None:
-    """Simulate ``drone_ids`` (None: every sim drone) of a loaded ``station.config.Fleet``."""
+    """Simulate ``drone_ids`` (None: every sim drone) of a loaded ``station.config.Fleet``.
+
+    ``credentials``: this worker's credentials file (what ``station up`` hands it).
+    """
     from station.io.bus import ZenohBus
+    from station.io.security import worker_session_security
 
     drones = select_sim_drones(fleet, drone_ids)
     name = worker or sim_worker_name([d.id for d in drones], single=drone_ids is None)
-    with ZenohBus(fleet.zenoh.client_of()) as bus:
+    security = worker_session_security(fleet, name, credentials)
+    with ZenohBus(fleet.zenoh.client_of(), security) as bus:
         SimWorker(
             fleet.name,
             name,
@@ -343,6 +349,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--fleet", required=True, help="fleet YAML file")
     parser.add_argument("--drones", help="comma-separated sim drone ids (default: all)")
     parser.add_argument("--worker", help="worker name (default: sim, or sim-<first id>)")
+    parser.add_argument("--credentials", help="this worker's credentials file (user:password)")
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
@@ -353,7 +360,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fleet = load_fleet(args.fleet)
         ids = args.drones.split(",") if args.drones else None
         print(f"simproc: fleet {fleet.name}, drones {ids or 'all sim'}", flush=True)
-        run(fleet, ids, stop, worker=args.worker)
+        run(fleet, ids, stop, worker=args.worker, credentials=args.credentials)
     except StationError as exc:
         print(f"simproc: {exc}", file=sys.stderr)
         return 2

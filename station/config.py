@@ -14,16 +14,30 @@ Structure (see ``configs/fleet.yaml`` for a commented example)::
     workspace   the box every reference and every drone must stay in
     mission     take-off height, a trajectory (circle | square | setpoint | waypoints), land
     sim         settings of the simulator process (only used by sim drones)
+    security    optional: credentials file, TLS, remote access (see ``SecuritySettings``)
     drones      list of sim or crazyflie drones, discriminated by ``kind``
+
+Network exposure: ``zenoh.listen`` endpoints must be on the loopback interface unless the file
+has a ``security`` section with ``allow_remote: true`` and TLS; ``0.0.0.0`` or a LAN address
+without them is a ``ConfigError`` naming ``zenoh.listen``.
+
+Limits: whatever a fleet file says must be something a laptop can plan and fly, so sizes are
+bounded (``MAX_DRONES``, ``MAX_LAPS``, ``MAX_PERIOD_S``, ``MAX_MISSION_S``, ``MAX_WORKSPACE_M``,
+...), and the file itself must be a regular file of at most ``MAX_FLEET_FILE_BYTES`` nested at
+most ``MAX_YAML_DEPTH`` levels deep (checked before it is opened or while it is parsed, so a
+FIFO, ``/dev/zero`` or a 100k-deep document is a ``ConfigError``, never a hang or a
+traceback). YAML merge keys (``<<: *anchor``) work; a key written twice in one mapping is an
+error.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
 import re
+import stat
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import yaml
@@ -33,12 +47,13 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
 
 from station.errors import ConfigError
-from station.messages import Name
+from station.messages import NAME_PATTERN, Name
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -56,6 +71,39 @@ PWM_MAX = 60000
 """Highest PWM sent (the firmware's rpyt decoder caps the thrust at 60000)."""
 
 ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws")
+
+# Sizes: each limit is far beyond any real flight (a Crazyflie battery lasts ~7 minutes) and
+# low enough that planning the mission stays a matter of seconds and megabytes.
+MAX_DRONES = 1000
+"""Most drones in one fleet (the station loop is benchmarked up to 1000)."""
+MAX_LAPS = 100.0
+"""Most laps of a circle or square trajectory."""
+MAX_PERIOD_S = 600.0
+"""Longest lap period, spin-up, hold or other single duration in a trajectory (s)."""
+MAX_MISSION_S = 3600.0
+"""Longest trajectory (laps x period + spin-up and down, hold, or waypoint path / speed) (s)."""
+MAX_WAYPOINTS = 1000
+"""Most waypoints per drone."""
+MAX_WORKSPACE_M = 100.0
+"""Largest absolute workspace coordinate (m)."""
+MIN_WAYPOINT_SPEED_MPS = 0.01
+"""Slowest waypoint cruise speed (m/s)."""
+MAX_FLEET_FILE_BYTES = 1024 * 1024
+"""Largest fleet (or credentials) file read (1 MiB)."""
+MAX_YAML_DEPTH = 32
+"""Deepest nesting of mappings and lists in a fleet file (real ones use 5)."""
+MAX_YAML_NODES = 200_000
+"""Most YAML nodes in a fleet file, counting every alias at the size of what it repeats."""
+
+MIN_PASSWORD_CHARS = 12
+"""Shortest password accepted in a credentials file."""
+PASSWORD_PATTERN = r"^[!-9;-~]+$"
+"""Passwords: printable ASCII without spaces or ':' (the separator of Zenoh's dictionary)."""
+RESERVED_USERS = ("station",)
+"""User names with a fixed role: the station itself."""
+
+Coordinate = Annotated[float, Field(ge=-MAX_WORKSPACE_M, le=MAX_WORKSPACE_M)]
+Duration = Annotated[float, Field(gt=0.0, le=MAX_PERIOD_S)]
 
 
 class _Strict(BaseModel):
@@ -81,7 +129,7 @@ class ZenohSettings(BaseModel):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=list)
     lease_ms: int = Field(default=1000, ge=100, le=600_000)
-    connect_timeout_ms: int = Field(default=5000, ge=-1)
+    connect_timeout_ms: int = Field(default=5000, ge=-1, le=600_000)
 
     @field_validator("listen", "connect")
     @classmethod
@@ -104,16 +152,152 @@ class ZenohSettings(BaseModel):
         return self
 
     def client_of(self) -> ZenohSettings:
-        """Settings for a worker process that connects as a client to this (router) session."""
+        """Settings for a worker process that connects as a client to this (router) session.
+
+        A worker runs on the station's machine: when the session also listens on loopback,
+        the worker connects there only (never through a remote-facing endpoint).
+        """
         if not self.listen:
             raise ValueError("this session listens nowhere: there is nothing to connect to")
+        local = [e for e in self.listen if is_loopback_endpoint(e)]
         return ZenohSettings(
             mode="client",
             listen=[],
-            connect=list(self.listen),
+            connect=local or list(self.listen),
             lease_ms=self.lease_ms,
             connect_timeout_ms=self.connect_timeout_ms,
         )
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint can only be reached from this machine.
+
+    ``tcp/127.0.0.1:7447``, ``tls/[::1]:7447``, ``tcp/localhost:7447`` and unix sockets are;
+    ``0.0.0.0``, ``[::]``, a LAN address or any other host name are not (a name could resolve
+    to anything, so it counts as remote).
+    """
+    proto, _, addr = endpoint.partition("/")
+    if proto == "unixsock-stream":
+        return True
+    addr = re.split(r"[#?]", addr, maxsplit=1)[0]  # drop Zenoh's endpoint config / metadata
+    host = addr.rsplit(":", 1)[0] if ":" in addr else addr
+    host = host.strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+# --- security ---------------------------------------------------------------------------------
+
+
+def _resolve(value: str, info: ValidationInfo) -> str:
+    """A path from the fleet file, made absolute against the fleet file's directory."""
+    if not value:
+        raise ValueError("must be a path to a file")
+    base = (info.context or {}).get("base_dir")
+    if base is None or os.path.isabs(value):
+        return value
+    return os.path.normpath(os.path.join(base, value))
+
+
+class TlsSettings(_Strict):
+    """TLS on the fleet's Zenoh links (endpoints ``tls/<host>:<port>``), PEM files.
+
+    Paths are relative to the fleet file. ``key_file`` holds a private key: like the
+    credentials file it must not be readable by group or others. With ``mutual`` (default) a
+    client must present a certificate signed by ``ca_file`` too, on top of its password.
+    """
+
+    ca_file: str = Field(description="CA certificate that signed the certificates")
+    cert_file: str = Field(description="this machine's certificate")
+    key_file: str = Field(description="its private key (mode 0600)")
+    mutual: bool = True
+
+    @field_validator("ca_file", "cert_file", "key_file")
+    @classmethod
+    def _paths(cls, value: str, info: ValidationInfo) -> str:
+        return _resolve(value, info)
+
+
+class SecuritySettings(_Strict):
+    """Who may join the fleet's Zenoh network, and from where.
+
+    Without this section the station still runs authenticated, with credentials made for the
+    run (see ``station.io.security``). With it, every process authenticates with a user name
+    and password from ``credentials_file`` (lines ``user:password``; ``#`` comments and blank
+    lines allowed; the file must not be readable by group or others). User names are roles:
+
+    - ``station``: the station (its session is the router, which admits the others);
+    - a worker's name (``sim``, ``sim-<first drone id>``, ``radio<k>``): that worker, which may
+      only publish its own drones' state and status and only receives their setpoints;
+    - each name in ``operators``: may send commands and read everything;
+    - each name in ``monitors``: may only read (dashboards, recorders, replays).
+
+    ``allow_remote: true`` (with ``tls``) lets ``zenoh.listen`` bind beyond loopback.
+    """
+
+    credentials_file: str = Field(description="user:password lines, mode 0600")
+    tls: TlsSettings | None = None
+    allow_remote: bool = False
+    operators: list[Name] = Field(default_factory=lambda: ["operator"], max_length=100)
+    monitors: list[Name] = Field(default_factory=lambda: ["monitor"], max_length=100)
+
+    @field_validator("credentials_file")
+    @classmethod
+    def _path(cls, value: str, info: ValidationInfo) -> str:
+        return _resolve(value, info)
+
+    @model_validator(mode="after")
+    def _distinct_roles(self) -> Self:
+        seen: dict[str, str] = {}
+        for role, names in (("operators", self.operators), ("monitors", self.monitors)):
+            for name in names:
+                if name in RESERVED_USERS:
+                    raise ValueError(f"{role}: {name!r} is reserved for the station itself")
+                if name in seen:
+                    raise ValueError(f"{role}: {name!r} is also in {seen[name]}")
+                seen[name] = role
+        return self
+
+
+def check_exposure(
+    zenoh: ZenohSettings, security: SecuritySettings | None, prefix: str = "zenoh."
+) -> None:
+    """Refuse endpoints that expose the fleet beyond what ``security`` allows.
+
+    A ``listen`` endpoint beyond loopback needs ``security.allow_remote`` and must be
+    ``tls/`` (or ``quic/``) with ``security.tls``; a ``tls/`` endpoint needs ``security.tls``.
+    For a fleet file this runs at load time; a command line that builds its own
+    ``ZenohSettings`` calls it with ``prefix="--"`` (errors then name ``--listen[i]``).
+    Raises ``ValueError`` naming ``<prefix>listen[i]`` (or ``connect[i]``) and the endpoint.
+    """
+    sec = security
+    for i, endpoint in enumerate(zenoh.listen):
+        where = f"{prefix}listen[{i}]"
+        if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
+            raise ValueError(f"{where}: {endpoint!r} is a TLS endpoint: set security.tls")
+        if is_loopback_endpoint(endpoint):
+            continue
+        if sec is None or not sec.allow_remote:
+            raise ValueError(
+                f"{where}: {endpoint!r} is reachable from other machines; binding beyond "
+                "loopback needs a security section with allow_remote: true and tls "
+                "(or listen on tcp/127.0.0.1:<port>)"
+            )
+        if not endpoint.startswith(("tls/", "quic/")) or sec.tls is None:
+            raise ValueError(
+                f"{where}: {endpoint!r} is reachable from other machines: it must be a "
+                "tls/ (or quic/) endpoint with security.tls set, or the fleet's traffic "
+                "could be read and altered on the network"
+            )
+    for i, endpoint in enumerate(zenoh.connect):
+        if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
+            raise ValueError(
+                f"{prefix}connect[{i}]: {endpoint!r} is a TLS endpoint: set security.tls"
+            )
 
 
 # --- controller, workspace --------------------------------------------------------------------
@@ -161,8 +345,8 @@ class ControllerSettings(_Strict):
 class Workspace(_Strict):
     """The axis-aligned box (m, motion-capture frame, z up) the fleet must stay in."""
 
-    lo_m: Vec3 = (-2.0, -2.0, 0.0)
-    hi_m: Vec3 = (2.0, 2.0, 2.5)
+    lo_m: tuple[Coordinate, Coordinate, Coordinate] = (-2.0, -2.0, 0.0)
+    hi_m: tuple[Coordinate, Coordinate, Coordinate] = (2.0, 2.0, 2.5)
 
     @model_validator(mode="after")
     def _ordered(self) -> Self:
@@ -195,10 +379,12 @@ class CircleTrajectory(_Strict):
     center_m: Vec2 = (0.0, 0.0)
     radius_m: float = Field(gt=0.0)
     altitude_m: float = Field(gt=0.0)
-    period_s: float = Field(gt=0.0, description="one lap at cruise speed")
+    period_s: Duration = Field(description="one lap at cruise speed")
     direction: Literal["cw", "ccw"] = "ccw"
-    laps: float = Field(default=2.0, gt=0.0)
-    spin_s: float = Field(default=2.0, ge=0.0, description="smooth spin-up/down from rest")
+    laps: float = Field(default=2.0, gt=0.0, le=MAX_LAPS)
+    spin_s: float = Field(
+        default=2.0, ge=0.0, le=MAX_PERIOD_S, description="smooth spin-up/down from rest"
+    )
 
 
 class SquareTrajectory(_Strict):
@@ -209,10 +395,10 @@ class SquareTrajectory(_Strict):
     side_m: float = Field(gt=0.0, description="side of the formation square")
     path_radius_m: float = Field(gt=0.0, description="radius of the formation centre's circle")
     altitude_m: float = Field(gt=0.0)
-    period_s: float = Field(gt=0.0)
+    period_s: Duration
     direction: Literal["cw", "ccw"] = "ccw"
-    laps: float = Field(default=1.0, gt=0.0)
-    spin_s: float = Field(default=2.0, ge=0.0)
+    laps: float = Field(default=1.0, gt=0.0, le=MAX_LAPS)
+    spin_s: float = Field(default=2.0, ge=0.0, le=MAX_PERIOD_S)
 
 
 class SetpointTrajectory(_Strict):
@@ -221,7 +407,7 @@ class SetpointTrajectory(_Strict):
     shape: Literal["setpoint"]
     target_m: Vec3 | None = None
     targets_m: dict[Name, Vec3] | None = None
-    hold_s: float = Field(default=10.0, gt=0.0)
+    hold_s: float = Field(default=10.0, gt=0.0, le=MAX_MISSION_S)
 
     @model_validator(mode="after")
     def _one_target_form(self) -> Self:
@@ -234,9 +420,11 @@ class WaypointsTrajectory(_Strict):
     """Rest-to-rest path through waypoints: ``points_m`` (one drone) or ``points_by_drone_m``."""
 
     shape: Literal["waypoints"]
-    points_m: list[Vec3] | None = Field(default=None, min_length=2)
-    points_by_drone_m: dict[Name, Annotated[list[Vec3], Field(min_length=2)]] | None = None
-    speed_mps: float = Field(default=0.5, gt=0.0, le=3.0)
+    points_m: list[Vec3] | None = Field(default=None, min_length=2, max_length=MAX_WAYPOINTS)
+    points_by_drone_m: (
+        dict[Name, Annotated[list[Vec3], Field(min_length=2, max_length=MAX_WAYPOINTS)]] | None
+    ) = None
+    speed_mps: float = Field(default=0.5, ge=MIN_WAYPOINT_SPEED_MPS, le=3.0)
 
     @model_validator(mode="after")
     def _one_points_form(self) -> Self:
@@ -308,7 +496,7 @@ class SimSettings(_Strict):
 
     state_rate_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
     physics_substeps: int = Field(default=10, ge=1, le=1000, description="physics steps per state")
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
 
 
 # --- fleet ------------------------------------------------------------------------------------
@@ -323,7 +511,8 @@ class Fleet(_Strict):
     workspace: Workspace = Field(default_factory=lambda: Workspace())
     mission: Mission
     sim: SimSettings = Field(default_factory=lambda: SimSettings())
-    drones: list[Drone] = Field(min_length=1)
+    security: SecuritySettings | None = None
+    drones: list[Drone] = Field(min_length=1, max_length=MAX_DRONES)
 
     _source_path: str | None = PrivateAttr(None)
     _source_text: str | None = PrivateAttr(None)
@@ -350,9 +539,13 @@ class Fleet(_Strict):
 
     @model_validator(mode="after")
     def _fleet_rules(self) -> Self:
+        self._check_network()
         self._check_drones()
         self._check_mission()
         return self
+
+    def _check_network(self) -> None:
+        check_exposure(self.zenoh, self.security)
 
     def _check_drones(self) -> None:
         seen_id: dict[str, int] = {}
@@ -415,6 +608,12 @@ class Fleet(_Strict):
                     "collide; give one per drone"
                 )
 
+        duration_s = _trajectory_duration_s(t)
+        if duration_s > MAX_MISSION_S:
+            raise ValueError(
+                f"{path}: the trajectory would last about {duration_s:.3g} s, over the limit "
+                f"of {MAX_MISSION_S:g} s (MAX_MISSION_S)"
+            )
         if isinstance(t, (CircleTrajectory, SquareTrajectory)):
             reach = (
                 t.radius_m
@@ -444,27 +643,102 @@ class Fleet(_Strict):
                         inside(f"points_by_drone_m.{drone_id}[{k}]", p)
 
 
+def _trajectory_duration_s(t: CircleTrajectory | SquareTrajectory | SetpointTrajectory |
+                           WaypointsTrajectory) -> float:  # fmt: skip
+    """A lower estimate of how long ``t`` lasts (s): enough to refuse an absurd mission."""
+    if isinstance(t, (CircleTrajectory, SquareTrajectory)):
+        return t.laps * t.period_s + 2.0 * t.spin_s
+    if isinstance(t, SetpointTrajectory):
+        return t.hold_s
+    paths = [t.points_m] if t.points_m is not None else list((t.points_by_drone_m or {}).values())
+    longest_m = max(
+        (sum(math.dist(a, b) for a, b in zip(pts, pts[1:], strict=False)) for pts in paths),
+        default=0.0,
+    )
+    return longest_m / t.speed_mps
+
+
 # --- loading ----------------------------------------------------------------------------------
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
     """``yaml.SafeLoader`` that rejects a key repeated in one mapping (safe_load keeps the
-    last one silently, which hides typos as surely as an unknown key would)."""
+    last one silently, which hides typos as surely as an unknown key would), and that refuses
+    documents nested deeper than ``MAX_YAML_DEPTH`` or larger than ``MAX_YAML_NODES`` nodes
+    (aliases counted at the size of what they repeat: no "billion laughs").
+
+    PyYAML's composer and constructor recurse once per nesting level, so a 100k-deep document
+    would end in ``RecursionError``; the depth is checked as each node is composed, before the
+    recursion gets anywhere near Python's limit.
+    """
+
+    def __init__(self, stream: Any) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._nodes = 0
+        self._size_of: dict[int, int] = {}  # id(node) -> expanded size, for aliases to it
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        alias = self.check_event(yaml.AliasEvent)
+        mark = self.peek_event().start_mark
+        if self._depth >= MAX_YAML_DEPTH:
+            raise yaml.composer.ComposerError(
+                None, None, f"nested deeper than {MAX_YAML_DEPTH} levels (MAX_YAML_DEPTH)", mark
+            )
+        before = self._nodes
+        self._depth += 1
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+        if alias:
+            self._nodes += self._size_of.get(id(node), 1)
+        else:
+            self._nodes += 1
+            self._size_of[id(node)] = self._nodes - before
+        if self._nodes > MAX_YAML_NODES:
+            raise yaml.composer.ComposerError(
+                None, None, f"more than {MAX_YAML_NODES} nodes (MAX_YAML_NODES)", mark
+            )
+        return node
 
 
 def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[Any, Any]:
-    loader.flatten_mapping(node)
-    out: dict[Any, Any] = {}
-    for key_node, value_node in node.value:
+    # Duplicates are looked for among the keys written in this mapping only: keys brought in by
+    # a merge key (``<<: *base``) are meant to be overridden by the ones written next to it.
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        if key_node.tag == _MERGE_TAG:
+            continue
         key = loader.construct_object(key_node, deep=True)
-        if key in out:
+        try:
+            duplicate = key in seen
+        except TypeError:  # an unhashable key (a list or mapping): refused below by pydantic
+            continue
+        if duplicate:
             raise yaml.constructor.ConstructorError(
                 "while constructing a mapping",
                 node.start_mark,
                 f"found duplicate key {key!r}",
                 key_node.start_mark,
             )
-        out[key] = loader.construct_object(value_node, deep=True)
+        seen.add(key)
+    loader.flatten_mapping(node)  # merged pairs first, then this mapping's own: last one wins
+    out: dict[Any, Any] = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            out[key] = loader.construct_object(value_node, deep=True)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                "while constructing a mapping",
+                node.start_mark,
+                f"found an unhashable key {key!r}",
+                key_node.start_mark,
+            ) from None
     return out
 
 
@@ -530,15 +804,156 @@ def format_validation_error(source: str, exc: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def parse_fleet(data: Any, source: str = "<fleet>") -> Fleet:
-    """Validate an already-parsed fleet document (a dict); ``source`` names it in errors."""
+def parse_fleet(data: Any, source: str = "<fleet>", base_dir: str | None = None) -> Fleet:
+    """Validate an already-parsed fleet document (a dict); ``source`` names it in errors.
+
+    ``base_dir``: the directory relative paths in the document (``security.credentials_file``,
+    TLS files) are relative to; None leaves them as written.
+    """
     if not isinstance(data, dict):
         kind = "empty" if data is None else f"a {type(data).__name__}, not a mapping"
         raise ConfigError(f"{source}: the fleet file is {kind}")
     try:
-        return Fleet.model_validate(data)
+        return Fleet.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
         raise ConfigError(format_validation_error(source, exc)) from None
+
+
+# --- credentials --------------------------------------------------------------------------------
+
+
+def parse_credentials(text: str, source: str) -> dict[str, str]:
+    """``{user: password}`` from credentials text: ``user:password`` lines, ``#`` comments.
+
+    Raises ``ConfigError`` naming ``source`` and the line for a malformed line, a bad user
+    name, a short or unusable password, or a user given twice. Passwords never appear in
+    messages.
+    """
+    out: dict[str, str] = {}
+    for n, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        user, sep, password = line.partition(":")
+        where = f"{source}: line {n}"
+        if not sep:
+            raise ConfigError(f"{where}: expected 'user:password'")
+        if not re.fullmatch(NAME_PATTERN, user) or len(user) > 64:
+            raise ConfigError(
+                f"{where}: user name {user!r} is not 1-64 letters, digits, '_' or '-'"
+            )
+        if len(password) < MIN_PASSWORD_CHARS:
+            raise ConfigError(
+                f"{where}: the password of {user!r} is shorter than {MIN_PASSWORD_CHARS} characters"
+            )
+        if not re.fullmatch(PASSWORD_PATTERN, password):
+            raise ConfigError(
+                f"{where}: the password of {user!r} may only hold printable ASCII without "
+                "spaces or ':'"
+            )
+        if user in out:
+            raise ConfigError(f"{where}: user {user!r} is given twice")
+        out[user] = password
+    if not out:
+        raise ConfigError(f"{source}: no 'user:password' line")
+    return out
+
+
+def read_credentials_file(path: str | os.PathLike[str]) -> dict[str, str]:
+    """``{user: password}`` from a credentials file that only its owner can read.
+
+    Raises ``ConfigError`` naming the file when it is not a regular file, is readable or
+    writable by its group or others, is over ``MAX_FLEET_FILE_BYTES`` or is malformed.
+    """
+    source = os.fspath(path)
+    return parse_credentials(read_small_text_file(source, "credentials file", private=True), source)
+
+
+def check_security_files(fleet: Fleet, source: str) -> None:
+    """Check the files a fleet's ``security`` section names (exist, private where secret).
+
+    Raises ``ConfigError`` naming ``source``, the field and the file.
+    """
+    sec = fleet.security
+    if sec is None:
+        return
+
+    def check(field: str, path: str, what: str, private: bool) -> None:
+        try:
+            if what == "credentials file":
+                read_credentials_file(path)
+            else:
+                read_small_text_file(path, what, private=private)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: security.{field}: {exc}") from None
+
+    check("credentials_file", sec.credentials_file, "credentials file", True)
+    if sec.tls is not None:
+        check("tls.ca_file", sec.tls.ca_file, "CA certificate", False)
+        check("tls.cert_file", sec.tls.cert_file, "certificate", False)
+        check("tls.key_file", sec.tls.key_file, "private key", True)
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def read_small_text_file(
+    path: str | os.PathLike[str],
+    what: str,
+    max_bytes: int = MAX_FLEET_FILE_BYTES,
+    private: bool = False,
+) -> str:
+    """The UTF-8 text of a regular file of at most ``max_bytes``, never blocking.
+
+    The file is checked with ``os.stat`` before it is opened (a FIFO would block ``open``;
+    ``/dev/zero`` would never end), opened with ``O_NONBLOCK`` and checked again on the open
+    descriptor (the path may have been swapped in between), and read up to ``max_bytes + 1``.
+    With ``private``, a file that its group or others can read or write is refused (it holds
+    secrets). Raises ``ConfigError`` naming the file and ``what`` it is.
+    """
+    source = os.fspath(path)
+
+    def refuse(reason: str) -> ConfigError:
+        return ConfigError(f"{source}: cannot read the {what}: {reason}")
+
+    def check(st: os.stat_result) -> None:
+        if not stat.S_ISREG(st.st_mode):
+            raise refuse(f"it is {_file_kind(st.st_mode)}, not a regular file")
+        if st.st_size > max_bytes:
+            raise refuse(f"{st.st_size} bytes, over the limit of {max_bytes}")
+        if private and st.st_mode & 0o077:
+            raise refuse(
+                f"its permissions are {stat.filemode(st.st_mode)}: it holds passwords, so "
+                f"only its owner may read it (chmod 600 {source})"
+            )
+
+    try:
+        check(os.stat(source))
+        fd = os.open(source, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise refuse(exc.strerror or str(exc)) from None
+    try:
+        with os.fdopen(fd, "rb") as f:
+            check(os.fstat(f.fileno()))
+            data = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise refuse(exc.strerror or str(exc)) from None
+    if len(data) > max_bytes:
+        raise refuse(f"over the limit of {max_bytes} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise refuse(f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
 
 
 def load_fleet(path: str | os.PathLike[str]) -> Fleet:
@@ -552,15 +967,15 @@ def load_fleet(path: str | os.PathLike[str]) -> Fleet:
         several errors, one per line.
     """
     source = os.fspath(path)
-    try:
-        text = Path(source).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{source}: cannot read the fleet file: {exc}") from None
+    text = read_small_text_file(source, "fleet file")
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {exc}") from None
-    fleet = parse_fleet(data, source)
+    except RecursionError:  # a backstop: MAX_YAML_DEPTH is checked long before
+        raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
+    fleet = parse_fleet(data, source, base_dir=os.path.dirname(os.path.abspath(source)))
+    check_security_files(fleet, source)
     fleet._source_path = source
     fleet._source_text = text
     return fleet

@@ -5,6 +5,13 @@ Every message carries ``v`` (the schema version, currently 1), ``seq`` (a per-se
 ``drone`` it concerns. Models are strict: a wrong type, a missing or extra field, a NaN or an
 infinity is rejected, never coerced.
 
+Everything a sender controls is bounded, so that no payload can make a receiver overflow or
+grow without limit: ``seq`` and ``stamp_ns`` lie in ``[0, 2**63 - 1]`` (``MAX_INT``: they fit
+an int64 and ``time.monotonic_ns()`` arithmetic), text fields have a maximal length, and
+``decode`` refuses payloads over ``MAX_PAYLOAD_BYTES`` (64 KiB) before parsing them; JSON
+nested deeper than the parser's limit is refused too. ``decode`` raises ``MessageError`` and
+nothing else for any input.
+
     State     worker  -> station   position, velocity, yaw of one drone
     Setpoint  station -> worker    attitude/thrust input (and the flat input v) + the mode
     Status    worker  -> station   link state, battery, free text
@@ -62,6 +69,17 @@ FAULT_MODES: frozenset[Mode] = frozenset({"hold", "stopped"})
 
 Link = Literal["connecting", "up", "lost", "closed"]
 
+MAX_INT = 2**63 - 1
+"""Largest ``seq`` or ``stamp_ns`` (int64): 2**63 ns is 292 years, any real clock stays below."""
+
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""Largest payload ``decode`` parses; real messages are 150-400 bytes."""
+
+MAX_DETAIL_CHARS = 1000
+"""Longest ``Status.detail`` text."""
+
+WireInt = Annotated[int, Field(ge=0, le=MAX_INT)]
+
 SenderId = Annotated[str, Field(pattern=r"^[0-9a-f]{0,32}$")]
 """A process's session id on the wire: lowercase hex, at most 32 characters."""
 
@@ -77,8 +95,8 @@ class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
 
     v: Literal[1] = SCHEMA_VERSION
-    seq: int = Field(ge=0)
-    stamp_ns: int = Field(ge=0)
+    seq: WireInt
+    stamp_ns: WireInt
     sender: SenderId = ""
     """The sending process's session id (``new_sender_id``): ``seq`` counts per sender, and a
     worker follows the one station whose setpoints it serves. Empty in logs of older versions."""
@@ -115,7 +133,7 @@ class Status(_Message):
     drone: Name
     link: Link
     battery_v: float | None = None
-    detail: str = ""
+    detail: str = Field(default="", max_length=MAX_DETAIL_CHARS)
 
 
 class Command(_Message):
@@ -141,9 +159,17 @@ def decode(cls: type[M], payload: bytes) -> M:
     Raises
     ------
     MessageError
-        On any malformed input: not bytes, bad JSON, wrong version, missing or extra field,
-        wrong type, out-of-range or non-finite number. The message names the type and fields.
+        On any malformed input: not bytes, over ``MAX_PAYLOAD_BYTES``, bad JSON (nesting too
+        deep included), wrong version, missing or extra field, wrong type, out-of-range or
+        non-finite number. The message names the type and fields.
     """
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError(f"{cls.__name__}: payload must be bytes, not {type(payload).__name__}")
+    size = memoryview(payload).nbytes
+    if size > MAX_PAYLOAD_BYTES:
+        raise MessageError(
+            f"{cls.__name__}: payload of {size} bytes is over the limit of {MAX_PAYLOAD_BYTES}"
+        )
     try:
         return cls.model_validate_json(payload)
     except pydantic.ValidationError as exc:
@@ -237,6 +263,25 @@ def station_alive_key(fleet: str, station: str = "*") -> str:
 def command_key(fleet: str) -> str:
     """``swarm/<fleet>/@command``."""
     return f"{fleet_prefix(fleet)}/@command"
+
+
+_LEAF_TYPES: dict[str, type[_Message]] = {"state": State, "setpoint": Setpoint, "status": Status}
+
+
+def message_type_of_key(key: str) -> type[_Message]:
+    """The message type a fleet key carries: ``.../<drone>/state`` -> ``State``,
+    ``setpoint`` -> ``Setpoint``, ``status`` -> ``Status``, ``swarm/<fleet>/@command`` ->
+    ``Command``.
+
+    Raises ``MessageError`` for any other key (e.g. a liveliness key).
+    """
+    parts = key.split("/") if isinstance(key, str) else []
+    if len(parts) >= 3 and parts[0] == "swarm" and _NAME_RE.fullmatch(parts[1]):
+        if len(parts) == 3 and parts[2] == "@command":
+            return Command
+        if len(parts) == 4 and _NAME_RE.fullmatch(parts[2]) and parts[3] in _LEAF_TYPES:
+            return _LEAF_TYPES[parts[3]]
+    raise MessageError(f"no message type is carried on {key!r}")
 
 
 def drone_of_key(key: str) -> str:

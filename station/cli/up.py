@@ -69,6 +69,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="how long to wait for every drone's first state (default 20 s)",
     )
+    p.add_argument("--credentials-dir", type=Path, metavar="DIR",
+                   help="write this run's credentials into DIR (new, 0700; removed at the end) "
+                        "instead of a fresh temporary directory: for workers and tools started "
+                        "by hand")  # fmt: skip
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     p.set_defaults(func=cmd_up)
 
@@ -98,5 +102,6 @@ def cmd_up(args: argparse.Namespace) -> int:
         sim_procs=sim_procs,
         state_timeout_s=args.state_timeout,
         stdin=sys.stdin,
+        credentials_dir=args.credentials_dir,
     )
     return up(fleet, options)

@@ -33,16 +33,24 @@ from pathlib import Path
 from typing import IO
 
 from station.config import Fleet
+from station.control.tracking import TrackingController
 from station.errors import StationError
 from station.io import recorder as rec
 from station.io.bus import ZenohBus
 from station.io.console import Console, names
-from station.mission.planning import build_controller, build_mission
+from station.io.security import (
+    RunCredentials,
+    fleet_credentials,
+    join_instructions,
+    remove_run_credentials,
+    station_security,
+)
+from station.mission.planning import MissionPlan, build_controller, build_mission
 from station.runtime.recording import RecorderProcess
 from station.runtime.runner import StationRunner
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children
-from station.topology import plan_workers
+from station.topology import WorkerSpec, plan_workers
 
 
 @dataclass
@@ -57,6 +65,9 @@ class UpOptions:
     state_timeout_s: float = 20.0
     stdin: IO[str] | None = None
     record: bool = True
+    credentials_dir: Path | None = None
+    """Where this run's credentials go (a new directory, 0700; default: a fresh temporary
+    one). Removed at the end of the run."""
 
 
 def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
@@ -109,7 +120,24 @@ def run_station(
     laws.update(
         {f"{a}_digest": law.digest() for a, law in zip("xyz", controller.laws, strict=True)}
     )
-    with ZenohBus(fleet.zenoh) as bus, Children(log_dir, stem) as children:
+    worker_map = {w.name: w.drone_ids for w in workers}
+    creds = fleet_credentials(fleet, worker_map, options.credentials_dir)
+    try:
+        return _fly(fleet, options, console, plan, controller, workers, creds, laws, stem)
+    finally:
+        remove_run_credentials(creds)
+
+
+def _fly(
+    fleet: Fleet, options: UpOptions, console: Console, plan: MissionPlan,
+    controller: TrackingController, workers: list[WorkerSpec], creds: RunCredentials,
+    laws: dict[str, str], stem: str,
+) -> tuple[RunSummary, StationRunner]:  # fmt: skip
+    """The run itself, on an authenticated router session (see ``run_station``)."""
+    log_dir = Path(options.log_dir)
+    fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else ""
+    security = station_security(fleet, {w.name: w.drone_ids for w in workers}, creds)
+    with ZenohBus(fleet.zenoh, security) as bus, Children(log_dir, stem) as children:
         recorder = (
             RecorderProcess(
                 log_dir / f"{stem}.mcap",
@@ -130,9 +158,11 @@ def run_station(
             )
             if isinstance(recorder, RecorderProcess):
                 console.line(f"recording {recorder.path} (pid {recorder.pid})")
+            for line in join_instructions(fleet, creds):
+                console.line(line)
             if options.spawn:
                 for w in workers:
-                    proc = children.start(w, fleet_path)  # type: ignore[arg-type]
+                    proc = children.start(w, fleet_path, creds.files[w.name])
                     console.line(
                         f"spawned {w.name} ({names(w.drone_ids)}) pid {proc.pid}, "
                         f"log {log_dir / f'{stem}-{w.name}.log'}"

@@ -26,10 +26,11 @@ WORKER_MODULES = {"sim": "drones.simproc", "radio": "drones.radio"}
 """The module each kind of worker runs (``python -m``)."""
 
 
-def worker_argv(spec: WorkerSpec, fleet_path: str) -> list[str]:
-    """The command line of a worker process."""
-    return [sys.executable, "-m", WORKER_MODULES[spec.kind], "--fleet", fleet_path,
+def worker_argv(spec: WorkerSpec, fleet_path: str, credentials: Path | None = None) -> list[str]:
+    """The command line of a worker process (``credentials``: its own 0600 credentials file)."""
+    argv = [sys.executable, "-m", WORKER_MODULES[spec.kind], "--fleet", fleet_path,
             "--drones", ",".join(spec.drone_ids), "--worker", spec.name]  # fmt: skip
+    return argv if credentials is None else [*argv, "--credentials", str(credentials)]
 
 
 class Children:
@@ -45,12 +46,14 @@ class Children:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def start(self, spec: WorkerSpec, fleet_path: str) -> subprocess.Popen[bytes]:
+    def start(
+        self, spec: WorkerSpec, fleet_path: str, credentials: Path | None = None
+    ) -> subprocess.Popen[bytes]:
         log_path = self.log_dir / f"{self.stem}-{spec.name}.log"
         log = open(log_path, "wb")  # noqa: SIM115 (closed in stop()); a file: a pipe could fill
         try:
             proc = subprocess.Popen(
-                worker_argv(spec, fleet_path),
+                worker_argv(spec, fleet_path, credentials),
                 stdin=subprocess.DEVNULL,
                 stdout=log,
                 stderr=subprocess.STDOUT,

@@ -25,6 +25,7 @@ from mcap.reader import make_reader
 from station.config import load_fleet
 from station.io.bus import ZenohBus
 from station.io.mcap_read import read_messages, read_metadata
+from station.io.security import SessionSecurity, client_security, worker_security
 from station.messages import (
     Command,
     Setpoint,
@@ -160,12 +161,13 @@ class Run:
         self.fleet_path = write_fleet(tmp_path / "fleet.yaml", self.port)
         self.log_dir = tmp_path / "logs"
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "STATION_CACHE_DIR": str(cache)}
+        self.creds = tmp_path / "creds"  # this run's credentials (0700 dir, 0600 files)
         self.station: Proc | None = None
         self.others: list[subprocess.Popen] = []
 
     def start(self, *args: str, stdin: bool = False) -> Proc:
         argv = station_argv("--fleet", str(self.fleet_path), "--log-dir", str(self.log_dir),
-                            *args)  # fmt: skip
+                            "--credentials-dir", str(self.creds), *args)  # fmt: skip
         self.station = Proc(argv, self.env, stdin=stdin)
         self.station.wait_line(r"^station: fleet itest", 60.0)  # the router is listening
         return self.station
@@ -184,7 +186,8 @@ class Run:
         log = open(self.tmp / f"simproc-{drone}.log", "wb")  # noqa: SIM115 (closed with the run)
         p = subprocess.Popen(
             [sys.executable, "-m", "drones.simproc", "--fleet", str(self.fleet_path),
-             "--drones", drone, "--worker", f"sim-{drone}"],
+             "--drones", drone, "--worker", f"sim-{drone}",
+             "--credentials", str(self.creds / f"sim-{drone}.credentials")],
             cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
         log.close()
@@ -215,12 +218,16 @@ def run(tmp_path, law_cache):
     r.cleanup()
 
 
+def operator(creds: Path) -> SessionSecurity:
+    return client_security(creds / "operator.credentials", "operator")
+
+
 class Observer:
     """A client session of the station's router: setpoints, states, statuses, with waits."""
 
-    def __init__(self, fleet_path: Path) -> None:
-        fleet = load_fleet(fleet_path)
-        self.bus = ZenohBus(fleet.zenoh.client_of())
+    def __init__(self, fleet_path: Path, creds: Path) -> None:
+        fleet = load_fleet(fleet_path)  # the operator role: it reads all and sends commands
+        self.bus = ZenohBus(fleet.zenoh.client_of(), operator(creds))
         self.cond = threading.Condition()
         self.modes: dict[str, list[tuple[float, str]]] = {d: [] for d in DRONES}
         self.z: dict[str, float] = {}
@@ -282,7 +289,7 @@ def summary_of(text: str) -> str:
 
 def test_four_drone_processes_fly_the_circle_and_land(run):
     st = run.start()
-    obs = Observer(run.fleet_path)
+    obs = Observer(run.fleet_path, run.creds)
     try:
         pids = run.child_pids()
         sims = {k: v for k, v in pids.items() if k.startswith("sim-")}
@@ -348,9 +355,10 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
     for d in DRONES[:3]:
         run.simproc(d)
     fleet = load_fleet(run.fleet_path)
-    obs = Observer(run.fleet_path)
+    obs = Observer(run.fleet_path, run.creds)
     stop = threading.Event()
-    with ZenohBus(fleet.zenoh.client_of()) as client:
+    cf4_creds = worker_security(fleet, "sim-cf4", run.creds / "sim-cf4.credentials")
+    with ZenohBus(fleet.zenoh.client_of(), cf4_creds) as client:
         bus = MutableBus(client, state_key("itest", "cf4"))
         worker = SimWorker("itest", "sim-cf4", [fleet.drone("cf4")], bus, state_rate_hz=50)
         thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
@@ -390,7 +398,7 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
 
 def test_killing_a_drone_process_is_noticed_within_a_second_then_ctrl_c_lands(run):
     st = run.start()
-    obs = Observer(run.fleet_path)
+    obs = Observer(run.fleet_path, run.creds)
     try:
         obs.wait_all("tracking", 30.0)
         pid = run.child_pids()["sim-cf2"]
@@ -417,7 +425,7 @@ def test_killing_a_drone_process_is_noticed_within_a_second_then_ctrl_c_lands(ru
 
 def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
     st = run.start()
-    obs = Observer(run.fleet_path)
+    obs = Observer(run.fleet_path, run.creds)
     try:
         obs.wait_all("tracking", 30.0)
         obs.wait(lambda: all(obs.z.get(d, 0) > 0.4 for d in DRONES), 5.0, "altitude")
@@ -447,7 +455,11 @@ def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
             z[s.drone].append(s.pos_m[2])
             cond.notify_all()
 
-    with ZenohBus(fleet.zenoh) as bus:
+    # a router on the station's port admitting the run's users (the killed station left its
+    # credentials behind: it had no chance to remove them), so the workers reconnect to it
+    router = SessionSecurity(user="station", password="-",
+                             dictionary_file=str(run.creds / "dictionary.txt"))  # fmt: skip
+    with ZenohBus(fleet.zenoh, router) as bus:
         bus.subscribe(status_key("itest", "*"), on_status)
         bus.subscribe(state_key("itest", "*"), on_state)
         with cond:
@@ -486,7 +498,7 @@ def _alive(pid: int) -> bool:
 
 def test_malformed_messages_on_every_key_are_survived(run):
     st = run.start("--wait-start", "--duration", "6", stdin=True)
-    obs = Observer(run.fleet_path)
+    obs = Observer(run.fleet_path, run.creds)
     stop = threading.Event()
     junk = [
         (state_key("itest", "cf1"), b"\x00garbage"),

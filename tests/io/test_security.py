@@ -435,7 +435,7 @@ def test_only_the_station_holds_the_station_token(net: Net) -> None:
     station_watch = Inbox()
     net.station.watch_liveliness(m.worker_alive_key(FLEET, "*"), station_watch)
     with net.join("sim-cf1") as worker:
-        worker.declare_token(m.station_alive_key(FLEET))  # impersonation: refused
+        worker.declare_token(m.station_alive_key(FLEET, "0bad"))  # impersonation: refused
         worker.declare_token(m.worker_alive_key(FLEET, "sim-cf3"))  # another worker's: refused
         worker.declare_token(m.worker_alive_key(FLEET, "sim-cf1"))  # its own: the sentinel
         assert station_watch.wait_key(m.worker_alive_key(FLEET, "sim-cf1"))
@@ -443,8 +443,8 @@ def test_only_the_station_holds_the_station_token(net: Net) -> None:
         # the station's own token reaches the worker, and the worker's loss reaches the station
         worker_watch = Inbox()
         worker.watch_liveliness(m.station_alive_key(FLEET), worker_watch)
-        net.station.declare_token(m.station_alive_key(FLEET))
-        assert worker_watch.wait(lambda items: (m.station_alive_key(FLEET), True) in items)
+        net.station.declare_token(m.station_alive_key(FLEET, "5a"))
+        assert worker_watch.wait(lambda items: (m.station_alive_key(FLEET, "5a"), True) in items)
     assert station_watch.wait(lambda items: (m.worker_alive_key(FLEET, "sim-cf1"), False) in items)
 
 
@@ -514,10 +514,10 @@ def test_an_outside_monitor_joins_with_the_written_config(net: Net) -> None:
             lambda: got.wait(RETRY_S),
         )
         # a liveliness query (who is alive now?) is answered too
-        net.station.declare_token(m.station_alive_key(FLEET))
-        replies = session.liveliness().get(m.worker_alive_key(FLEET, "*"), timeout=TIMEOUT_S)
+        net.station.declare_token(m.station_alive_key(FLEET, "5a"))
+        replies = session.liveliness().get(m.station_alive_key(FLEET), timeout=TIMEOUT_S)
         keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
-        assert keys == [m.station_alive_key(FLEET)]
+        assert keys == [m.station_alive_key(FLEET, "5a")]
     finally:
         session.close()
 

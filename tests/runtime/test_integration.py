@@ -37,7 +37,6 @@ from station.messages import (
     setpoint_key,
     state_key,
     status_key,
-    worker_alive_key,
 )
 
 pytestmark = pytest.mark.integration
@@ -500,48 +499,53 @@ def test_malformed_messages_on_every_key_are_survived(run):
     st = run.start("--wait-start", "--duration", "6", stdin=True)
     obs = Observer(run.fleet_path, run.creds)
     stop = threading.Event()
+    fleet = load_fleet(run.fleet_path)
+    # junk from senders the access rules admit on those keys (a buggy worker, a buggy operator
+    # script): what outsiders send is refused by the router (tests/io/test_security.py)
+    sessions = {w: ZenohBus(fleet.zenoh.client_of(),
+                            worker_security(fleet, w, run.creds / f"{w}.credentials"))
+                for w in ("sim-cf1", "sim-cf2", "sim-cf4")}  # fmt: skip
+    sessions["operator"] = obs.bus
     junk = [
-        (state_key("itest", "cf1"), b"\x00garbage"),
-        (state_key("itest", "cf2"), encode(State(seq=1, stamp_ns=1, drone="cf3", pos_m=(9, 9, 9),
-                                                 vel_mps=(0, 0, 0), yaw_rad=0.0))),
-        (state_key("itest", "zz"), b"{}"),
-        (setpoint_key("itest", "cf3"), b'{"v": 1, "thrust_mps2": "lots"}'),
-        (status_key("itest", "cf4"), b"[1, 2, 3]"),
-        (command_key("itest"), b'{"v": 2, "command": "start"}'),
-        (command_key("itest"), encode(Command(seq=1, stamp_ns=1, command="stop", drone="zz"))),
+        ("sim-cf1", state_key("itest", "cf1"), b"\x00garbage"),
+        ("sim-cf2", state_key("itest", "cf2"), encode(State(seq=1, stamp_ns=1, drone="cf3",
+                                                            pos_m=(9, 9, 9), vel_mps=(0, 0, 0),
+                                                            yaw_rad=0.0))),
+        ("sim-cf4", status_key("itest", "cf4"), b"[1, 2, 3]"),
+        ("operator", command_key("itest"), b'{"v": 2, "command": "start"}'),
+        ("operator", command_key("itest"), encode(Command(seq=1, stamp_ns=1, command="stop",
+                                                          drone="zz"))),
     ]  # fmt: skip
 
     def inject() -> None:
         while not stop.wait(0.1):
-            for key, payload in junk:
-                obs.bus.publish(key, payload)
+            for who, key, payload in junk:
+                sessions[who].publish(key, payload)
 
     injector = threading.Thread(target=inject, daemon=True)
     try:
         st.wait_line(r"waiting for a start command", 30.0)
-        token = obs.bus.declare_token(worker_alive_key("itest", "junk"))
         injector.start()
         obs.wait(lambda: all(obs.mode(d) == "waiting" for d in DRONES), 10.0, "setpoints")
         st.send("start")  # from the terminal
         obs.wait_all("tracking", 20.0)
-        token.undeclare()
         code = st.wait(40.0)
-        detail = obs.status["cf3"][-1]
     finally:
         stop.set()
         injector.join(5.0)
+        for who, bus in sessions.items():
+            if who != "operator":
+                bus.close()
         obs.close()
     out = st.text
     assert code == 0, out
     assert "command start all (stdin)" in out
-    assert "worker junk is gone (not one of this station's workers)" in out
     summary = summary_of(out)
     assert "final modes: landed 4" in summary
     dropped = dict(re.findall(r"(command|state|status) (\d+)", summary.split("dropped:")[1]))
     assert set(dropped) == {"command", "state", "status"} and all(
         int(v) > 5 for v in dropped.values()
     )
-    assert int(re.search(r"dropped=(\d+)", detail).group(1)) > 5  # the sim dropped its junk too
 
 
 def test_a_bad_fleet_file_exits_2_and_names_the_field(tmp_path, law_cache):

@@ -93,6 +93,22 @@ def sim_fleet_from_config(drones: Sequence[Any], *, max_substep_s: float, seed: 
     )
 
 
+def plant_from_config(drones: Sequence[Any], *, max_substep_s: float, seed: int) -> Any:
+    """The plant of one simulator process: SimFleet (``model: first_order``) or
+    ``drones.firmware.FirmwareFleet`` (``model: firmware``); one model per process."""
+    models = {getattr(d, "model", "first_order") for d in drones}
+    if models == {"firmware"}:
+        from drones.firmware import firmware_fleet_from_config
+
+        return firmware_fleet_from_config(drones, seed=seed)
+    if len(models) > 1:
+        raise ConfigError(
+            f"drones {[d.id for d in drones]}: one simulator process runs one model, got "
+            f"{sorted(models)}; give the firmware drones their own process (--drones)"
+        )
+    return sim_fleet_from_config(drones, max_substep_s=max_substep_s, seed=seed)
+
+
 class SimWorker:
     """Serve simulated drones over a bus in real time (see the module docstring).
 
@@ -126,7 +142,7 @@ class SimWorker:
         self.index = {drone_id: i for i, drone_id in enumerate(self.ids)}
         self.bus = bus
         self.period_ns = round(1e9 / state_rate_hz)
-        self.sim = sim_fleet_from_config(
+        self.sim = plant_from_config(
             drones, max_substep_s=1.0 / (state_rate_hz * physics_substeps), seed=seed
         )
         self.thrust = ThrustModel(

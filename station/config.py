@@ -272,13 +272,39 @@ class _DroneBase(_Strict):
 
 
 class SimDrone(_DroneBase):
-    """A simulated Crazyflie (run by the simulator process)."""
+    """A simulated Crazyflie (run by the simulator process).
+
+    ``model`` picks the plant: ``first_order`` (drones/sim.py: the exact translational model
+    with a first-order attitude and thrust response) or ``firmware`` (drones/firmware.py: the
+    cflib packet, the firmware's decoder, PID controller, power distribution and supervisor
+    on a rigid-body Crazyflie 2.1; needs ``station firmware build``). ``plant_mass_kg`` is the
+    firmware plant's true mass, apart from ``mass_kg`` / ``hover_pwm``, the thrust model the
+    station believes.
+    """
 
     kind: Literal["sim"]
+    model: Literal["first_order", "firmware"] = "first_order"
     attitude_tau_s: float = Field(default=0.05, ge=0.0, le=1.0, description="attitude loop lag")
     noise_pos_m: float = Field(default=0.0, ge=0.0, le=0.5, description="position noise std")
     wind_mps2: Vec3 = (0.0, 0.0, 0.0)
     latency_s: float = Field(default=0.0, ge=0.0, le=1.0, description="state and setpoint delay")
+    plant_mass_kg: float | None = Field(
+        default=None, gt=0.0, le=0.1, description="firmware model: true mass (default mass_kg)"
+    )
+
+    @model_validator(mode="after")
+    def _model_fields(self) -> Self:
+        if self.model == "firmware" and "attitude_tau_s" in self.model_fields_set:
+            raise ValueError(
+                "attitude_tau_s belongs to model first_order; the firmware model runs the "
+                "firmware's own attitude controller"
+            )
+        if self.model == "first_order" and self.plant_mass_kg is not None:
+            raise ValueError(
+                "plant_mass_kg belongs to model firmware; the first_order model's thrust is "
+                "the thrust model itself (mass_kg, hover_pwm)"
+            )
+        return self
 
 
 class CrazyflieDrone(_DroneBase):

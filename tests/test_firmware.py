@@ -257,3 +257,54 @@ def test_each_drone_has_its_own_firmware_state() -> None:
     # 1e-12 m allows the rounding of batched numpy over 1 or 2 drones
     np.testing.assert_allclose(alone.pos_m[0], pair.pos_m[0], rtol=0.0, atol=1e-12)
     assert abs(pair.pos_m[1, 0] - 1.0) > 0.01
+
+
+# --- the fleet file and the simulator process ---------------------------------------------------
+
+CONFIGS = __import__("pathlib").Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_firmware_fleet_file_promises_four_firmware_drones_on_the_circle() -> None:
+    from station.config import PWM_MAX, SimDrone, load_fleet
+
+    fleet = load_fleet(CONFIGS / "firmware.yaml")
+    assert len(fleet.drones) == 4
+    assert all(isinstance(d, SimDrone) and d.model == "firmware" for d in fleet.drones)
+    assert fleet.mission.trajectory.shape == "circle"
+    # U never asks for more than PWM 60,000 gives through each drone's thrust model
+    assert all(fleet.controller.tmax_g <= PWM_MAX / d.hover_pwm for d in fleet.drones)
+
+
+def test_model_fields_belong_to_their_model() -> None:
+    from station.config import SimDrone
+
+    base = {"kind": "sim", "id": "cf1", "initial_pos_m": (0.0, 0.0, 0.0)}
+    assert SimDrone(**base).model == "first_order"
+    assert SimDrone(**base, model="firmware", plant_mass_kg=0.031).plant_mass_kg == 0.031
+    with pytest.raises(ValueError, match="attitude_tau_s belongs to model first_order"):
+        SimDrone(**base, model="firmware", attitude_tau_s=0.05)
+    with pytest.raises(ValueError, match="plant_mass_kg belongs to model firmware"):
+        SimDrone(**base, plant_mass_kg=0.031)
+    with pytest.raises(ValueError):
+        SimDrone(**base, model="mujoco")
+
+
+def test_simulator_process_picks_the_plant_per_model(tmp_path, monkeypatch) -> None:
+    from drones.sim import SimFleet
+    from drones.simproc import plant_from_config
+    from station.config import SimDrone
+    from station.errors import ConfigError
+
+    fo = SimDrone(kind="sim", id="a", initial_pos_m=(0.0, 0.0, 0.0))
+    fw = SimDrone(kind="sim", id="b", initial_pos_m=(1.0, 0.0, 0.0), model="firmware")
+    assert isinstance(plant_from_config([fo], max_substep_s=1e-3, seed=0), SimFleet)
+    with pytest.raises(ConfigError, match="one simulator process runs one model"):
+        plant_from_config([fo, fw], max_substep_s=1e-3, seed=0)
+    if _bindings_built():
+        from drones.firmware import FirmwareFleet
+
+        plant = plant_from_config([fw], max_substep_s=1e-3, seed=0)
+        assert isinstance(plant, FirmwareFleet) and plant.mass_kg[0] == fw.mass_kg
+    monkeypatch.setenv("STATION_CACHE_DIR", str(tmp_path))
+    with pytest.raises(StationError, match="station firmware build --source"):
+        plant_from_config([fw], max_substep_s=1e-3, seed=0)

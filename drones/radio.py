@@ -29,13 +29,17 @@ controller):
 * thrust: PWM integer from :class:`drones.thrust.ThrustModel`, clipped to 10001..60000 while
   flying, exactly 0 in the modes where the motors must be off (waiting, landed, stopped).
 
-Watchdog handling: the firmware levels after 500 ms without a setpoint and cuts and locks
-after 2 s; thrust is locked at boot and one setpoint with thrust 0 unlocks it. So a link
-unlocks on connection, resends its last setpoint whenever ``keepalive_s`` (0.1 s) passes
-without a send, and when the station has been silent for ``station_timeout_s`` (0.5 s) it
-sends ``send_stop_setpoint()`` (motors off) and from then on thrust-0 setpoints, which keep
-the drone unlocked and on the ground; when the station comes back it unlocks again and
-forwards.
+Watchdog handling (firmware tag 2026.08, supervisor.c, supervisor_state_machine.c,
+crtp_commander_rpyt.c): while flying, 500 ms without a setpoint levels the drone and keeps its
+thrust; 2 s cuts the motors (free fall) and the drone stays Locked until it is rebooted: no
+setpoint, thrust 0 included, recovers it. On the ground silence is harmless. Thrust is locked
+at boot, before the first packet, and one setpoint with thrust 0 unlocks it; nothing locks it
+again. A flying drone that measures under 0.5 g for over 1 s is marked crashed (motors off).
+So a link unlocks on connection, resends its last setpoint whenever ``keepalive_s`` (0.1 s)
+passes without a send, and when the station has been silent for ``station_timeout_s`` (0.5 s)
+it sends ``send_stop_setpoint()`` (motors off) and from then on thrust-0 setpoints, which feed
+the watchdog (the drone is never Locked) and keep it on the ground; when the station comes
+back it sends a thrust-0 setpoint again (harmless: the boot lock is long gone) and forwards.
 """
 
 from __future__ import annotations

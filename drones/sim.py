@@ -14,10 +14,20 @@ Model, per drone (z up, yaw about +z, angles in rad):
 * Ground: the plane z = 0. A drone on it whose net vertical acceleration is <= 0 rests
   (acceleration and velocity zero: no sliding, no falling through); a drone that reaches it
   from above stops there (inelastic touchdown, velocity zeroed).
-* Firmware watchdog (Crazyflie commander): a setpoint older than 0.5 s is replaced by a
-  levelling one (roll = pitch = 0, yaw rate 0, thrust kept); older than 2 s, thrust is cut
-  and locked. A locked drone ignores thrust until a setpoint with thrust exactly 0 arrives
-  (the firmware's unlock). A fresh fleet has never had a setpoint: it starts locked.
+* Firmware failsafes, as the Crazyflie firmware (tag 2026.08) has them:
+  - Thrust lock (crtp_commander_rpyt.c): a fresh fleet starts locked and ignores thrust until
+    a setpoint with thrust exactly 0 arrives. The lock applies only before that first
+    unlock after boot; nothing locks it again.
+  - Watchdog (supervisor.c, supervisor_state_machine.c), only while flying (motors ran within
+    the last 2 s): a setpoint older than 0.5 s is replaced by a levelling one (roll = pitch
+    = 0, yaw rate 0, thrust kept) until a new one arrives; older than 2 s, the supervisor
+    goes to free fall, cuts the motors and stays Locked until reboot (a new SimFleet): no
+    setpoint, thrust 0 included, recovers it. On the ground silence is harmless.
+  - Crash (the tumble check): flying with a measured body-z acceleration under 0.5 g (the
+    thrust T, or 1 g resting on the ground; free fall under 0.1 g resets the check) for more
+    than 1 s cuts the motors for good as well.
+  The supervisor's 25 Hz sampling, arming and its timeouts are not modelled here; the
+  firmware model (drones/firmware.py) has them.
 
 Integration: ``step(dt_s)`` splits dt_s into equal substeps no longer than
 ``max_substep_s`` (default 1 ms, i.e. 1 kHz). In a substep the commands are held (zero-order
@@ -48,9 +58,16 @@ Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 LEVEL_AFTER_S = 0.5
-"""Firmware watchdog: a setpoint older than this is replaced by a levelling one."""
+"""Firmware watchdog: flying with a setpoint older than this, the drone levels out."""
 CUT_AFTER_S = 2.0
-"""Firmware watchdog: a setpoint older than this cuts the motors and locks thrust."""
+"""Firmware watchdog: flying with a setpoint older than this, motors cut, Locked for good."""
+FLYING_HYSTERESIS_S = 2.0
+"""The supervisor counts a drone as flying until its motors have been off this long."""
+CRASH_ACC_G = 0.5
+"""Tumble check: flying with a body-z acceleration under this (g) ..."""
+CRASH_AFTER_S = 1.0
+"""... for longer than this is a crash: motors cut for good."""
+FREE_FALL_G = 0.1
 
 
 def _per_drone(value: npt.ArrayLike, n: int, name: str, width: int | None = None) -> Array:
@@ -73,7 +90,8 @@ class Commands:
     ----------
     fresh : (n,) bool, True for drones that received a setpoint this step; the other rows
         are ignored (those drones keep their previous setpoint, which keeps ageing).
-    thrust_mps2 : (n,) commanded normalized thrust (m/s^2). Exactly 0 unlocks thrust.
+    thrust_mps2 : (n,) commanded normalized thrust (m/s^2). Exactly 0 lifts the boot thrust
+        lock (and nothing else).
     roll_rad, pitch_rad : (n,) commanded attitude (rad).
     yawrate_rad_s : (n,) commanded yaw rate (rad/s), positive counter-clockwise seen from +z.
     """
@@ -204,7 +222,12 @@ class SimFleet:
         # Held setpoint [thrust, roll, pitch, yawrate] and its age; a new fleet has none.
         self.cmd = np.zeros((n, 4))
         self.setpoint_age_s = np.full(n, np.inf)
-        self.locked = np.ones(n, dtype=bool)
+        self.locked = np.ones(n, dtype=bool)  # the boot thrust lock of the RPYT decoder
+        self.supervisor_locked = np.zeros(n, dtype=bool)  # free fall or crash: until reboot
+        self.crashed = np.zeros(n, dtype=bool)
+        self.level_out = np.zeros(n, dtype=bool)
+        self.motors_off_s = np.full(n, np.inf)  # time since the thrust command was > 0
+        self.low_acc_s = np.zeros(n)  # time the tumble check has seen body z under 0.5 g
 
         self._rng = np.random.default_rng(seed)
         self._record_dt_s = float(record_dt_s)
@@ -220,14 +243,19 @@ class SimFleet:
     # -- state views ---------------------------------------------------------------------
 
     @property
+    def flying(self) -> BoolArray:
+        """(n,) True where the supervisor counts the drone as flying (motors ran < 2 s ago)."""
+        return self.motors_off_s < FLYING_HYSTERESIS_S
+
+    @property
     def leveling(self) -> BoolArray:
         """(n,) True where the watchdog has replaced the attitude setpoint by level flight."""
-        return self.setpoint_age_s > LEVEL_AFTER_S
+        return self.level_out & ~self.supervisor_locked
 
     @property
     def cut(self) -> BoolArray:
-        """(n,) True where the motors are off by the watchdog or the thrust lock."""
-        return (self.setpoint_age_s > CUT_AFTER_S) | self.locked
+        """(n,) True where the motors are off: Locked by the supervisor, or the boot lock."""
+        return self.supervisor_locked | self.locked
 
     # -- dynamics ------------------------------------------------------------------------
 
@@ -271,18 +299,30 @@ class SimFleet:
             raise ValueError("SimFleet.step: fresh commands must be finite")
         self.cmd[fresh] = new[fresh]
         self.setpoint_age_s[fresh] = 0.0
+        self.level_out[fresh] = False  # WarningLevelOut -> Flying once setpoints come back
         self.locked[fresh & (new[:, 0] == 0.0)] = False
 
     def _substep(self, h: float, a_att: Array, a_thr: Array) -> None:
         self.setpoint_age_s += h
-        level = self.setpoint_age_s > LEVEL_AFTER_S
-        expired = self.setpoint_age_s > CUT_AFTER_S
-        self.locked |= expired
+        flying = self.motors_off_s < FLYING_HYSTERESIS_S
+        watched = flying | self.level_out  # Flying and WarningLevelOut
+        self.level_out |= flying & (self.setpoint_age_s > LEVEL_AFTER_S)
+        # tumble check on the accelerometer's body z: the thrust in the air, 1 g at rest
+        on_ground = (self.pos_m[:, 2] <= 0.0) & (self.vel_mps[:, 2] == 0.0)
+        acc_z_g = np.where(on_ground, 1.0, self.thrust_mps2 / G_MPS2)
+        low = acc_z_g < CRASH_ACC_G
+        self.low_acc_s = np.where(low & ~(~on_ground & (acc_z_g < FREE_FALL_G)),
+                                  self.low_acc_s + h, 0.0)  # fmt: skip
+        self.crashed |= watched & (self.low_acc_s > CRASH_AFTER_S)
+        self.supervisor_locked |= self.crashed | (watched & (self.setpoint_age_s > CUT_AFTER_S))
+        level = self.level_out
 
         roll_c = np.where(level, 0.0, self.cmd[:, 1])
         pitch_c = np.where(level, 0.0, self.cmd[:, 2])
         yawrate_c = np.where(level, 0.0, self.cmd[:, 3])
-        thrust_c = np.where(self.locked, 0.0, np.clip(self.cmd[:, 0], 0.0, self.thrust_max_mps2))
+        off = self.locked | self.supervisor_locked
+        thrust_c = np.where(off, 0.0, np.clip(self.cmd[:, 0], 0.0, self.thrust_max_mps2))
+        self.motors_off_s = np.where(thrust_c > 0.0, 0.0, self.motors_off_s + h)
 
         att = self.att_rad
         att[:, 0] += (roll_c - att[:, 0]) * a_att

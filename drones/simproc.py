@@ -16,10 +16,13 @@ deadlines (``time.monotonic_ns``, period 1 / ``sim.state_rate_hz``):
 What a simulated drone receives is what the radio worker would send: the thrust goes through
 the drone's PWM model (clipped to 10001..60000, so floored at ~0.24 g and capped at
 ``60000 / hover_pwm`` g), and the modes waiting / landed / stopped mean motors off. Like the
-radio worker, a setpoint for a thrust-locked drone is preceded by the unlock (a thrust-0
-setpoint). Unlike the radio worker, nothing here resends setpoints or stops the drone when the
-station goes silent: the SimFleet's firmware watchdog levels it after 0.5 s and cuts and locks
-the motors after 2 s, which is what a real Crazyflie does when its ground link dies.
+radio worker, a setpoint for a drone still under its boot thrust lock is preceded by the unlock
+(a thrust-0 setpoint). Unlike the radio worker, nothing here resends setpoints or stops the
+drone when the station goes silent: the plant's firmware failsafes act, as on a real Crazyflie
+whose ground link dies: while flying it levels after 0.5 s, and after 2 s cuts the motors and
+stays Locked until reboot (here: until the process restarts); on the ground nothing happens.
+Each sim drone's ``model`` picks the plant (:func:`plant_from_config`): ``first_order``
+(:class:`drones.sim.SimFleet`) or ``firmware`` (:class:`drones.firmware.FirmwareFleet`).
 
 Message rate: every drone publishes ``state_rate_hz`` States; encoding and publishing costs
 Python some 10-20 us per message, so 1000 drones at 100 Hz (100k msg/s) do not keep up. For

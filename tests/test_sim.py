@@ -96,16 +96,54 @@ def test_watchdog_levels_after_half_a_second_then_cuts_and_locks():
     assert fleet.thrust_mps2[0] == pytest.approx(thrust)  # levelling keeps the thrust
     assert not fleet.cut[0]
     fly(fleet, CUT_AFTER_S - 0.9 + 0.2, None)  # to 2.2 s: cut 0.2 s = 10 thrust taus ago
-    assert fleet.cut[0] and fleet.locked[0]
+    assert fleet.cut[0] and fleet.supervisor_locked[0] and not fleet.crashed[0]
     assert fleet.thrust_mps2[0] < 1e-3
     fly(fleet, 3.0, None)
     assert fleet.pos_m[0, 2] == 0.0  # fell to the ground
-    # locked: thrust setpoints are ignored until the unlock (a setpoint with thrust 0)
+    # Locked until reboot: neither setpoints nor the thrust-0 "unlock" bring it back
     fly(fleet, 0.5, Commands.every(1, 1.3 * G_MPS2))
-    assert fleet.pos_m[0, 2] == 0.0 and fleet.locked[0]
     unlocked(fleet)
     fly(fleet, 0.5, Commands.every(1, 1.3 * G_MPS2))
-    assert fleet.pos_m[0, 2] > 0.1 and not fleet.locked[0]
+    assert fleet.pos_m[0, 2] == 0.0 and fleet.supervisor_locked[0]
+
+
+def test_a_three_second_link_loss_in_flight_keeps_the_drone_down():
+    fleet = unlocked(SimFleet([[0.0, 0.0, 1.0]], initial_thrust_mps2=G_MPS2))
+    fly(fleet, 1.0, Commands.every(1, G_MPS2))
+    fly(fleet, 3.0, None)
+    fly(fleet, 2.0, Commands.every(1, 1.3 * G_MPS2))  # the link is back
+    assert fleet.pos_m[0, 2] == 0.0 and fleet.cut[0]
+
+
+def test_silence_on_the_ground_is_harmless_and_short_gaps_change_nothing():
+    fleet = unlocked(SimFleet([[0.0, 0.0, 0.0]]))
+    fly(fleet, 5.0, None)  # never flew: no watchdog
+    assert not fleet.cut[0] and not fleet.leveling[0]
+    fly(fleet, 1.0, Commands.every(1, 1.2 * G_MPS2))
+    assert fleet.pos_m[0, 2] > 0.1
+    gap = SimFleet([[0.0, 0.0, 1.0]], initial_thrust_mps2=G_MPS2)
+    ref = SimFleet([[0.0, 0.0, 1.0]], initial_thrust_mps2=G_MPS2)
+    cmd = Commands.every(1, G_MPS2, 0.05, 0.0, 0.0)
+    for f in (unlocked(gap), unlocked(ref)):
+        fly(f, 1.0, cmd)
+    fly(gap, 0.4, None)  # under 0.5 s: the held setpoint flies on
+    fly(ref, 0.4, cmd)
+    np.testing.assert_allclose(gap.pos_m, ref.pos_m, rtol=0.0, atol=1e-12)
+    assert not gap.leveling[0]
+
+
+def test_under_half_a_g_for_a_second_in_flight_is_a_crash():
+    fleet = unlocked(SimFleet([[0.0, 0.0, 50.0]], initial_thrust_mps2=G_MPS2))
+    fly(fleet, 0.5, Commands.every(1, G_MPS2))
+    fly(fleet, 0.9, Commands.every(1, 0.4 * G_MPS2))
+    assert not fleet.cut[0]
+    fly(fleet, 0.3, Commands.every(1, 0.4 * G_MPS2))
+    assert fleet.crashed[0] and fleet.cut[0]
+    # free fall is a valid flight mode, not a crash
+    falling = unlocked(SimFleet([[0.0, 0.0, 50.0]], initial_thrust_mps2=G_MPS2, thrust_tau_s=0.0))
+    fly(falling, 0.5, Commands.every(1, G_MPS2))
+    fly(falling, 1.5, Commands.every(1, 0.05 * G_MPS2))
+    assert not falling.crashed[0]
 
 
 def test_new_fleet_starts_locked():

@@ -55,6 +55,7 @@ drones:
   - kind: sim
     id: cf1
     initial_pos_m: [0.6, 0.0, 0.0]
+    model: first_order          # the plant: first_order (drones/sim.py) or firmware (configs/firmware.yaml)
     mass_kg: 0.033
     hover_pwm: 42000            # PWM that holds it in hover
     pose_source: mocap

@@ -21,7 +21,7 @@ controller:
   ts_s: 0.1                     # control period: 10 Hz
   q: [50, 5]                    # Q = diag(position, velocity) weights
   r: 10                         # R, input weight
-  tmax_g: 1.45                  # maximal thrust, in g
+  tmax_g: 1.42                  # maximal thrust, in g: at most 60000 / hover_pwm (1.428 here)
   eps_max_rad: 0.1745           # maximal roll and pitch (10 degrees)
   p_err_max_m: [1.5, 1.5, 1.5]  # tracking-error bounds the law is computed on
   v_err_max_mps: [1.0, 1.0, 1.5]

@@ -134,7 +134,13 @@ class ControllerSettings(_Strict):
     ts_s: float = Field(default=0.1, gt=0.0, le=1.0, description="sampling period (s)")
     q: tuple[PositiveFloat, PositiveFloat] = Field(default=(50.0, 5.0), description="Q = diag(q)")
     r: float = Field(default=10.0, gt=0.0, description="R (input weight)")
-    tmax_g: float = Field(default=1.45, gt=1.0, le=4.0, description="Tmax as a multiple of g")
+    tmax_g: float = Field(
+        default=1.42,
+        gt=1.0,
+        le=4.0,
+        description="Tmax as a multiple of g; at most PWM_MAX / hover_pwm of every drone "
+        "(1.428 at the default hover_pwm 42000; the paper's 1.45 asks for more than that)",
+    )
     eps_max_rad: float = Field(
         default=0.1745, gt=0.0, lt=math.pi / 4, description="roll/pitch bound"
     )
@@ -402,6 +408,14 @@ class Fleet(_Strict):
             where = self.workspace.violation(d.initial_pos_m)
             if where:
                 raise ValueError(f"drones[{i}].initial_pos_m: outside the workspace ({where})")
+            reach_g = PWM_MAX / d.hover_pwm  # the thrust model's T at the PWM ceiling, in g
+            if self.controller.tmax_g > reach_g + 1e-12:
+                raise ValueError(
+                    f"controller.tmax_g: {self.controller.tmax_g} g is more than drone "
+                    f"{d.id!r} can give: PWM {PWM_MAX} is {reach_g:.4f} g through its thrust "
+                    f"model (hover_pwm {d.hover_pwm}); set tmax_g <= "
+                    f"{math.floor(reach_g * 1000) / 1000}"
+                )
         for i, a in enumerate(self.drones):
             for j in range(i):
                 dist = math.dist(a.initial_pos_m, self.drones[j].initial_pos_m)

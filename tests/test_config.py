@@ -112,7 +112,7 @@ def test_defaults() -> None:
         0.1,
         (50.0, 5.0),
         10.0,
-        1.45,
+        1.42,  # the paper's 1.45 asks for more than PWM 60,000 gives at hover_pwm 42,000
         0.1745,
     )
     assert (c.l1, c.l2, c.stale_state_s) == (9, 3, 0.3)
@@ -264,6 +264,8 @@ def test_several_errors_one_line_each(tmp_path: Path) -> None:
         (lambda d: d["mission"].update(takeoff_height_m=3), "mission.takeoff_height_m"),
         (lambda d: d.update(workspace={"lo_m": [0, 0, 0], "hi_m": [1, 1, 0]}), "workspace:"),
         (lambda d: d.update(controller={"stale_state_s": 0.05}), "controller:"),
+        (lambda d: d.update(controller={"tmax_g": 1.45}), "set tmax_g <= 1.428"),
+        (lambda d: d["drones"][2].update(hover_pwm=44200), "drone 'cf3' can give"),
     ],
 )
 def test_cross_field_rules(tmp_path: Path, edit: Any, needle: str) -> None:

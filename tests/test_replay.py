@@ -322,7 +322,7 @@ def test_summary_numbers_match_an_independent_computation(honest):
     assert s["messages"] == truth.n_messages
     assert s["duration_s"] == pytest.approx((truth.last_log_ns - truth.first_log_ns) * 1e-9)
     assert s["time_base"] == "stamp"
-    tmax, eps = 1.45 * G, 0.1745
+    tmax, eps = 1.42 * G, 0.1745  # the fleet defaults (tmax_g <= PWM_MAX / hover_pwm)
     assert s["limits"]["source"] == "fleet"
     for d in DRONES:
         got = s["per_drone"][d]

@@ -308,3 +308,16 @@ def test_simulator_process_picks_the_plant_per_model(tmp_path, monkeypatch) -> N
     monkeypatch.setenv("STATION_CACHE_DIR", str(tmp_path))
     with pytest.raises(StationError, match="station firmware build --source"):
         plant_from_config([fw], max_substep_s=1e-3, seed=0)
+
+
+@firmware
+def test_yaw_rate_sign_through_the_firmware_is_counter_clockwise() -> None:
+    f = _fleet([0.0, 0.0, 0.0])
+    _takeoff(f, [0.0, 0.0, 1.0])
+    for _ in range(100):  # 1 s at +0.5 rad/s (counter-clockwise seen from +z)
+        c = _pd_commands(f, np.array([0.0, 0.0, 1.0]))
+        c.yawrate_rad_s[:] = 0.5
+        f.deliver(c)
+        f.step(0.01)
+    # the firmware integrates the desired yaw and its PID follows with a short lag
+    assert 0.35 < f.att_rad[0, 2] < 0.55

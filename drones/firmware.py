@@ -191,7 +191,9 @@ _commander: Any = None
 _capture = _CaptureLink()
 
 
-def cflib_setpoint_packet(roll_deg: float, pitch_deg: float, yawrate_deg_s: float, thrust: int):
+def cflib_setpoint_packet(
+    roll_deg: float, pitch_deg: float, yawrate_deg_s: float, thrust: int
+) -> bytes:
     """The CRTP payload cflib's ``Commander.send_setpoint`` sends (bytes), made by cflib itself.
 
     Raises ValueError (cflib's) for a thrust outside 0..65535.

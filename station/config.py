@@ -317,7 +317,13 @@ class ControllerSettings(_Strict):
     ts_s: float = Field(default=0.1, gt=0.0, le=1.0, description="sampling period (s)")
     q: tuple[PositiveFloat, PositiveFloat] = Field(default=(50.0, 5.0), description="Q = diag(q)")
     r: float = Field(default=10.0, gt=0.0, description="R (input weight)")
-    tmax_g: float = Field(default=1.45, gt=1.0, le=4.0, description="Tmax as a multiple of g")
+    tmax_g: float = Field(
+        default=1.42,
+        gt=1.0,
+        le=4.0,
+        description="Tmax as a multiple of g; at most PWM_MAX / hover_pwm of every drone "
+        "(1.428 at the default hover_pwm 42000; the paper's 1.45 asks for more than that)",
+    )
     eps_max_rad: float = Field(
         default=0.1745, gt=0.0, lt=math.pi / 4, description="roll/pitch bound"
     )
@@ -459,13 +465,39 @@ class _DroneBase(_Strict):
 
 
 class SimDrone(_DroneBase):
-    """A simulated Crazyflie (run by the simulator process)."""
+    """A simulated Crazyflie (run by the simulator process).
+
+    ``model`` picks the plant: ``first_order`` (drones/sim.py: the exact translational model
+    with a first-order attitude and thrust response) or ``firmware`` (drones/firmware.py: the
+    cflib packet, the firmware's decoder, PID controller, power distribution and supervisor
+    on a rigid-body Crazyflie 2.1; needs ``station firmware build``). ``plant_mass_kg`` is the
+    firmware plant's true mass, apart from ``mass_kg`` / ``hover_pwm``, the thrust model the
+    station believes.
+    """
 
     kind: Literal["sim"]
+    model: Literal["first_order", "firmware"] = "first_order"
     attitude_tau_s: float = Field(default=0.05, ge=0.0, le=1.0, description="attitude loop lag")
     noise_pos_m: float = Field(default=0.0, ge=0.0, le=0.5, description="position noise std")
     wind_mps2: Vec3 = (0.0, 0.0, 0.0)
     latency_s: float = Field(default=0.0, ge=0.0, le=1.0, description="state and setpoint delay")
+    plant_mass_kg: float | None = Field(
+        default=None, gt=0.0, le=0.1, description="firmware model: true mass (default mass_kg)"
+    )
+
+    @model_validator(mode="after")
+    def _model_fields(self) -> Self:
+        if self.model == "firmware" and "attitude_tau_s" in self.model_fields_set:
+            raise ValueError(
+                "attitude_tau_s belongs to model first_order; the firmware model runs the "
+                "firmware's own attitude controller"
+            )
+        if self.model == "first_order" and self.plant_mass_kg is not None:
+            raise ValueError(
+                "plant_mass_kg belongs to model firmware; the first_order model's thrust is "
+                "the thrust model itself (mass_kg, hover_pwm)"
+            )
+        return self
 
 
 class CrazyflieDrone(_DroneBase):
@@ -568,6 +600,14 @@ class Fleet(_Strict):
             where = self.workspace.violation(d.initial_pos_m)
             if where:
                 raise ValueError(f"drones[{i}].initial_pos_m: outside the workspace ({where})")
+            reach_g = PWM_MAX / d.hover_pwm  # the thrust model's T at the PWM ceiling, in g
+            if self.controller.tmax_g > reach_g + 1e-12:
+                raise ValueError(
+                    f"controller.tmax_g: {self.controller.tmax_g} g is more than drone "
+                    f"{d.id!r} can give: PWM {PWM_MAX} is {reach_g:.4f} g through its thrust "
+                    f"model (hover_pwm {d.hover_pwm}); set tmax_g <= "
+                    f"{math.floor(reach_g * 1000) / 1000}"
+                )
         for i, a in enumerate(self.drones):
             for j in range(i):
                 dist = math.dist(a.initial_pos_m, self.drones[j].initial_pos_m)

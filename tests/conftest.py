@@ -2,7 +2,8 @@
 
 - Tests never touch the user's law cache: the whole session (and every process it starts,
   which inherits the environment) caches laws in a temporary directory, removed at the end;
-  a test that needs an empty cache sets ``STATION_CACHE_DIR`` itself.
+  a test that needs an empty cache sets ``STATION_CACHE_DIR`` itself. The firmware bindings
+  stay where ``station firmware build`` put them (``STATION_FIRMWARE_DIR``).
 - Tests marked ``hardware`` run only with ``--hardware``.
 """
 
@@ -19,6 +20,10 @@ _SESSION_CACHE: str | None = None
 
 def pytest_configure(config: pytest.Config) -> None:
     global _SESSION_CACHE
+    from drones.firmware_bindings import firmware_dir
+
+    # the firmware bindings are built once (``station firmware build``), not per session
+    os.environ.setdefault("STATION_FIRMWARE_DIR", str(firmware_dir()))
     _SESSION_CACHE = tempfile.mkdtemp(prefix="station-test-cache-")
     os.environ["STATION_CACHE_DIR"] = _SESSION_CACHE
 

@@ -47,6 +47,12 @@ ALLOWED: dict[str, set[str]] = {
 IMPURE = {"zenoh", "cflib", "mcap", "threading", "subprocess", "socket", "multiprocessing"}
 PURE_LAYERS = {"trajectories", "control", "mission"}
 
+#: importlib only where it loads something that is not a project module
+IMPORTLIB_ALLOWED = {
+    "drones.firmware_bindings": "loads the built firmware extension from the cache, one copy "
+    "per simulated drone (the firmware's controller state is global in C)",
+}
+
 
 def layer_of(module: str) -> str:
     if module in BASE:
@@ -110,7 +116,7 @@ def test_imports_only_go_down(module: str) -> None:
                 bad.append(f"{target} ({layer_of(target)})")
         elif layer in PURE_LAYERS and top in IMPURE:
             bad.append(f"{target} (I/O in the pure {layer} layer)")
-        if top == "importlib":
+        if top == "importlib" and module not in IMPORTLIB_ALLOWED:
             bad.append("importlib (imports are plain statements)")
     assert not bad, f"{module} ({layer}) imports {', '.join(sorted(bad))}"
 

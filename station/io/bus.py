@@ -41,7 +41,7 @@ import zenoh
 
 from station.config import ZenohSettings
 from station.errors import StationError
-from station.io.security import SessionSecurity, merge_config
+from station.io.security import SessionSecurity, zenoh_config_dict
 from station.messages import MAX_PAYLOAD_BYTES
 
 logger = logging.getLogger(__name__)
@@ -54,46 +54,11 @@ class BusError(StationError):
     """A bus operation failed: session could not open, bad key expression, bus closed."""
 
 
-MAX_MESSAGE_BYTES = 2 * MAX_PAYLOAD_BYTES
-"""Largest message a session's transport reassembles (larger ones are dropped by Zenoh)."""
-
 MAX_COUNTED_KEYS = 1000
 """Distinct keys counted one by one in ``oversized``; further ones are summed under '*'."""
 
 
 # --- settings (the model lives in station.config: a fleet file loads without zenoh) -----------
-
-
-def zenoh_config_dict(
-    settings: ZenohSettings, security: SessionSecurity | None = None
-) -> dict[str, Any]:
-    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh.
-
-    ``security`` (``station.io.security``): credentials, and for the router the users it
-    admits and their access rules, merged in. Without it the session asks for nothing and
-    presents nothing: that is for tests and tools; the station and its workers are to pass
-    ``station_security(...)`` / ``worker_security(...)``.
-    """
-    base = {
-        "mode": settings.mode,
-        # Multicast scouting would send traffic off the machine; gossip would make sessions
-        # discover each other beyond the endpoints we list. Both off, always.
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "listen": {"endpoints": list(settings.listen)},
-        "connect": {
-            "endpoints": list(settings.connect),
-            "timeout_ms": settings.connect_timeout_ms,
-            # Zenoh's default backoff (1 s doubling to 4 s) makes a reconnect take seconds.
-            "retry": {"period_init_ms": 200, "period_max_ms": 200, "period_increase_factor": 1.0},
-        },
-        "transport": {
-            "link": {
-                "tx": {"lease": settings.lease_ms},
-                "rx": {"max_message_size": MAX_MESSAGE_BYTES},
-            }
-        },
-    }
-    return base if security is None else merge_config(base, security.config_fragment())
 
 
 def zenoh_config(settings: ZenohSettings, security: SessionSecurity | None = None) -> zenoh.Config:

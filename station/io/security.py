@@ -52,7 +52,7 @@ from station.config import (
     read_credentials_file,
 )
 from station.errors import ConfigError
-from station.messages import check_name, fleet_prefix
+from station.messages import MAX_PAYLOAD_BYTES, check_name, fleet_prefix
 
 __all__ = [
     "STATION_USER",
@@ -513,6 +513,45 @@ def worker_session_security(
     return None
 
 
+MAX_MESSAGE_BYTES = 2 * MAX_PAYLOAD_BYTES
+"""Largest message a session's transport reassembles (larger ones are dropped by Zenoh)."""
+
+
+# --- the whole session configuration ---------------------------------------------------------
+
+
+def zenoh_config_dict(
+    settings: ZenohSettings, security: SessionSecurity | None = None
+) -> dict[str, Any]:
+    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh.
+
+    ``security`` (``station.io.security``): credentials, and for the router the users it
+    admits and their access rules, merged in. Without it the session asks for nothing and
+    presents nothing: that is for tests and tools; the station and its workers are to pass
+    ``station_security(...)`` / ``worker_security(...)``.
+    """
+    base = {
+        "mode": settings.mode,
+        # Multicast scouting would send traffic off the machine; gossip would make sessions
+        # discover each other beyond the endpoints we list. Both off, always.
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": list(settings.listen)},
+        "connect": {
+            "endpoints": list(settings.connect),
+            "timeout_ms": settings.connect_timeout_ms,
+            # Zenoh's default backoff (1 s doubling to 4 s) makes a reconnect take seconds.
+            "retry": {"period_init_ms": 200, "period_max_ms": 200, "period_increase_factor": 1.0},
+        },
+        "transport": {
+            "link": {
+                "tx": {"lease": settings.lease_ms},
+                "rx": {"max_message_size": MAX_MESSAGE_BYTES},
+            }
+        },
+    }
+    return base if security is None else merge_config(base, security.config_fragment())
+
+
 # --- outside processes ------------------------------------------------------------------------
 
 
@@ -524,8 +563,6 @@ def write_client_config(
     Any Zenoh program can load it: ``zenoh.Config.from_file(path)`` in Python, ``-c path`` for
     the Zenoh command-line tools. Scouting is off in it, as in every session of the station.
     """
-    from station.io.bus import zenoh_config_dict  # bus imports zenoh: only here
-
     conf = zenoh_config_dict(settings.client_of(), security)
     return write_secret_file(path, json.dumps(conf, indent=2) + "\n")
 

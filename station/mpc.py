@@ -26,14 +26,25 @@ from scipy.linalg import solve_discrete_are
 
 from station.errors import InfeasibleError, SynthesisError
 from station.flat import InputLimits, box_B
-from station.polygon import edge_halfplanes, intersect_halfplanes, normalize_rows
+from station.polygon import (
+    clip,
+    edge_halfplanes,
+    intersect_halfplanes,
+    minkowski_segment,
+    normalize_rows,
+)
 
 Array = npt.NDArray[np.float64]
 
 #: bumped whenever the synthesis changes in a way that changes a law: part of the cache key
-ALGORITHM_VERSION = 2
+ALGORITHM_VERSION = 3
 
 _AXES = {"x": 0, "y": 1, "z": 2}
+#: steps of the invariant-set iteration before giving up (a step is one polygon clip)
+MAX_INVARIANT_STEPS = 20000
+#: a row whose largest value over a superset of the feasible (z, xi_0) set is within this of
+#: its bound (m, m/s) is redundant: removing it moves the QP's feasible set by at most this
+REDUNDANT_TOL = 1e-12
 
 
 def double_integrator(ts_s: float) -> tuple[Array, Array]:
@@ -148,7 +159,11 @@ class AxisProblem:
         """The maximal positive invariant set Xf of xi -> (A + B K) xi under X and the input bounds.
 
         Standard iteration O_{k+1} = O_k ∩ {xi : H (A+BK)^{k+1} xi <= h}, stopped when the new
-        rows are redundant; returned without redundant rows (polygon edges, unit normals).
+        rows are redundant. O_k is kept as a polygon and only clipped by the new rows, so a
+        step costs O(edges) and rows that are redundant on arrival are never stored: a slow
+        closed loop (short sampling time, heavy input weight) needs hundreds of steps, and
+        re-intersecting every accumulated row at each step made the set cost O(steps^2).
+        Returned without redundant rows (polygon edges, unit normals).
 
         Returns
         -------
@@ -159,17 +174,21 @@ class AxisProblem:
         h = np.vstack([c, k, -k])
         hv = np.concatenate([cv, [self.u_max_mps2, -self.u_min_mps2]])
         acl = self.A + self.B @ k
-        rows, rhs = h.copy(), hv.copy()
+        a_u, b_u, _, _ = normalize_rows(h, hv)
+        verts, labels = intersect_halfplanes(a_u, b_u, self.box_lo * 1.01, self.box_hi * 1.01)
         power = np.eye(2)
-        for _ in range(500):
-            a_u, b_u, _, _ = normalize_rows(rows, rhs)
-            verts, _ = intersect_halfplanes(a_u, b_u, self.box_lo * 1.01, self.box_hi * 1.01)
+        for _ in range(MAX_INVARIANT_STEPS):
             power = power @ acl
             new = h @ power
-            if np.all(verts @ new.T <= hv + 1e-10):
+            viol = (verts @ new.T - hv).max(axis=0)
+            if np.all(viol <= 1e-10):
                 n, off = edge_halfplanes(verts)
                 return n, off
-            rows, rhs = np.vstack([rows, new]), np.concatenate([rhs, hv])
+            a_n, b_n, _, _ = normalize_rows(new[viol > 1e-10], hv[viol > 1e-10])
+            for i in range(len(b_n)):
+                verts, labels = clip(verts, labels, a_n[i], float(b_n[i]), 0)
+                if len(verts) == 0:
+                    raise InfeasibleError(f"axis {self.axis}: the terminal set is empty")
         raise SynthesisError(f"axis {self.axis}: the invariant set iteration did not converge")
 
     # ---- the condensed QP -----------------------------------------------------------------
@@ -179,11 +198,20 @@ class AxisProblem:
         return condense(self)
 
     @cached_property
+    def reduced_qp(self) -> CondensedQP:
+        """The condensed QP without its redundant rows (``remove_redundant_rows``): the one
+        the multi-parametric solver sees. ``qp`` keeps every row for the online verifier."""
+        return remove_redundant_rows(self, self.qp)
+
+    @cached_property
     def feasible_set(self) -> tuple[Array, Array, Array]:
         """The feasible set of xi_0 by backward reachability from Xf (independent of the mpQP).
 
-        K_Np = Xf; K_j = {xi in X : exists |v| in bounds with A xi + B v in K_{j+1}}, with v
-        eliminated by Fourier-Motzkin and redundant rows removed by half-plane intersection.
+        K_Np = Xf; K_j = {xi in X : exists v in [u_min, u_max] with A xi + B v in K_{j+1}}
+        = X ∩ A^-1 (K_{j+1} ⊕ {-B v}): the Minkowski sum of a polygon with a segment is the
+        convex hull of the polygon shifted to both ends of the segment, so each step costs
+        O(k log k) in the k edges of K_{j+1} (eliminating v by Fourier-Motzkin cost O(k^2)
+        rows, most of them redundant).
 
         Returns
         -------
@@ -191,43 +219,29 @@ class AxisProblem:
         """
         c, cv = self.state_halfspaces()
         hk, hkv = self.terminal_set
-        a, b = self.A, self.B[:, 0]
-        verts = np.empty((0, 2))
+        a_inv = np.linalg.inv(self.A)
+        b = self.B[:, 0]
+        verts, _ = intersect_halfplanes(hk, hkv, self.box_lo * 1.01, self.box_hi * 1.01)
+        shifts = (-self.u_max_mps2 * b, -self.u_min_mps2 * b)
         for _ in range(self.horizon):
-            # rows over (xi, v): hk (A xi + b v) <= hkv, v <= umax, -v <= -umin, xi in X
-            rows = np.vstack(
-                [
-                    np.column_stack([hk @ a, hk @ b]),
-                    [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]],
-                    np.column_stack([c, np.zeros(4)]),
-                ]
-            )
-            rhs = np.concatenate([hkv, [self.u_max_mps2, -self.u_min_mps2], cv])
-            coef = rows[:, 2]
-            pos, neg, zer = coef > 1e-14, coef < -1e-14, np.abs(coef) <= 1e-14
-            # Fourier-Motzkin: every (pos, neg) pair eliminates v.
-            p_rows = rows[pos] / coef[pos, None]
-            p_rhs = rhs[pos] / coef[pos]
-            n_rows = rows[neg] / -coef[neg, None]
-            n_rhs = rhs[neg] / -coef[neg]
-            comb = (p_rows[:, None, :2] + n_rows[None, :, :2]).reshape(-1, 2)
-            comb_rhs = (p_rhs[:, None] + n_rhs[None, :]).ravel()
-            all_rows = np.vstack([rows[zer][:, :2], comb])
-            all_rhs = np.concatenate([rhs[zer], comb_rhs])
-            a_u, b_u, _, ok = normalize_rows(all_rows, all_rhs)
-            if not ok:
-                raise InfeasibleError(f"axis {self.axis}: the MPC problem has no feasible state")
-            verts, _ = intersect_halfplanes(a_u, b_u, self.box_lo * 1.01, self.box_hi * 1.01)
-            if len(verts) == 0:
-                raise InfeasibleError(f"axis {self.axis}: the MPC problem has no feasible state")
-            new_hk, new_hkv = edge_halfplanes(verts)
-            if (
+            summed = minkowski_segment(verts, shifts[0], shifts[1])
+            pre = summed @ a_inv.T  # A^-1 keeps orientation: det A = 1
+            labels = np.zeros(len(pre), dtype=np.int64)
+            for i in range(4):
+                pre, labels = clip(pre, labels, c[i], float(cv[i]), 1)
+                if len(pre) == 0:
+                    raise InfeasibleError(
+                        f"axis {self.axis}: the MPC problem has no feasible state"
+                    )
+            new_hk, new_hkv = edge_halfplanes(pre)
+            same = (
                 new_hk.shape == hk.shape
                 and np.allclose(new_hk, hk, atol=1e-12)
                 and np.allclose(new_hkv, hkv, atol=1e-12)
-            ):
+            )
+            verts, hk, hkv = pre, new_hk, new_hkv
+            if same:
                 break  # a fixed point of the recursion: every longer horizon gives this set
-            hk, hkv = new_hk, new_hkv
         return hk, hkv, verts
 
 
@@ -237,7 +251,8 @@ class CondensedQP:
 
     Shapes: H (n, n), F (n, 2), Y (2, 2), G (m, n), w (m,), S (m, 2), D (4, 2), d (4,).
     ``n_duplicates`` counts the exact duplicate rows removed (e.g. a state bound repeated by
-    a facet of the terminal set at the same step).
+    a facet of the terminal set at the same step) and, in ``AxisProblem.reduced_qp``, the
+    redundant rows removed.
     """
 
     H: Array
@@ -249,6 +264,8 @@ class CondensedQP:
     D: Array
     d: Array
     n_duplicates: int
+    #: (m,) the prediction step j of each row's state (0 for the input rows), when known
+    step: npt.NDArray[np.int64] | None = None
 
 
 def remove_duplicate_rows(g: Array, w: Array, s: Array) -> tuple[Array, Array, Array, int]:
@@ -258,12 +275,16 @@ def remove_duplicate_rows(g: Array, w: Array, s: Array) -> tuple[Array, Array, A
     active set holding both singular, so a duplicate is removed once here rather than handled
     as a degenerate active set later. Returns the kept rows and how many were dropped.
     """
+    first = _first_of_duplicates(g, w, s)
+    return g[first], w[first], s[first], len(w) - len(first)
+
+
+def _first_of_duplicates(g: Array, w: Array, s: Array) -> npt.NDArray[np.int64]:
     scale = np.linalg.norm(np.hstack([g, s]), axis=1)
     scale[scale == 0] = 1.0
     key = np.round(np.hstack([g, w[:, None], s]) / scale[:, None], 12)
     _, first = np.unique(key, axis=0, return_index=True)
-    first = np.sort(first)
-    return g[first], w[first], s[first], len(w) - len(first)
+    return np.sort(first)
 
 
 def condense(problem: AxisProblem) -> CondensedQP:
@@ -301,8 +322,70 @@ def condense(problem: AxisProblem) -> CondensedQP:
     g_rows.append(hf @ gam[2 * n :])
     w_rows.append(hfv)
     s_rows.append(-hf @ phi[2 * n :])
-    g, w, s, dup = remove_duplicate_rows(
-        np.vstack(g_rows), np.concatenate(w_rows), np.vstack(s_rows)
-    )
+    steps = [np.zeros(2 * n, dtype=np.int64)]
+    steps += [np.full(4, j, dtype=np.int64) for j in range(1, n)]
+    steps.append(np.full(len(hfv), n, dtype=np.int64))
+    g_all, w_all, s_all = np.vstack(g_rows), np.concatenate(w_rows), np.vstack(s_rows)
+    first = _first_of_duplicates(g_all, w_all, s_all)
     h = 0.5 * (h + h.T)
-    return CondensedQP(H=h, F=f, Y=y, G=g, w=w, S=s, D=c, d=cv, n_duplicates=dup)
+    return CondensedQP(
+        H=h, F=f, Y=y, G=g_all[first], w=w_all[first], S=s_all[first], D=c, d=cv,
+        n_duplicates=len(w_all) - len(first), step=np.concatenate(steps)[first],
+    )  # fmt: skip
+
+
+def remove_redundant_rows(problem: AxisProblem, qp: CondensedQP) -> CondensedQP:
+    """The condensed QP without the state and terminal rows that no feasible point can violate.
+
+    LP-free: the states x_j of every feasible (z, xi_0) lie in forward sets R_j, R_0 the
+    feasible set of xi_0 (a polygon) and R_{j+1} = (A R_j ⊕ B [u_min, u_max]) ∩ {kept rows of
+    step j+1}. A row c x_{j+1} <= c_v whose largest value over A R_j ⊕ B [u_min, u_max] (the
+    vertices of a polygon) is within ``REDUNDANT_TOL`` of c_v is implied by the rows before it
+    and is dropped; R_j is a superset of the true states, so the test never drops a row that
+    binds. When a row is dropped, the edges of the feasible set are added to the parameter
+    rows ``D xi <= d``: the test assumed xi_0 in that set, so the reduced QP must not be
+    asked outside it (where the full QP is infeasible). Input rows are kept.
+    ``n_duplicates`` adds the rows removed here.
+
+    ``qp.step`` must name each row's prediction step (``condense`` records it).
+    """
+    n = problem.horizon
+    a, b = problem.A, problem.B[:, 0]
+    fa, fb, fverts = problem.feasible_set
+    if qp.step is None:
+        raise ValueError("remove_redundant_rows needs the step of each row (CondensedQP.step)")
+    # x_j = Phi_j xi + Gamma_j z: a state row c x_j <= c_v of step j reads
+    # c Gamma_j z <= c_v - c Phi_j xi, so c = -S Phi_j^-1.
+    phi = [np.linalg.matrix_power(a, j) for j in range(n + 1)]
+    keep = np.ones(len(qp.w), dtype=bool)
+    rows_c = -qp.S
+    step = qp.step
+    is_input = step == 0
+    reach = fverts
+    shifts = (problem.u_min_mps2 * b, problem.u_max_mps2 * b)
+    for j in range(1, n + 1):
+        cand = minkowski_segment(reach @ a.T, shifts[0], shifts[1])
+        idx = np.flatnonzero((step == j) & ~is_input)
+        if len(idx):
+            c = rows_c[idx] @ np.linalg.inv(phi[j])
+            worst = (cand @ c.T).max(axis=0) - qp.w[idx]
+            red = worst <= REDUNDANT_TOL * np.maximum(1.0, np.abs(qp.w[idx]))
+            keep[idx[red]] = False
+            if j == n:
+                break  # no later row needs R_n
+            a_u, b_u, _, _ = normalize_rows(c[~red], qp.w[idx[~red]])
+            labels = np.zeros(len(cand), dtype=np.int64)
+            for i in range(len(b_u)):
+                cand, labels = clip(cand, labels, a_u[i], float(b_u[i]), 1)
+                if len(cand) == 0:
+                    break
+        reach = cand
+        if len(reach) == 0:
+            break
+    if keep.all():
+        return qp
+    return CondensedQP(
+        H=qp.H, F=qp.F, Y=qp.Y, G=qp.G[keep], w=qp.w[keep], S=qp.S[keep],
+        D=np.vstack([qp.D, fa]), d=np.concatenate([qp.d, fb]),
+        n_duplicates=qp.n_duplicates + int((~keep).sum()), step=step[keep],
+    )  # fmt: skip

@@ -136,11 +136,18 @@ class _Data:
         a_u, b_u, keep, feasible = normalize_rows(rows, rhs)
         if not feasible:
             return None
-        verts, elab = intersect_halfplanes(a_u, b_u, self.lo, self.hi, labels[keep])
+        lab_k = labels[keep]
+        verts, elab = intersect_halfplanes(a_u, b_u, self.lo, self.hi, lab_k)
         ar = area(verts)
         if ar <= MIN_AREA:
             return None
+        # Each edge's half-plane is the row that made it, not the line through its two
+        # vertices: a row that cuts next to a vertex leaves an edge of ~1e-12 whose direction
+        # is rounding noise. (Labels are increasing, so a row is found by bisection.)
         a_e, b_e = edge_halfplanes(verts)
+        row = np.flatnonzero(elab >= 0)
+        at = np.searchsorted(lab_k, elab[row])
+        a_e[row], b_e[row] = a_u[at], b_u[at]
         return Region(active, verts, a_e, b_e, elab, zF, zf, ar)
 
     def solve(self, theta: Array) -> tuple[Array, Array] | None:
@@ -197,7 +204,8 @@ class MPQPSolution:
 def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolution:
     """Compute every critical region of the per-axis MPC problem (8).
 
-    ``qp`` replaces the problem's own condensed QP (same parameter box and feasible set), e.g.
+    The solver sees ``problem.reduced_qp`` (redundant rows removed, the feasible set's edges
+    among the parameter rows). ``qp`` replaces it (same parameter box and feasible set), e.g.
     to add redundant rows that make active sets degenerate.
 
     Returns
@@ -208,7 +216,7 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     ------
     SynthesisError when a seed inside the feasible set yields no region.
     """
-    qp = problem.qp if qp is None else qp
+    qp = problem.reduced_qp if qp is None else qp
     data = _Data(qp, problem.box_lo, problem.box_hi)
     fa, fb, fverts = problem.feasible_set
     m = data.m

@@ -118,6 +118,38 @@ def intersect_halfplanes(
     return verts, elab
 
 
+def convex_hull(points: Array) -> Array:
+    """Counter-clockwise convex hull (k, 2) of points (n, 2), collinear points left out.
+
+    Andrew's monotone chain in numpy-free Python over sorted points: O(n log n).
+    """
+    pts = sorted(map(tuple, np.asarray(points, dtype=float).tolist()))
+    if len(pts) <= 2:
+        return np.array(pts, dtype=float).reshape(-1, 2)
+
+    def half(seq: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        out: list[tuple[float, float]] = []
+        for p in seq:
+            while len(out) >= 2:
+                (ox, oy), (ax, ay) = out[-2], out[-1]
+                if (ax - ox) * (p[1] - oy) - (ay - oy) * (p[0] - ox) > 0.0:
+                    break
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(pts), half(pts[::-1])
+    hull = np.array(lower[:-1] + upper[:-1], dtype=float)
+    # vertices that coincide to rounding would give edges of no length (and no normal)
+    d = np.hypot(*(np.roll(hull, -1, axis=0) - hull).T)
+    return hull[d > 1e-13]
+
+
+def minkowski_segment(verts: Array, d0: Array, d1: Array) -> Array:
+    """The convex polygon (k, 2) ⊕ the segment [d0, d1]: the hull of both shifted copies."""
+    return convex_hull(np.vstack([verts + d0, verts + d1]))
+
+
 def area(verts: Array) -> float:
     """Area of a polygon with counter-clockwise vertices (k, 2)."""
     if len(verts) < 3:

@@ -69,14 +69,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         law = synthesize(problem)
         dt = time.perf_counter() - t0
-        rows.append({"axis": axis, "regions": law.n_regions, "bytes": law.nbytes,
-                     "seconds": dt, "key": law.key})  # fmt: skip
+        rows.append({"axis": axis, "regions": law.n_critical, "stored": law.n_regions,
+                     "bytes": law.nbytes, "seconds": dt, "key": law.key})  # fmt: skip
         bar.step(axis)
     bar.close()
     if args.json:
         print(json.dumps({"horizon": args.horizon, "axes": {r["axis"]: r for r in rows}}))
     else:
-        print_table(rows, ["axis", "regions", "bytes", "seconds", "key"])
+        print_table(rows, ["axis", "regions", "stored", "bytes", "seconds", "key"])
     return 0
 
 

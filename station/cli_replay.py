@@ -237,7 +237,8 @@ def cmd_regions(args: argparse.Namespace) -> int:
         "source": source,
         "horizon": problems[0].horizon,
         "axes": {
-            a: {"regions": law.n_regions, "key": law.key} for a, law in zip(AXES, laws, strict=True)
+            a: {"regions": law.n_critical, "stored": law.n_regions, "key": law.key}
+            for a, law in zip(AXES, laws, strict=True)
         },
     }
     if args.plot:

@@ -26,8 +26,13 @@ from station.mpqp import solve_mpqp
 __all__ = ["AxisProblem", "ExplicitLaw", "LawSet", "synthesize", "cached_law", "cache_dir"]
 
 
-def synthesize(problem: AxisProblem) -> ExplicitLaw:
-    """Compute the explicit law of a per-axis problem (no cache)."""
+def synthesize(problem: AxisProblem, merge: bool = True) -> ExplicitLaw:
+    """Compute the explicit law of a per-axis problem (no cache).
+
+    ``merge`` joins adjacent regions of the same first-input law whose union is convex
+    (fewer stored regions, the same input everywhere); ``merge=False`` keeps the mpQP's
+    critical regions one by one.
+    """
     sol = solve_mpqp(problem)
     regions = sol.regions
     if not regions:
@@ -42,6 +47,7 @@ def synthesize(problem: AxisProblem) -> ExplicitLaw:
         neighbours=[r.neighbours for r in regions],
         box_lo=problem.box_lo,
         box_hi=problem.box_hi,
+        merge=merge,
     )
 
 

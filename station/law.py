@@ -1,9 +1,21 @@
 """The explicit law as a value: regions, affine first-input laws, point location, storage.
 
-Pure numpy. Point location uses a uniform grid over the state box (spec section 9): each
-cell either lies wholly inside one region (the answer is immediate), touches no region, or
-lists the few regions that touch it, which are checked as one vectorized batch. A whole fleet
-(or several axes at once, see ``LawSet``) is located in one call.
+Pure numpy. Storage is sized by the number of regions:
+
+* regions are ragged: region l has the half-planes ``hs[hs_ptr[l]:hs_ptr[l+1]]`` (only its
+  own edges, no padding to the largest region);
+* the distinct first-input laws are stored once (``gain``) and indexed (``gain_idx``): many
+  regions share one law (the saturated ones, u = u_max or u_min, at every horizon);
+* regions with the same law whose union is convex are merged into that union
+  (``merge_regions``, as MPT's simplification): u is unchanged everywhere, fewer regions
+  are stored and located;
+* point location uses a uniform grid over the state box whose resolution follows the number
+  of regions (``CELLS_PER_REGION``): a cell covered by one region answers at once, a cell
+  that touches none answers -1, the others list the regions that touch them (ragged).
+
+A whole batch of states is located with a few numpy calls; one state (``evaluate_one``) is
+located in plain Python on lists made once per law, because each numpy call costs about a
+microsecond and a single state needs only a handful of float operations.
 """
 
 from __future__ import annotations
@@ -13,7 +25,7 @@ import io
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
@@ -21,37 +33,144 @@ import numpy as np
 import numpy.typing as npt
 
 from station.errors import SynthesisError
+from station.polygon import area, convex_hull, edge_halfplanes
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int32]
 #: region indices of the location grid: int16 below 32k regions, else int32
 Index = npt.NDArray[np.signedinteger[Any]]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: a state within this distance of a region (m, m/s) belongs to it: regions are closed sets
 LOCATE_TOL = 1e-9
+#: grid cells per stored region: the grid is about 2 bytes per cell, so ~32 bytes per region
+CELLS_PER_REGION = 16
+#: two first-input laws [F0, F1, mu] are the same law when they differ by less than this
+#: (relative to 1 + |value|): laws of different active sets that are equal in exact
+#: arithmetic differ by rounding, ~1e-13; a difference of 1e-10 moves u by < 1e-9 m/s^2 in
+#: the state box, far below the online QP's tolerance (1e-6)
+GAIN_TOL = 1e-10
+#: a union of two convex regions is convex when its hull's area exceeds their areas' sum by
+#: at most this (relative); the hull must also have no edge shorter than MIN_EDGE, whose
+#: normal would be rounding noise
+UNION_RTOL = 1e-10
+MIN_EDGE = 1e-9
+#: at most this many states are evaluated one by one in Python (``evaluate_one``) by
+#: ``evaluate``; above it the vectorized path is faster
+SCALAR_BATCH = 8
 
 
-@dataclass(frozen=True)
+def distinct_gains(gains: Array) -> tuple[Array, npt.NDArray[np.int64]]:
+    """The distinct laws among gains (L, 3) (equal within ``GAIN_TOL``) and each one's index.
+
+    Returns
+    -------
+    unique : (G, 3), the first of each group.  index : (L,) into unique.
+    """
+    gains = np.asarray(gains, dtype=float)
+    scale = GAIN_TOL * (1.0 + np.abs(gains))
+    index = np.full(len(gains), -1, dtype=np.int64)
+    reps: list[int] = []
+    order = np.lexsort(gains.T[::-1])
+    for i in order:
+        # sorted, so an equal law is among the last few representatives
+        for r in reversed(reps[-8:]):
+            if np.all(np.abs(gains[r] - gains[i]) <= np.maximum(scale[r], scale[i])):
+                index[i] = index[r]
+                break
+        else:
+            index[i] = len(reps)
+            reps.append(int(i))
+    # renumber by first appearance so that the stored order follows the regions
+    first: dict[int, int] = {}
+    for i in range(len(gains)):
+        first.setdefault(int(index[i]), len(first))
+    index = np.array([first[int(k)] for k in index], dtype=np.int64)
+    unique = np.empty((len(first), 3))
+    seen = np.zeros(len(first), dtype=bool)
+    for i in range(len(gains)):
+        if not seen[index[i]]:
+            unique[index[i]] = gains[i]
+            seen[index[i]] = True
+    return unique, index
+
+
+def merge_regions(
+    polygons: Sequence[Array], gain_index: Sequence[int], neighbours: Sequence[set[int]]
+) -> tuple[list[Array], list[int]]:
+    """Greedy merging of adjacent regions with the same law whose union is convex.
+
+    Parameters
+    ----------
+    polygons : L (k, 2) counter-clockwise vertices.  gain_index : (L,) law of each region.
+    neighbours : L sets of adjacent regions (shared edges).
+
+    Returns
+    -------
+    merged polygons and the law index of each. The union of the merged polygons is the union
+    of the input ones, and every point keeps its law (merges only join regions of one law).
+    """
+    polys = [np.asarray(p, dtype=float) for p in polygons]
+    alive = [True] * len(polys)
+    areas = [area(p) for p in polys]
+    nb = [set(s) for s in neighbours]
+    queue = list(range(len(polys)))
+    while queue:
+        i = queue.pop()
+        if not alive[i]:
+            continue
+        for j in sorted(nb[i]):
+            if j == i or not alive[j] or gain_index[j] != gain_index[i]:
+                continue
+            hull = convex_hull(np.vstack([polys[i], polys[j]]))
+            if len(hull) < 3:
+                continue
+            a_sum = areas[i] + areas[j]
+            a_hull = area(hull)
+            if a_hull - a_sum > UNION_RTOL * a_sum + 1e-15:
+                continue
+            edge = np.hypot(*(np.roll(hull, -1, axis=0) - hull).T)
+            if edge.min() < MIN_EDGE:
+                continue
+            polys[i], areas[i] = hull, a_hull
+            alive[j] = False
+            nb[i] |= nb[j]
+            nb[i].discard(i)
+            nb[i].discard(j)
+            for k in nb[j]:
+                nb[k].discard(j)
+                if k != i:
+                    nb[k].add(i)
+            queue.append(i)
+            break
+    keep = [i for i in range(len(polys)) if alive[i]]
+    return [polys[i] for i in keep], [int(gain_index[i]) for i in keep]
+
+
+@dataclass(frozen=True, eq=False)
 class ExplicitLaw:
     """A piecewise-affine law v0(xi) = F_l xi + mu_l on regions R_l = {xi : A_l xi <= b_l}.
 
     Attributes
     ----------
     key : the hash of the problem it solves.  problem : its parameters (JSON-ready dict).
-    hs : (L, mmax, 3) half-planes [a0, a1, b] (a0 p + a1 dp <= b); padded rows are [0, 0, 1].
-    gain : (L, 3) law [F0, F1, mu].
+    hs, hs_ptr : half-planes [a0, a1, b] (a0 p + a1 dp <= b) of all regions (sum k, 3);
+        region l has rows hs_ptr[l]:hs_ptr[l+1].
+    gain : (G, 3) the distinct laws [F0, F1, mu].  gain_idx : (L,) the law of each region.
     verts, vert_ptr : polygon vertices (sum k, 2), region l has verts[vert_ptr[l]:vert_ptr[l+1]].
     adj_ptr, adj_idx : region adjacency in compressed rows.
-    grid_lo (2,), grid_cell (2,), grid_shape (2,), cell_code (ncells,), amb (namb, K):
+    grid_lo (2,), grid_cell (2,), grid_shape (2,), cell_code (ncells,), amb_ptr, amb_idx:
         the point-location grid (cell_code >= 0: the one region covering the cell, -1: no
-        region, <= -2: row -code-2 of ``amb`` lists candidate regions, -1 padded).
+        region, <= -2: the cell lists amb_idx[amb_ptr[c]:amb_ptr[c+1]], c = -code - 2).
+    n_critical : the number of critical regions of the mpQP before merging.
     """
 
     key: str
     problem: dict
     hs: Array
+    hs_ptr: IntArray
     gain: Array
+    gain_idx: Index
     verts: Array
     vert_ptr: IntArray
     adj_ptr: IntArray
@@ -60,7 +179,10 @@ class ExplicitLaw:
     grid_cell: Array
     grid_shape: IntArray
     cell_code: Index
-    amb: Index
+    amb_ptr: IntArray
+    amb_idx: Index
+    n_critical: int = 0
+    _py: list = field(default_factory=list, repr=False, compare=False)
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -74,29 +196,46 @@ class ExplicitLaw:
         neighbours: Sequence[set[int]],
         box_lo: Array,
         box_hi: Array,
-        cells_per_region: int = 512,
+        merge: bool = True,
+        cells_per_region: int = CELLS_PER_REGION,
     ) -> ExplicitLaw:
-        """Pack regions into arrays and build the point-location grid.
+        """Pack regions into arrays, merge regions of one law, build the location grid.
 
         Parameters
         ----------
         polygons : L arrays (k, 2) counter-clockwise vertices.
-        halfspaces : L pairs (A (k, 2), b (k,)).  gains : (L, 3).
+        halfspaces : L pairs (A (k, 2), b (k,)), unit normals.  gains : (L, 3).
         neighbours : L sets of adjacent region indices.
         box_lo, box_hi : (2,) the state box the grid covers.
+        merge : merge adjacent regions of the same law whose union is convex.
+        cells_per_region : grid cells per stored region (the location's byte budget).
         """
-        n_reg = len(polygons)
-        if n_reg == 0:
+        n_crit = len(polygons)
+        if n_crit == 0:
             raise SynthesisError("an explicit law needs at least one region")
-        mmax = max(len(b) for _, b in halfspaces)
-        hs = np.zeros((n_reg, mmax, 3))
-        hs[:, :, 2] = 1.0
-        for i, (a, b) in enumerate(halfspaces):
-            hs[i, : len(b), :2] = a
-            hs[i, : len(b), 2] = b
+        unique, gidx = distinct_gains(np.asarray(gains, dtype=float))
+        polys = [np.asarray(p, dtype=float) for p in polygons]
+        hsp = [(np.asarray(a, dtype=float), np.asarray(b, dtype=float)) for a, b in halfspaces]
+        law_of = [int(g) for g in gidx]
+        if merge:
+            merged, law_of_m = merge_regions(polys, law_of, neighbours)
+            if len(merged) < len(polys):
+                from station.mpqp import Region, link_neighbours
+
+                hsp = [edge_halfplanes(p) for p in merged]
+                polys, law_of = merged, law_of_m
+                regs = [Region((), p, a, b, np.zeros(len(b), dtype=np.int64),
+                               np.zeros((1, 2)), np.zeros(1))
+                        for p, (a, b) in zip(polys, hsp, strict=True)]  # fmt: skip
+                link_neighbours(regs)
+                neighbours = [r.neighbours for r in regs]
+        n_reg = len(polys)
+        hs_ptr = np.zeros(n_reg + 1, dtype=np.int32)
+        hs_ptr[1:] = np.cumsum([len(b) for _, b in hsp])
+        hs = np.vstack([np.column_stack([a, b]) for a, b in hsp])
         vert_ptr = np.zeros(n_reg + 1, dtype=np.int32)
-        vert_ptr[1:] = np.cumsum([len(p) for p in polygons])
-        verts = np.vstack(polygons)
+        vert_ptr[1:] = np.cumsum([len(p) for p in polys])
+        verts = np.vstack(polys)
         adj_ptr = np.zeros(n_reg + 1, dtype=np.int32)
         adj_ptr[1:] = np.cumsum([len(s) for s in neighbours])
         adj_idx = np.array([j for s in neighbours for j in sorted(s)], dtype=np.int32)
@@ -107,28 +246,42 @@ class ExplicitLaw:
         ny = max(4, round(n_cells / nx))
         shape = np.array([nx, ny], dtype=np.int32)
         cell = span / shape
-        code, amb = _build_grid(polygons, halfspaces, lo, cell, shape)
+        code, amb_ptr, amb_idx = _build_grid(polys, hsp, lo, cell, shape)
+        itype = np.int16 if len(unique) < 2**15 else np.int32
         return cls(
-            key, problem, hs, np.asarray(gains, float), verts, vert_ptr, adj_ptr, adj_idx,
-            lo, cell, shape, code, amb,
+            key, problem, hs, hs_ptr, unique, np.asarray(law_of, dtype=itype), verts, vert_ptr,
+            adj_ptr, adj_idx, lo, cell, shape, code, amb_ptr, amb_idx, n_crit,
         )  # fmt: skip
 
     # ---- evaluation -----------------------------------------------------------------------
     @property
     def n_regions(self) -> int:
-        return int(self.hs.shape[0])
+        """Stored regions (after merging; ``n_critical`` counts the mpQP's regions)."""
+        return int(len(self.hs_ptr) - 1)
+
+    @property
+    def region_gain(self) -> Array:
+        """(L, 3) the law [F0, F1, mu] of each stored region."""
+        return self.gain[self.gain_idx]
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the arrays that evaluation needs (regions, laws and the location grid)."""
-        index = self.cell_code.nbytes + self.amb.nbytes
-        return int(self.hs.nbytes + self.gain.nbytes + index)
+        """Bytes of the arrays that evaluation needs: half-planes, laws and point location.
+
+        (The polygons' vertices and the adjacency serve plots and certificates, not
+        evaluation, and are left out as before.)
+        """
+        arrays = (self.hs, self.hs_ptr, self.gain, self.gain_idx, self.grid_lo, self.grid_cell,
+                  self.grid_shape, self.cell_code, self.amb_ptr, self.amb_idx)  # fmt: skip
+        return int(sum(a.nbytes for a in arrays))
 
     def locate(self, states: npt.ArrayLike) -> IntArray:
         """Region index of each state, -1 outside the feasible set. states: (n, 2) -> (n,)."""
         x = np.atleast_2d(np.asarray(states, dtype=float))
-        return _locate(self.hs, self.grid_lo, self.grid_cell, self.grid_shape, self.cell_code,
-                       self.amb, x)  # fmt: skip
+        reg = _locate_multi(self.hs, self.hs_ptr, self.grid_lo[None], self.grid_cell[None],
+                            self.grid_shape[None].astype(np.int64), 0, self.cell_code,
+                            self.amb_ptr, self.amb_idx, x)  # fmt: skip
+        return reg.astype(np.int32)
 
     def evaluate(self, states: npt.ArrayLike) -> tuple[Array, IntArray]:
         """The law at a batch of states.
@@ -143,23 +296,69 @@ class ExplicitLaw:
         region : (n,) int region index, -1 outside.
         """
         x = np.atleast_2d(np.asarray(states, dtype=float))
+        if len(x) <= SCALAR_BATCH:
+            one = self.evaluate_one
+            pairs = [one(p, dp) for p, dp in x.tolist()]
+            return (np.array([u for u, _ in pairs], dtype=float).reshape(len(x)),
+                    np.array([r for _, r in pairs], dtype=np.int32).reshape(len(x)))  # fmt: skip
         reg = self.locate(x)
-        g = self.gain[np.maximum(reg, 0)]
+        g = self.gain[self.gain_idx[np.maximum(reg, 0)]]
         u = g[:, 0] * x[:, 0] + g[:, 1] * x[:, 1] + g[:, 2]
         u[reg < 0] = np.nan
         return u, reg
+
+    def evaluate_one(self, p: float, dp: float) -> tuple[float, int]:
+        """The law at one state in plain Python floats: (u (m/s^2), region), (NaN, -1) outside.
+
+        Same answer as ``evaluate`` (same grid, same half-planes, same tolerance).
+        """
+        if not self._py:
+            self._py.append(self._python_tables())
+        x0, y0, x1, y1, cx, cy, nx, ny, code, amb, rows, gains = self._py[0]
+        # the grid's cell, as in ``_cell_of`` (False for NaN: outside)
+        if not (x0 <= p <= x1 and y0 <= dp <= y1):
+            return float("nan"), -1
+        i = min(int((p - x0) / cx), nx - 1)
+        j = min(int((dp - y0) / cy), ny - 1)
+        c = code[i * ny + j]
+        if c <= -2:
+            for r in amb[-c - 2]:
+                for a0, a1, b in rows[r]:
+                    if a0 * p + a1 * dp - b > LOCATE_TOL:
+                        break
+                else:
+                    f0, f1, mu = gains[r]
+                    return f0 * p + f1 * dp + mu, r
+            return float("nan"), -1
+        if c < 0:
+            return float("nan"), -1
+        f0, f1, mu = gains[c]
+        return f0 * p + f1 * dp + mu, c
+
+    def _python_tables(self) -> tuple:
+        hs = self.hs.tolist()
+        ptr = self.hs_ptr.tolist()
+        rows = [tuple(tuple(r) for r in hs[ptr[k] : ptr[k + 1]]) for k in range(self.n_regions)]
+        gains = [tuple(g) for g in self.region_gain.tolist()]
+        amb_ptr, amb_idx = self.amb_ptr.tolist(), self.amb_idx.tolist()
+        amb = [tuple(amb_idx[amb_ptr[k] : amb_ptr[k + 1]]) for k in range(len(amb_ptr) - 1)]
+        (x0, y0), (cx, cy) = self.grid_lo.tolist(), self.grid_cell.tolist()
+        nx, ny = (int(v) for v in self.grid_shape)
+        x1, y1 = x0 + cx * nx + LOCATE_TOL, y0 + cy * ny + LOCATE_TOL
+        return x0, y0, x1, y1, cx, cy, nx, ny, self.cell_code.tolist(), amb, rows, gains
 
     def evaluate_sequential(self, states: npt.ArrayLike) -> tuple[Array, IntArray]:
         """The paper's point location: try every region in turn, state by state (baseline)."""
         x = np.atleast_2d(np.asarray(states, dtype=float))
         u = np.full(len(x), np.nan)
         reg = np.full(len(x), -1, dtype=np.int32)
-        a, b = self.hs[:, :, :2], self.hs[:, :, 2]
+        gain = self.region_gain
         for i, xi in enumerate(x):
             for r in range(self.n_regions):
-                if np.all(a[r] @ xi <= b[r] + LOCATE_TOL):
+                h = self.hs[self.hs_ptr[r] : self.hs_ptr[r + 1]]
+                if np.all(h[:, :2] @ xi <= h[:, 2] + LOCATE_TOL):
                     reg[i] = r
-                    u[i] = self.gain[r, :2] @ xi + self.gain[r, 2]
+                    u[i] = gain[r, :2] @ xi + gain[r, 2]
                     break
         return u, reg
 
@@ -170,26 +369,32 @@ class ExplicitLaw:
         for the same key (an algorithm change) is told apart.
         """
         h = hashlib.sha256()
-        for arr in (self.hs, self.gain):
-            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        for arr in (self.hs, self.hs_ptr, self.gain, self.gain_idx):
+            h.update(np.ascontiguousarray(arr).tobytes())
         return h.hexdigest()[:16]
 
     def region_polygon(self, i: int) -> Array:
         """(k, 2) vertices of region i."""
         return self.verts[self.vert_ptr[i] : self.vert_ptr[i + 1]]
 
+    def region_halfplanes(self, i: int) -> tuple[Array, Array]:
+        """Region i as A (k, 2), b (k,): A xi <= b."""
+        h = self.hs[self.hs_ptr[i] : self.hs_ptr[i + 1]]
+        return h[:, :2], h[:, 2]
+
     def neighbours(self, i: int) -> IntArray:
         return self.adj_idx[self.adj_ptr[i] : self.adj_ptr[i + 1]]
 
     # ---- storage --------------------------------------------------------------------------
-    _ARRAYS = ("hs", "gain", "verts", "vert_ptr", "adj_ptr", "adj_idx", "grid_lo", "grid_cell",
-               "grid_shape", "cell_code", "amb")  # fmt: skip
+    _ARRAYS = ("hs", "hs_ptr", "gain", "gain_idx", "verts", "vert_ptr", "adj_ptr", "adj_idx",
+               "grid_lo", "grid_cell", "grid_shape", "cell_code", "amb_ptr", "amb_idx")  # fmt: skip
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the law to an ``.npz`` file (atomically: a partial file never has the name)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        meta = json.dumps({"format": FORMAT_VERSION, "key": self.key, "problem": self.problem})
+        meta = json.dumps({"format": FORMAT_VERSION, "key": self.key, "problem": self.problem,
+                           "n_critical": self.n_critical})  # fmt: skip
         buf = io.BytesIO()
         np.savez_compressed(buf, meta=np.array(meta), **{k: getattr(self, k) for k in self._ARRAYS})
         tmp = path.with_name(path.name + ".tmp")
@@ -206,7 +411,8 @@ class ExplicitLaw:
                 raise SynthesisError(f"{path}: law file format {meta.get('format')} is not "
                                      f"{FORMAT_VERSION}")  # fmt: skip
             arrays = {k: z[k] for k in cls._ARRAYS}
-        return cls(key=meta["key"], problem=meta["problem"], **arrays)
+        return cls(key=meta["key"], problem=meta["problem"], n_critical=int(meta["n_critical"]),
+                   **arrays)  # fmt: skip
 
 
 class LawSet:
@@ -217,32 +423,31 @@ class LawSet:
 
     def __init__(self, laws: Sequence[ExplicitLaw]) -> None:
         self.laws = list(laws)
-        kmax = max(law.amb.shape[1] for law in self.laws)
-        mmax = max(law.hs.shape[1] for law in self.laws)
-        hs_parts, gain_parts, code_parts, amb_parts = [], [], [], []
+        hs_parts, ptr_parts, gain_parts, code_parts, aptr_parts, aidx_parts = [], [], [], [], [], []
+        reg_off = cell_off = amb_off = row_off = amb_row_off = 0
         self._reg_off, self._cell_off = [], []
-        reg_off = cell_off = amb_off = 0
         for law in self.laws:
-            hs = np.zeros((law.n_regions, mmax, 3))
-            hs[:, :, 2] = 1.0
-            hs[:, : law.hs.shape[1]] = law.hs
-            hs_parts.append(hs)
-            gain_parts.append(law.gain)
+            hs_parts.append(law.hs)
+            ptr_parts.append(law.hs_ptr[:-1].astype(np.int64) + row_off)
+            gain_parts.append(law.region_gain)
             code = law.cell_code.astype(np.int64)
             code = np.where(code >= 0, code + reg_off, np.where(code == -1, -1, code - amb_off))
             code_parts.append(code)
-            amb = np.full((law.amb.shape[0], kmax), -1, dtype=np.int64)
-            amb[:, : law.amb.shape[1]] = np.where(law.amb >= 0, law.amb + reg_off, -1)
-            amb_parts.append(amb)
+            aptr_parts.append(law.amb_ptr[:-1].astype(np.int64) + amb_row_off)
+            aidx_parts.append(law.amb_idx.astype(np.int64) + reg_off)
             self._reg_off.append(reg_off)
             self._cell_off.append(cell_off)
             reg_off += law.n_regions
             cell_off += len(law.cell_code)
-            amb_off += law.amb.shape[0]
+            amb_off += len(law.amb_ptr) - 1
+            row_off += len(law.hs)
+            amb_row_off += len(law.amb_idx)
         self.hs = np.concatenate(hs_parts)
+        self.hs_ptr = np.concatenate([*ptr_parts, [row_off]])
         self.gain = np.concatenate(gain_parts)
         self.code = np.concatenate(code_parts)
-        self.amb = np.concatenate(amb_parts) if amb_off else np.full((0, kmax), -1, np.int64)
+        self.amb_ptr = np.concatenate([*aptr_parts, [amb_row_off]])
+        self.amb_idx = np.concatenate(aidx_parts)
         self.lo = np.array([law.grid_lo for law in self.laws])
         self.cell = np.array([law.grid_cell for law in self.laws])
         self.shape = np.array([law.grid_shape for law in self.laws], dtype=np.int64)
@@ -261,7 +466,8 @@ class LawSet:
             self._n = n
         lo, cell, shape, off, roff = self._rep
         flat = x.reshape(-1, 2)
-        reg = _locate_multi(self.hs, lo, cell, shape, off, self.code, self.amb, flat)
+        reg = _locate_multi(self.hs, self.hs_ptr, lo, cell, shape, off, self.code,
+                            self.amb_ptr, self.amb_idx, flat)  # fmt: skip
         g = self.gain[np.maximum(reg, 0)]
         u = g[:, 0] * flat[:, 0] + g[:, 1] * flat[:, 1] + g[:, 2]
         u[reg < 0] = np.nan
@@ -281,26 +487,38 @@ def _cell_of(
     return flat, inside
 
 
-def _check_candidates(hs: Array, x: Array, cands: npt.NDArray) -> npt.NDArray:
-    """The first of each state's candidate regions (n, K) that holds it, -1 for none."""
-    h = hs[np.maximum(cands, 0)]  # (n, K, m, 3)
-    viol = (h[..., 0] * x[:, None, None, 0] + h[..., 1] * x[:, None, None, 1] - h[..., 2]).max(-1)
-    ok = (viol <= LOCATE_TOL) & (cands >= 0)
-    first = np.argmax(ok, axis=1)
-    found = ok[np.arange(len(x)), first]
-    return np.where(found, cands[np.arange(len(x)), first], -1)
+def _ranges(start: npt.NDArray, count: npt.NDArray) -> npt.NDArray:
+    """The concatenation of arange(start[i], start[i] + count[i]) over i (vectorized)."""
+    begins = np.cumsum(count) - count
+    total = int(count.sum())
+    return np.arange(total) - np.repeat(begins - start, count)
 
 
-def _locate(hs, lo, cell, shape, code, amb, x):  # type: ignore[no-untyped-def]
-    return _locate_multi(hs, lo, cell, shape, 0, code, amb, x).astype(np.int32)
-
-
-def _locate_multi(hs, lo, cell, shape, off, code, amb, x):  # type: ignore[no-untyped-def]
+def _locate_multi(hs, hs_ptr, lo, cell, shape, off, code, amb_ptr, amb_idx, x):  # type: ignore[no-untyped-def]
+    """Region (global index) of each state (n, 2), -1 for none. ``lo, cell, shape, off`` are
+    per state (or broadcast) grid parameters; ``code`` the concatenated cell codes."""
     flat, inside = _cell_of(x, lo, cell, shape)
     c = np.where(inside, code[flat + off], -1).astype(np.int64)
     ambig = np.flatnonzero(c <= -2)
     if len(ambig):
-        c[ambig] = _check_candidates(hs, x[ambig], amb[-c[ambig] - 2])
+        cid = -c[ambig] - 2
+        a0, a1 = amb_ptr[cid], amb_ptr[cid + 1]
+        n_c = (a1 - a0).astype(np.int64)
+        pair_state = np.repeat(np.arange(len(ambig)), n_c)
+        pair_reg = amb_idx[_ranges(a0.astype(np.int64), n_c)].astype(np.int64)
+        r0 = hs_ptr[pair_reg].astype(np.int64)
+        n_r = hs_ptr[pair_reg + 1].astype(np.int64) - r0
+        rows = hs[_ranges(r0, n_r)]
+        xs = x[ambig][np.repeat(pair_state, n_r)]
+        viol = rows[:, 0] * xs[:, 0] + rows[:, 1] * xs[:, 1] - rows[:, 2]
+        starts = np.concatenate([[0], np.cumsum(n_r)[:-1]])
+        worst = np.maximum.reduceat(viol, starts) if len(viol) else np.empty(0)
+        hit = np.flatnonzero(worst <= LOCATE_TOL)
+        # the first candidate of each state that holds it (pairs are grouped by state)
+        st, first = np.unique(pair_state[hit], return_index=True)
+        found = np.full(len(ambig), -1, dtype=np.int64)
+        found[st] = pair_reg[hit[first]]
+        c[ambig] = found
     return c
 
 
@@ -310,10 +528,11 @@ def _build_grid(
     lo: Array,
     cell: Array,
     shape: IntArray,
-) -> tuple[Index, Index]:
+) -> tuple[Index, IntArray, Index]:
     """Per cell: the one region that covers it, none, or the list of regions that touch it.
 
-    Region indices are int16 for laws of fewer than 32k regions, int32 otherwise.
+    Returns cell codes (ncells,), and the ragged candidate lists (amb_ptr, amb_idx). Region
+    indices are int16 for laws of fewer than 32k regions, int32 otherwise.
     """
     nx, ny = int(shape[0]), int(shape[1])
     touch_cell, touch_reg = [], []
@@ -346,15 +565,13 @@ def _build_grid(
     order = np.lexsort((regs, cells))
     cells, regs = cells[order], regs[order]
     amb_cells, start, count = np.unique(cells, return_index=True, return_counts=True)
-    kmax = int(count.max()) if len(count) else 1
     # region indices fit 16 bits for laws of up to 32k regions: half the index storage
     small = len(polygons) < 2**15 - 1 and len(amb_cells) < 2**15 - 2
     itype = np.int16 if small else np.int32
-    amb = np.full((len(amb_cells), kmax), -1, dtype=itype)
-    row = np.repeat(np.arange(len(amb_cells)), count)
-    col = np.arange(len(cells)) - np.repeat(start, count)
-    amb[row, col] = regs
+    amb_ptr = np.zeros(len(amb_cells) + 1, dtype=np.int32)
+    amb_ptr[1:] = np.cumsum(count)
+    amb_idx = regs.astype(itype)
     code = np.full(nx * ny, -1, dtype=itype)
     code[covering >= 0] = covering[covering >= 0]
     code[amb_cells] = -2 - np.arange(len(amb_cells))
-    return cast(Index, code), cast(Index, amb)
+    return cast(Index, code), amb_ptr, cast(Index, amb_idx)

@@ -139,10 +139,16 @@ def _overlap_area(polys: list[np.ndarray]) -> float:
 def _continuity_gap(law: ExplicitLaw, polys: list[np.ndarray]) -> float:
     """Largest difference between the laws of regions that share a vertex."""
     verts = np.vstack(polys)
-    a, b = law.hs[:, :, :2], law.hs[:, :, 2]
-    # (V, L): does region l hold vertex v (closed, with a tolerance above the clipping error)
-    holds = np.all(np.einsum("lmk,vk->vlm", a, verts) <= b[None] + 1e-8, axis=2)
-    vals = verts @ law.gain[:, :2].T + law.gain[:, 2]  # (V, L)
-    hi = np.where(holds, vals, -np.inf).max(axis=1)
-    lo = np.where(holds, vals, np.inf).min(axis=1)
-    return float(np.max(hi - lo))
+    gain = law.region_gain
+    starts = law.hs_ptr[:-1].astype(np.int64)
+    gap = 0.0
+    for k in range(0, len(verts), 256):  # (chunk, rows) at a time: memory O(chunk * L)
+        v = verts[k : k + 256]
+        viol = v @ law.hs[:, :2].T - law.hs[:, 2]
+        # (V, L): does region l hold vertex v (closed, tolerance above the clipping error)
+        holds = np.maximum.reduceat(viol, starts, axis=1) <= 1e-8
+        vals = v @ gain[:, :2].T + gain[:, 2]  # (V, L)
+        hi = np.where(holds, vals, -np.inf).max(axis=1)
+        lo = np.where(holds, vals, np.inf).min(axis=1)
+        gap = max(gap, float(np.max(hi - lo)))
+    return gap

@@ -246,8 +246,11 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
         lo, hi = reg.verts.min(axis=0), reg.verts.max(axis=0)
         bb = bbox[: len(regions)]
         near = np.flatnonzero(np.all(bb[:, :2] < hi, axis=1) & np.all(bb[:, 2:] > lo, axis=1))
+        if len(near) and len(pieces) == 1:
+            near = near[~_separated_from(reg, [regions[k] for k in near], bb[near])]
         for k in near:
-            other = regions[k].verts
+            oreg = regions[k]
+            other = oreg.verts
             kept = []
             for pc in pieces:
                 if intersection_area(pc.verts, other) <= MIN_AREA:
@@ -345,6 +348,26 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
                 explore_from(p)
     link_neighbours(regions)
     return MPQPSolution(regions, stats["qp"], stats["fast"], repairs, stats["overlaps"])
+
+
+def _separated_from(p: Region, others: list[Region], boxes: Array) -> npt.NDArray[np.bool_]:
+    """Which of ``others`` an edge of p, or one of their own edges, separates from p up to a
+    strip too thin to hold an area of MIN_AREA (separating-axis test, all at once: a cheap
+    filter before ``intersection_area``). boxes: (n, 4) their bounding boxes."""
+    lo = np.minimum(boxes[:, :2], p.verts.min(axis=0))
+    hi = np.maximum(boxes[:, 2:], p.verts.max(axis=0))
+    tol = MIN_AREA / np.maximum(np.hypot(*(hi - lo).T), 1e-300)
+    nv = np.array([len(o.verts) for o in others])
+    starts = np.concatenate([[0], np.cumsum(nv)[:-1]])
+    verts = np.vstack([o.verts for o in others])
+    # an edge of p with every vertex of the other on its far side
+    s = np.minimum.reduceat(verts @ p.A.T - p.b, starts, axis=0)  # (n, k)
+    sep = s.max(axis=1) >= -tol
+    # an edge of the other with every vertex of p on its far side
+    rows = np.vstack([o.A for o in others])
+    rhs = np.concatenate([o.b for o in others])
+    t = (rows @ p.verts.T - rhs[:, None]).min(axis=1)
+    return np.asarray(sep | (np.maximum.reduceat(t, starts) >= -tol))
 
 
 def _relabel(verts: Array, lab: IntArray, parent: Region) -> IntArray:

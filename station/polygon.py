@@ -10,6 +10,8 @@ vertex i + 1 (mod k). Half-planes are rows ``a . x <= b``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -46,38 +48,48 @@ def clip(verts: Array, labels: IntArray, a: Array, b: float, label: int) -> tupl
     """Clip a convex polygon by one half-plane ``a . x <= b`` (Sutherland-Hodgman).
 
     ``labels[i]`` names the constraint that generated edge i; the new edge gets ``label``.
-    Returns an empty (0, 2) polygon when nothing is left.
+    Returns an empty (0, 2) polygon when nothing is left. Plain Python floats: polygons here
+    have a handful of vertices, where numpy's per-call cost exceeds the arithmetic.
     """
-    s = verts @ a - b
-    inside = s <= CLIP_TOL
-    if inside.all():
+    a0, a1, bb = float(a[0]), float(a[1]), float(b)
+    vl = verts.tolist()
+    s = [a0 * x + a1 * y - bb for x, y in vl]
+    if max(s) <= CLIP_TOL:
         return verts, labels
-    if not inside.any():
+    if min(s) > CLIP_TOL:
         return np.empty((0, 2)), np.empty(0, dtype=np.int64)
-    out_v: list[Array] = []
+    ll = labels.tolist()
+    out_v: list[list[float]] = []
     out_l: list[int] = []
-    k = len(verts)
+    k = len(vl)
     for i in range(k):
-        j = (i + 1) % k
-        if inside[i]:
-            out_v.append(verts[i])
-            out_l.append(int(labels[i]))
-            if not inside[j]:
-                t = s[i] / (s[i] - s[j])
-                out_v.append(verts[i] + t * (verts[j] - verts[i]))
+        j = i + 1 if i + 1 < k else 0
+        si, sj = s[i], s[j]
+        if si <= CLIP_TOL:
+            out_v.append(vl[i])
+            out_l.append(ll[i])
+            if sj > CLIP_TOL:
+                t = si / (si - sj)
+                (xi, yi), (xj, yj) = vl[i], vl[j]
+                out_v.append([xi + t * (xj - xi), yi + t * (yj - yi)])
                 out_l.append(label)
-        elif inside[j]:
-            t = s[i] / (s[i] - s[j])
-            out_v.append(verts[i] + t * (verts[j] - verts[i]))
-            out_l.append(int(labels[i]))
-    v = np.array(out_v)
-    lab = np.array(out_l, dtype=np.int64)
+        elif sj <= CLIP_TOL:
+            t = si / (si - sj)
+            (xi, yi), (xj, yj) = vl[i], vl[j]
+            out_v.append([xi + t * (xj - xi), yi + t * (yj - yi)])
+            out_l.append(ll[i])
     # Drop vertices that coincide (a cut through a vertex) so that every edge has length.
-    d = np.hypot(*(np.roll(v, -1, axis=0) - v).T)
-    keep = d > 1e-13
-    if keep.sum() < 3:
+    n = len(out_v)
+    keep_v: list[list[float]] = []
+    keep_l: list[int] = []
+    for i in range(n):
+        (x0, y0), (x1, y1) = out_v[i], out_v[i + 1 if i + 1 < n else 0]
+        if math.hypot(x1 - x0, y1 - y0) > 1e-13:
+            keep_v.append(out_v[i])
+            keep_l.append(out_l[i])
+    if len(keep_v) < 3:
         return np.empty((0, 2)), np.empty(0, dtype=np.int64)
-    return v[keep], lab[keep]
+    return np.array(keep_v), np.array(keep_l, dtype=np.int64)
 
 
 def intersect_halfplanes(
@@ -155,12 +167,16 @@ def area(verts: Array) -> float:
     if len(verts) < 3:
         return 0.0
     x, y = verts[:, 0], verts[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    # shoelace over consecutive pairs plus the closing one (np.roll costs more than this)
+    inner = float(np.dot(x[:-1], y[1:]) - np.dot(y[:-1], x[1:]))
+    return 0.5 * (inner + float(x[-1] * y[0] - y[-1] * x[0]))
 
 
 def edge_halfplanes(verts: Array) -> tuple[Array, Array]:
     """The half-planes (unit normals) of a counter-clockwise polygon's edges: (k, 2), (k,)."""
-    d = np.roll(verts, -1, axis=0) - verts
+    d = np.empty_like(verts)
+    d[:-1] = verts[1:] - verts[:-1]
+    d[-1] = verts[0] - verts[-1]
     n = np.column_stack([d[:, 1], -d[:, 0]])
     n /= np.hypot(n[:, 0], n[:, 1])[:, None]
     return n, np.einsum("ij,ij->i", n, verts)

@@ -9,8 +9,11 @@ Problems: the paper's three axes at Np = 100; horizons 1..100; sampling times 0.
 the station's own tracking laws (the default tracking box of ``station track``, Np = 30).
 
 Synthesis of one problem is stopped after ``--max-synth-s`` seconds (reported as a timeout),
-so that a slow problem cannot hold the run. Timings are best-of-repeat wall clock on a shared
-machine: noisy, compare within one run.
+so that a slow problem cannot hold the run. Synthesis is timed once, as wall clock (synth_s)
+and as this process's CPU time (synth_cpu_s, less sensitive to other load); evaluations are
+best-of-repeat wall clock. On a shared machine figures are noisy: compare within one run.
+Multithreaded BLAS on a busy machine slows the larger matrix products many times over, so
+the figures in the README were taken with ``OPENBLAS_NUM_THREADS=1``.
 
 Usage: python bench/bench_core.py [--quick] [--json] [--max-synth-s 300] [--only NAME ...]
 """
@@ -115,7 +118,7 @@ def run(name: str, p: AxisProblem, max_synth_s: float, n_batch: int) -> dict:
     row: dict = {"problem": name, "horizon": p.horizon, "ts_s": p.ts_s}
     signal.signal(signal.SIGALRM, _alarm)
     signal.setitimer(signal.ITIMER_REAL, max_synth_s)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         law = synthesize(p)  # fresh problem: terminal set, feasible set and QP built in here
     except _Timeout:
@@ -124,6 +127,8 @@ def run(name: str, p: AxisProblem, max_synth_s: float, n_batch: int) -> dict:
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0.0)
     row["synth_s"] = time.perf_counter() - t0
+    # CPU time of this process: less sensitive than wall time to other load on the machine
+    row["synth_cpu_s"] = time.process_time() - c0
     # critical regions of the mpQP; stored regions after merging (laws that merge)
     row["regions"] = int(getattr(law, "n_critical", 0) or law.n_regions)
     row["stored_regions"] = law.n_regions
@@ -156,6 +161,7 @@ COLS = [
     ("regions", "{:>7}", 7),
     ("stored_regions", "{:>6}", 6),
     ("synth_s", "{:>8.3f}", 8),
+    ("synth_cpu_s", "{:>8.3f}", 8),
     ("bytes", "{:>9}", 9),
     ("bytes_per_region", "{:>7.0f}", 7),
     ("law_1_us", "{:>7.2f}", 7),
@@ -164,7 +170,7 @@ COLS = [
     ("qp_3000_us_per_state", "{:>8.2f}", 8),
     ("max_abs_diff", "{:>9.2e}", 9),
 ]
-HEAD = ["problem", "regions", "stored", "synth_s", "bytes", "B/reg", "law1_us", "qp1_us",
+HEAD = ["problem", "regions", "stored", "synth_s", "cpu_s", "bytes", "B/reg", "law1_us", "qp1_us",
         "law3k_us", "qp3k_us", "max_diff"]  # fmt: skip
 
 

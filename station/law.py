@@ -97,7 +97,7 @@ def distinct_gains(gains: Array) -> tuple[Array, npt.NDArray[np.int64]]:
 
 def merge_regions(
     polygons: Sequence[Array], gain_index: Sequence[int], neighbours: Sequence[set[int]]
-) -> tuple[list[Array], list[int]]:
+) -> tuple[list[Array], list[int], list[set[int]]]:
     """Greedy merging of adjacent regions with the same law whose union is convex.
 
     Parameters
@@ -107,10 +107,17 @@ def merge_regions(
 
     Returns
     -------
-    merged polygons and the law index of each. The union of the merged polygons is the union
-    of the input ones, and every point keeps its law (merges only join regions of one law).
+    merged polygons, the law index of each, and their adjacency. The union of the merged
+    polygons is the union of the input ones, and every point keeps its law (merges only join
+    regions of one law).
+
+    Two convex polygons on either side of a shared edge have a convex union exactly when
+    each lies inside every edge of the other except the shared one (their union is then the
+    intersection of those half-planes); that test is a few products, and the hull is built
+    only for the pairs that pass (and checked: its area must be the sum of the two).
     """
     polys = [np.asarray(p, dtype=float) for p in polygons]
+    planes = [edge_halfplanes(p) for p in polys]
     alive = [True] * len(polys)
     areas = [area(p) for p in polys]
     nb = [set(s) for s in neighbours]
@@ -122,6 +129,10 @@ def merge_regions(
         for j in sorted(nb[i]):
             if j == i or not alive[j] or gain_index[j] != gain_index[i]:
                 continue
+            if not (
+                _inside_but_one(polys[j], *planes[i]) and _inside_but_one(polys[i], *planes[j])
+            ):
+                continue
             hull = convex_hull(np.vstack([polys[i], polys[j]]))
             if len(hull) < 3:
                 continue
@@ -132,7 +143,7 @@ def merge_regions(
             edge = np.hypot(*(np.roll(hull, -1, axis=0) - hull).T)
             if edge.min() < MIN_EDGE:
                 continue
-            polys[i], areas[i] = hull, a_hull
+            polys[i], areas[i], planes[i] = hull, a_hull, edge_halfplanes(hull)
             alive[j] = False
             nb[i] |= nb[j]
             nb[i].discard(i)
@@ -144,7 +155,18 @@ def merge_regions(
             queue.append(i)
             break
     keep = [i for i in range(len(polys)) if alive[i]]
-    return [polys[i] for i in keep], [int(gain_index[i]) for i in keep]
+    new_index = {old: new for new, old in enumerate(keep)}
+    adj = [{new_index[k] for k in nb[i]} for i in keep]
+    return [polys[i] for i in keep], [int(gain_index[i]) for i in keep], adj
+
+
+def _inside_but_one(q: Array, a: Array, b: Array) -> bool:
+    """q (n, 2) lies inside every half-plane a x <= b but at most one, which it lies beyond."""
+    s = q @ a.T - b  # (n, k)
+    out = s.max(axis=0) > MIN_EDGE
+    if not out.any():
+        return True
+    return bool(out.sum() == 1 and s[:, out].min() >= -MIN_EDGE)
 
 
 @dataclass(frozen=True, eq=False)
@@ -217,18 +239,16 @@ class ExplicitLaw:
         polys = [np.asarray(p, dtype=float) for p in polygons]
         hsp = [(np.asarray(a, dtype=float), np.asarray(b, dtype=float)) for a, b in halfspaces]
         law_of = [int(g) for g in gidx]
+        polys_index = {id(p): k for k, p in enumerate(polys)}
         if merge:
-            merged, law_of_m = merge_regions(polys, law_of, neighbours)
+            merged, law_of_m, adj = merge_regions(polys, law_of, neighbours)
             if len(merged) < len(polys):
-                from station.mpqp import Region, link_neighbours
-
-                hsp = [edge_halfplanes(p) for p in merged]
-                polys, law_of = merged, law_of_m
-                regs = [Region((), p, a, b, np.zeros(len(b), dtype=np.int64),
-                               np.zeros((1, 2)), np.zeros(1))
-                        for p, (a, b) in zip(polys, hsp, strict=True)]  # fmt: skip
-                link_neighbours(regs)
-                neighbours = [r.neighbours for r in regs]
+                # merged polygons get the lines through their vertices: their edges are
+                # long (no edge shorter than MIN_EDGE), so the normals are accurate
+                kept = {id(p) for p in polys}
+                hsp = [hsp[polys_index[id(p)]] if id(p) in kept else edge_halfplanes(p)
+                       for p in merged]  # fmt: skip
+                polys, law_of, neighbours = merged, law_of_m, adj
         n_reg = len(polys)
         hs_ptr = np.zeros(n_reg + 1, dtype=np.int32)
         hs_ptr[1:] = np.cumsum([len(b) for _, b in hsp])

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import cho_factor, cho_solve
 from scipy.optimize import nnls
 
 from station.errors import SynthesisError
@@ -99,6 +99,7 @@ class _Data:
         self.HinvGt = cho_solve(h_chol, qp.G.T)
         self.M = qp.G @ self.HinvGt
         self.T = qp.G @ self.HinvF
+        self.ST = self.T + qp.S
         self.m = len(qp.w)
         self.online = ParametricQP(qp)
         self.lo = box_lo - 0.01 * (box_hi - box_lo)
@@ -108,18 +109,19 @@ class _Data:
         """The critical region of an active set, or None (LICQ fails, empty or flat)."""
         qp, m = self.qp, self.m
         w_idx = np.array(active, dtype=np.int64)
-        st = self.T + qp.S
+        st = self.ST
         if len(w_idx):
             mww = self.M[np.ix_(w_idx, w_idx)]
+            # numpy's Cholesky and solve: scipy's wrappers cost more than these tiny systems
             try:
-                chol = cho_factor(mww)
-            except LinAlgError:
+                chol = np.linalg.cholesky(mww)
+            except np.linalg.LinAlgError:
                 return None
-            d = np.abs(np.diag(chol[0]))
+            d = np.abs(np.diag(chol))
             if d.min() < LICQ_TOL * d.max():
                 return None
             rhs = np.column_stack([qp.w[w_idx], st[w_idx]])
-            lam = -cho_solve(chol, rhs)  # lambda(xi) = lam[:, 1:] xi + lam[:, 0]
+            lam = -np.linalg.solve(mww, rhs)  # lambda(xi) = lam[:, 1:] xi + lam[:, 0]
             mw = self.M[:, w_idx]
             sl_lin = -st - mw @ lam[:, 1:]
             sl_c = -qp.w - mw @ lam[:, 0]
@@ -129,7 +131,9 @@ class _Data:
             lam = np.empty((0, 3))
             sl_lin, sl_c = -st, -qp.w.copy()
             zF, zf = -self.HinvF, np.zeros(qp.H.shape[0])
-        inactive = np.setdiff1d(np.arange(m), w_idx)
+        mask = np.ones(m, dtype=bool)
+        mask[w_idx] = False
+        inactive = np.flatnonzero(mask)
         rows = np.vstack([sl_lin[inactive], -lam[:, 1:], qp.D])
         rhs = np.concatenate([-sl_c[inactive], lam[:, 0], qp.d])
         labels = np.concatenate([inactive, m + w_idx, 2 * m + np.arange(len(qp.d))])
@@ -225,18 +229,29 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     bbox = np.empty((1 << 16, 4))
     stats = {"qp": 0, "fast": 0, "overlaps": 0}
 
+    # A spatial hash over the state box: each bucket lists the regions whose bounding box
+    # meets it, so locating a point checks a few regions, not every region found so far.
+    n_hash = 64
+    h_lo = data.lo
+    h_cell = (data.hi - data.lo) / n_hash
+    buckets: dict[tuple[int, int], list[int]] = {}
+
+    def bucket(p0: float, p1: float) -> tuple[int, int]:
+        i = min(max(int((p0 - h_lo[0]) / h_cell[0]), 0), n_hash - 1)
+        j = min(max(int((p1 - h_lo[1]) / h_cell[1]), 0), n_hash - 1)
+        return i, j
+
     def locate(p: Array) -> int:
-        bb = bbox[: len(regions)]
-        hit = np.flatnonzero(
-            (bb[:, 0] <= p[0] + INSIDE_TOL)
-            & (bb[:, 1] <= p[1] + INSIDE_TOL)
-            & (bb[:, 2] >= p[0] - INSIDE_TOL)
-            & (bb[:, 3] >= p[1] - INSIDE_TOL)
-        )
-        for j in hit:
+        p0, p1 = float(p[0]), float(p[1])
+        for j in buckets.get(bucket(p0, p1), ()):
+            b = bbox[j]
+            if not (b[0] - INSIDE_TOL <= p0 <= b[2] + INSIDE_TOL):
+                continue
+            if not (b[1] - INSIDE_TOL <= p1 <= b[3] + INSIDE_TOL):
+                continue
             r = regions[j]
-            if np.all(r.A @ p <= r.b + INSIDE_TOL):
-                return int(j)
+            if (r.A @ p <= r.b + INSIDE_TOL).all():
+                return j
         return -1
 
     def add(reg: Region) -> int:
@@ -273,12 +288,19 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             regions.append(pc)
             bbox[j, :2] = pc.verts.min(axis=0)
             bbox[j, 2:] = pc.verts.max(axis=0)
+            (i0, j0), (i1, j1) = (
+                bucket(*(bbox[j, :2] - INSIDE_TOL)),
+                bucket(*(bbox[j, 2:] + INSIDE_TOL)),
+            )
+            for bi in range(i0, i1 + 1):
+                for bj in range(j0, j1 + 1):
+                    buckets.setdefault((bi, bj), []).append(j)
             for e in range(len(pc.b)):
                 queue.append((j, e))
         return first
 
     def inside_feasible(p: Array) -> bool:
-        return bool(np.all(fa @ p <= fb - 1e-12))
+        return bool((fa @ p <= fb - 1e-12).all())
 
     queue: deque[tuple[int, int]] = deque()
 

@@ -43,8 +43,9 @@ Index = npt.NDArray[np.signedinteger[Any]]
 FORMAT_VERSION = 2
 #: a state within this distance of a region (m, m/s) belongs to it: regions are closed sets
 LOCATE_TOL = 1e-9
-#: grid cells per stored region: the grid is about 2 bytes per cell, so ~32 bytes per region
-CELLS_PER_REGION = 16
+#: grid cells per stored region: about 2 bytes per cell, so ~48 bytes per region (16 cells:
+#: 0.37 us per state in a batch of 3,000, 32 cells: 0.27 us, on the paper x law at Np = 100)
+CELLS_PER_REGION = 24
 #: two first-input laws [F0, F1, mu] are the same law when they differ by less than this
 #: (relative to 1 + |value|): laws of different active sets that are equal in exact
 #: arithmetic differ by rounding, ~1e-13; a difference of 1e-10 moves u by < 1e-9 m/s^2 in
@@ -204,7 +205,9 @@ class ExplicitLaw:
     amb_ptr: IntArray
     amb_idx: Index
     n_critical: int = 0
+    # runtime caches, built on first use: Python lists for evaluate_one, padded rows for batches
     _py: list = field(default_factory=list, repr=False, compare=False)
+    _pad: list = field(default_factory=list, repr=False, compare=False)
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -228,7 +231,7 @@ class ExplicitLaw:
         polygons : L arrays (k, 2) counter-clockwise vertices.
         halfspaces : L pairs (A (k, 2), b (k,)), unit normals.  gains : (L, 3).
         neighbours : L sets of adjacent region indices.
-        box_lo, box_hi : (2,) the state box the grid covers.
+        box_lo, box_hi : (2,) the state box (the grid covers its part that holds regions).
         merge : merge adjacent regions of the same law whose union is convex.
         cells_per_region : grid cells per stored region (the location's byte budget).
         """
@@ -259,7 +262,10 @@ class ExplicitLaw:
         adj_ptr = np.zeros(n_reg + 1, dtype=np.int32)
         adj_ptr[1:] = np.cumsum([len(s) for s in neighbours])
         adj_idx = np.array([j for s in neighbours for j in sorted(s)], dtype=np.int32)
-        lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
+        # The grid spans the regions' bounding box inside the state box (the feasible set
+        # can be a small part of the box): every cell is then worth its two bytes.
+        lo = np.maximum(np.asarray(box_lo, float), verts.min(axis=0))
+        hi = np.minimum(np.asarray(box_hi, float), verts.max(axis=0))
         span = hi - lo
         n_cells = max(64, cells_per_region * n_reg)
         nx = max(4, round(np.sqrt(n_cells * span[0] / span[1])))
@@ -298,9 +304,11 @@ class ExplicitLaw:
     def locate(self, states: npt.ArrayLike) -> IntArray:
         """Region index of each state, -1 outside the feasible set. states: (n, 2) -> (n,)."""
         x = np.atleast_2d(np.asarray(states, dtype=float))
-        reg = _locate_multi(self.hs, self.hs_ptr, self.grid_lo[None], self.grid_cell[None],
-                            self.grid_shape[None].astype(np.int64), 0, self.cell_code,
-                            self.amb_ptr, self.amb_idx, x)  # fmt: skip
+        if len(self._pad) == 0:
+            self._pad.append(_padded(self.hs, self.hs_ptr))
+        reg = _locate_multi(self.hs, self.hs_ptr, self._pad[0], self.grid_lo[None],
+                            self.grid_cell[None], self.grid_shape[None].astype(np.int64), 0,
+                            self.cell_code, self.amb_ptr, self.amb_idx, x)  # fmt: skip
         return reg.astype(np.int32)
 
     def evaluate(self, states: npt.ArrayLike) -> tuple[Array, IntArray]:
@@ -468,6 +476,7 @@ class LawSet:
         self.code = np.concatenate(code_parts)
         self.amb_ptr = np.concatenate([*aptr_parts, [amb_row_off]])
         self.amb_idx = np.concatenate(aidx_parts)
+        self.pad = _padded(self.hs, self.hs_ptr)
         self.lo = np.array([law.grid_lo for law in self.laws])
         self.cell = np.array([law.grid_cell for law in self.laws])
         self.shape = np.array([law.grid_shape for law in self.laws], dtype=np.int64)
@@ -486,7 +495,7 @@ class LawSet:
             self._n = n
         lo, cell, shape, off, roff = self._rep
         flat = x.reshape(-1, 2)
-        reg = _locate_multi(self.hs, self.hs_ptr, lo, cell, shape, off, self.code,
+        reg = _locate_multi(self.hs, self.hs_ptr, self.pad, lo, cell, shape, off, self.code,
                             self.amb_ptr, self.amb_idx, flat)  # fmt: skip
         g = self.gain[np.maximum(reg, 0)]
         u = g[:, 0] * flat[:, 0] + g[:, 1] * flat[:, 1] + g[:, 2]
@@ -514,25 +523,51 @@ def _ranges(start: npt.NDArray, count: npt.NDArray) -> npt.NDArray:
     return np.arange(total) - np.repeat(begins - start, count)
 
 
-def _locate_multi(hs, hs_ptr, lo, cell, shape, off, code, amb_ptr, amb_idx, x):  # type: ignore[no-untyped-def]
+#: rows per region in the padded copy that batch location uses (regions with more rows,
+#: a few large or merged ones, are checked from the ragged rows)
+PAD_ROWS = 8
+
+
+def _padded(hs: Array, hs_ptr: npt.NDArray) -> tuple[Array, npt.NDArray[np.bool_]]:
+    """A runtime copy of the rows padded to PAD_ROWS per region (L, PAD_ROWS, 3), padding rows
+    0 <= 1, and which regions have more rows than that (L,). Built once per law, not stored."""
+    n_reg = len(hs_ptr) - 1
+    counts = np.diff(hs_ptr).astype(np.int64)
+    big = counts > PAD_ROWS
+    pad = np.zeros((n_reg, PAD_ROWS, 3))
+    pad[:, :, 2] = 1.0
+    small = np.flatnonzero(~big)
+    reg = np.repeat(small, counts[small])
+    col = _ranges(np.zeros(len(small), dtype=np.int64), counts[small])
+    pad[reg, col] = hs[_ranges(hs_ptr[small].astype(np.int64), counts[small])]
+    return pad, big
+
+
+def _locate_multi(hs, hs_ptr, pad, lo, cell, shape, off, code, amb_ptr, amb_idx, x):  # type: ignore[no-untyped-def]
     """Region (global index) of each state (n, 2), -1 for none. ``lo, cell, shape, off`` are
-    per state (or broadcast) grid parameters; ``code`` the concatenated cell codes."""
+    per state (or broadcast) grid parameters; ``code`` the concatenated cell codes; ``pad``
+    the padded rows of ``_padded``."""
     flat, inside = _cell_of(x, lo, cell, shape)
     c = np.where(inside, code[flat + off], -1).astype(np.int64)
     ambig = np.flatnonzero(c <= -2)
     if len(ambig):
+        pad_hs, big = pad
         cid = -c[ambig] - 2
-        a0, a1 = amb_ptr[cid], amb_ptr[cid + 1]
-        n_c = (a1 - a0).astype(np.int64)
+        a0 = amb_ptr[cid].astype(np.int64)
+        n_c = amb_ptr[cid + 1].astype(np.int64) - a0
         pair_state = np.repeat(np.arange(len(ambig)), n_c)
-        pair_reg = amb_idx[_ranges(a0.astype(np.int64), n_c)].astype(np.int64)
-        r0 = hs_ptr[pair_reg].astype(np.int64)
-        n_r = hs_ptr[pair_reg + 1].astype(np.int64) - r0
-        rows = hs[_ranges(r0, n_r)]
-        xs = x[ambig][np.repeat(pair_state, n_r)]
-        viol = rows[:, 0] * xs[:, 0] + rows[:, 1] * xs[:, 1] - rows[:, 2]
-        starts = np.concatenate([[0], np.cumsum(n_r)[:-1]])
-        worst = np.maximum.reduceat(viol, starts) if len(viol) else np.empty(0)
+        pair_reg = amb_idx[_ranges(a0, n_c)].astype(np.int64)
+        xp = x[ambig][pair_state]  # (pairs, 2)
+        h = pad_hs[pair_reg]  # (pairs, PAD_ROWS, 3)
+        worst = (h[:, :, 0] * xp[:, :1] + h[:, :, 1] * xp[:, 1:] - h[:, :, 2]).max(axis=1)
+        many = np.flatnonzero(big[pair_reg])
+        if len(many):
+            r0 = hs_ptr[pair_reg[many]].astype(np.int64)
+            n_r = hs_ptr[pair_reg[many] + 1].astype(np.int64) - r0
+            rows = hs[_ranges(r0, n_r)]
+            xs = np.repeat(xp[many], n_r, axis=0)
+            viol = rows[:, 0] * xs[:, 0] + rows[:, 1] * xs[:, 1] - rows[:, 2]
+            worst[many] = np.maximum.reduceat(viol, np.cumsum(n_r) - n_r)
         hit = np.flatnonzero(worst <= LOCATE_TOL)
         # the first candidate of each state that holds it (pairs are grouped by state)
         st, first = np.unique(pair_state[hit], return_index=True)

@@ -331,7 +331,8 @@ class ExplicitLaw:
                     np.array([r for _, r in pairs], dtype=np.int32).reshape(len(x)))  # fmt: skip
         reg = self.locate(x)
         g = self.gain[self.gain_idx[np.maximum(reg, 0)]]
-        u = g[:, 0] * x[:, 0] + g[:, 1] * x[:, 1] + g[:, 2]
+        with np.errstate(invalid="ignore"):  # a non-finite state: u is set to NaN below
+            u = g[:, 0] * x[:, 0] + g[:, 1] * x[:, 1] + g[:, 2]
         u[reg < 0] = np.nan
         return u, reg
 
@@ -498,7 +499,8 @@ class LawSet:
         reg = _locate_multi(self.hs, self.hs_ptr, self.pad, lo, cell, shape, off, self.code,
                             self.amb_ptr, self.amb_idx, flat)  # fmt: skip
         g = self.gain[np.maximum(reg, 0)]
-        u = g[:, 0] * flat[:, 0] + g[:, 1] * flat[:, 1] + g[:, 2]
+        with np.errstate(invalid="ignore"):  # a non-finite state: u is set to NaN below
+            u = g[:, 0] * flat[:, 0] + g[:, 1] * flat[:, 1] + g[:, 2]
         u[reg < 0] = np.nan
         local = np.where(reg >= 0, reg - roff, -1)
         return u.reshape(n_laws, n), local.reshape(n_laws, n)
@@ -507,7 +509,10 @@ class LawSet:
 def _cell_of(
     x: Array, lo: Array, cell: Array, shape: npt.NDArray
 ) -> tuple[npt.NDArray, npt.NDArray]:
-    ij = np.floor((x - lo) / cell).astype(np.int64)
+    f = (x - lo) / cell
+    # NaN and inf states are outside (and must not reach the integer cast)
+    f = np.where(np.isfinite(f), f, -1.0)
+    ij = np.floor(f).astype(np.int64)
     # a state on the far edge of the box belongs to the last cell
     on_edge = (ij == shape) & (x <= lo + cell * shape + LOCATE_TOL)
     ij = np.where(on_edge, ij - 1, ij)

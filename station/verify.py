@@ -146,9 +146,28 @@ def _continuity_gap(law: ExplicitLaw, polys: list[np.ndarray]) -> float:
         v = verts[k : k + 256]
         viol = v @ law.hs[:, :2].T - law.hs[:, 2]
         # (V, L): does region l hold vertex v (closed, tolerance above the clipping error)
-        holds = np.maximum.reduceat(viol, starts, axis=1) <= 1e-8
+        out = np.maximum.reduceat(viol, starts, axis=1)
+        holds = out <= 1e-8
         vals = v @ gain[:, :2].T + gain[:, 2]  # (V, L)
-        hi = np.where(holds, vals, -np.inf).max(axis=1)
-        lo = np.where(holds, vals, np.inf).min(axis=1)
+        # A region that holds v only within the tolerance is compared at its nearest point:
+        # its law there differs from its value at v by at most |F| * distance. In an acute
+        # corner that distance is far more than the row's 1e-8 (seen: 8e-7 at ts 0.02 s,
+        # |F| = 25, a 2e-5 false jump), so it is the distance to the polygon.
+        dist = np.maximum(out, 0.0)
+        for iv, il in zip(*np.nonzero(holds & (out > 1e-12)), strict=True):
+            dist[iv, il] = _distance_to_polygon(v[iv], polys[il])
+        slack = np.hypot(gain[:, 0], gain[:, 1]) * dist
+        hi = np.where(holds, vals - slack, -np.inf).max(axis=1)
+        lo = np.where(holds, vals + slack, np.inf).min(axis=1)
         gap = max(gap, float(np.max(hi - lo)))
     return gap
+
+
+def _distance_to_polygon(p: np.ndarray, verts: np.ndarray) -> float:
+    """Distance from p (2,) to the boundary of a polygon (k, 2) (p is outside or on it)."""
+    a, b = verts, np.roll(verts, -1, axis=0)
+    d = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300),
+                0.0, 1.0)  # fmt: skip
+    near = a + t[:, None] * d
+    return float(np.min(np.hypot(*(near - p).T)))

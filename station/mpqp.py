@@ -364,10 +364,15 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
         holes = uncovered_points(regions, fa, fb, m)
         if not holes:
             break
+        before = len(regions)
         for p in holes:
             if locate(p) < 0:
                 repairs += 1
                 explore_from(p)
+        if len(regions) == before:
+            # every gap point already lies in a region (a facet met by a sliver's neighbour
+            # within the location tolerance): another pass would find the same gaps
+            break
     link_neighbours(regions)
     return MPQPSolution(regions, stats["qp"], stats["fast"], repairs, stats["overlaps"])
 

@@ -489,6 +489,14 @@ class LawSet:
         """states (n_laws, n, 2) -> u (n_laws, n) (NaN outside), region (n_laws, n) (-1 outside)."""
         x = np.asarray(states, dtype=float)
         n_laws, n = x.shape[:2]
+        if n <= SCALAR_BATCH:
+            # a few drones: each law's plain-Python path (no numpy call per state)
+            u1 = np.empty((n_laws, n))
+            r1 = np.empty((n_laws, n), dtype=np.int64)
+            for i, law in enumerate(self.laws):
+                for k, (p, dp) in enumerate(x[i].tolist()):
+                    u1[i, k], r1[i, k] = law.evaluate_one(p, dp)
+            return u1, r1
         if self._n != n:
             self._rep = (np.repeat(self.lo, n, axis=0), np.repeat(self.cell, n, axis=0),
                          np.repeat(self.shape, n, axis=0), np.repeat(self.cell_off, n),

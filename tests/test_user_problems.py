@@ -151,3 +151,16 @@ def test_convex_hull_and_minkowski_segment_match_qhull():
         ms = minkowski_segment(hull, d0, d1)
         both = np.vstack([ref + d0, ref + d1])
         assert area(ms) == pytest.approx(area(both[ConvexHull(both).vertices]), rel=1e-12)
+
+
+def test_law_set_of_a_few_drones_takes_the_scalar_path_with_the_same_answer():
+    from station.control import LawSet
+
+    laws = [synthesize(AxisProblem.paper(a, 10)) for a in "xyz"]
+    ls = LawSet(laws)
+    x = np.random.default_rng(8).uniform(-1.6, 1.6, size=(3, 40, 2))
+    u_big, r_big = ls.evaluate(x)  # vectorized
+    for k in range(0, 40, 4):
+        u, r = ls.evaluate(x[:, k : k + 4])  # 4 drones: evaluate_one per law
+        np.testing.assert_array_equal(r, r_big[:, k : k + 4])
+        np.testing.assert_allclose(u, u_big[:, k : k + 4], rtol=0, atol=1e-13, equal_nan=True)

@@ -40,7 +40,7 @@ IntArray = npt.NDArray[np.int32]
 #: region indices of the location grid: int16 below 32k regions, else int32
 Index = npt.NDArray[np.signedinteger[Any]]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: a state within this distance of a region (m, m/s) belongs to it: regions are closed sets
 LOCATE_TOL = 1e-9
 #: grid cells per stored region: about 2 bytes per cell, so ~48 bytes per region (16 cells:
@@ -177,8 +177,10 @@ class ExplicitLaw:
     Attributes
     ----------
     key : the hash of the problem it solves.  problem : its parameters (JSON-ready dict).
-    hs, hs_ptr : half-planes [a0, a1, b] (a0 p + a1 dp <= b) of all regions (sum k, 3);
-        region l has rows hs_ptr[l]:hs_ptr[l+1].
+    edges, hs_ptr : half-planes of all regions as [angle (rad), offset] (sum k, 2): the row
+        cos(angle) p + sin(angle) dp <= offset (a unit normal in one float: 16 bytes a row,
+        not 24; ``hs`` gives the rows [a0, a1, b], rebuilt once per law). Region l has rows
+        hs_ptr[l]:hs_ptr[l+1].
     gain : (G, 3) the distinct laws [F0, F1, mu].  gain_idx : (L,) the law of each region.
     verts, vert_ptr : polygon vertices (sum k, 2), region l has verts[vert_ptr[l]:vert_ptr[l+1]].
     adj_ptr, adj_idx : region adjacency in compressed rows.
@@ -190,7 +192,7 @@ class ExplicitLaw:
 
     key: str
     problem: dict
-    hs: Array
+    edges: Array
     hs_ptr: IntArray
     gain: Array
     gain_idx: Index
@@ -208,6 +210,7 @@ class ExplicitLaw:
     # runtime caches, built on first use: Python lists for evaluate_one, padded rows for batches
     _py: list = field(default_factory=list, repr=False, compare=False)
     _pad: list = field(default_factory=list, repr=False, compare=False)
+    _hs: list = field(default_factory=list, repr=False, compare=False)
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -255,7 +258,13 @@ class ExplicitLaw:
         n_reg = len(polys)
         hs_ptr = np.zeros(n_reg + 1, dtype=np.int32)
         hs_ptr[1:] = np.cumsum([len(b) for _, b in hsp])
-        hs = np.vstack([np.column_stack([a, b]) for a, b in hsp])
+        # unit normals stored as angles; the grid is built from the rows as they are rebuilt
+        # (the normal moves by ~1e-16, the boundary by ~1e-16 m, far inside LOCATE_TOL)
+        rows = np.vstack([np.column_stack([a, b]) for a, b in hsp])
+        edges = np.column_stack([np.arctan2(rows[:, 1], rows[:, 0]), rows[:, 2]])
+        hs = _rows_of(edges)
+        hsp = [(hs[hs_ptr[k] : hs_ptr[k + 1], :2], hs[hs_ptr[k] : hs_ptr[k + 1], 2])
+               for k in range(n_reg)]  # fmt: skip
         vert_ptr = np.zeros(n_reg + 1, dtype=np.int32)
         vert_ptr[1:] = np.cumsum([len(p) for p in polys])
         verts = np.vstack(polys)
@@ -267,7 +276,7 @@ class ExplicitLaw:
         lo = np.maximum(np.asarray(box_lo, float), verts.min(axis=0))
         hi = np.minimum(np.asarray(box_hi, float), verts.max(axis=0))
         span = hi - lo
-        n_cells = max(64, cells_per_region * n_reg)
+        n_cells = max(16, cells_per_region * n_reg)
         nx = max(4, round(np.sqrt(n_cells * span[0] / span[1])))
         ny = max(4, round(n_cells / nx))
         shape = np.array([nx, ny], dtype=np.int32)
@@ -275,7 +284,7 @@ class ExplicitLaw:
         code, amb_ptr, amb_idx = _build_grid(polys, hsp, lo, cell, shape)
         itype = np.int16 if len(unique) < 2**15 else np.int32
         return cls(
-            key, problem, hs, hs_ptr, unique, np.asarray(law_of, dtype=itype), verts, vert_ptr,
+            key, problem, edges, hs_ptr, unique, np.asarray(law_of, dtype=itype), verts, vert_ptr,
             adj_ptr, adj_idx, lo, cell, shape, code, amb_ptr, amb_idx, n_crit,
         )  # fmt: skip
 
@@ -284,6 +293,13 @@ class ExplicitLaw:
     def n_regions(self) -> int:
         """Stored regions (after merging; ``n_critical`` counts the mpQP's regions)."""
         return int(len(self.hs_ptr) - 1)
+
+    @property
+    def hs(self) -> Array:
+        """(sum k, 3) the rows [a0, a1, b] of all regions (built once from ``edges``)."""
+        if not self._hs:
+            self._hs.append(_rows_of(self.edges))
+        return cast(Array, self._hs[0])
 
     @property
     def region_gain(self) -> Array:
@@ -297,7 +313,7 @@ class ExplicitLaw:
         (The polygons' vertices and the adjacency serve plots and certificates, not
         evaluation, and are left out as before.)
         """
-        arrays = (self.hs, self.hs_ptr, self.gain, self.gain_idx, self.grid_lo, self.grid_cell,
+        arrays = (self.edges, self.hs_ptr, self.gain, self.gain_idx, self.grid_lo, self.grid_cell,
                   self.grid_shape, self.cell_code, self.amb_ptr, self.amb_idx)  # fmt: skip
         return int(sum(a.nbytes for a in arrays))
 
@@ -398,7 +414,7 @@ class ExplicitLaw:
         for the same key (an algorithm change) is told apart.
         """
         h = hashlib.sha256()
-        for arr in (self.hs, self.hs_ptr, self.gain, self.gain_idx):
+        for arr in (self.edges, self.hs_ptr, self.gain, self.gain_idx):
             h.update(np.ascontiguousarray(arr).tobytes())
         return h.hexdigest()[:16]
 
@@ -415,7 +431,7 @@ class ExplicitLaw:
         return self.adj_idx[self.adj_ptr[i] : self.adj_ptr[i + 1]]
 
     # ---- storage --------------------------------------------------------------------------
-    _ARRAYS = ("hs", "hs_ptr", "gain", "gain_idx", "verts", "vert_ptr", "adj_ptr", "adj_idx",
+    _ARRAYS = ("edges", "hs_ptr", "gain", "gain_idx", "verts", "vert_ptr", "adj_ptr", "adj_idx",
                "grid_lo", "grid_cell", "grid_shape", "cell_code", "amb_ptr", "amb_idx")  # fmt: skip
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -512,6 +528,11 @@ class LawSet:
         u[reg < 0] = np.nan
         local = np.where(reg >= 0, reg - roff, -1)
         return u.reshape(n_laws, n), local.reshape(n_laws, n)
+
+
+def _rows_of(edges: Array) -> Array:
+    """Rows [cos(angle), sin(angle), offset] (n, 3) of edges [angle, offset] (n, 2)."""
+    return np.column_stack([np.cos(edges[:, 0]), np.sin(edges[:, 0]), edges[:, 1]])
 
 
 def _cell_of(

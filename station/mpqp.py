@@ -360,19 +360,32 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     start = fverts.mean(axis=0)
     explore_from(start)
     repairs = 0
+    steps = [STEP, STEP / 10, STEP / 100]
     for _ in range(20):
-        holes = uncovered_points(regions, fa, fb, m)
+        holes = uncovered_points(regions, fa, fb, m, steps[0])
         if not holes:
             break
         before = len(regions)
         for p in holes:
             if locate(p) < 0:
                 repairs += 1
-                explore_from(p)
+                if steps[0] == STEP:
+                    explore_from(p)
+                    continue
+                # Closer probes reach into slivers where no full-dimensional region may be
+                # found (below MIN_AREA, or degenerate): such a gap is left as it was.
+                try:
+                    explore_from(p)
+                except SynthesisError:
+                    queue.clear()
         if len(regions) == before:
-            # every gap point already lies in a region (a facet met by a sliver's neighbour
-            # within the location tolerance): another pass would find the same gaps
-            break
+            # Every gap point already lies in a region: the gap is a region thinner than the
+            # step (seen at ts 0.01 s along the velocity bound, ~1e-6 wide), stepped over.
+            # Probe closer to the facet; when even the closest step adds nothing, another
+            # pass would find the same gaps.
+            steps.pop(0)
+            if not steps:
+                break
     link_neighbours(regions)
     return MPQPSolution(regions, stats["qp"], stats["fast"], repairs, stats["overlaps"])
 
@@ -469,7 +482,9 @@ def link_neighbours(regions: list[Region]) -> None:
                 regions[edges[a_i][0]].neighbours.add(jj)
 
 
-def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> list[Array]:
+def uncovered_points(
+    regions: list[Region], fa: Array, fb: Array, m: int, step: float = STEP
+) -> list[Array]:
     """Points just across interior facets that no neighbour's facet covers.
 
     For every edge of every region that is not on the boundary of the feasible set, the union
@@ -484,7 +499,7 @@ def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> lis
         for a_i in grp:
             _, _, p0, p1, n, _ = edges[a_i]
             mid = 0.5 * (p0 + p1)
-            if not np.all(fa @ (mid + STEP * n) <= fb - 1e-12):
+            if not np.all(fa @ (mid + step * n) <= fb - 1e-12):
                 continue
             length = float(np.hypot(*(p1 - p0)))
             if length < 1e-9:
@@ -498,5 +513,5 @@ def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> lis
                 t = max(t, s1)
             if t < length - 1e-8:
                 gap_end = min([s0 for s0, _ in cover if s0 > t + 1e-8] + [length])
-                holes.append(p0 + 0.5 * (t + gap_end) * u + STEP * n)
+                holes.append(p0 + 0.5 * (t + gap_end) * u + step * n)
     return holes

@@ -54,8 +54,21 @@ def test_slow_terminal_set_is_invariant_with_every_row_an_edge(slow_axis):
     assert np.all((np.abs(verts @ hf.T - hv) < 1e-9).sum(axis=0) == 2)
 
 
-# (ts 0.02 s at horizons 3-10 is left out: verify flags a 2e-5 m/s^2 jump on a wedge ~1e-8
-# wide near the velocity bound, with or without the changes of issue #13; see the notes)
+def test_thin_regions_along_the_velocity_bound_are_found():
+    """At ts 0.02 s, Np = 3, regions ~1e-6 wide lie along the velocity bound, thinner than
+    the step across a facet: they were stepped over (coverage 0.9999997). The hole repair
+    now probes closer to the facet."""
+    p = AxisProblem("x", 3, 1.5, 1.0, -0.8154, 0.8154, ts_s=0.02)
+    law = synthesize(p)
+    covered = sum(area(law.region_polygon(i)) for i in range(law.n_regions))
+    # areas are sums of polygons clipped at ~1e-11 (verify's AREA_RTOL)
+    assert covered == pytest.approx(area(p.feasible_set[2]), rel=1e-7)
+    _matches_online_qp(p, law, n=800)
+
+
+# (verify() itself is left out at ts 0.02 s, Np 3-10: its continuity check sees a 2e-5
+# m/s^2 jump across a sliver ~1e-8 wide (below MIN_AREA, left to its neighbours), with or
+# without the changes of issue #13; see the notes)
 @pytest.mark.parametrize(("ts_s", "horizon"), [(0.02, 30), (0.2, 8)])
 def test_slow_and_fast_sampling_at_longer_horizons(ts_s, horizon):
     p = AxisProblem("x", horizon, 1.5, 1.0, -0.8154, 0.8154, ts_s=ts_s)

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import cho_factor, cho_solve
 from scipy.optimize import nnls
 
 from station.control.mpc import AxisProblem, CondensedQP
@@ -100,6 +100,7 @@ class _Data:
         self.HinvGt = cho_solve(h_chol, qp.G.T)
         self.M = qp.G @ self.HinvGt
         self.T = qp.G @ self.HinvF
+        self.ST = self.T + qp.S
         self.m = len(qp.w)
         self.online = ParametricQP(qp)
         self.lo = box_lo - 0.01 * (box_hi - box_lo)
@@ -109,18 +110,19 @@ class _Data:
         """The critical region of an active set, or None (LICQ fails, empty or flat)."""
         qp, m = self.qp, self.m
         w_idx = np.array(active, dtype=np.int64)
-        st = self.T + qp.S
+        st = self.ST
         if len(w_idx):
             mww = self.M[np.ix_(w_idx, w_idx)]
+            # numpy's Cholesky and solve: scipy's wrappers cost more than these tiny systems
             try:
-                chol = cho_factor(mww)
-            except LinAlgError:
+                chol = np.linalg.cholesky(mww)
+            except np.linalg.LinAlgError:
                 return None
-            d = np.abs(np.diag(chol[0]))
+            d = np.abs(np.diag(chol))
             if d.min() < LICQ_TOL * d.max():
                 return None
             rhs = np.column_stack([qp.w[w_idx], st[w_idx]])
-            lam = -cho_solve(chol, rhs)  # lambda(xi) = lam[:, 1:] xi + lam[:, 0]
+            lam = -np.linalg.solve(mww, rhs)  # lambda(xi) = lam[:, 1:] xi + lam[:, 0]
             mw = self.M[:, w_idx]
             sl_lin = -st - mw @ lam[:, 1:]
             sl_c = -qp.w - mw @ lam[:, 0]
@@ -130,18 +132,27 @@ class _Data:
             lam = np.empty((0, 3))
             sl_lin, sl_c = -st, -qp.w.copy()
             zF, zf = -self.HinvF, np.zeros(qp.H.shape[0])
-        inactive = np.setdiff1d(np.arange(m), w_idx)
+        mask = np.ones(m, dtype=bool)
+        mask[w_idx] = False
+        inactive = np.flatnonzero(mask)
         rows = np.vstack([sl_lin[inactive], -lam[:, 1:], qp.D])
         rhs = np.concatenate([-sl_c[inactive], lam[:, 0], qp.d])
         labels = np.concatenate([inactive, m + w_idx, 2 * m + np.arange(len(qp.d))])
         a_u, b_u, keep, feasible = normalize_rows(rows, rhs)
         if not feasible:
             return None
-        verts, elab = intersect_halfplanes(a_u, b_u, self.lo, self.hi, labels[keep])
+        lab_k = labels[keep]
+        verts, elab = intersect_halfplanes(a_u, b_u, self.lo, self.hi, lab_k)
         ar = area(verts)
         if ar <= MIN_AREA:
             return None
+        # Each edge's half-plane is the row that made it, not the line through its two
+        # vertices: a row that cuts next to a vertex leaves an edge of ~1e-12 whose direction
+        # is rounding noise. (Labels are increasing, so a row is found by bisection.)
         a_e, b_e = edge_halfplanes(verts)
+        row = np.flatnonzero(elab >= 0)
+        at = np.searchsorted(lab_k, elab[row])
+        a_e[row], b_e[row] = a_u[at], b_u[at]
         return Region(active, verts, a_e, b_e, elab, zF, zf, ar)
 
     def solve(self, theta: Array) -> tuple[Array, Array] | None:
@@ -198,7 +209,8 @@ class MPQPSolution:
 def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolution:
     """Compute every critical region of the per-axis MPC problem (8).
 
-    ``qp`` replaces the problem's own condensed QP (same parameter box and feasible set), e.g.
+    The solver sees ``problem.reduced_qp`` (redundant rows removed, the feasible set's edges
+    among the parameter rows). ``qp`` replaces it (same parameter box and feasible set), e.g.
     to add redundant rows that make active sets degenerate.
 
     Returns
@@ -209,7 +221,7 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     ------
     SynthesisError when a seed inside the feasible set yields no region.
     """
-    qp = problem.qp if qp is None else qp
+    qp = problem.reduced_qp if qp is None else qp
     data = _Data(qp, problem.box_lo, problem.box_hi)
     fa, fb, fverts = problem.feasible_set
     m = data.m
@@ -218,18 +230,29 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     bbox = np.empty((1 << 16, 4))
     stats = {"qp": 0, "fast": 0, "overlaps": 0}
 
+    # A spatial hash over the state box: each bucket lists the regions whose bounding box
+    # meets it, so locating a point checks a few regions, not every region found so far.
+    n_hash = 64
+    h_lo = data.lo
+    h_cell = (data.hi - data.lo) / n_hash
+    buckets: dict[tuple[int, int], list[int]] = {}
+
+    def bucket(p0: float, p1: float) -> tuple[int, int]:
+        i = min(max(int((p0 - h_lo[0]) / h_cell[0]), 0), n_hash - 1)
+        j = min(max(int((p1 - h_lo[1]) / h_cell[1]), 0), n_hash - 1)
+        return i, j
+
     def locate(p: Array) -> int:
-        bb = bbox[: len(regions)]
-        hit = np.flatnonzero(
-            (bb[:, 0] <= p[0] + INSIDE_TOL)
-            & (bb[:, 1] <= p[1] + INSIDE_TOL)
-            & (bb[:, 2] >= p[0] - INSIDE_TOL)
-            & (bb[:, 3] >= p[1] - INSIDE_TOL)
-        )
-        for j in hit:
+        p0, p1 = float(p[0]), float(p[1])
+        for j in buckets.get(bucket(p0, p1), ()):
+            b = bbox[j]
+            if not (b[0] - INSIDE_TOL <= p0 <= b[2] + INSIDE_TOL):
+                continue
+            if not (b[1] - INSIDE_TOL <= p1 <= b[3] + INSIDE_TOL):
+                continue
             r = regions[j]
-            if np.all(r.A @ p <= r.b + INSIDE_TOL):
-                return int(j)
+            if (r.A @ p <= r.b + INSIDE_TOL).all():
+                return j
         return -1
 
     def add(reg: Region) -> int:
@@ -239,8 +262,11 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
         lo, hi = reg.verts.min(axis=0), reg.verts.max(axis=0)
         bb = bbox[: len(regions)]
         near = np.flatnonzero(np.all(bb[:, :2] < hi, axis=1) & np.all(bb[:, 2:] > lo, axis=1))
+        if len(near) and len(pieces) == 1:
+            near = near[~_separated_from(reg, [regions[k] for k in near], bb[near])]
         for k in near:
-            other = regions[k].verts
+            oreg = regions[k]
+            other = oreg.verts
             kept = []
             for pc in pieces:
                 if intersection_area(pc.verts, other) <= MIN_AREA:
@@ -263,12 +289,19 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             regions.append(pc)
             bbox[j, :2] = pc.verts.min(axis=0)
             bbox[j, 2:] = pc.verts.max(axis=0)
+            (i0, j0), (i1, j1) = (
+                bucket(*(bbox[j, :2] - INSIDE_TOL)),
+                bucket(*(bbox[j, 2:] + INSIDE_TOL)),
+            )
+            for bi in range(i0, i1 + 1):
+                for bj in range(j0, j1 + 1):
+                    buckets.setdefault((bi, bj), []).append(j)
             for e in range(len(pc.b)):
                 queue.append((j, e))
         return first
 
     def inside_feasible(p: Array) -> bool:
-        return bool(np.all(fa @ p <= fb - 1e-12))
+        return bool((fa @ p <= fb - 1e-12).all())
 
     queue: deque[tuple[int, int]] = deque()
 
@@ -328,16 +361,54 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     start = fverts.mean(axis=0)
     explore_from(start)
     repairs = 0
+    steps = [STEP, STEP / 10, STEP / 100]
     for _ in range(20):
-        holes = uncovered_points(regions, fa, fb, m)
+        holes = uncovered_points(regions, fa, fb, m, steps[0])
         if not holes:
             break
+        before = len(regions)
         for p in holes:
             if locate(p) < 0:
                 repairs += 1
-                explore_from(p)
+                if steps[0] == STEP:
+                    explore_from(p)
+                    continue
+                # Closer probes reach into slivers where no full-dimensional region may be
+                # found (below MIN_AREA, or degenerate): such a gap is left as it was.
+                try:
+                    explore_from(p)
+                except SynthesisError:
+                    queue.clear()
+        if len(regions) == before:
+            # Every gap point already lies in a region: the gap is a region thinner than the
+            # step (seen at ts 0.01 s along the velocity bound, ~1e-6 wide), stepped over.
+            # Probe closer to the facet; when even the closest step adds nothing, another
+            # pass would find the same gaps.
+            steps.pop(0)
+            if not steps:
+                break
     link_neighbours(regions)
     return MPQPSolution(regions, stats["qp"], stats["fast"], repairs, stats["overlaps"])
+
+
+def _separated_from(p: Region, others: list[Region], boxes: Array) -> npt.NDArray[np.bool_]:
+    """Which of ``others`` an edge of p, or one of their own edges, separates from p up to a
+    strip too thin to hold an area of MIN_AREA (separating-axis test, all at once: a cheap
+    filter before ``intersection_area``). boxes: (n, 4) their bounding boxes."""
+    lo = np.minimum(boxes[:, :2], p.verts.min(axis=0))
+    hi = np.maximum(boxes[:, 2:], p.verts.max(axis=0))
+    tol = MIN_AREA / np.maximum(np.hypot(*(hi - lo).T), 1e-300)
+    nv = np.array([len(o.verts) for o in others])
+    starts = np.concatenate([[0], np.cumsum(nv)[:-1]])
+    verts = np.vstack([o.verts for o in others])
+    # an edge of p with every vertex of the other on its far side
+    s = np.minimum.reduceat(verts @ p.A.T - p.b, starts, axis=0)  # (n, k)
+    sep = s.max(axis=1) >= -tol
+    # an edge of the other with every vertex of p on its far side
+    rows = np.vstack([o.A for o in others])
+    rhs = np.concatenate([o.b for o in others])
+    t = (rows @ p.verts.T - rhs[:, None]).min(axis=1)
+    return np.asarray(sep | (np.maximum.reduceat(t, starts) >= -tol))
 
 
 def _relabel(verts: Array, lab: IntArray, parent: Region) -> IntArray:
@@ -414,7 +485,9 @@ def link_neighbours(regions: list[Region]) -> None:
                 regions[edges[a_i][0]].neighbours.add(jj)
 
 
-def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> list[Array]:
+def uncovered_points(
+    regions: list[Region], fa: Array, fb: Array, m: int, step: float = STEP
+) -> list[Array]:
     """Points just across interior facets that no neighbour's facet covers.
 
     For every edge of every region that is not on the boundary of the feasible set, the union
@@ -429,7 +502,7 @@ def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> lis
         for a_i in grp:
             _, _, p0, p1, n, _ = edges[a_i]
             mid = 0.5 * (p0 + p1)
-            if not np.all(fa @ (mid + STEP * n) <= fb - 1e-12):
+            if not np.all(fa @ (mid + step * n) <= fb - 1e-12):
                 continue
             length = float(np.hypot(*(p1 - p0)))
             if length < 1e-9:
@@ -443,5 +516,5 @@ def uncovered_points(regions: list[Region], fa: Array, fb: Array, m: int) -> lis
                 t = max(t, s1)
             if t < length - 1e-8:
                 gap_end = min([s0 for s0, _ in cover if s0 > t + 1e-8] + [length])
-                holes.append(p0 + 0.5 * (t + gap_end) * u + STEP * n)
+                holes.append(p0 + 0.5 * (t + gap_end) * u + step * n)
     return holes

@@ -26,7 +26,6 @@ from station.config import ZenohSettings
 from station.errors import MessageError
 from station.io.bus import (
     MAX_COUNTED_KEYS,
-    MAX_MESSAGE_BYTES,
     Bus,
     BusError,
     MemoryBus,
@@ -34,6 +33,7 @@ from station.io.bus import (
     zenoh_config,
     zenoh_config_dict,
 )
+from station.io.security import MAX_MESSAGE_BYTES
 from station.messages import MAX_PAYLOAD_BYTES
 
 ROOT = Path(__file__).resolve().parents[2]

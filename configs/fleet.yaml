@@ -45,6 +45,13 @@ mission:
     spin_s: 2.0                 # smooth spin-up from rest, and spin-down after the laps
   land: true                    # land where the trajectory ends
 
+# How far apart the drones stay (station/mission/separation.py). Two drones are apart when
+# each is outside the other's ellipsoid: || (p_i - p_j) / radii || >= 1 (per axis).
+separation:
+  radii_m: [0.12, 0.12, 0.3]    # x, y, z; tall in z for the downwash (Crazyswarm's values)
+  margin_m: 0.05                # tracking error per drone the plan leaves room for (m)
+  horizon_s: 1.0                # in flight, conflicts are predicted this far ahead
+
 # The simulator process (used by the sim drones only).
 sim:
   state_rate_hz: 100            # state messages per second per drone
@@ -60,6 +67,8 @@ drones:
     pose_source: mocap
     attitude_tau_s: 0.05        # lag of the onboard attitude loop
     noise_pos_m: 0.002          # position noise (std), like a motion-capture system
+    # separation_radii_m: [0.15, 0.15, 0.4]   # this drone's own ellipsoid (default: the
+    #                                           fleet's); a pair uses the larger per axis
   - kind: sim
     id: cf2
     initial_pos_m: [0.0, 0.6, 0.0]

@@ -13,6 +13,7 @@ Structure (see ``configs/fleet.yaml`` for a commented example)::
     controller  explicit MPC parameters (paper values by default)
     workspace   the box every reference and every drone must stay in
     mission     take-off height, a trajectory (circle | square | setpoint | waypoints), land
+    separation  the separation ellipsoid between drones and the margin kept for tracking errors
     sim         settings of the simulator process (only used by sim drones)
     drones      list of sim or crazyflie drones, discriminated by ``kind``
 """
@@ -185,6 +186,30 @@ class Workspace(_Strict):
         return ""
 
 
+# --- separation -------------------------------------------------------------------------------
+
+SEPARATION_RADII_M: Vec3 = (0.12, 0.12, 0.3)
+"""Default separation ellipsoid (m): Crazyswarm's values for Crazyflies, tall in z because a
+drone's downwash disturbs one below it."""
+
+
+class SeparationSettings(_Strict):
+    """How far apart two drones must stay (``station.mission.separation``).
+
+    Two drones i, j are apart when ``||(p_i - p_j) / r|| >= 1`` (per-axis division): the
+    centre of one is outside the other's axis-aligned ellipsoid of radii ``r``. A drone may
+    override ``radii_m`` (``drones[k].separation_radii_m``); a pair uses the larger radius of
+    the two on each axis. ``margin_m`` is the position tracking error (Euclidean, per drone)
+    the plan leaves room for: the references must stay ``1 + 2 margin_m / min(r)`` apart in
+    the normalized distance. ``horizon_s`` is how far ahead the in-flight monitor predicts
+    (constant velocity).
+    """
+
+    radii_m: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = SEPARATION_RADII_M
+    margin_m: float = Field(default=0.05, ge=0.0, le=1.0)
+    horizon_s: float = Field(default=1.0, gt=0.0, le=10.0)
+
+
 # --- mission ----------------------------------------------------------------------------------
 
 
@@ -268,6 +293,9 @@ class _DroneBase(_Strict):
     mass_kg: float = Field(default=0.033, gt=0.0, le=2.0)
     hover_pwm: int = Field(default=42000, gt=PWM_MIN, lt=PWM_MAX)
     pose_source: Literal["mocap", "onboard"] = "mocap"
+    separation_radii_m: tuple[PositiveFloat, PositiveFloat, PositiveFloat] | None = Field(
+        default=None, description="this drone's separation ellipsoid (default: the fleet's)"
+    )
 
 
 class SimDrone(_DroneBase):
@@ -323,6 +351,7 @@ class Fleet(_Strict):
     workspace: Workspace = Field(default_factory=lambda: Workspace())
     mission: Mission
     sim: SimSettings = Field(default_factory=lambda: SimSettings())
+    separation: SeparationSettings = Field(default_factory=lambda: SeparationSettings())
     drones: list[Drone] = Field(min_length=1)
 
     _source_path: str | None = PrivateAttr(None)
@@ -341,6 +370,12 @@ class Fleet(_Strict):
     def source_text(self) -> str | None:
         """The text of that file, as read (for the recording's metadata)."""
         return self._source_text
+
+    @property
+    def separation_radii_m(self) -> list[Vec3]:
+        """Each drone's separation ellipsoid radii (m), in fleet order."""
+        own = self.separation.radii_m
+        return [d.separation_radii_m or own for d in self.drones]
 
     def drone(self, drone_id: str) -> SimDrone | CrazyflieDrone:
         for d in self.drones:

@@ -9,6 +9,15 @@ differ; the trajectory of the fleet file (circle, square formation, set-point + 
 waypoints), built with ``trajectories``; then, with ``mission.land``, a landing straight down to
 the floor. The whole reference is checked against the workspace before anything flies, and
 the tracking controller is built for its Vref (``TrackingController.from_reference``).
+
+Separation (``station.mission.separation``). For a formation (circle, square) each drone gets
+the slot that minimises the total squared transfer length (no two straight transfers cross);
+the transfer (for a set-point mission: the move to the targets) is then split into waves
+where simultaneous moves would still come too close; finally every pair is checked over the
+whole mission (take-off, transfer, trajectory, landing) against its separation ellipsoid
+plus the tracking-error margin. A mission that cannot be made safe is refused with a
+``ConfigError`` naming the pair, the time and the distance. ``MissionPlan.slots`` says which
+formation slot each drone flies; the reference's rows stay in fleet order.
 """
 
 from __future__ import annotations
@@ -25,6 +34,14 @@ from station.control.mpc import AxisProblem
 from station.control.tracking import TrackingController
 from station.errors import ConfigError, InfeasibleError
 from station.mission.modes import MissionPhases
+from station.mission.separation import (
+    Closest,
+    Pairs,
+    assign_slots,
+    check_reference,
+    describe,
+    stagger_transfer,
+)
 from trajectories import (
     Reference,
     circle,
@@ -40,6 +57,9 @@ from trajectories.feasibility import check_workspace
 
 Array = npt.NDArray[np.float64]
 
+TRANSFER_CEILING_MARGIN_M = 0.3
+"""A transfer's detour in altitude stays this far below the workspace ceiling (m)."""
+
 
 @dataclass(frozen=True, eq=False)
 class MissionPlan:
@@ -51,12 +71,20 @@ class MissionPlan:
     reference : the whole mission for the fleet, on the mission clock (s).
     phases : take-off end, landing start (inf without landing), end (s).
     initial_pos_m : (n, 3) planned initial positions (m).
+    pairs : the drone pairs with their separation radii and margin.
+    closest : per pair (order of ``pairs``), its closest approach over the mission.
+    slots : (n,) the formation slot of each drone (identity unless reassigned).
+    transfer_waves : number of waves the transfer was split into (0: no transfer).
     """
 
     drone_ids: tuple[str, ...]
     reference: Reference
     phases: MissionPhases
     initial_pos_m: Array
+    pairs: Pairs | None = None
+    closest: tuple[Closest, ...] = ()
+    slots: npt.NDArray[np.intp] | None = None
+    transfer_waves: int = 0
 
     @property
     def n(self) -> int:
@@ -84,8 +112,8 @@ def _trajectory(fleet: Fleet, start_m: Array) -> Reference:
         target = np.array(
             [t.target_m] if t.target_m is not None else [by_drone[i] for i in ids], dtype=float
         )
-        go = setpoint(start_m, target)
-        return concatenate([go, hold(target, t.hold_s)])
+        # the move to the targets is the mission's transfer (build_mission staggers it)
+        return hold(target, t.hold_s)
     if t.shape == "waypoints":
         if t.points_m is not None:
             pts = np.array([t.points_m], dtype=float)
@@ -102,6 +130,36 @@ def _trajectory(fleet: Fleet, start_m: Array) -> Reference:
     raise ConfigError(f"shape: unknown trajectory shape {t.shape!r}")
 
 
+def pairs_of(fleet: Fleet) -> Pairs:
+    """The fleet's drone pairs, with each pair's radii and the fleet's margin."""
+    return Pairs.of(np.array(fleet.separation_radii_m, dtype=float), fleet.separation.margin_m)
+
+
+def _transfer(
+    start_m: Array, end_m: Array, pairs: Pairs, ceiling_m: float
+) -> tuple[list[Reference], int]:
+    """The transfer from ``start_m`` to ``end_m`` ((n, 3), m) as safe waves of setpoints."""
+    stages = stagger_transfer(start_m, end_m, pairs, ceiling_m=ceiling_m)
+    parts: list[Reference] = []
+    here = start_m
+    for k, there in enumerate(stages):
+        name = "transfer" if len(stages) == 1 else f"transfer {k + 1}/{len(stages)}"
+        parts.append(setpoint(here, there, name=name))
+        here = there
+    return parts, len(stages)
+
+
+def _check_formation(traj: Reference, pairs: Pairs, source: str) -> None:
+    """Refuse a trajectory whose drones come too close by themselves (no transfer or
+    staggering can help then), before the transfer is planned."""
+    bad = [c for c in check_reference(traj, pairs) if not c.ok]
+    if bad:
+        worst = min(bad, key=lambda c: (c.t_s, c.normalized))
+        more = f" ({len(bad) - 1} more pair(s) too close)" if len(bad) > 1 else ""
+        text = describe(worst, traj.drone_ids, traj, pairs, "into the trajectory itself")
+        raise ConfigError(f"{source}: separation: {text}{more}")
+
+
 def build_mission(fleet: Fleet) -> MissionPlan:
     """The mission reference of a fleet file (see the module docstring).
 
@@ -110,19 +168,33 @@ def build_mission(fleet: Fleet) -> MissionPlan:
     ConfigError
         Naming the file and ``mission.trajectory`` when the reference cannot be built, is
         discontinuous (e.g. a circle with ``spin_s: 0`` starts at full speed) or leaves the
-        workspace.
+        workspace; naming ``separation`` and the pair, the time and the distance when two
+        drones would come too close.
     """
     source = fleet.source_path or "<fleet>"
     ids = tuple(fleet.drone_ids)
     p0 = np.array([d.initial_pos_m for d in fleet.drones], dtype=float)
     ws = fleet.workspace
     mission = fleet.mission
+    pairs = pairs_of(fleet)
+    slots = np.arange(len(ids), dtype=np.intp)
     try:
         up = takeoff(p0, mission.takeoff_height_m)
         traj = _trajectory(fleet, up.end_pos_m)
+        if mission.trajectory.shape in ("circle", "square") and len(ids) > 1:
+            scale = np.array(fleet.separation_radii_m, dtype=float).max(axis=0)
+            slots = assign_slots(up.end_pos_m, traj.start_pos_m, scale)
+            traj = traj.select(slots.tolist())
+    except (ConfigError, InfeasibleError) as exc:
+        raise ConfigError(f"{source}: mission.trajectory: {exc}") from None
+    _check_formation(traj.with_drone_ids(ids), pairs, source)
+    try:
         parts = [up]
+        waves = 0
         if np.max(np.abs(traj.start_pos_m - up.end_pos_m)) > 1e-6:
-            parts.append(setpoint(up.end_pos_m, traj.start_pos_m, name="transfer"))
+            ceiling = ws.hi_m[2] - TRANSFER_CEILING_MARGIN_M
+            moves, waves = _transfer(up.end_pos_m, traj.start_pos_m, pairs, ceiling)
+            parts.extend(moves)
         parts.append(traj)
         down = landing(traj.end_pos_m, ground_z_m=ws.lo_m[2]) if mission.land else None
         if down is not None:
@@ -131,13 +203,19 @@ def build_mission(fleet: Fleet) -> MissionPlan:
         check_workspace(ref, ws.lo_m, ws.hi_m)
     except (ConfigError, InfeasibleError) as exc:
         raise ConfigError(f"{source}: mission.trajectory: {exc}") from None
+    closest = tuple(check_reference(ref, pairs))
+    bad = [c for c in closest if not c.ok]
+    if bad:
+        worst = min(bad, key=lambda c: (c.t_s, c.normalized))
+        more = f" ({len(bad) - 1} more pair(s) too close)" if len(bad) > 1 else ""
+        raise ConfigError(f"{source}: separation: {describe(worst, ids, ref, pairs)}{more}")
     end = ref.duration_s
     phases = MissionPhases(
         takeoff_end_s=up.duration_s,
         landing_start_s=end - down.duration_s if down is not None else np.inf,
         end_s=end,
     )
-    return MissionPlan(ids, ref, phases, p0)
+    return MissionPlan(ids, ref, phases, p0, pairs, closest, slots, waves)
 
 
 def build_controller(

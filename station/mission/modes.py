@@ -8,8 +8,9 @@ values and never mutates its inputs. Modes (``station.messages.Mode``), as int c
        land:  waiting -> landed;  takeoff | tracking | hold -> landing (its own, from where it is)
        stop:  any -> stopped (motors off at once: an emergency stop drops a flying drone)
 
-Faults (stale state, workspace exit, lost worker) are latched: a drone that faulted holds, then
-lands, even if its state comes back. A fault touches only its own drone. A drone that is
+Faults (stale state, workspace exit, lost worker, a separation conflict) are latched: a drone
+that faulted holds, then lands, even if its state comes back. A fault touches only its own
+drone (a separation conflict touches both drones of the pair). A drone that is
 already landing keeps landing; waiting, landed and stopped drones are on the ground with the
 motors off (a waiting drone with a fault refuses ``start``).
 
@@ -124,12 +125,18 @@ class ModeParams:
 
 @dataclass(frozen=True)
 class Faults:
-    """Faults seen this step, (n,) bool each; ``why`` describes a faulted drone by index."""
+    """Faults seen this step, (n,) bool each; ``why`` describes a faulted drone by index.
+
+    ``separation`` (None: no conflict) marks both drones of every pair the separation
+    monitor predicts too close (``station.mission.separation.monitor``): they hold, then land,
+    as for any fault.
+    """
 
     stale: BoolArray
     outside: BoolArray
     worker_lost: BoolArray
     why: Mapping[int, str] = field(default_factory=dict)
+    separation: BoolArray | None = None
 
     @classmethod
     def none(cls, n: int) -> Faults:
@@ -138,7 +145,8 @@ class Faults:
 
     @property
     def any(self) -> BoolArray:
-        return self.stale | self.outside | self.worker_lost
+        out = self.stale | self.outside | self.worker_lost
+        return out if self.separation is None else out | self.separation
 
     def describe(self, i: int) -> str:
         if i in self.why:
@@ -147,6 +155,8 @@ class Faults:
             return "worker lost"
         if self.stale[i]:
             return "stale state"
+        if self.separation is not None and self.separation[i]:
+            return "separation conflict"
         return "outside the workspace"
 
 
@@ -473,7 +483,8 @@ def advance(
     hit = faults.any & ((b.mode == TAKEOFF) | (b.mode == TRACKING))
     idx = np.flatnonzero(hit)
     if idx.size:
-        _hold_own(b, idx, start_of(idx), params)
+        start = start_of(idx)
+        _hold_own(b, idx, start, params)
         for i in idx:
             reason = faults.describe(int(i))
             b.fault[i] = reason

@@ -429,12 +429,24 @@ class MonitorResult:
     predicted : (P,) smallest normalized distance over the horizon (NaN likewise).
     in_s : (P,) when that smallest distance is reached (s from now).
     conflict : (P,) bool, predicted below the monitor threshold.
+    pairs : the pairs these arrays are about.
     """
 
+    pairs: Pairs
     now: Array
     predicted: Array
     in_s: Array
     conflict: BoolArray
+
+    def conflicts(self) -> list[tuple[int, int, float, float, float]]:
+        """``(i, j, now, predicted, in_s)`` of every conflicting pair, closest first."""
+        rows = np.flatnonzero(self.conflict)
+        rows = rows[np.argsort(self.predicted[rows], kind="stable")]
+        return [
+            (int(self.pairs.i[p]), int(self.pairs.j[p]), float(self.now[p]),
+             float(self.predicted[p]), float(self.in_s[p]))
+            for p in rows
+        ]  # fmt: skip
 
     def worst(self) -> int | None:
         """Index of the pair with the smallest distance now (None if none is watched)."""
@@ -472,4 +484,6 @@ def monitor(
     now = np.where(active, now, nan)
     pred = np.where(active, pred, nan)
     conflict = active & (pred < pairs.monitor_threshold)
-    return MonitorResult(now, pred, np.where(active, s * horizon_s, nan), conflict)
+    return MonitorResult(pairs, now, pred, np.where(active, s * horizon_s, nan), conflict)
+
+    # (a spatial index would avoid the n^2 / 2 pairs of a large fleet; see the README)

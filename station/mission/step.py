@@ -24,6 +24,16 @@ thrust) are not corrected, so the drift grows with time: the hold is short (``ho
 and a landing from 1 m lasts ~6 s. A drone whose worker is lost gets the same treatment
 (nothing reaches it anyway: its firmware levels after 0.5 s and cuts after 2 s).
 
+Separation. Every step, ``station.mission.separation.monitor`` predicts every pair (at
+least one drone airborne) at constant velocity over ``separation.horizon_s`` from the states
+used; a pair predicted closer than its monitor threshold is a ``separation`` fault of both
+drones: a drone taking off or tracking holds (its reference brakes to rest; the certified
+law keeps flying it), then lands, as for any fault. Policy: no resume. Rejoining a mission
+whose clock moved on while the others flew would need a new transfer planned against the
+drones in flight; holding then landing is what every other fault does and is safe. A drone
+that keeps tracking keeps being watched: one that comes close to a held drone holds in turn.
+The result is in ``StepResult.separation``.
+
 Motors-off modes (waiting, landed, stopped) get thrust 0, level attitude and
 v = (0, 0, -g), the flat input of zero thrust. A non-finite controller output (not expected:
 the tracking controller's fallback always returns u in U) is replaced by level hover thrust
@@ -54,7 +64,8 @@ from station.mission.modes import (
     airborne,
     own_reference,
 )
-from station.mission.planning import MissionPlan
+from station.mission.planning import MissionPlan, pairs_of
+from station.mission.separation import MonitorResult, Pairs, monitor
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -96,6 +107,9 @@ class StepConfig:
     ws_hi_m: tuple[float, float, float]
     params: ModeParams
     ws_tol_m: float = WORKSPACE_TOL_M
+    pairs: Pairs | None = None
+    """The drone pairs the separation monitor watches (None: no monitor)."""
+    sep_horizon_s: float = 1.0
 
     @classmethod
     def from_fleet(cls, fleet: Any) -> StepConfig:
@@ -115,6 +129,8 @@ class StepConfig:
                 hold_lo_m=tuple(float(x) for x in hold_lo),  # type: ignore[arg-type]
                 hold_hi_m=hold_hi,  # type: ignore[arg-type]
             ),
+            pairs=pairs_of(fleet),
+            sep_horizon_s=fleet.separation.horizon_s,
         )
 
 
@@ -177,6 +193,7 @@ class StepResult:
     inside_U : (n,) bool, u in U.  in_law : (n, 3) bool.  fallback : (n,) bool.
     replaced : (n,) bool, a non-finite output was replaced by level hover thrust.
     events : mode changes.  notices : refused or ignored commands.  state : for the next step.
+    separation : the separation monitor's view of every pair (None without a monitor).
     """
 
     state: LoopState
@@ -202,6 +219,30 @@ class StepResult:
     replaced: BoolArray
     events: tuple[ModeEvent, ...]
     notices: tuple[str, ...]
+    separation: MonitorResult | None = None
+
+
+def _separation_faults(
+    sep: MonitorResult, pairs: Pairs, ids: Sequence[str], fly: BoolArray
+) -> tuple[BoolArray, dict[int, str]]:
+    """(n,) bool, the drones of a conflicting pair, and why (the closest conflict each)."""
+    n = len(ids)
+    hit = np.zeros(n, dtype=bool)
+    why: dict[int, str] = {}
+    rows = np.flatnonzero(sep.conflict)
+    for p in rows[np.argsort(sep.predicted[rows], kind="stable")]:
+        a, b = int(pairs.i[p]), int(pairs.j[p])
+        for me, other in ((a, b), (b, a)):
+            if not fly[me]:
+                continue
+            hit[me] = True
+            why.setdefault(
+                me,
+                f"separation: {ids[other]} predicted at {sep.predicted[p]:.2f} of the ellipsoid "
+                f"in {sep.in_s[p]:.1f} s (now {sep.now[p]:.2f}, limit "
+                f"{pairs.monitor_threshold[p]:.2f})",
+            )
+    return hit, why
 
 
 def _outside(pos: Array, config: StepConfig) -> BoolArray:
@@ -328,7 +369,15 @@ def control_step(
     faulty = np.flatnonzero(fly0 & (stale | outside | lost))
     why = {int(i): _why(int(i), stale, outside, lost, states, config, lost_why or {})
            for i in faulty}  # fmt: skip
-    faults = Faults(stale | ~seen, outside, lost, why)
+    sep = None
+    sep_hit = None
+    if config.pairs is not None and config.pairs.n_pairs:
+        sep = monitor(pos, vel, fly0, config.pairs, config.sep_horizon_s)
+        if np.any(sep.conflict):
+            sep_hit, sep_why = _separation_faults(sep, config.pairs, plan.drone_ids, fly0)
+            for i, text in sep_why.items():
+                why.setdefault(i, text)
+    faults = Faults(stale | ~seen, outside, lost, why, sep_hit)
     ref_before = references(prev.modes, t_s, plan, pos)
     modes, events, notices = advance(
         prev.modes, t_s, pos, faults, plan.phases, config.params, plan.initial_pos_m,
@@ -369,6 +418,7 @@ def control_step(
         replaced=replaced,
         events=tuple(events),
         notices=tuple(notices),
+        separation=sep,
     )
 
 

@@ -244,14 +244,19 @@ def test_a_stale_drone_is_dead_reckoned_held_and_landed_alone():
     assert hold_k == mute_at + 3
     assert "stale state: none for 0.40 s (limit 0.3 s)" in results[hold_k].events[0].reason
     landed_k = next(k for k, r in enumerate(results) if r.mode[1] == LANDED)
-    assert all(r.mode[0] == TRACKING for r in results[mute_at:landed_k])  # a flew on
+    # a flew on until it came round the circle upon b, landing where it held: then the
+    # separation monitor held a too
+    sep_k = next(k for k, r in enumerate(results) if r.mode[0] == HOLD)
+    assert mute_at + 10 < sep_k < landed_k
+    assert all(r.mode[0] == TRACKING for r in results[mute_at:sep_k])
+    assert results[sep_k].events[0].reason.startswith("separation: b predicted at ")
     for r in results[mute_at:landed_k]:
         assert r.dead_reckoned[1] and not r.dead_reckoned[0]
     # the flat plant is the dead-reckoning model: the prediction is the truth, to rounding
     # accumulated over ~50 steps (and the floor, which both treat as a hard stop)
     for k in range(mute_at, landed_k):
         np.testing.assert_allclose(results[k].pos_m[1], truth[k][1], atol=1e-9)
-    assert plant.pos[1, 2] == 0.0 and plant.pos[0, 2] > 0.4
+    assert plant.pos[1, 2] == 0.0
 
 
 def test_workspace_exit_and_lost_worker_hold_their_drone():

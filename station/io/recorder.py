@@ -8,6 +8,7 @@ Topics the station writes (schema in brackets)::
     /<drone>/mode       [Mode]        on every mode change, with the reason
     /<drone>/pose       [foxglove.PoseInFrame]  for Foxglove's 3D panel (frame "world")
     /station/tick       [Tick]        one per control period: compute time, overruns
+    /station/separation [Separation]  one per control period: closest pair, conflicts
 
 Metadata records: ``fleet`` (the fleet file text) and ``laws`` (hashes of the explicit laws),
 written first, so they survive a crash.
@@ -124,6 +125,47 @@ class TickRecord(_Record):
     n_drones: int
 
 
+class SeparationConflict(_Record):
+    """A pair the separation monitor predicts too close (normalized distances)."""
+
+    a: str
+    b: str
+    now: float
+    predicted: float
+    in_s: float
+
+
+class SeparationRecord(_Record):
+    """The separation monitor at one tick (``/station/separation``).
+
+    ``min_normalized`` is the smallest normalized distance of a watched pair now (1 = on the
+    ellipsoid; None when no pair is watched: everyone on the ground), ``pair`` that pair.
+    """
+
+    stamp_ns: int
+    min_normalized: float | None
+    pair: list[str]
+    conflicts: list[SeparationConflict]
+
+
+def separation_record(
+    stamp_ns: int,
+    min_normalized: float | None,
+    pair: list[str],
+    conflicts: list[tuple[str, str, float, float, float]],
+) -> dict[str, Any]:
+    """A ``Separation`` dict; conflicts as ``(a, b, now, predicted, in_s)``."""
+    return {
+        "stamp_ns": int(stamp_ns),
+        "min_normalized": None if min_normalized is None else float(min_normalized),
+        "pair": list(pair),
+        "conflicts": [
+            {"a": a, "b": b, "now": float(n), "predicted": float(p), "in_s": float(t)}
+            for a, b, n, p, t in conflicts
+        ],
+    }
+
+
 def _vector(*names: str) -> dict[str, Any]:
     return {
         "type": "object",
@@ -166,16 +208,18 @@ def _schemas() -> dict[str, dict[str, Any]]:
     out["Reference"] = ReferenceRecord.model_json_schema()
     out["Tick"] = TickRecord.model_json_schema()
     out["Input"] = InputRecord.model_json_schema()
+    out["Separation"] = SeparationRecord.model_json_schema()
     out["foxglove.PoseInFrame"] = POSE_IN_FRAME_SCHEMA
     return out
 
 
 SCHEMAS: dict[str, dict[str, Any]] = _schemas()
 """JSON schema by schema name: State, Setpoint, Status, Command, Mode, Reference, Tick, Input,
-foxglove.PoseInFrame."""
+Separation, foxglove.PoseInFrame."""
 
 
 TICK_TOPIC = "/station/tick"
+SEPARATION_TOPIC = "/station/separation"
 
 DRONE_TOPIC_SCHEMAS: dict[str, str] = {
     "state": "State",

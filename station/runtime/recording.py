@@ -264,6 +264,7 @@ class TickRecorder:
 
     def __init__(self, sink: RecordSink, drone_ids: Sequence[str]) -> None:
         self.sink = sink
+        self.ids = tuple(drone_ids)
         self.topics = {
             leaf: [rec.drone_topic(d, leaf) for d in drone_ids] for leaf in rec.DRONE_TOPIC_SCHEMAS
         }
@@ -310,6 +311,22 @@ class TickRecorder:
         for e in r.events:
             b((t_mode[e.drone], rec.mode_record(stamp_ns, e.new_name, e.reason), wall_ns, "Mode",
                None))  # fmt: skip
+        if r.separation is not None:
+            self.separation(r, stamp_ns, wall_ns)
+
+    def separation(self, r: StepResult, stamp_ns: int, wall_ns: int) -> None:
+        """The separation monitor's view of this step (``/station/separation``)."""
+        sep = r.separation
+        if sep is None:
+            return
+        ids = self.ids
+        w = sep.worst()
+        pair = [] if w is None else [ids[sep.pairs.i[w]], ids[sep.pairs.j[w]]]
+        conflicts = [(ids[i], ids[j], now, pred, t) for i, j, now, pred, t in sep.conflicts()]
+        payload = rec.separation_record(
+            stamp_ns, None if w is None else float(sep.now[w]), pair, conflicts
+        )
+        self._batch.append((rec.SEPARATION_TOPIC, payload, wall_ns, "Separation", None))
 
     def tick(self, stamp_ns: int, seq: int, tick_ms: float, overrun: bool, overruns: int,
              n: int) -> None:  # fmt: skip
@@ -322,3 +339,20 @@ class TickRecorder:
         if self._batch:
             batch, self._batch = self._batch, []
             self.sink.write_batch(batch)
+
+
+def separation_status(r: StepResult, drone_ids: Sequence[str]) -> str:
+    """The separation part of the live status: the closest pair, or the pairs in conflict."""
+    sep = r.separation
+    if sep is None:
+        return ""
+    conflicts = sep.conflicts()
+    if conflicts:
+        pairs = ", ".join(f"{drone_ids[i]}-{drone_ids[j]}" for i, j, *_ in conflicts[:3])
+        more = f" +{len(conflicts) - 3}" if len(conflicts) > 3 else ""
+        return f" | SEPARATION {pairs}{more}"
+    w = sep.worst()
+    if w is None:
+        return ""
+    a, b = drone_ids[sep.pairs.i[w]], drone_ids[sep.pairs.j[w]]
+    return f" | closest {a}-{b} {sep.now[w]:.1f}"

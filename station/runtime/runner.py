@@ -54,7 +54,7 @@ from station.mission.step import (
     control_step,
 )
 from station.runtime.intake import Fresh, Intake
-from station.runtime.recording import RecordSink, TickRecorder
+from station.runtime.recording import RecordSink, TickRecorder, separation_status
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children, tail
 from station.topology import WorkerSpec
@@ -360,7 +360,7 @@ class StationRunner:
         dropped = self.intake.drops.total()
         modes = " ".join(f"{m} {c}" for m, c in counts.items())
         line = f"{self._elapsed_s(t_s):6.1f} s | {modes} | worst error {worst}"
-        line += f" | overruns {self.overruns}"
+        line += f" | overruns {self.overruns}" + separation_status(r, self.ids)
         return line + (f" | dropped {dropped}" if dropped else "")
 
     # -- the loop ------------------------------------------------------------------------------

@@ -8,6 +8,15 @@ the two state samples around it (by the states' ``stamp_ns``); references outsid
 the states are not counted. When the two clocks do not overlap at all (a state source stamping
 with another clock), the receive times (MCAP log times, the recorder's clock) are used instead;
 ``time_base`` in the summary says which.
+
+Separation (``separation`` in the summary). On the union of every drone's state stamps, each
+drone's position is interpolated linearly (per axis) inside the span of its states; a pair is
+counted at the instants when at least one of its drones is airborne (the mode of its newest
+setpoint at or before that instant; a drone without setpoints counts as airborne). Per pair:
+the smallest normalized distance ``||(p_i - p_j) / r_ij||`` (``r_ij`` the larger radius of the
+two per axis, from the recorded fleet, else the defaults) and when it happened. A fleet with
+more than ``SEPARATION_MAX_SAMPLES`` pair-samples is evaluated on every k-th stamp (said in
+``stride``).
 """
 
 from __future__ import annotations
@@ -31,8 +40,13 @@ from station.analysis.logs import (
     TickLog,
     seconds,
 )
+from station.config import SEPARATION_RADII_M
 from station.control.flat import G_MPS2
 from station.errors import ConfigError
+from station.mission.separation import Pairs
+
+SEPARATION_MAX_SAMPLES = 20_000_000
+"""Pair-samples the separation summary evaluates at most (then on every k-th stamp)."""
 
 # --- analysis ---------------------------------------------------------------------------------
 
@@ -204,9 +218,73 @@ def summarize(log: RunLog) -> dict[str, Any]:
             "source": lim.source,
         },
         "per_drone": per_drone,
+        "separation": separation_summary(log, t0),
         "faults": faults,
         "ticks": _tick_summary(log.ticks, t0),
     }
+
+
+def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
+    """The closest approach of every pair of drones (see the module docstring).
+
+    Returns ``{"radii_source", "stride", "min_normalized", "inside", "pairs": [{"a", "b",
+    "min_normalized", "min_m", "t_s", "t_ns"}, ...]}``, pairs closest first; ``inside`` counts
+    the pairs that came inside their ellipsoid (min_normalized < 1).
+    """
+    names = [n for n, d in log.drones.items() if len(d.state_t_ns) >= 1]
+    radii, source = {n: SEPARATION_RADII_M for n in names}, "defaults (no valid fleet record)"
+    try:
+        fleet = log.fleet()
+        by_id = dict(zip(fleet.drone_ids, fleet.separation_radii_m, strict=True))
+        radii = {n: by_id.get(n, fleet.separation.radii_m) for n in names}
+        source = "fleet"
+    except ConfigError:
+        pass
+    out: dict[str, Any] = {"radii_source": source, "stride": 1, "min_normalized": None,
+                           "inside": 0, "pairs": []}  # fmt: skip
+    if len(names) < 2:
+        return out
+    pairs = Pairs.of(np.array([radii[n] for n in names], dtype=float), 0.0)
+    grid = np.unique(np.concatenate([log.drones[n].state_t_ns for n in names]))
+    stride = max(1, int(np.ceil(pairs.n_pairs * grid.size / SEPARATION_MAX_SAMPLES)))
+    grid = grid[::stride]
+    base = int(grid[0])
+    x = (grid - base).astype(float)
+    pos = np.full((len(names), grid.size, 3), np.nan)
+    air = np.ones((len(names), grid.size), dtype=bool)
+    for k, n in enumerate(names):
+        d = log.drones[n]
+        order = np.argsort(d.state_t_ns, kind="stable")
+        ts, ps = d.state_t_ns[order], d.state_pos_m[order]
+        inside = (grid >= ts[0]) & (grid <= ts[-1])
+        xs = (ts - base).astype(float)
+        for a in range(3):
+            pos[k, inside, a] = np.interp(x[inside], xs, ps[:, a])
+        if len(d.sp_t_ns):
+            so = np.argsort(d.sp_t_ns, kind="stable")
+            flying = np.array([d.sp_mode[i] in CONTROLLED_MODES for i in so])
+            at = np.searchsorted(d.sp_t_ns[so], grid, side="right") - 1
+            air[k] = np.where(at >= 0, flying[np.maximum(at, 0)], False)
+    rows: list[dict[str, Any]] = []
+    for p in range(pairs.n_pairs):
+        i, j = int(pairs.i[p]), int(pairs.j[p])
+        diff = pos[i] - pos[j]
+        dn = np.linalg.norm(diff / pairs.radii_m[p], axis=1)
+        ok = np.isfinite(dn) & (air[i] | air[j])
+        if not np.any(ok):
+            continue
+        q = int(np.flatnonzero(ok)[np.argmin(dn[ok])])
+        rows.append({"a": names[i], "b": names[j], "min_normalized": float(dn[q]),
+                     "min_m": float(np.linalg.norm(diff[q])), "t_s": seconds(grid[q], t0),
+                     "t_ns": int(grid[q])})  # fmt: skip
+    rows.sort(key=lambda r: r["min_normalized"])
+    out.update(
+        stride=stride,
+        min_normalized=rows[0]["min_normalized"] if rows else None,
+        inside=sum(r["min_normalized"] < 1.0 for r in rows),
+        pairs=rows,
+    )
+    return out
 
 
 _COUNTER_RE = re.compile(r"\b([a-z_]+)=(\d+)\b")

@@ -109,6 +109,33 @@ def _f(x: float | None, fmt: str = ".3g") -> str:
     return "-" if x is None else format(x, fmt)
 
 
+SEPARATION_ROWS = 10
+"""Pairs listed by the readable summary (closest first); ``--json`` has them all."""
+
+
+def _print_separation(sep: dict[str, Any] | None) -> None:
+    from station.cli.common import print_table
+
+    if not sep or not sep["pairs"]:
+        print("separation no pair of drones in flight")
+        return
+    inside = sep["inside"]
+    print(
+        f"separation closest {sep['min_normalized']:.2f} of the ellipsoid (1 = touching; "
+        f"radii from the {sep['radii_source']}), "
+        + (f"{inside} pair(s) INSIDE" if inside else "no pair inside")
+        + (f", every {sep['stride']}th state" if sep["stride"] > 1 else "")
+    )
+    rows = [
+        {"pair": f"{r['a']}-{r['b']}", "min": f"{r['min_normalized']:.3f}",
+         "distance_m": f"{r['min_m']:.3f}", "t_s": f"{r['t_s']:+.3f}"}
+        for r in sep["pairs"][:SEPARATION_ROWS]
+    ]  # fmt: skip
+    print_table(rows, list(rows[0]))
+    if len(sep["pairs"]) > SEPARATION_ROWS:
+        print(f"          ... {len(sep['pairs']) - SEPARATION_ROWS} more pairs (--json)")
+
+
 def _print_summary(s: dict[str, Any]) -> None:
     from station.cli.common import print_table
 
@@ -172,6 +199,7 @@ def _print_summary(s: dict[str, Any]) -> None:
     for name, d in s["per_drone"].items():
         for m in d["modes"]:
             print(f"  {m['t_s']:+9.3f} s  {name:<8} {m['mode']:<9} {m['reason']}")
+    _print_separation(s.get("separation"))
     faults = s["faults"]
     print(f"faults    {len(faults) or 'none'}")
     for f in faults:

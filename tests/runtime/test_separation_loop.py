@@ -29,7 +29,7 @@ from station.messages import (
     setpoint_key,
     state_key,
 )
-from station.mission.modes import HOLD, ModeCommand
+from station.mission.modes import HOLD, LANDED, ModeCommand
 from station.mission.planning import build_controller, build_mission
 from station.mission.separation import normalized_distance
 from station.mission.step import LoopState, StateBatch, StepConfig, control_step
@@ -259,3 +259,47 @@ def test_replay_reports_the_minimum_separation_as_computed_from_the_states(gust_
     assert row["min_normalized"] == pytest.approx(d, rel=1e-12)
     assert row["t_ns"] == t
     assert sep["inside"] == 0 and row["min_normalized"] > 1.0
+
+
+def test_crossed_starts_fly_the_square_formation_without_any_pair_inside():
+    # each drone stands under the opposite corner of the formation's first position: in fleet
+    # order all four transfers would cross the centre; the slots make them straight up
+    doc = {
+        "name": "crossed",
+        "controller": {"horizon": 5},
+        "mission": {"takeoff_height_m": 1.0, "trajectory": {
+            "shape": "square", "side_m": 0.8, "path_radius_m": 0.4, "altitude_m": 1.0,
+            "period_s": 12.0, "laps": 1}},
+        "drones": [
+            {"kind": "sim", "id": f"cf{i + 1}", "initial_pos_m": p}
+            for i, p in enumerate([[0.8, 0.4, 0], [0.0, 0.4, 0], [0.0, -0.4, 0], [0.8, -0.4, 0]])
+        ],
+    }  # fmt: skip
+    fleet = parse_fleet(doc)
+    plan = build_mission(fleet)
+    ctrl = build_controller(fleet, plan)
+    cfg = StepConfig.from_fleet(fleet)
+    sim = SimFleet(plan.initial_pos_m, noise_pos_m=0.002, seed=1)
+    state = LoopState.initial(plan)
+    n = plan.n
+    events, d_min, modes = [], np.inf, None
+    for k in range(int(plan.phases.end_s / TS) + 40):
+        m = sim.measure()
+        states = StateBatch(m.pos_m, m.vel_mps, m.yaw_rad, np.zeros(n), np.ones(n, bool))
+        start = [ModeCommand("start")] if k == 2 else ()
+        r = control_step(k * TS, states, plan, state, ctrl, cfg, commands=start)
+        state, modes = r.state, r.mode
+        events.extend(r.events)
+        cmd = Commands.every(n, r.thrust_mps2, r.roll_rad, r.pitch_rad, r.yawrate_rad_s)
+        for s in range(10):
+            sim.step(TS / 10, cmd if s == 0 else None)
+            fly = sim.pos_m[:, 2] > 0.05
+            d = normalized_distance(sim.pos_m, plan.pairs)
+            watched = fly[plan.pairs.i] | fly[plan.pairs.j]
+            if np.any(watched):
+                d_min = min(d_min, float(d[watched].min()))
+    assert modes.tolist() == [LANDED] * n
+    assert not [e for e in events if e.new == HOLD]
+    # 0.8 m square: the references are 6.67 apart; the drones keep that to their error
+    # (measured 6.65)
+    assert d_min > 6.0

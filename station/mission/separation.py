@@ -78,37 +78,45 @@ class Pairs:
 
     Attributes
     ----------
-    i, j : (P,) drone indices of each pair, i < j.
+    i, j : (P,) drone indices of each pair, i < j (``numpy.triu_indices`` order).
     radii_m : (P, 3) the pair's radii: the larger of the two drones' on each axis (m).
     margin_m : the tracking-error margin per drone (m).
+    plan_threshold : (P,) the normalized distance references must keep: 1 + 2 margin / min(r).
+    monitor_threshold : (P,) below this predicted distance a pair conflicts in flight:
+        1 + margin / min(r).
+    drone_radii_m : (n, 3) each drone's radii (m).
     """
 
     i: IntArray
     j: IntArray
     radii_m: Array
     margin_m: float
+    plan_threshold: Array
+    monitor_threshold: Array
+    drone_radii_m: Array
 
     @classmethod
     def of(cls, radii_m: npt.ArrayLike, margin_m: float) -> Pairs:
         """The pairs of drones with ``radii_m`` (n, 3) (m) each."""
         r = np.asarray(radii_m, dtype=float).reshape(-1, 3)
         i, j = np.triu_indices(r.shape[0], 1)
-        return cls(i, j, np.maximum(r[i], r[j]), float(margin_m))
+        rij = np.maximum(r[i], r[j])
+        small = rij.min(axis=1)
+        m = float(margin_m)
+        return cls(i, j, rij, m, 1.0 + 2.0 * m / small, 1.0 + m / small, r)
+
+    @property
+    def n(self) -> int:
+        return int(self.drone_radii_m.shape[0])
 
     @property
     def n_pairs(self) -> int:
         return int(self.i.size)
 
-    @property
-    def plan_threshold(self) -> Array:
-        """(P,) the normalized distance references must keep: 1 + 2 margin / min(r)."""
-        out: Array = 1.0 + 2.0 * self.margin_m / self.radii_m.min(axis=1)
-        return out
-
-    @property
-    def monitor_threshold(self) -> Array:
-        """(P,) the normalized distance below which a predicted pair conflicts in flight."""
-        out: Array = 1.0 + self.margin_m / self.radii_m.min(axis=1)
+    def index(self, i: IntArray, j: IntArray) -> IntArray:
+        """Pair index of drones (i, j), i < j (arrays)."""
+        n = self.n
+        out: IntArray = i * (2 * n - i - 1) // 2 + (j - i - 1)
         return out
 
 
@@ -455,6 +463,38 @@ class MonitorResult:
         return int(np.nanargmin(self.now))
 
 
+PRUNE_ABOVE_PAIRS = 20_000
+"""Fleets with more pairs than this are pruned with a k-d tree before the monitor's exact
+computation (about 200 drones)."""
+
+
+def _candidates(
+    pos: Array, vel: Array, known: BoolArray, pairs: Pairs, horizon_s: float
+) -> IntArray:
+    """Pair indices that can conflict within the horizon (a superset), by a k-d tree.
+
+    In the space scaled by the largest radii of the fleet, r_max, every pair's normalized
+    distance is at least the scaled one, and a conflict needs
+    ``d_now < thr + H ||dv / r_pair|| <= thr_max + 2 H max_k ||(v_k - c) / r_min||`` for any
+    common velocity c (the mean is used: a formation flying together has a small reach).
+    """
+    from scipy.spatial import cKDTree
+
+    r_max = pairs.drone_radii_m.max(axis=0)
+    r_min = pairs.drone_radii_m.min(axis=0)
+    idx = np.flatnonzero(known)
+    if idx.size < 2:
+        return np.zeros(0, dtype=np.intp)
+    v = vel[idx]
+    spread = float(np.max(np.linalg.norm((v - v.mean(axis=0)) / r_min, axis=1)))
+    reach = float(pairs.monitor_threshold.max()) + 2.0 * horizon_s * spread
+    found = cKDTree(pos[idx] / r_max).query_pairs(reach, output_type="ndarray")
+    if found.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    a, b = idx[found[:, 0]], idx[found[:, 1]]
+    return pairs.index(np.minimum(a, b), np.maximum(a, b))
+
+
 def monitor(
     pos_m: Array, vel_mps: Array, watched: BoolArray, pairs: Pairs, horizon_s: float
 ) -> MonitorResult:
@@ -469,21 +509,30 @@ def monitor(
 
     Returns
     -------
-    MonitorResult, arrays per pair of ``pairs``.
+    MonitorResult, arrays per pair of ``pairs``. In a fleet of more than
+    ``PRUNE_ABOVE_PAIRS`` pairs, the pairs too far apart to conflict within the horizon
+    (``_candidates``) are left out, NaN like unwatched ones.
     """
     pos = np.asarray(pos_m, dtype=float)
     vel = np.where(watched[:, None], np.asarray(vel_mps, dtype=float), 0.0)
     known = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
-    active = (watched[pairs.i] | watched[pairs.j]) & known[pairs.i] & known[pairs.j]
-    r = pairs.radii_m
-    dp = np.where(active[:, None], (pos[pairs.i] - pos[pairs.j]) / r, 0.0)
-    dv = np.where(active[:, None], (vel[pairs.i] - vel[pairs.j]) / r, 0.0)
-    now = np.linalg.norm(dp, axis=1)
+    if pairs.n_pairs > PRUNE_ABOVE_PAIRS:
+        rows = _candidates(pos, vel, known, pairs, horizon_s)
+    else:
+        rows = np.arange(pairs.n_pairs)
+    i, j = pairs.i[rows], pairs.j[rows]
+    active = (watched[i] | watched[j]) & known[i] & known[j]
+    rows, i, j = rows[active], i[active], j[active]
+    r = pairs.radii_m[rows]
+    dp = (pos[i] - pos[j]) / r
+    dv = (vel[i] - vel[j]) / r
     pred, s = _segment_min(dp, dp + horizon_s * dv)
-    nan = np.full(pairs.n_pairs, np.nan)
-    now = np.where(active, now, nan)
-    pred = np.where(active, pred, nan)
-    conflict = active & (pred < pairs.monitor_threshold)
-    return MonitorResult(pairs, now, pred, np.where(active, s * horizon_s, nan), conflict)
-
-    # (a spatial index would avoid the n^2 / 2 pairs of a large fleet; see the README)
+    now = np.full(pairs.n_pairs, np.nan)
+    predicted = now.copy()
+    in_s = now.copy()
+    conflict = np.zeros(pairs.n_pairs, dtype=bool)
+    now[rows] = np.linalg.norm(dp, axis=1)
+    predicted[rows] = pred
+    in_s[rows] = s * horizon_s
+    conflict[rows] = pred < pairs.monitor_threshold[rows]
+    return MonitorResult(pairs, now, predicted, in_s, conflict)

@@ -154,3 +154,24 @@ def test_monitor_predicts_at_constant_velocity():
     # a pair of drones on the ground is not watched
     m = monitor(pos, vel, np.zeros(3, bool), pairs, horizon_s=1.0)
     assert np.isnan(m.now).all() and not m.conflict.any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_k_d_tree_pruning_of_a_large_fleet_misses_no_conflict(seed, monkeypatch):
+    import station.mission.separation as sep
+
+    rng = np.random.default_rng(seed)
+    n = 250  # 31125 pairs: pruned
+    radii = np.where(rng.random((n, 1)) < 0.1, [0.2, 0.2, 0.5], R)
+    pairs = Pairs.of(radii, 0.05)
+    pos = rng.uniform([-2, -2, 0], [2, 2, 2], (n, 3))
+    vel = rng.normal(0.3, 0.3, (n, 3))
+    watched = rng.random(n) < 0.9
+    pruned = monitor(pos, vel, watched, pairs, 1.0)
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 10**9)
+    full = monitor(pos, vel, watched, pairs, 1.0)
+    assert full.conflict.sum() > 10  # a crowded sky: the comparison means something
+    np.testing.assert_array_equal(pruned.conflict, full.conflict)
+    kept = np.isfinite(pruned.now)
+    np.testing.assert_array_equal(pruned.now[kept], full.now[kept])
+    assert pruned.worst() == full.worst()

@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
 from station.analysis.logs import RunLog
-from station.analysis.summary import limits_of
+from station.analysis.summary import limits_of, separation_series
 
 Array = npt.NDArray[np.float64]
 
@@ -45,20 +45,27 @@ def plot_run(
     path: str | os.PathLike[str],
     drones: Sequence[str] | None = None,
     dpi: int = 120,
+    separation: bool = True,
 ) -> str:
     """Positions against references per axis, and thrust, roll, pitch against their limits.
 
-    Six stacked panels sharing the time axis (s from the first message): x, y, z (m), one
+    Stacked panels sharing the time axis (s from the first message): x, y, z (m), one
     colour per drone, the measured position solid and the reference dashed; then thrust
-    (m/s^2) with 0 and Tmax, roll and pitch (deg) with +-eps_max, as dashed black lines.
+    (m/s^2) with 0 and Tmax, roll and pitch (deg) with +-eps_max, as dashed black lines;
+    with ``separation`` (and two drones or more), the normalized distance of the
+    ``SEPARATION_PAIRS`` closest pairs, with the ellipsoid (1) as a red line.
 
     Returns the path written.
     """
     names = list(drones) if drones is not None else list(log.drones)
     lim = limits_of(log)
     t0 = log.first_log_ns
-    fig = Figure(figsize=(9.0, 11.0), layout="constrained")
-    axs = fig.subplots(6, 1, sharex=True)
+    series = separation_series(log) if separation else None
+    panels = 6 + (series is not None)
+    fig = Figure(figsize=(9.0, 11.0 + 1.8 * (panels - 6)), layout="constrained")
+    axs = fig.subplots(panels, 1, sharex=True)
+    if series is not None:
+        _separation_panel(axs[6], series, t0)
     eps_deg = np.degrees(lim.eps_max_rad)
     for i, name in enumerate(names):
         d = log.drones[name]
@@ -79,7 +86,7 @@ def plot_run(
     axs[5].set_ylabel("pitch (deg)")
     for y in (0.0, lim.tmax_mps2):
         axs[3].axhline(y, color="k", ls="--", lw=0.8)
-    for ax in axs[4:]:
+    for ax in axs[4:6]:
         for y in (-eps_deg, eps_deg):
             ax.axhline(y, color="k", ls="--", lw=0.8)
     for ax in axs:
@@ -99,6 +106,28 @@ def plot_run(
     else:
         fig.suptitle(title, fontsize="medium")
     return _save(fig, path, dpi)
+
+
+SEPARATION_PAIRS = 5
+"""Pairs drawn in the separation panel: the closest ones."""
+
+
+def _separation_panel(ax: Any, series: Any, t0: int) -> None:
+    with np.errstate(invalid="ignore"):
+        mins = np.array([np.nanmin(d) if np.any(np.isfinite(d)) else np.inf for d in series.d])
+    t = (series.t_ns - t0) * 1e-9
+    drawn = 0
+    for p in np.argsort(mins)[:SEPARATION_PAIRS]:
+        if not np.isfinite(mins[p]):
+            continue
+        a, b = series.names[series.pairs.i[p]], series.names[series.pairs.j[p]]
+        ax.plot(t, series.d[p], color=_colour(drawn), lw=1.0, label=f"{a}-{b}")
+        drawn += 1
+    ax.axhline(1.0, color="r", ls="--", lw=0.8)
+    ax.set_ylabel("separation (ellipsoids)")
+    ax.set_yscale("log")
+    if drawn:
+        ax.legend(loc="upper right", fontsize="x-small", ncols=drawn)
 
 
 def plot_regions(

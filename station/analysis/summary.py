@@ -224,14 +224,31 @@ def summarize(log: RunLog) -> dict[str, Any]:
     }
 
 
-def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
-    """The closest approach of every pair of drones (see the module docstring).
+@dataclass(frozen=True, eq=False)
+class SeparationSeries:
+    """Every pair's normalized distance over a run (see the module docstring).
 
-    Returns ``{"radii_source", "stride", "min_normalized", "inside", "pairs": [{"a", "b",
-    "min_normalized", "min_m", "t_s", "t_ns"}, ...]}``, pairs closest first; ``inside`` counts
-    the pairs that came inside their ellipsoid (min_normalized < 1).
+    names : the drones with states.  pairs : their pairs (margin 0).  t_ns : (K,) the grid
+    (state stamps).  d : (P, K) normalized distances, NaN where a drone has no state or
+    neither drone of the pair flies.  pos_m : (n, K, 3) the interpolated positions.
+    radii_source : "fleet" or the defaults.  stride : every stride-th stamp was used.
     """
+
+    names: list[str]
+    pairs: Pairs
+    t_ns: IntArray
+    d: Array
+    pos_m: Array
+    radii_source: str
+    stride: int
+
+
+def separation_series(log: RunLog) -> SeparationSeries | None:
+    """The normalized distance of every pair on the union of the state stamps (None with
+    fewer than two drones with states)."""
     names = [n for n, d in log.drones.items() if len(d.state_t_ns) >= 1]
+    if len(names) < 2:
+        return None
     radii, source = {n: SEPARATION_RADII_M for n in names}, "defaults (no valid fleet record)"
     try:
         fleet = log.fleet()
@@ -240,10 +257,6 @@ def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
         source = "fleet"
     except ConfigError:
         pass
-    out: dict[str, Any] = {"radii_source": source, "stride": 1, "min_normalized": None,
-                           "inside": 0, "pairs": []}  # fmt: skip
-    if len(names) < 2:
-        return out
     pairs = Pairs.of(np.array([radii[n] for n in names], dtype=float), 0.0)
     grid = np.unique(np.concatenate([log.drones[n].state_t_ns for n in names]))
     stride = max(1, int(np.ceil(pairs.n_pairs * grid.size / SEPARATION_MAX_SAMPLES)))
@@ -265,21 +278,42 @@ def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
             flying = np.array([d.sp_mode[i] in CONTROLLED_MODES for i in so])
             at = np.searchsorted(d.sp_t_ns[so], grid, side="right") - 1
             air[k] = np.where(at >= 0, flying[np.maximum(at, 0)], False)
-    rows: list[dict[str, Any]] = []
+    dist = np.full((pairs.n_pairs, grid.size), np.nan)
     for p in range(pairs.n_pairs):
         i, j = int(pairs.i[p]), int(pairs.j[p])
-        diff = pos[i] - pos[j]
-        dn = np.linalg.norm(diff / pairs.radii_m[p], axis=1)
-        ok = np.isfinite(dn) & (air[i] | air[j])
+        dn = np.linalg.norm((pos[i] - pos[j]) / pairs.radii_m[p], axis=1)
+        dist[p] = np.where(air[i] | air[j], dn, np.nan)
+    return SeparationSeries(names, pairs, grid, dist, pos, source, stride)
+
+
+def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
+    """The closest approach of every pair of drones (see the module docstring).
+
+    Returns ``{"radii_source", "stride", "min_normalized", "inside", "pairs": [{"a", "b",
+    "min_normalized", "min_m", "t_s", "t_ns"}, ...]}``, pairs closest first; ``inside`` counts
+    the pairs that came inside their ellipsoid (min_normalized < 1).
+    """
+    out: dict[str, Any] = {"radii_source": None, "stride": 1, "min_normalized": None,
+                           "inside": 0, "pairs": []}  # fmt: skip
+    series = separation_series(log)
+    if series is None:
+        return out
+    rows: list[dict[str, Any]] = []
+    names, pairs = series.names, series.pairs
+    for p in range(pairs.n_pairs):
+        ok = np.isfinite(series.d[p])
         if not np.any(ok):
             continue
-        q = int(np.flatnonzero(ok)[np.argmin(dn[ok])])
-        rows.append({"a": names[i], "b": names[j], "min_normalized": float(dn[q]),
-                     "min_m": float(np.linalg.norm(diff[q])), "t_s": seconds(grid[q], t0),
-                     "t_ns": int(grid[q])})  # fmt: skip
+        q = int(np.flatnonzero(ok)[np.argmin(series.d[p][ok])])
+        i, j = int(pairs.i[p]), int(pairs.j[p])
+        dist_m = float(np.linalg.norm(series.pos_m[i, q] - series.pos_m[j, q]))
+        rows.append({"a": names[i], "b": names[j], "min_normalized": float(series.d[p, q]),
+                     "min_m": dist_m, "t_s": seconds(series.t_ns[q], t0),
+                     "t_ns": int(series.t_ns[q])})  # fmt: skip
     rows.sort(key=lambda r: r["min_normalized"])
     out.update(
-        stride=stride,
+        radii_source=series.radii_source,
+        stride=series.stride,
         min_normalized=rows[0]["min_normalized"] if rows else None,
         inside=sum(r["min_normalized"] < 1.0 for r in rows),
         pairs=rows,

@@ -218,6 +218,24 @@ def build_mission(fleet: Fleet) -> MissionPlan:
     return MissionPlan(ids, ref, phases, p0, pairs, closest, slots, waves)
 
 
+def separation_note(plan: MissionPlan) -> str:
+    """One line on the plan's separation: closest pair, slots reassigned, transfer waves."""
+    if not plan.closest:
+        return "separation: one drone, nothing to check"
+    c = min(plan.closest, key=lambda c: c.normalized)
+    ids = plan.drone_ids
+    text = (
+        f"separation: closest planned pair {ids[c.i]}-{ids[c.j]} {c.normalized:.2f} of the "
+        f"ellipsoid at {c.t_s:.1f} s (needs {c.threshold:.2f})"
+    )
+    if plan.slots is not None and np.any(plan.slots != np.arange(plan.n)):
+        moved = sum(int(s != k) for k, s in enumerate(plan.slots))
+        text += f"; {moved} drone(s) take another formation slot"
+    if plan.transfer_waves > 1:
+        text += f"; transfer in {plan.transfer_waves} waves"
+    return text
+
+
 def build_controller(
     fleet: Fleet, plan: MissionPlan, on_synthesize: Callable[[AxisProblem], None] | None = None
 ) -> TrackingController:

@@ -37,7 +37,7 @@ from station.errors import StationError
 from station.io import recorder as rec
 from station.io.bus import ZenohBus
 from station.io.console import Console, names
-from station.mission.planning import build_controller, build_mission
+from station.mission.planning import build_controller, build_mission, separation_note
 from station.runtime.recording import RecorderProcess
 from station.runtime.runner import StationRunner
 from station.runtime.summary import RunSummary
@@ -96,6 +96,7 @@ def run_station(
     """
     console = console or Console()
     plan = build_mission(fleet)
+    console.line(separation_note(plan))
     controller = build_controller(fleet, plan, console.synthesizing)
     workers = plan_workers(fleet, options.sim_procs)
     fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else None

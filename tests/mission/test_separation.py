@@ -175,3 +175,12 @@ def test_the_k_d_tree_pruning_of_a_large_fleet_misses_no_conflict(seed, monkeypa
     kept = np.isfinite(pruned.now)
     np.testing.assert_array_equal(pruned.now[kept], full.now[kept])
     assert pruned.worst() == full.worst()
+
+
+def test_the_plan_says_what_separation_did():
+    from station.mission.planning import separation_note
+
+    note = separation_note(build_mission(parse_fleet(fleet_doc(SQUARE, CROSSED))))
+    assert note.startswith("separation: closest planned pair cf")
+    assert "6.67 of the ellipsoid" in note and "(needs 1.85)" in note
+    assert "4 drone(s) take another formation slot" in note

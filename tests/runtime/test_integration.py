@@ -365,9 +365,12 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
             # 50 Hz) before the mute; seen at the next tick (<= 0.1 s) plus delivery
             assert 0.3 - 0.02 - 0.005 < t_hold - t_mute < 0.7
             obs.wait(lambda: obs.mode("cf4") == "landed", 15.0, "cf4 to land")
-            # a fault of cf4 only: the others flew on the whole time
-            assert all(obs.mode(d) == "tracking" for d in DRONES[:3])
-            assert all([m for _, m in obs.modes[d]] == ["takeoff", "tracking"] for d in DRONES[:3])
+            # a fault of cf4 only: the others flew on, unless they came round the circle upon
+            # cf4 holding or landing on it (or upon another held drone): then the separation
+            # monitor held them too
+            for d in DRONES[:3]:
+                seq = [m for _, m in obs.modes[d]]
+                assert seq[:2] == ["takeoff", "tracking"] and seq[2:3] in ([], ["hold"]), seq
             # dead-reckoned, held and landed for real: the simulated cf4 is on the floor
             assert worker.sim.pos_m[0, 2] < 0.06, worker.sim.pos_m
         finally:
@@ -382,6 +385,9 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
     out = st.text
     assert code == 1, out  # a drone faulted
     assert re.search(r"cf4: tracking -> hold \(stale state: none for 0\.\d+ s", out)
+    for d in DRONES[:3]:
+        if re.search(rf"{d}: tracking -> hold", out):
+            assert re.search(rf"{d}: tracking -> hold \(separation: cf\d predicted", out), out
     assert "command land all (zenoh)" in out
     summary = summary_of(out)
     assert re.search(r"cf4\s+landed .* stale state", summary), summary

@@ -184,3 +184,17 @@ def test_the_plan_says_what_separation_did():
     assert note.startswith("separation: closest planned pair cf")
     assert "6.67 of the ellipsoid" in note and "(needs 1.85)" in note
     assert "4 drone(s) take another formation slot" in note
+
+
+@pytest.mark.parametrize(
+    ("separation", "match"),
+    [
+        ({"radii_m": [0.0, 0.12, 0.3]}, r"separation\.radii_m\[0\]: Input should be greater"),
+        ({"margin_m": -0.01}, r"separation\.margin_m"),
+        ({"horizon_s": 0}, r"separation\.horizon_s"),
+        ({"radius_m": 0.1}, r"separation\.radius_m: unknown key"),
+    ],
+)
+def test_bad_separation_settings_name_the_field(separation, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_fleet(fleet_doc(SQUARE, CROSSED, separation=separation))

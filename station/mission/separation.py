@@ -406,7 +406,8 @@ def stagger_transfer(
     if up.size:  # straight above another drone is safe at this height difference
         need = float(np.max(pairs.plan_threshold + slack))
         lift = 1.05 * need * float(np.max(pairs.radii_m[:, 2]))
-        lift = max(0.0, min(lift, ceiling_m - float(np.max(end_m[up, 2]))))
+        top = float(np.max(np.maximum(start_m[up, 2], end_m[up, 2])))
+        lift = max(0.0, min(lift, ceiling_m - top))
         here = here.copy()
         here[up, 2] += lift
         stages.append(here)

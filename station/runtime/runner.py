@@ -55,7 +55,7 @@ from station.mission.step import (
     control_step,
 )
 from station.runtime.intake import Fresh, Intake
-from station.runtime.recording import RecordSink, TickRecorder
+from station.runtime.recording import RecordSink, TickRecorder, separation_status
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children, tail
 from station.topology import MOTORS_CUT_AFTER_S, WorkerSpec
@@ -414,7 +414,7 @@ class StationRunner:
         dropped = self.intake.drops.total()
         modes = " ".join(f"{m} {c}" for m, c in counts.items())
         line = f"{self._elapsed_s(t_s):6.1f} s | {modes} | worst error {worst}"
-        line += f" | overruns {self.overruns}"
+        line += f" | overruns {self.overruns}" + separation_status(r, self.ids)
         if self._recording_lost:
             line += " | RECORDING LOST"
         return line + (f" | dropped {dropped}" if dropped else "")

@@ -1,4 +1,5 @@
-"""Republishing a run log on Zenoh with its original timing (``station replay --publish``)."""
+"""Republishing a run log with its original timing: on Zenoh (``station replay --publish``) or
+to a record sink such as the live view (``station replay --live``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from typing import Any
 
 from station import messages
 from station.analysis.logs import NAME_RE, RunLog, split_topic
+from station.io import recorder as rec
 
 # --- republishing -----------------------------------------------------------------------------
 
@@ -89,3 +91,53 @@ def publish(
             on_message(n, key)
         n += 1
     return PublishReport(n, len(keys), (time.monotonic_ns() - t_start) * 1e-9, stop.is_set())
+
+
+# --- the live view ----------------------------------------------------------------------------
+
+
+def schema_of(topic: str) -> str:
+    """The schema name a station log records ``topic`` with ("" for a topic it does not know)."""
+    split = split_topic(topic)
+    if split is not None:
+        return rec.DRONE_TOPIC_SCHEMAS.get(split[1], "")
+    return {rec.TICK_TOPIC: "Tick", "/station/command": "Command"}.get(topic, "")
+
+
+def feed(
+    log: RunLog,
+    sink: Any,
+    rate: float = 1.0,
+    *,
+    stop: threading.Event | None = None,
+) -> PublishReport:
+    """Hand the log's records to a record sink (``LiveView``) with their original timing.
+
+    Records with one log time (one tick's batch in a station log) go as one batch, at
+    ``t_start + (log_ns - log_ns[0]) / rate`` on absolute deadlines, as ``publish`` does;
+    ``rate = math.inf``: as fast as possible.
+    """
+    if not rate > 0:
+        raise ValueError(f"rate must be > 0, got {rate}")
+    stop = stop or threading.Event()
+    rows = log.raw
+    t_start = time.monotonic_ns()
+    base = rows[0][0] if rows else 0
+    n = 0
+    topics: set[str] = set()
+    i = 0
+    while i < len(rows) and not stop.is_set():
+        log_ns = rows[i][0]
+        j = i
+        while j < len(rows) and rows[j][0] == log_ns:
+            j += 1
+        if math.isfinite(rate):
+            delay = t_start + int((log_ns - base) / rate) - time.monotonic_ns()
+            if delay > 0 and stop.wait(delay * 1e-9):
+                break
+        batch = [(topic, payload, t, schema_of(topic), None) for t, topic, payload in rows[i:j]]
+        sink.write_batch(batch)
+        topics.update(r[0] for r in batch)
+        n += j - i
+        i = j
+    return PublishReport(n, len(topics), (time.monotonic_ns() - t_start) * 1e-9, stop.is_set())

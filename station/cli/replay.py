@@ -2,6 +2,7 @@
 
     station replay LOG.mcap [--json] [--check] [--plot OUT.png]
                    [--publish [--rate R] [--fleet NAME] [--connect EP | --listen EP]]
+                   [--live [HOST:PORT] [--rate R]]
     station regions [--horizon N] [--plot OUT.png] [--json]
 
 A plugin of :mod:`station.cli.main` (``register(subparsers)``); ``main(argv)`` runs it alone.
@@ -49,6 +50,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         out["plot"] = plot_run(log, args.plot)
     if args.publish:
         out["publish"] = _publish(log, args)
+    if args.live is not None:
+        out["live"] = _live(log, args)
     if args.json:
         print(json.dumps(out))
     else:
@@ -103,6 +106,48 @@ def _publish(log: Any, args: argparse.Namespace) -> dict[str, Any]:
         "mode": settings.mode,
         "endpoints": settings.connect or settings.listen,
     }
+
+
+def _live(log: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """Serve the log to Foxglove with its timing, then keep serving until Ctrl-C."""
+    from station.analysis.publish import feed
+    from station.analysis.summary import limits_of
+    from station.cli.up import live_settings
+    from station.io.live import LiveView, scene_spec, topics_for
+
+    settings = live_settings(args)
+    assert settings is not None  # --live was given
+    try:
+        fleet = log.fleet()
+    except ConfigError:
+        fleet = None
+    lim = limits_of(log)
+    rate = math.inf if args.rate == 0 else (args.rate or 1.0)
+    stop = threading.Event()
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handlers[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        with LiveView(settings, topics_for(list(log.drones)),
+                      scene=scene_spec(fleet, lim.tmax_mps2, lim.eps_max_rad)) as live:  # fmt: skip
+            print(f"live view on {live.path} replaying {log.path} at rate "
+                  f"{'max' if not math.isfinite(rate) else f'{rate:g}'} (Ctrl-C stops)",
+                  file=sys.stderr, flush=True)  # fmt: skip
+            report = feed(log, live, rate, stop=stop)
+            live.wait_idle()
+            if not stop.is_set():
+                print(f"replay done ({report.published} messages in {report.duration_s:.1f} s); "
+                      "still serving until Ctrl-C", file=sys.stderr, flush=True)  # fmt: skip
+            stop.wait()
+            problems = live.problems()
+            url = live.path
+    finally:
+        for sig, old in handlers.items():
+            signal.signal(sig, old)
+    return {"url": url, "fed": report.published, "topics": report.keys,
+            "seconds": round(report.duration_s, 3), "completed": not report.stopped,
+            "problems": problems}  # fmt: skip
 
 
 def _f(x: float | None, fmt: str = ".3g") -> str:
@@ -206,6 +251,13 @@ def _print_summary(s: dict[str, Any]) -> None:
             print(f"          note: {n}")
     if "plot" in s:
         print(f"plot      {s['plot']}")
+    if "live" in s:
+        v = s["live"]
+        state = "whole log" if v["completed"] else "stopped early"
+        print(f"live      {v['fed']} messages on {v['topics']} topics served on {v['url']} "
+              f"in {v['seconds']} s ({state})")  # fmt: skip
+        for p in v["problems"]:
+            print(f"          {p}")
     if "publish" in s:
         p = s["publish"]
         print(
@@ -278,9 +330,12 @@ def register(subparsers: Any) -> None:
         "--rate",
         type=float,
         default=None,
-        help="publish speed-up (2: twice as fast; 0: as fast as possible)",
+        help="--publish/--live speed-up (2: twice as fast; 0: as fast as possible)",
     )
     p.add_argument("--fleet", help="key namespace swarm/<FLEET> (default: <recorded>-replay)")
+    from station.cli.up import add_live_arguments
+
+    add_live_arguments(p, services=False)
     where = p.add_mutually_exclusive_group()
     where.add_argument(
         "--connect",

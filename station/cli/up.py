@@ -1,6 +1,7 @@
 """``station up``: fly a fleet file's mission over Zenoh, with simulated or real drones.
 
     station up --fleet configs/fleet.yaml [--duration 30] [--log-dir DIR] [--no-spawn]
+               [--live [HOST:PORT] [--live-services] [--live-tls-cert PEM --live-tls-key PEM]]
 
 ``register(subparsers)`` adds the subcommand to ``station.cli.main``, which
 maps the errors to exit statuses: 0 every drone landed without a fault, 1 a fault, an
@@ -14,6 +15,10 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from station.io.live import LiveSettings
 
 HELP = "fly the fleet file's mission: Zenoh router, drone workers, 10 Hz loop, MCAP log"
 
@@ -69,8 +74,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="how long to wait for every drone's first state (default 20 s)",
     )
+    add_live_arguments(p, services=True)
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     p.set_defaults(func=cmd_up)
+
+
+def add_live_arguments(p: argparse.ArgumentParser, services: bool) -> None:
+    """``--live [HOST:PORT]`` and its TLS options (and ``--live-services`` for ``up``)."""
+    p.add_argument("--live", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                   help="serve the run to Foxglove over WebSocket (default 127.0.0.1:8765; "
+                        "port 0: any free port)")  # fmt: skip
+    if services:
+        p.add_argument("--live-services", action="store_true",
+                       help="offer start/land/stop as Foxglove services: whoever "
+                            "reaches the port commands the fleet (refused off loopback "
+                            "without TLS)")  # fmt: skip
+    p.add_argument("--live-tls-cert", type=Path, metavar="PEM", help="serve wss:// with this "
+                   "certificate (with --live-tls-key)")  # fmt: skip
+    p.add_argument("--live-tls-key", type=Path, metavar="PEM", help="its PKCS#8 private key")
+
+
+def live_settings(args: argparse.Namespace) -> LiveSettings | None:
+    """The ``--live`` options as ``LiveSettings`` (None without ``--live``); ConfigError."""
+    from station.errors import ConfigError
+    from station.io.live import LiveSettings, parse_host_port
+
+    if args.live is None:
+        if args.live_tls_cert or args.live_tls_key or getattr(args, "live_services", False):
+            raise ConfigError("--live-services and --live-tls-* need --live")
+        return None
+    host, port = parse_host_port(args.live)
+    try:
+        cert = args.live_tls_cert.read_bytes() if args.live_tls_cert else None
+        key = args.live_tls_key.read_bytes() if args.live_tls_key else None
+    except OSError as exc:
+        raise ConfigError(f"--live-tls-*: {exc}") from None
+    settings = LiveSettings(host=host, port=port, services=getattr(args, "live_services", False),
+                            tls_cert=cert, tls_key=key)  # fmt: skip
+    settings.check()
+    return settings
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -98,5 +140,6 @@ def cmd_up(args: argparse.Namespace) -> int:
         sim_procs=sim_procs,
         state_timeout_s=args.state_timeout,
         stdin=sys.stdin,
+        live=live_settings(args),
     )
     return up(fleet, options)

@@ -43,6 +43,39 @@ class RecordSink(Protocol):
         ...
 
 
+class FanOut:
+    """One ``RecordSink`` made of several: every batch goes to each, in order.
+
+    ``station up --live`` records and serves the same batches: the runner sees one sink.
+    ``path`` is the first sink's (the log); ``problems`` are everyone's. Each sink's
+    ``write_batch`` must itself never block (both real sinks only queue).
+    """
+
+    def __init__(self, sinks: Sequence[RecordSink]) -> None:
+        if not sinks:
+            raise ValueError("FanOut needs at least one sink")
+        self.sinks = list(sinks)
+
+    @property
+    def path(self) -> str:
+        return self.sinks[0].path
+
+    def write_batch(self, records: list[Record]) -> None:
+        for sink in self.sinks:
+            sink.write_batch(records)
+
+    def problems(self) -> list[str]:
+        return [p for sink in self.sinks for p in sink.problems()]
+
+
+def fan_out(*sinks: RecordSink | None) -> RecordSink | None:
+    """The sinks given (None left out) as one sink: None, the only one, or a ``FanOut``."""
+    present = [s for s in sinks if s is not None]
+    if not present:
+        return None
+    return present[0] if len(present) == 1 else FanOut(present)
+
+
 MAX_PENDING_BATCHES = 50
 """Ticks of records the recording process may fall behind before batches are dropped."""
 

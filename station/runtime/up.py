@@ -11,6 +11,8 @@
    spawning, the station expects workers under the same names to notice a lost one).
 4. Waits until every drone's state has arrived (``state_timeout_s``, then a clear error that
    names the missing drones and their workers).
+   With ``live`` (``station up --live``), the same records also go to a Foxglove WebSocket
+   server (``station.io.live``), started before the drones are awaited.
 5. Runs the loop (``station.runtime.runner``), then stops its children by PID (SIGTERM, then
    SIGKILL after 3 s) and finishes the recording.
 
@@ -37,8 +39,10 @@ from station.errors import StationError
 from station.io import recorder as rec
 from station.io.bus import ZenohBus
 from station.io.console import Console, names
+from station.io.live import LiveSettings, LiveView, SceneSpec, scene_spec, topics_for
 from station.mission.planning import build_controller, build_mission
-from station.runtime.recording import RecorderProcess
+from station.mission.step import StepConfig
+from station.runtime.recording import RecorderProcess, fan_out
 from station.runtime.runner import StationRunner
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children
@@ -57,6 +61,8 @@ class UpOptions:
     state_timeout_s: float = 20.0
     stdin: IO[str] | None = None
     record: bool = True
+    live: LiveSettings | None = None
+    """Serve the run to Foxglove (``station up --live``); None: no live view."""
 
 
 def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
@@ -84,6 +90,12 @@ def stdin_usable(stream: IO[str] | None) -> bool:
         return os.tcgetpgrp(fd) == os.getpgrp()
     except OSError:
         return False
+
+
+def scene_of(fleet: Fleet) -> SceneSpec:
+    """The live view's scene for a fleet flown with its own input limits."""
+    limits = StepConfig.from_fleet(fleet).limits
+    return scene_spec(fleet, limits.tmax_mps2, limits.eps_max_rad)
 
 
 def run_station(
@@ -118,10 +130,20 @@ def run_station(
             if options.record
             else None
         )
+        live: LiveView | None = None
+        commands: list[StationRunner] = []  # the runner, once it exists (the live services)
         try:
+            if options.live is not None:
+                live = LiveView(
+                    options.live, topics_for(plan.drone_ids), scene=scene_of(fleet),
+                    on_command=lambda c, d: commands[0].command(c, d, "foxglove") if commands
+                    else None,
+                )  # fmt: skip
             runner = StationRunner(
-                fleet, plan, controller, bus, recorder=recorder, workers=workers, console=console
-            )
+                fleet, plan, controller, bus, recorder=fan_out(recorder, live), workers=workers,
+                console=console,
+            )  # fmt: skip
+            commands.append(runner)
             console.line(
                 f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
                 f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
@@ -130,6 +152,10 @@ def run_station(
             )
             if isinstance(recorder, RecorderProcess):
                 console.line(f"recording {recorder.path} (pid {recorder.pid})")
+            if live is not None:
+                services = " with services start/land/stop" if live.services_enabled else ""
+                console.line(f"live view on {live.path}{services} (Foxglove: Open connection, "
+                             "Foxglove WebSocket)")  # fmt: skip
             if options.spawn:
                 for w in workers:
                     proc = children.start(w, fleet_path)  # type: ignore[arg-type]
@@ -147,6 +173,8 @@ def run_station(
             summary = runner.run(duration_s=options.duration_s, wait_start=options.wait_start)
             runner.close()
         finally:
+            if live is not None:
+                live.close()
             if recorder is not None:
                 recorder.close()
     return summary, runner

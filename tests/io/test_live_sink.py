@@ -1,0 +1,105 @@
+"""The live view's sink in-process: a tick never waits for it, the scene follows the records."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from station.errors import ConfigError
+from station.io import recorder as rec
+from station.io.live import LiveSettings, LiveView, SceneSpec, parse_host_port, topics_for
+from station.runtime.recording import FanOut, fan_out
+
+
+def test_host_port_forms() -> None:
+    assert parse_host_port("127.0.0.1:9000") == ("127.0.0.1", 9000)
+    assert parse_host_port(":0") == ("127.0.0.1", 0)
+    assert parse_host_port("9001") == ("127.0.0.1", 9001)
+    with pytest.raises(ConfigError, match="port"):
+        parse_host_port("host:http")
+
+
+def test_services_off_loopback_need_tls() -> None:
+    LiveSettings(host="0.0.0.0", services=False).check()  # watching only: allowed
+    LiveSettings(host="127.0.0.1", services=True).check()
+    with pytest.raises(ConfigError, match="TLS"):
+        LiveSettings(host="0.0.0.0", services=True).check()
+    LiveSettings(host="0.0.0.0", services=True, tls_cert=b"c", tls_key=b"k").check()
+
+
+def records(k: int, now: int) -> list:
+    out = []
+    for d in ("cf1", "cf2"):
+        out.append((f"/{d}/reference", rec.reference_record(now, [0, 0, 1], [0] * 3, [0] * 3),
+                    now, "Reference", None))  # fmt: skip
+        out.append((f"/{d}/input", rec.input_record(now, [0.01 * k, 0, 1], [0] * 3, 0.0, False),
+                    now, "Input", None))  # fmt: skip
+    return out
+
+
+def test_a_stuck_sender_drops_the_oldest_batches_and_never_blocks_the_tick() -> None:
+    live = LiveView(LiveSettings(port=0), topics_for(["cf1", "cf2"]), max_pending=5)
+    release, taken = threading.Event(), threading.Event()
+    seen: list[int] = []
+
+    def stuck(batch: list) -> None:
+        taken.set()
+        release.wait(10.0)
+        seen.append(batch[0][2])
+
+    live._publish = stuck  # type: ignore[method-assign]
+    try:
+        live.write_batch(records(0, 0))  # taken by the sender, which then hangs
+        assert taken.wait(5.0)
+        worst = 0.0
+        for k in range(1, 101):
+            t0 = time.perf_counter()
+            live.write_batch(records(k, k))
+            worst = max(worst, time.perf_counter() - t0)
+        assert worst < 0.01  # a deque append under a lock, not a wait
+        assert live.dropped_batches == 100 - 5
+        assert "95 ticks not shown" in live.problems()[0]
+        release.set()
+        assert live.wait_idle(5.0)
+        assert seen == [0, 96, 97, 98, 99, 100]  # the newest five survived, in order
+    finally:
+        release.set()
+        live.close()
+
+
+def test_the_scene_follows_the_records() -> None:
+    spec = SceneSpec((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (0.1, 0.1, 0.2), 14.2, 0.17)
+    with LiveView(LiveSettings(port=0), topics_for(["cf1", "cf2"]), scene=spec) as live:
+        for k in range(3):
+            live.write_batch(records(k, 10**9 + k * 10**8))
+        live.write_batch([("/cf2/mode", rec.mode_record(0, "hold", "stale"), 2 * 10**9, "Mode",
+                           None)])  # fmt: skip
+        assert live.wait_idle(5.0)
+        f = live._fleet
+        assert f.ids == ["cf1", "cf2"] and f.mode == ["waiting", "hold"]
+        assert f.pos[0].tolist() == [0.02, 0.0, 1.0] and f.trail_n == [3, 3]
+        scene = live.scene(2 * 10**9)
+        assert scene is not None
+        assert live.problems() == []
+
+
+def test_fan_out_gives_every_sink_every_batch() -> None:
+    class Sink:
+        def __init__(self, path: str) -> None:
+            self.path, self.got = path, []
+
+        def write_batch(self, records: list) -> None:
+            self.got.append(records)
+
+        def problems(self) -> list[str]:
+            return [f"{self.path} fine"]
+
+    a, b = Sink("a.mcap"), Sink("ws://x")
+    both = fan_out(a, None, b)
+    assert isinstance(both, FanOut) and both.path == "a.mcap"
+    both.write_batch([("t", b"{}", 1, "Tick", None)])
+    assert a.got == b.got == [[("t", b"{}", 1, "Tick", None)]]
+    assert both.problems() == ["a.mcap fine", "ws://x fine"]
+    assert fan_out(None, a) is a and fan_out(None) is None

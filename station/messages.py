@@ -22,6 +22,12 @@ never matches ``swarm/f/@alive/...``)::
     swarm/<fleet>/@alive/<worker>          liveliness token of a worker process
     swarm/<fleet>/@alive/station           liveliness token of the station
     swarm/<fleet>/@command                 Command messages
+
+What the station echoes for watchers (``station monitor``), the same JSON as its log records
+(``station.io.recorder``), on the keys ``station replay --publish`` uses::
+
+    swarm/<fleet>/<drone>/reference | input    the reference and the controller's input per tick
+    swarm/<fleet>/@station/tick                one Tick record per control period
 """
 
 from __future__ import annotations
@@ -219,6 +225,16 @@ def station_alive_key(fleet: str) -> str:
 def command_key(fleet: str) -> str:
     """``swarm/<fleet>/@command``."""
     return f"{fleet_prefix(fleet)}/@command"
+
+
+def drone_record_key(fleet: str, drone: str, leaf: str) -> str:
+    """``swarm/<fleet>/<drone>/<leaf>`` for an echoed record (``reference``, ``input``)."""
+    return _drone_key(fleet, drone, check_name(leaf, "topic leaf"))
+
+
+def station_record_key(fleet: str, leaf: str) -> str:
+    """``swarm/<fleet>/@station/<leaf>`` (``tick``: the station's tick records)."""
+    return f"{fleet_prefix(fleet)}/@station/{check_name(leaf, 'topic leaf')}"
 
 
 def drone_of_key(key: str) -> str:

@@ -11,7 +11,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-from station.cli import replay, track, up
+from station.cli import monitor, replay, track, up
 from station.cli.common import Progress, print_table
 from station.errors import ConfigError, StationError
 
@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_paper)
 
-    for group in (up, track, replay):  # each adds its subcommands
+    for group in (up, track, replay, monitor):  # each adds its subcommands
         group.register(sub)
     return parser
 

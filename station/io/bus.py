@@ -50,9 +50,15 @@ class BusError(StationError):
 # --- settings (the model lives in station.config: a fleet file loads without zenoh) -----------
 
 
-def zenoh_config_dict(settings: ZenohSettings) -> dict[str, Any]:
-    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh."""
-    return {
+def zenoh_config_dict(
+    settings: ZenohSettings, usrpwd: tuple[str, str] | None = None
+) -> dict[str, Any]:
+    """The Zenoh configuration for ``settings``, as the JSON object given to Zenoh.
+
+    ``usrpwd``: ``(user, password)`` this session authenticates with (a client of a router
+    that requires it, e.g. ``station monitor``).
+    """
+    out: dict[str, Any] = {
         "mode": settings.mode,
         # Multicast scouting would send traffic off the machine; gossip would make sessions
         # discover each other beyond the endpoints we list. Both off, always.
@@ -66,11 +72,14 @@ def zenoh_config_dict(settings: ZenohSettings) -> dict[str, Any]:
         },
         "transport": {"link": {"tx": {"lease": settings.lease_ms}}},
     }
+    if usrpwd is not None:
+        out["transport"]["auth"] = {"usrpwd": {"user": usrpwd[0], "password": usrpwd[1]}}
+    return out
 
 
-def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+def zenoh_config(settings: ZenohSettings, usrpwd: tuple[str, str] | None = None) -> zenoh.Config:
     """A ``zenoh.Config`` for ``settings`` (multicast and gossip scouting off)."""
-    return zenoh.Config.from_json5(json.dumps(zenoh_config_dict(settings)))
+    return zenoh.Config.from_json5(json.dumps(zenoh_config_dict(settings, usrpwd)))
 
 
 # --- handles ----------------------------------------------------------------------------------
@@ -214,13 +223,13 @@ class ZenohBus(_BusBase):
     """A ``Bus`` over one Zenoh session. Use as a context manager; ``close()`` is idempotent.
 
     Raises ``BusError`` if the session cannot be opened (e.g. a client finds no router within
-    ``connect_timeout_ms``).
+    ``connect_timeout_ms``, or refused credentials). ``usrpwd``: see ``zenoh_config_dict``.
     """
 
-    def __init__(self, settings: ZenohSettings) -> None:
+    def __init__(self, settings: ZenohSettings, usrpwd: tuple[str, str] | None = None) -> None:
         self.settings = settings
         try:
-            self._session = zenoh.open(zenoh_config(settings))
+            self._session = zenoh.open(zenoh_config(settings, usrpwd))
         except zenoh.ZError as exc:
             raise BusError(
                 f"cannot open Zenoh {settings.mode} session "

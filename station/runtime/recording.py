@@ -46,19 +46,21 @@ class RecordSink(Protocol):
 class FanOut:
     """One ``RecordSink`` made of several: every batch goes to each, in order.
 
-    ``station up --live`` records and serves the same batches: the runner sees one sink.
-    ``path`` is the first sink's (the log); ``problems`` are everyone's. Each sink's
+    ``station up`` records, serves (``--live``) and echoes the same batches: the runner sees
+    one sink. ``path`` is the log's; ``problems`` are everyone's. Each sink's
     ``write_batch`` must itself never block (both real sinks only queue).
     """
 
-    def __init__(self, sinks: Sequence[RecordSink]) -> None:
+    def __init__(self, sinks: Sequence[RecordSink], path: str | None = None) -> None:
         if not sinks:
             raise ValueError("FanOut needs at least one sink")
         self.sinks = list(sinks)
+        self._path = path
 
     @property
     def path(self) -> str:
-        return self.sinks[0].path
+        """The log's path: the one given, else the first sink's ("" : nothing recorded)."""
+        return self.sinks[0].path if self._path is None else self._path
 
     def write_batch(self, records: list[Record]) -> None:
         for sink in self.sinks:

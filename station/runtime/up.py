@@ -12,7 +12,8 @@
 4. Waits until every drone's state has arrived (``state_timeout_s``, then a clear error that
    names the missing drones and their workers).
    With ``live`` (``station up --live``), the same records also go to a Foxglove WebSocket
-   server (``station.io.live``), started before the drones are awaited.
+   server (``station.io.live``), started before the drones are awaited; references,
+   inputs and ticks are echoed on the bus for ``station monitor`` (``runtime.echo``).
 5. Runs the loop (``station.runtime.runner``), then stops its children by PID (SIGTERM, then
    SIGKILL after 3 s) and finishes the recording.
 
@@ -42,7 +43,8 @@ from station.io.console import Console, names
 from station.io.live import LiveSettings, LiveView, SceneSpec, scene_spec, topics_for
 from station.mission.planning import build_controller, build_mission
 from station.mission.step import StepConfig
-from station.runtime.recording import RecorderProcess, fan_out
+from station.runtime.echo import BusEcho
+from station.runtime.recording import FanOut, RecorderProcess
 from station.runtime.runner import StationRunner
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children
@@ -131,6 +133,7 @@ def run_station(
             else None
         )
         live: LiveView | None = None
+        echo: BusEcho | None = None
         commands: list[StationRunner] = []  # the runner, once it exists (the live services)
         try:
             if options.live is not None:
@@ -139,9 +142,12 @@ def run_station(
                     on_command=lambda c, d: commands[0].command(c, d, "foxglove") if commands
                     else None,
                 )  # fmt: skip
+            echo = BusEcho(bus, fleet.name, plan.drone_ids)  # for station monitor
             runner = StationRunner(
-                fleet, plan, controller, bus, recorder=fan_out(recorder, live), workers=workers,
-                console=console,
+                fleet, plan, controller, bus,
+                recorder=FanOut([s for s in (recorder, live, echo) if s is not None],
+                                path=recorder.path if recorder is not None else ""),
+                workers=workers, console=console,
             )  # fmt: skip
             commands.append(runner)
             console.line(
@@ -173,6 +179,8 @@ def run_station(
             summary = runner.run(duration_s=options.duration_s, wait_start=options.wait_start)
             runner.close()
         finally:
+            if echo is not None:
+                echo.close()
             if live is not None:
                 live.close()
             if recorder is not None:

@@ -1,0 +1,100 @@
+"""The station's echo for watchers: a few of its records, republished on the bus.
+
+``station monitor`` runs elsewhere and only listens; the tracking error and the tick figures
+exist only inside the station. ``BusEcho`` is one more record sink (next to the recorder and
+the live view) that puts, per tick, each drone's ``/<drone>/reference`` and ``/<drone>/input``
+on ``swarm/<fleet>/<drone>/reference | input`` and ``/station/tick`` on
+``swarm/<fleet>/@station/tick``: the payloads of the log, on the keys ``station replay
+--publish`` uses, so a monitor watches a replayed log the same way.
+
+The tick only appends its batch to a bounded deque (oldest dropped when a put blocks: the
+bus uses congestion control BLOCK); a thread does the puts.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+from station import messages
+from station.io.bus import Bus
+from station.runtime.recording import Record
+
+logger = logging.getLogger(__name__)
+
+ECHOED_LEAVES = ("reference", "input")
+MAX_PENDING_BATCHES = 10
+
+
+class BusEcho:
+    """A ``RecordSink`` that republishes references, inputs and ticks on ``bus``."""
+
+    def __init__(self, bus: Bus, fleet: str, drone_ids: Sequence[str]) -> None:
+        self.bus = bus
+        self.keys: dict[str, str] = {
+            f"/{d}/{leaf}": messages.drone_record_key(fleet, d, leaf)
+            for d in drone_ids
+            for leaf in ECHOED_LEAVES
+        }
+        self.keys["/station/tick"] = messages.station_record_key(fleet, "tick")
+        self.path = f"{messages.fleet_prefix(fleet)}/..."
+        self.dropped_batches = 0
+        self.failures = 0
+        self._pending: deque[list[Record]] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="station-echo", daemon=True)
+        self._thread.start()
+
+    def write_batch(self, records: list[Record]) -> None:
+        """Queue one tick's records (the oldest queued batch goes when full). Never blocks."""
+        with self._cond:
+            if self._closed:
+                return
+            if len(self._pending) >= MAX_PENDING_BATCHES:
+                self._pending.popleft()
+                self.dropped_batches += 1
+            self._pending.append(records)
+            self._cond.notify()
+
+    def problems(self) -> list[str]:
+        out = []
+        if self.dropped_batches:
+            out.append(f"monitor echo fell behind: {self.dropped_batches} ticks not echoed")
+        if self.failures:
+            out.append(f"monitor echo: {self.failures} puts failed")
+        return out
+
+    def _run(self) -> None:
+        keys = self.keys
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending or self._closed)
+                if not self._pending:
+                    return
+                batch = self._pending.popleft()
+            for topic, payload, *_ in batch:
+                key = keys.get(topic)
+                if key is None:
+                    continue
+                try:
+                    self.bus.publish(key, _payload(payload))
+                except Exception:  # a closing bus at the end of the run: counted, not raised
+                    self.failures += 1
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Put what is queued (up to ``timeout_s``) and stop the thread. Idempotent."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout_s)
+
+
+def _payload(payload: Any) -> bytes:
+    if isinstance(payload, (bytes, bytearray, memoryview)):
+        return bytes(payload)
+    return json.dumps(payload, separators=(",", ":")).encode()

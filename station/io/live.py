@@ -19,6 +19,8 @@ the same in Foxglove. What a viewer gets:
   norm) and the setpoint's use of each input limit (thrust / Tmax, |roll| / eps_max,
   |pitch| / eps_max: 1.0 is the limit), derived from the records, for the plots of
   ``configs/foxglove-layout.json``;
+- ``/live/fleet`` (``FleetTable``, with each scene): one row per drone (mode, tracking error,
+  height) for the layout's mode table;
 - ``/live/stats`` (``LiveStats``, about once a second): batches dropped here so far.
 
 Costs. The tick only appends its batch to a bounded deque under a lock (``write_batch``,
@@ -64,6 +66,7 @@ DEFAULT_PORT = 8765
 MAX_PENDING_BATCHES = 20
 """Batches (ticks) the sender may fall behind before the oldest is dropped."""
 SCENE_TOPIC = "/scene"
+FLEET_TOPIC = "/live/fleet"
 STATS_TOPIC = "/live/stats"
 TRACKING_LEAF = "tracking"
 TRAIL_POINTS = 30
@@ -71,6 +74,9 @@ TRAIL_POINTS = 30
 SCENE_PERIOD_NS = 100_000_000
 """At most one scene per this log time (the tick period)."""
 SERVICES = ("start", "land", "stop")
+YIELD_EVERY = 64
+"""The sender gives the GIL away every this many records: a waiting tick gets it at once
+instead of after Python's 5 ms switch interval."""
 
 TRACKING_SCHEMA: dict[str, Any] = {
     "title": "Tracking",
@@ -99,10 +105,31 @@ STATS_SCHEMA: dict[str, Any] = {
     },
     "required": ["stamp_ns", "batches", "dropped_batches"],
 }
+FLEET_SCHEMA: dict[str, Any] = {
+    "title": "FleetTable",
+    "type": "object",
+    "properties": {
+        "stamp_ns": {"type": "integer"},
+        "drones": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "drone": {"type": "string"},
+                    "mode": {"type": "string"},
+                    "err_cm": {"type": ["number", "null"]},
+                    "z_m": {"type": ["number", "null"]},
+                },
+            },
+        },
+    },
+    "required": ["stamp_ns", "drones"],
+}
 LIVE_SCHEMAS: dict[str, dict[str, Any]] = {
     **rec.SCHEMAS,
     "Tracking": TRACKING_SCHEMA,
     "LiveStats": STATS_SCHEMA,
+    "FleetTable": FLEET_SCHEMA,
 }
 
 MODE_COLOURS: dict[str, tuple[float, float, float]] = {
@@ -247,6 +274,7 @@ class _Fleet3D:
     ref: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
     trail: np.ndarray = field(default_factory=lambda: np.full((0, TRAIL_POINTS, 3), np.nan))
     trail_n: list[int] = field(default_factory=list)
+    has_input: list[bool] = field(default_factory=list)
     mode: list[str] = field(default_factory=list)
     use: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
 
@@ -261,6 +289,7 @@ class _Fleet3D:
         self.use = np.vstack([self.use, np.full((1, 3), np.nan)])
         self.trail = np.concatenate([self.trail, np.full((1, TRAIL_POINTS, 3), np.nan)])
         self.trail_n.append(0)
+        self.has_input.append(False)
         self.mode.append("waiting")
         return i
 
@@ -304,6 +333,7 @@ class LiveView:
         self._schemas: dict[str, Any] = {}
         self._scene_channel = SceneUpdateChannel(SCENE_TOPIC, context=self._ctx)
         self._stats_channel = self._channel(STATS_TOPIC, "LiveStats")
+        self._fleet_channel = self._channel(FLEET_TOPIC, "FleetTable")
         for topic, schema in topics.items():
             self._channel(topic, schema)
         self._fleet = _Fleet3D()
@@ -429,7 +459,9 @@ class LiveView:
         self.batches += 1
         changed = False
         last_ns = 0
-        for topic, payload, log_ns, schema, _pub in batch:
+        for k, (topic, payload, log_ns, schema, _pub) in enumerate(batch):
+            if k % YIELD_EVERY == YIELD_EVERY - 1:
+                time.sleep(0)  # hand the GIL to a tick that is waiting for it, now
             ch = self._channels.get(topic) or self._channel(topic, schema)
             try:
                 ch.log(_encode(payload), log_time=int(log_ns))
@@ -441,6 +473,8 @@ class LiveView:
         if changed and last_ns - self._last_scene_ns >= SCENE_PERIOD_NS * 0.9:
             self._last_scene_ns = last_ns
             self._scene_channel.log(self.scene(last_ns), log_time=last_ns)
+            self._fleet_channel.log(json.dumps(self.fleet_table(last_ns)).encode(),
+                                    log_time=last_ns)  # fmt: skip
         now = time.monotonic()
         if now - self._last_stats_s >= 1.0:
             self._last_stats_s = now
@@ -462,11 +496,14 @@ class LiveView:
         if i is None:
             i = f.add(drone)
             self._tracking[drone] = self._channel(f"/{drone}/{TRACKING_LEAF}", "Tracking")
+        if leaf == "pose" and f.has_input[i]:
+            return False  # the controller's input places the drone (and costs no parse)
         msg = _as_dict(payload)
         if msg is None:
             return False
         try:
             if leaf == "input":
+                f.has_input[i] = True
                 f.pos[i] = msg["pos_m"]
                 self._push_trail(i)
                 self._log_tracking(drone, i, int(msg["stamp_ns"]))
@@ -509,6 +546,18 @@ class LiveView:
         self._tracking[drone].log(json.dumps(msg).encode(), log_time=stamp_ns)
 
     # -- the scene -----------------------------------------------------------------------------
+
+    def fleet_table(self, stamp_ns: int) -> dict[str, Any]:
+        """``FleetTable``: per drone its mode, tracking error (cm) and height (m)."""
+        f = self._fleet
+        err = np.linalg.norm(f.pos - f.ref, axis=1)
+        rows = []
+        for i, d in enumerate(f.ids):
+            e, z = float(err[i]), float(f.pos[i, 2])
+            rows.append({"drone": d, "mode": f.mode[i],
+                         "err_cm": round(100 * e, 2) if math.isfinite(e) else None,
+                         "z_m": round(z, 3) if math.isfinite(z) else None})  # fmt: skip
+        return {"stamp_ns": int(stamp_ns), "drones": rows}
 
     def scene(self, stamp_ns: int) -> Any:
         """The ``foxglove.SceneUpdate`` of the fleet now (frame "world")."""

@@ -103,3 +103,19 @@ def test_fan_out_gives_every_sink_every_batch() -> None:
     assert a.got == b.got == [[("t", b"{}", 1, "Tick", None)]]
     assert both.problems() == ["a.mcap fine", "ws://x fine"]
     assert fan_out(None, a) is a and fan_out(None) is None
+
+
+def test_the_shipped_layout_is_the_generated_one() -> None:
+    import json
+    from pathlib import Path
+
+    from station.config import load_fleet
+    from station.io.live_layout import foxglove_layout
+
+    repo = Path(__file__).resolve().parents[2]
+    shipped = json.loads((repo / "configs" / "foxglove-layout.json").read_text())
+    assert shipped == json.loads(foxglove_layout(load_fleet(repo / "configs/fleet.yaml").drone_ids))
+    text = json.dumps(shipped)
+    for needle in ('"ThreeDee"', '"/scene"', '"Plot"', "/cf1/tracking.err_m", "thrust_use",
+                   '"Table"', "/live/fleet.drones", "/cf4/setpoint.mode"):  # fmt: skip
+        assert needle in text, needle

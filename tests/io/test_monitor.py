@@ -1,0 +1,68 @@
+"""The fleet monitor over an in-process bus: what it shows, and that it never publishes."""
+
+from __future__ import annotations
+
+import json
+
+from station import messages
+from station.config import ZenohSettings
+from station.io.bus import MemoryBus, zenoh_config_dict
+from station.io.monitor import FleetMonitor
+from station.topology import WorkerSpec
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_the_table_and_the_station_going_away() -> None:
+    bus, clock = MemoryBus(), Clock()
+    station = bus.declare_token(messages.station_alive_key("f"))
+    worker = bus.declare_token(messages.worker_alive_key("f", "sim"))
+    mon = FleetMonitor(bus, "f", ["cf1", "cf2"], [WorkerSpec("sim", "sim", ("cf1", "cf2"))],
+                       clock=clock)  # fmt: skip
+    bus.publish(messages.state_key("f", "cf1"), messages.encode(messages.State(
+        seq=1, stamp_ns=5, drone="cf1", pos_m=(0.0, 0.0, 1.0), vel_mps=(0, 0, 0),
+        yaw_rad=0.0)))  # fmt: skip
+    bus.publish(messages.setpoint_key("f", "cf1"), messages.encode(messages.Setpoint(
+        seq=1, stamp_ns=7, drone="cf1", thrust_mps2=9.8, roll_rad=0.0, pitch_rad=0.0,
+        yawrate_rad_s=0.0, v_mps2=(0, 0, 0), mode="tracking")))  # fmt: skip
+    bus.publish(messages.status_key("f", "cf1"), messages.encode(messages.Status(
+        seq=1, stamp_ns=7, drone="cf1", link="up", battery_v=3.91)))  # fmt: skip
+    ref = {"stamp_ns": 7, "pos_m": [0.0, 0.0, 1.0], "vel_mps": [0, 0, 0], "acc_mps2": [0, 0, 0]}
+    inp = {"stamp_ns": 7, "pos_m": [0.03, 0.04, 1.0], "vel_mps": [0, 0, 0], "yaw_rad": 0.0}
+    bus.publish(messages.drone_record_key("f", "cf1", "reference"), json.dumps(ref).encode())
+    bus.publish(messages.drone_record_key("f", "cf1", "input"), json.dumps(inp).encode())
+    tick = {"stamp_ns": 7, "seq": 42, "compute_ms": 2.5, "overrun": False, "overruns_total": 0,
+            "n_drones": 2}  # fmt: skip
+    bus.publish(messages.station_record_key("f", "tick"), json.dumps(tick).encode())
+    bus.publish(messages.state_key("f", "cf2"), b"not json")
+    clock.t += 0.05
+    screen = "\n".join(mon.table())
+    assert "station: up | tick 42" in screen and "work 2.50 ms" in screen
+    line = next(row for row in screen.splitlines() if row.startswith("cf1"))
+    assert line.split()[:5] == ["cf1", "tracking", "5.0", "cm", "9.80"], line
+    assert "3.91 V" in line and " up " in line and "50 ms" in line and "sim up" in line
+    assert "malformed messages ignored: 1" in screen
+    assert next(r for r in screen.splitlines() if r.startswith("cf2")).split()[1] == "-"
+
+    station.undeclare()
+    clock.t += 5.0
+    assert "station: GONE" in "\n".join(mon.table())
+    worker.undeclare()
+    assert "sim LOST" in "\n".join(mon.table())
+    # the monitor only listened: the bus saw exactly what this test published
+    assert sum(bus.published.values()) == 7  # the seven puts above
+    assert bus._tokens == {}  # and it declared no liveliness token of its own
+    mon.close()
+
+
+def test_credentials_reach_the_zenoh_config() -> None:
+    settings = ZenohSettings(mode="client", listen=[], connect=["tcp/127.0.0.1:7447"])
+    assert "auth" not in zenoh_config_dict(settings)["transport"]
+    auth = zenoh_config_dict(settings, ("watcher", "secret"))["transport"]["auth"]
+    assert auth == {"usrpwd": {"user": "watcher", "password": "secret"}}

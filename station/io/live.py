@@ -143,6 +143,12 @@ MODE_COLOURS: dict[str, tuple[float, float, float]] = {
 }
 
 
+# ``Tracking`` JSON by format string (``%r`` of a finite float is valid JSON): one per drone
+# per tick, json.dumps would cost ~5 us each
+_TRACKING = '{"stamp_ns":%d,"err_m":%r,"err_x_m":%r,"err_y_m":%r,"err_z_m":%r,"mode":"%s"'
+_USE = ',"thrust_use":%r,"roll_use":%r,"pitch_use":%r'
+
+
 def parse_host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT``, ``:PORT``, ``PORT`` or ``HOST`` -> (host, port); raises ConfigError."""
     host, sep, port = text.rpartition(":")
@@ -245,6 +251,9 @@ def topics_for(drone_ids: Sequence[str]) -> dict[str, str]:
     return out
 
 
+_UNKNOWN = object()
+
+
 def _as_dict(payload: Any) -> dict[str, Any] | None:
     if isinstance(payload, dict):
         return payload
@@ -272,8 +281,7 @@ class _Fleet3D:
     index: dict[str, int] = field(default_factory=dict)
     pos: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
     ref: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
-    trail: np.ndarray = field(default_factory=lambda: np.full((0, TRAIL_POINTS, 3), np.nan))
-    trail_n: list[int] = field(default_factory=list)
+    trail: list[deque[Any]] = field(default_factory=list)  # foxglove Point3, newest last
     has_input: list[bool] = field(default_factory=list)
     mode: list[str] = field(default_factory=list)
     use: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
@@ -287,8 +295,7 @@ class _Fleet3D:
         self.pos = np.vstack([self.pos, np.full((1, 3), np.nan)])
         self.ref = np.vstack([self.ref, np.full((1, 3), np.nan)])
         self.use = np.vstack([self.use, np.full((1, 3), np.nan)])
-        self.trail = np.concatenate([self.trail, np.full((1, TRAIL_POINTS, 3), np.nan)])
-        self.trail_n.append(0)
+        self.trail.append(deque(maxlen=TRAIL_POINTS))
         self.has_input.append(False)
         self.mode.append("waiting")
         return i
@@ -342,6 +349,8 @@ class LiveView:
             if len(parts) == 3 and parts[1] != "station":
                 self._fleet.add(parts[1])
         self._tracking: dict[str, Any] = {}
+        self._routes: dict[str, Any] = {}
+        self._bases: dict[str, Any] = {}
         for d in self._fleet.ids:
             self._tracking[d] = self._channel(f"/{d}/{TRACKING_LEAF}", "Tracking")
         services = self._services() if settings.services and on_command is not None else None
@@ -462,9 +471,11 @@ class LiveView:
         for k, (topic, payload, log_ns, schema, _pub) in enumerate(batch):
             if k % YIELD_EVERY == YIELD_EVERY - 1:
                 time.sleep(0)  # hand the GIL to a tick that is waiting for it, now
-            ch = self._channels.get(topic) or self._channel(topic, schema)
+            ch = self._bases.get(topic)
+            if ch is None:
+                ch = self._bases[topic] = self._channel(topic, schema).base
             try:
-                ch.log(_encode(payload), log_time=int(log_ns))
+                ch.log(_encode(payload), int(log_ns), None)  # the SDK's channel, no wrapper
             except Exception:
                 self.failures += 1
                 continue
@@ -484,18 +495,14 @@ class LiveView:
 
     def _update(self, topic: str, payload: Any, schema: str) -> bool:
         """Fold one record into the scene state; True when the scene changed."""
-        parts = topic.split("/")
-        if len(parts) != 3 or parts[1] == "station":
+        route = self._routes.get(topic, _UNKNOWN)
+        if route is _UNKNOWN:
+            route = self._routes[topic] = self._route(topic)
+        if route is None:
             return False
-        leaf = parts[2]
-        if leaf not in ("input", "pose", "reference", "mode", "setpoint"):
-            return False
+        drone, leaf = route
         f = self._fleet
-        drone = parts[1]
-        i = f.index.get(drone)
-        if i is None:
-            i = f.add(drone)
-            self._tracking[drone] = self._channel(f"/{drone}/{TRACKING_LEAF}", "Tracking")
+        i = f.index[drone]
         if leaf == "pose" and f.has_input[i]:
             return False  # the controller's input places the drone (and costs no parse)
         msg = _as_dict(payload)
@@ -525,25 +532,37 @@ class LiveView:
             return False
         return True
 
+    def _route(self, topic: str) -> tuple[str, str] | None:
+        """``(drone, leaf)`` of a topic the scene follows, else None (a new drone is added)."""
+        parts = topic.split("/")
+        if len(parts) != 3 or parts[1] == "station":
+            return None
+        if parts[2] not in ("input", "pose", "reference", "mode", "setpoint"):
+            return None
+        drone = parts[1]
+        if drone not in self._fleet.index:
+            self._fleet.add(drone)
+            self._tracking[drone] = self._channel(f"/{drone}/{TRACKING_LEAF}", "Tracking")
+        return drone, parts[2]
+
     def _push_trail(self, i: int) -> None:
-        f = self._fleet
-        f.trail[i, :-1] = f.trail[i, 1:]
-        f.trail[i, -1] = f.pos[i]
-        f.trail_n[i] = min(TRAIL_POINTS, f.trail_n[i] + 1)
+        # one Point3 per drone per tick, kept: a scene builds no trail point again
+        from foxglove.messages import Point3
+
+        x, y, z = self._fleet.pos[i].tolist()
+        self._fleet.trail[i].append(Point3(x=x, y=y, z=z))
 
     def _log_tracking(self, drone: str, i: int, stamp_ns: int) -> None:
         f = self._fleet
-        e = f.pos[i] - f.ref[i]
-        if not np.all(np.isfinite(e)):
+        e = (f.pos[i] - f.ref[i]).tolist()
+        u = f.use[i].tolist()
+        vals = (math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), *e)
+        if not all(math.isfinite(v) for v in vals):
             return
-        msg: dict[str, Any] = {
-            "stamp_ns": stamp_ns, "err_m": float(np.linalg.norm(e)), "err_x_m": float(e[0]),
-            "err_y_m": float(e[1]), "err_z_m": float(e[2]), "mode": f.mode[i],
-        }  # fmt: skip
-        if np.all(np.isfinite(f.use[i])):
-            u = f.use[i].tolist()
-            msg.update(thrust_use=u[0], roll_use=u[1], pitch_use=u[2])
-        self._tracking[drone].log(json.dumps(msg).encode(), log_time=stamp_ns)
+        text = _TRACKING % (stamp_ns, *vals, f.mode[i])
+        if all(math.isfinite(v) for v in u):
+            text += _USE % tuple(u)
+        self._tracking[drone].log((text + "}").encode(), log_time=stamp_ns)
 
     # -- the scene -----------------------------------------------------------------------------
 
@@ -609,9 +628,8 @@ class LiveView:
                                                    color=Color(r=r, g=g, b=b, a=0.15)))  # fmt: skip
             if all(math.isfinite(c) for c in ref[i]):
                 spheres.append(SpherePrimitive(pose=pose(ref[i]), size=ref_size, color=ref_colour))
-            k = f.trail_n[i]
-            if k >= 2:
-                pts = [Point3(x=p[0], y=p[1], z=p[2]) for p in f.trail[i, -k:].tolist()]
+            if len(f.trail[i]) >= 2:
+                pts = list(f.trail[i])
                 lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=origin,
                                            thickness=0.01, points=pts,
                                            color=Color(r=r, g=g, b=b, a=0.6)))  # fmt: skip

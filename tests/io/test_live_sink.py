@@ -79,7 +79,7 @@ def test_the_scene_follows_the_records() -> None:
         assert live.wait_idle(5.0)
         f = live._fleet
         assert f.ids == ["cf1", "cf2"] and f.mode == ["waiting", "hold"]
-        assert f.pos[0].tolist() == [0.02, 0.0, 1.0] and f.trail_n == [3, 3]
+        assert f.pos[0].tolist() == [0.02, 0.0, 1.0] and [len(t) for t in f.trail] == [3, 3]
         scene = live.scene(2 * 10**9)
         assert scene is not None
         assert live.problems() == []

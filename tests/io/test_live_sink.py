@@ -119,3 +119,50 @@ def test_the_shipped_layout_is_the_generated_one() -> None:
     for needle in ('"ThreeDee"', '"/scene"', '"Plot"', "/cf1/tracking.err_m", "thrust_use",
                    '"Table"', "/live/fleet.drones", "/cf4/setpoint.mode"):  # fmt: skip
         assert needle in text, needle
+
+
+def test_services_land_the_fleet_only_when_enabled() -> None:
+    import asyncio
+    import json
+    import struct
+
+    import websockets
+
+    got: list[tuple[str, str | None]] = []
+    topics = topics_for(["cf1", "cf2"])
+
+    async def call(url: str, service: str, body: dict) -> tuple[list[str], dict | None]:
+        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"]) as ws:
+            services: dict[str, int] = {}
+            while True:  # serverInfo, advertise, then advertiseServices (if any)
+                try:
+                    frame = await asyncio.wait_for(ws.recv(), 2.0)
+                except TimeoutError:
+                    return sorted(services), None
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "advertiseServices":
+                        services.update({s["name"]: s["id"] for s in msg["services"]})
+                        break
+            enc, payload = b"json", json.dumps(body).encode()
+            await ws.send(struct.pack("<BIII", 2, services[service], 7, len(enc)) + enc + payload)
+            while True:
+                frame = await asyncio.wait_for(ws.recv(), 5.0)
+                if isinstance(frame, bytes) and frame[0] == 3:
+                    _, sid, call_id, n = struct.unpack_from("<BIII", frame)
+                    assert call_id == 7
+                    return sorted(services), json.loads(frame[13 + n :])
+
+    with LiveView(LiveSettings(port=0, services=True), topics,
+                  on_command=lambda c, d: got.append((c, d))) as live:  # fmt: skip
+        names, answer = asyncio.run(call(live.path, "/station/land", {"drone": "cf2"}))
+        assert names == ["/station/land", "/station/start", "/station/stop"]
+        assert answer == {"ok": True, "message": "land cf2"} and got == [("land", "cf2")]
+        _, answer = asyncio.run(call(live.path, "/station/stop", {"drone": "cf9"}))
+        assert answer["ok"] is False and got == [("land", "cf2")]  # unknown drone: refused
+        _, answer = asyncio.run(call(live.path, "/station/start", {}))
+        assert got[-1] == ("start", None)
+    with LiveView(LiveSettings(port=0), topics, on_command=got.append) as live:  # type: ignore[arg-type]
+        assert not live.services_enabled
+        names, _ = asyncio.run(call(live.path, "/station/land", {}))
+        assert names == []  # read-only unless asked for

@@ -376,6 +376,7 @@ class LiveView:
         self._max_pending = max_pending
         self._cond = threading.Condition()
         self._closed = False
+        self._busy = False  # the sender is publishing a batch (``wait_idle``)
         self._last_scene_ns = -(1 << 62)
         self._last_stats_s = 0.0
         self._sender = threading.Thread(target=self._send, name="live-send", daemon=True)
@@ -406,8 +407,6 @@ class LiveView:
         """Wait until every queued batch has been sent (tests, the end of a replay)."""
         with self._cond:
             return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout_s)
-
-    _busy = False
 
     def close(self) -> None:
         """Send what is queued (up to 2 s), stop the sender and the server. Idempotent."""

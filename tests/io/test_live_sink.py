@@ -166,3 +166,34 @@ def test_services_land_the_fleet_only_when_enabled() -> None:
         assert not live.services_enabled
         names, _ = asyncio.run(call(live.path, "/station/land", {}))
         assert names == []  # read-only unless asked for
+
+
+def test_tls_serves_wss(tmp_path) -> None:
+    import asyncio
+    import json
+    import shutil
+    import ssl
+    import subprocess
+
+    import websockets
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+         "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1", "-subj", "/CN=localhost",
+         "-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True, capture_output=True, timeout=60,
+    )  # fmt: skip
+    settings = LiveSettings(port=0, tls_cert=cert.read_bytes(), tls_key=key.read_bytes())
+    with LiveView(settings, topics_for(["cf1"])) as live:
+        assert live.path.startswith("wss://127.0.0.1:")
+        ctx = ssl.create_default_context(cafile=str(cert))
+
+        async def first() -> dict:
+            async with websockets.connect(live.path, subprotocols=["foxglove.sdk.v1"],
+                                          ssl=ctx) as ws:  # fmt: skip
+                return json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+
+        assert asyncio.run(first())["op"] == "serverInfo"

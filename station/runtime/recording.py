@@ -48,7 +48,8 @@ class FanOut:
 
     ``station up`` records, serves (``--live``) and echoes the same batches: the runner sees
     one sink. ``path`` is the log's; ``problems`` are everyone's. Each sink's
-    ``write_batch`` must itself never block (both real sinks only queue).
+    ``write_batch`` must itself never block (the recorder, the live view and the echo only
+    queue).
     """
 
     def __init__(self, sinks: Sequence[RecordSink], path: str | None = None) -> None:

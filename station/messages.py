@@ -29,6 +29,12 @@ never matches ``swarm/f/@alive/...``)::
     swarm/<fleet>/@alive/<worker>          liveliness token of a worker process
     swarm/<fleet>/@alive/station/<id>      liveliness token of the station (its sender id)
     swarm/<fleet>/@command                 Command messages
+
+What the station echoes for watchers (``station monitor``), the same JSON as its log records
+(``station.io.recorder``), on the keys ``station replay --publish`` uses::
+
+    swarm/<fleet>/<drone>/reference | input    the reference and the controller's input per tick
+    swarm/<fleet>/@station/tick                one Tick record per control period
 """
 
 from __future__ import annotations
@@ -282,6 +288,16 @@ def message_type_of_key(key: str) -> type[_Message]:
         if len(parts) == 4 and _NAME_RE.fullmatch(parts[2]) and parts[3] in _LEAF_TYPES:
             return _LEAF_TYPES[parts[3]]
     raise MessageError(f"no message type is carried on {key!r}")
+
+
+def drone_record_key(fleet: str, drone: str, leaf: str) -> str:
+    """``swarm/<fleet>/<drone>/<leaf>`` for an echoed record (``reference``, ``input``)."""
+    return _drone_key(fleet, drone, check_name(leaf, "topic leaf"))
+
+
+def station_record_key(fleet: str, leaf: str) -> str:
+    """``swarm/<fleet>/@station/<leaf>`` (``tick``: the station's tick records)."""
+    return f"{fleet_prefix(fleet)}/@station/{check_name(leaf, 'topic leaf')}"
 
 
 def drone_of_key(key: str) -> str:

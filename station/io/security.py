@@ -173,7 +173,8 @@ def acl_rules(
     stations = f"{p}/@alive/station/*"  # one token per station session (its sender id)
     alive_all = [f"{p}/@alive/*", stations]
     command = f"{p}/@command"
-    everything = [f"{p}/**", command]
+    echoes = [f"{p}/*/reference", f"{p}/*/input", f"{p}/@station/**"]  # for station monitor
+    everything = [f"{p}/**", command, f"{p}/@station/**"]
     announce = allow("announce-subscribers", ["declare_subscriber"], "egress", everything)
 
     # The station: setpoints and its own token out; states, status, commands, tokens in.
@@ -181,7 +182,7 @@ def acl_rules(
         "station",
         [station],
         [
-            allow("station-put", ["put"], "ingress", [f"{p}/*/setpoint"]),
+            allow("station-put", ["put"], "ingress", [f"{p}/*/setpoint", *echoes]),
             allow("station-token", ["liveliness_token"], "ingress", [stations]),
             allow(
                 "station-subscribe",

@@ -44,6 +44,42 @@ class RecordSink(Protocol):
         ...
 
 
+class FanOut:
+    """One ``RecordSink`` made of several: every batch goes to each, in order.
+
+    ``station up`` records, serves (``--live``) and echoes the same batches: the runner sees
+    one sink. ``path`` is the log's; ``problems`` are everyone's. Each sink's
+    ``write_batch`` must itself never block (the recorder, the live view and the echo only
+    queue).
+    """
+
+    def __init__(self, sinks: Sequence[RecordSink], path: str | None = None) -> None:
+        if not sinks:
+            raise ValueError("FanOut needs at least one sink")
+        self.sinks = list(sinks)
+        self._path = path
+
+    @property
+    def path(self) -> str:
+        """The log's path: the one given, else the first sink's ("" : nothing recorded)."""
+        return self.sinks[0].path if self._path is None else self._path
+
+    def write_batch(self, records: list[Record]) -> None:
+        for sink in self.sinks:
+            sink.write_batch(records)
+
+    def problems(self) -> list[str]:
+        return [p for sink in self.sinks for p in sink.problems()]
+
+
+def fan_out(*sinks: RecordSink | None) -> RecordSink | None:
+    """The sinks given (None left out) as one sink: None, the only one, or a ``FanOut``."""
+    present = [s for s in sinks if s is not None]
+    if not present:
+        return None
+    return present[0] if len(present) == 1 else FanOut(present)
+
+
 DISK_FAILED_EXIT = 3
 """Exit status of the recording process when the disk refuses a write (full, gone)."""
 

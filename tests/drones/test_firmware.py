@@ -101,7 +101,7 @@ def test_supervisor_tables_watchdog_path() -> None:
 def test_missing_bindings_say_how_to_build(tmp_path, monkeypatch) -> None:
     from drones.firmware import FirmwareFleet
 
-    monkeypatch.setenv("STATION_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("STATION_FIRMWARE_DIR", str(tmp_path / "no-bindings"))
     with pytest.raises(StationError, match="station firmware build --source"):
         FirmwareFleet([[0.0, 0.0, 0.0]], believed_hover_pwm=HOVER)
 
@@ -305,7 +305,7 @@ def test_simulator_process_picks_the_plant_per_model(tmp_path, monkeypatch) -> N
 
         plant = plant_from_config([fw], max_substep_s=1e-3, seed=0)
         assert isinstance(plant, FirmwareFleet) and plant.mass_kg[0] == fw.mass_kg
-    monkeypatch.setenv("STATION_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("STATION_FIRMWARE_DIR", str(tmp_path / "no-bindings"))
     with pytest.raises(StationError, match="station firmware build --source"):
         plant_from_config([fw], max_substep_s=1e-3, seed=0)
 

@@ -189,7 +189,12 @@ def test_acl_rules_shape() -> None:
     assert allowed("operator", "put", "ingress") == {"swarm/t/@command"}
     assert allowed("monitor", "put", "ingress") == set()
     assert allowed("monitor", "liveliness_token", "ingress") == set()
-    assert allowed("station", "put", "ingress") == {"swarm/t/*/setpoint"}
+    assert allowed("station", "put", "ingress") == {  # setpoints, and echoes for the monitor
+        "swarm/t/*/setpoint",
+        "swarm/t/*/reference",
+        "swarm/t/*/input",
+        "swarm/t/@station/**",
+    }
 
 
 @pytest.mark.parametrize(

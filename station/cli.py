@@ -112,6 +112,11 @@ def cmd_paper(args: argparse.Namespace) -> int:
     from station.control import AxisProblem, cached_law
     from station.paper import run_paper
 
+    if args.sixd_explicit:
+        from station.paper_sixd import cmd_paper_sixd
+
+        return cmd_paper_sixd(args)
+
     laws = [cached_law(AxisProblem.paper(a, args.horizon))[0] for a in AXES]
     res = run_paper(args.horizon, laws=laws, impc=not args.no_impc)
     if args.json:
@@ -158,6 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=30)
     p.add_argument("--no-impc", action="store_true", help="skip the 6-D implicit MPC")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--sixd-explicit", action="store_true",
+                   help="the 6-D explicit MPC (cached; synthesized on a miss) and the comparison")
+    p.add_argument("--checkpoint", default=None, metavar="PATH",
+                   help="with --sixd-explicit: the synthesis checkpoint (default: in the cache)")
+    p.add_argument("--resume", action="store_true",
+                   help="with --sixd-explicit: continue an interrupted synthesis")
+    p.add_argument("--samples", type=int, default=10000,
+                   help="with --sixd-explicit: sampled feasible states checked against the QP")
     p.set_defaults(func=cmd_paper)
 
     for name in PLUGINS:

@@ -96,6 +96,7 @@ def run_paper(horizon: int, laws: list[ExplicitLaw] | None = None, impc: bool = 
         "regions": {a: law.n_regions for a, law in zip("xyz", laws, strict=True)},
         "size_mb": sum(law.nbytes for law in laws) / 1e6,
         "mean_step_ms": float(np.mean(dt_lin) * 1e3),
+        "max_step_ms": float(np.max(dt_lin) * 1e3),
         "rms_cm": rms,
         "rms_axis_cm": dict(zip("xyz", rms_axis, strict=True)),
         "nonlinear_rms_cm": rms_cm(xi_nl[:, :, 0])[0],
@@ -115,6 +116,7 @@ def run_paper(horizon: int, laws: list[ExplicitLaw] | None = None, impc: bool = 
         xi_6, _, dt_6 = simulate(implicit, PAPER_X0, steps, ts)
         out["impc"] = {
             "mean_step_ms": float(np.mean(dt_6) * 1e3),
+            "max_step_ms": float(np.max(dt_6) * 1e3),
             "rms_cm": rms_cm(xi_6[:, :, 0])[0],
         }
     return out

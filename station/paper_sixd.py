@@ -1,0 +1,299 @@
+"""The paper's 6-D explicit MPC (its Sce. 2): synthesis, cache, and the comparison row.
+
+``station paper --sixd-explicit --horizon 2`` runs ``run_sixd_explicit`` and prints it next
+to the per-axis explicit law and the 6-D implicit MPC (``station.paper.run_paper``).
+
+The 6-D problem is the one ``station.impc.ImplicitMPC6D`` solves online (same horizon,
+Vc~ with the same l1, l2 defaults, state box, MPI terminal set): its condensed QP is handed
+to the n-D mpQP solver as is, and the law is checked against ``ImplicitMPC6D.solve``.
+
+Pure numeric apart from ``time.perf_counter`` for the timings it reports and the law cache
+and checkpoint files (in ``station.control.cache_dir()``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from station.control import cache_dir
+from station.errors import InfeasibleError, SynthesisError
+from station.flat import InputLimits, inverse_map
+from station.impc import ImplicitMPC6D
+from station.law_nd import ExplicitLawND
+from station.mpqp_nd import ProblemData, Progress, first_input, solve_mpqp_nd
+
+Array = npt.NDArray[np.float64]
+
+#: bumped whenever the n-D synthesis changes a law: part of the cache key
+ALGORITHM_VERSION = 1
+#: number of inputs of the 6-D MPC (v in m/s^2)
+NU = 3
+
+
+def law_key(mpc: ImplicitMPC6D) -> str:
+    """The cache key of the explicit law of a 6-D MPC: its QP data and the algorithm."""
+    blob = json.dumps({"v": ALGORITHM_VERSION, "qp": ProblemData(mpc.qp).fingerprint()})
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def law_path(mpc: ImplicitMPC6D) -> Path:
+    return cache_dir() / f"law6d-Np{mpc.horizon}-{law_key(mpc)}.npz"
+
+
+def checkpoint_path(mpc: ImplicitMPC6D) -> Path:
+    """The default checkpoint of a synthesis (next to where the law will be cached)."""
+    return cache_dir() / f"law6d-Np{mpc.horizon}-{law_key(mpc)}.ckpt"
+
+
+def synthesize_sixd(
+    mpc: ImplicitMPC6D,
+    progress: Callable[[Progress], None] | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+) -> ExplicitLawND:
+    """The explicit law of a 6-D MPC (no cache). See ``station.mpqp_nd.solve_mpqp_nd``.
+
+    Raises KeyboardInterrupt after saving ``checkpoint`` when interrupted.
+    """
+    sol = solve_mpqp_nd(
+        mpc.qp, nu=NU, progress=progress, report_every=50, checkpoint=checkpoint, resume=resume
+    )
+    if not sol.regions:
+        raise SynthesisError("6-D MPC: no critical region")
+    t0 = time.perf_counter()
+    gains, offs = first_input(sol, NU)
+    data = ProblemData(mpc.qp)
+    meta: dict[str, Any] = {
+        "horizon": mpc.horizon, "l1": mpc.l1, "l2": mpc.l2, "qp": sol.fingerprint,
+        "synthesis_s": sol.elapsed_s, "qp_solves": sol.qp_solves, "fast_steps": sol.fast_steps,
+        "unresolved_facets": sol.unresolved_facets, "repairs": sol.repairs,
+    }  # fmt: skip
+    law = ExplicitLawND.from_regions(
+        law_key(mpc),
+        meta,
+        [(r.A, r.b) for r in sol.regions],
+        gains,
+        offs,
+        (np.array([r.lo for r in sol.regions]), np.array([r.hi for r in sol.regions])),
+        data.box_lo,
+        data.box_hi,
+    )
+    law.meta["tree_s"] = time.perf_counter() - t0
+    return law
+
+
+def cached_sixd_law(
+    mpc: ImplicitMPC6D,
+    progress: Callable[[Progress], None] | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+) -> tuple[ExplicitLawND, bool]:
+    """The law from the cache, synthesized (checkpointing to ``checkpoint`` or the default
+    path) and stored on a miss. Returns (law, hit)."""
+    path = law_path(mpc)
+    if path.exists():
+        try:
+            law = ExplicitLawND.load(path)
+            if law.key == law_key(mpc):
+                return law, True
+        except (OSError, ValueError, KeyError, SynthesisError):
+            pass  # a damaged or foreign file is replaced below
+    ckpt = checkpoint if checkpoint is not None else checkpoint_path(mpc)
+    law = synthesize_sixd(mpc, progress=progress, checkpoint=ckpt, resume=resume)
+    law.save(path)
+    return law, False
+
+
+def sample_feasible(
+    mpc: ImplicitMPC6D, n: int, seed: int = 0, max_draws: int = 5_000_000
+) -> tuple[Array, Array, int]:
+    """States drawn uniformly in the state box X where the 6-D QP is feasible.
+
+    Returns
+    -------
+    states (n, 6), the QP's first inputs there (n, 3) in m/s^2, and the number of draws.
+    """
+    rng = np.random.default_rng(seed)
+    cx, cv = mpc.state_halfspaces
+    hi = cv[:6]
+    states, inputs = [], []
+    draws = 0
+    while len(states) < n and draws < max_draws:
+        batch = (2.0 * rng.random((4096, 6)) - 1.0) * hi
+        draws += len(batch)
+        for z in batch:
+            try:
+                res = mpc.solve(z)
+            except InfeasibleError:
+                continue
+            states.append(z)
+            inputs.append(res.v)
+            if len(states) == n:
+                break
+    return np.array(states).reshape(-1, 6), np.array(inputs).reshape(-1, 3), draws
+
+
+def run_sixd_explicit(
+    horizon: int,
+    law: ExplicitLawND | None = None,
+    samples: int = 10_000,
+    seed: int = 0,
+    progress: Callable[[Progress], None] | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+) -> dict[str, Any]:
+    """The 6-D explicit MPC on the paper's study (spec section 8) and its verification.
+
+    The law is taken from the cache (or synthesized) unless given. The closed loop is the
+    exact-linearized model from the paper's initial state for 60 s; each step is located,
+    evaluated and mapped to (T, phi, theta) like the per-axis explicit step of ``run_paper``.
+    The law is then compared with ``ImplicitMPC6D.solve`` on ``samples`` sampled feasible
+    states (max |u - u_QP|, and the fraction of them the law locates: the coverage).
+    """
+    from station.paper import DURATION_S, PAPER_X0, PAPER_YAW_RAD, rms_cm, simulate
+
+    limits = InputLimits.paper()
+    mpc = ImplicitMPC6D(horizon, limits=limits)
+    hit = law is not None
+    if law is None:
+        law, hit = cached_sixd_law(mpc, progress=progress, checkpoint=checkpoint, resume=resume)
+    steps = round(DURATION_S / mpc.ts_s)
+
+    def explicit_step(xi: Array) -> Array:
+        v, reg = law.evaluate_one(xi.reshape(6))
+        if reg < 0:
+            raise InfeasibleError(f"state {xi.reshape(6).tolist()} left the law's regions")
+        inverse_map(v[None], [PAPER_YAW_RAD])
+        return v
+
+    xi, v_cl, dt = simulate(explicit_step, PAPER_X0, steps, mpc.ts_s)
+    v_qp_cl = np.array([mpc.step(xi[k].reshape(6)) for k in range(steps)])
+    rms, rms_axis = rms_cm(xi[:, :, 0])
+
+    states, u_qp, draws = sample_feasible(mpc, samples, seed)
+    u, reg = law.evaluate(states)
+    located = reg >= 0
+    diff = np.abs(u[located] - u_qp[located])
+    return {
+        "horizon": horizon,
+        "l1": mpc.l1,
+        "l2": mpc.l2,
+        "regions": law.n_regions,
+        "cached": hit,
+        "synthesis_s": float(law.meta.get("synthesis_s", float("nan"))),
+        "tree_s": float(law.meta.get("tree_s", float("nan"))),
+        "qp_solves": int(law.meta.get("qp_solves", 0)),
+        "unresolved_facets": int(law.meta.get("unresolved_facets", 0)),
+        "repairs": int(law.meta.get("repairs", 0)),
+        "storage_bytes": law.nbytes,
+        "size_mb": law.nbytes / 1e6,
+        "tree_nodes": len(law.node_dim),
+        "leaf_candidates_mean": float(np.mean(np.diff(law.leaf_ptr))),
+        "leaf_candidates_max": int(np.max(np.diff(law.leaf_ptr))),
+        "mean_step_ms": float(np.mean(dt) * 1e3),
+        "max_step_ms": float(np.max(dt) * 1e3),
+        "rms_cm": rms,
+        "rms_axis_cm": dict(zip("xyz", rms_axis, strict=True)),
+        "closed_loop_max_abs_u_diff_vs_qp": float(np.max(np.abs(v_cl - v_qp_cl))),
+        "samples": len(states),
+        "sample_draws": draws,
+        "coverage": float(np.mean(located)) if len(states) else float("nan"),
+        "max_abs_u_diff_vs_qp": float(diff.max()) if len(diff) else float("nan"),
+    }
+
+
+# ---- the command ------------------------------------------------------------------------------
+class _Reporter:
+    """Progress lines on stderr, one every ``every_s`` seconds (and at each phase change)."""
+
+    def __init__(self, every_s: float = 5.0) -> None:
+        self.every_s = every_s
+        self.last = -1e9
+        self.phase = ""
+
+    def __call__(self, p: Progress) -> None:
+        now = time.monotonic()
+        if now - self.last < self.every_s and p.phase == self.phase:
+            return
+        self.last, self.phase = now, p.phase
+        sys.stderr.write(
+            f"6-D mpQP [{p.phase}]: {p.regions} regions, queue {p.queue}, "
+            f"{p.processed} explored, {p.qp_solves} QP solves, {p.elapsed_s:.0f} s\n"
+        )
+        sys.stderr.flush()
+
+
+def comparison(horizon: int, sixd: dict[str, Any], samples: int = 2000) -> list[dict[str, Any]]:
+    """The table rows: per-axis explicit law, 6-D implicit MPC, 6-D explicit MPC."""
+    from station.control import AxisProblem, synthesize
+    from station.paper import run_paper
+
+    t0 = time.perf_counter()
+    laws = [synthesize(AxisProblem.paper(a, horizon)) for a in "xyz"]
+    synth_s = time.perf_counter() - t0
+    res = run_paper(horizon, laws=laws, impc=True)
+    return [
+        {"controller": "per-axis explicit", "regions": sum(res["regions"].values()),
+         "synthesis_s": synth_s, "storage_MB": res["size_mb"],
+         "step_ms": res["mean_step_ms"], "max_step_ms": res.get("max_step_ms", ""),
+         "rms_cm": res["rms_cm"]},
+        {"controller": "6-D implicit (daqp)", "regions": "-", "synthesis_s": "-",
+         "storage_MB": "-", "step_ms": res["impc"]["mean_step_ms"],
+         "max_step_ms": res["impc"].get("max_step_ms", ""), "rms_cm": res["impc"]["rms_cm"]},
+        {"controller": "6-D explicit", "regions": sixd["regions"],
+         "synthesis_s": sixd["synthesis_s"], "storage_MB": sixd["size_mb"],
+         "step_ms": sixd["mean_step_ms"], "max_step_ms": sixd["max_step_ms"],
+         "rms_cm": sixd["rms_cm"]},
+    ]  # fmt: skip
+
+
+def cmd_paper_sixd(args: Any) -> int:
+    """``station paper --sixd-explicit``: args has horizon, json, checkpoint, resume, samples."""
+    from station.cli import print_table
+
+    try:
+        res = run_sixd_explicit(
+            args.horizon,
+            samples=args.samples,
+            progress=_Reporter(),
+            checkpoint=args.checkpoint,
+            resume=args.resume,
+        )
+    except KeyboardInterrupt:
+        where = args.checkpoint or checkpoint_path(ImplicitMPC6D(args.horizon))
+        print(f"station: interrupted; checkpoint saved to {where}; rerun with --resume",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    rows = comparison(args.horizon, res)
+    if args.json:
+        print(json.dumps({"sixd_explicit": res, "table": rows}))
+        return 0
+    print(f"6-D explicit MPC, Np = {res['horizon']} (Vc~ l1 = {res['l1']}, l2 = {res['l2']}), "
+          "60 s from the paper's initial states")  # fmt: skip
+    print(f"  regions                 {res['regions']}"
+          f"{'  (from the cache)' if res['cached'] else ''}")  # fmt: skip
+    print(f"  synthesis               {res['synthesis_s']:.1f} s  ({res['qp_solves']} QP solves, "
+          f"{res['unresolved_facets']} unresolved facets, {res['repairs']} repairs)")  # fmt: skip
+    print(f"  storage                 {res['storage_bytes']} bytes ({res['size_mb']:.1f} MB), "
+          f"k-d tree {res['tree_nodes']} nodes, {res['leaf_candidates_mean']:.1f} candidates "
+          f"per leaf (max {res['leaf_candidates_max']})")  # fmt: skip
+    print(f"  explicit step           {res['mean_step_ms']:.3f} ms mean, "
+          f"{res['max_step_ms']:.3f} ms max")  # fmt: skip
+    print(f"  RMS error               {res['rms_cm']:.3f} cm")
+    print(f"  max |u - u_QP|          {res['max_abs_u_diff_vs_qp']:.3g} m/s^2 on {res['samples']} "
+          f"sampled feasible states ({res['closed_loop_max_abs_u_diff_vs_qp']:.3g} on the "
+          "closed loop)")  # fmt: skip
+    print(f"  coverage                {res['coverage']:.6f} of the sampled feasible states")
+    print()
+    print_table(rows, ["controller", "regions", "synthesis_s", "storage_MB", "step_ms",
+                       "max_step_ms", "rms_cm"])  # fmt: skip
+    return 0

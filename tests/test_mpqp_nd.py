@@ -217,3 +217,26 @@ def test_checkpoint_of_another_problem_is_refused(tmp_path: Path) -> None:
         solve_mpqp_nd(four_d_qp(), progress=stop, report_every=1, checkpoint=ckpt)
     with pytest.raises(SynthesisError, match="another problem"):
         solve_mpqp_nd(AxisProblem.paper("x", 3).qp, checkpoint=ckpt, resume=True)
+
+
+# ---- the command ------------------------------------------------------------------------------
+def test_paper_sixd_options_parse_and_an_interrupt_exits_130(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    import station.paper_sixd
+    from station.cli import build_parser, main
+
+    ckpt = str(tmp_path / "c.ckpt")
+    args = build_parser().parse_args(
+        ["paper", "--sixd-explicit", "--horizon", "2", "--checkpoint", ckpt, "--resume"]
+    )
+    assert args.sixd_explicit and args.resume and args.checkpoint == ckpt
+    assert args.samples == 10000
+
+    def interrupted(*_a: object, **_k: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(station.paper_sixd, "run_sixd_explicit", interrupted)
+    assert main(["paper", "--sixd-explicit", "--horizon", "2", "--checkpoint", ckpt]) == 130
+    err = capsys.readouterr().err
+    assert ckpt in err and "--resume" in err

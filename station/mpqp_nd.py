@@ -26,11 +26,11 @@ of ``station.mpqp`` without polygon geometry (spec section 9):
   seed more exploration (coverage repair).
 
 Long runs: ``progress`` is called every ``report_every`` processed regions with the counts;
-``checkpoint`` (a path) receives the whole exploration state every ``checkpoint_every``
-processed regions and on KeyboardInterrupt, atomically; ``resume=True`` continues from it.
+``checkpoint`` (a path) receives the whole exploration state every ``checkpoint_every_s``
+seconds and on KeyboardInterrupt, atomically; ``resume=True`` continues from it.
 The exploration is deterministic (a FIFO queue), so a resumed run gives the same law as an
 uninterrupted one. Wall time is read (``time.perf_counter``) only for the reported elapsed
-seconds; nothing computed depends on it.
+seconds and the checkpoint interval; nothing computed depends on it.
 """
 
 from __future__ import annotations
@@ -485,7 +485,7 @@ def solve_mpqp_nd(
     progress: Callable[[Progress], None] | None = None,
     report_every: int = 200,
     checkpoint: str | Path | None = None,
-    checkpoint_every: int = 2000,
+    checkpoint_every_s: float = 300.0,
     resume: bool = False,
     repair_samples: int = 4000,
     repair_rounds: int = 3,
@@ -499,8 +499,9 @@ def solve_mpqp_nd(
     nu : keep the law of z[:nu] only (the first input); default the whole z.
     progress : called every ``report_every`` processed regions (and at the end of each
         phase) with a ``Progress``; it may raise KeyboardInterrupt to stop the run.
-    checkpoint : where the exploration state is saved every ``checkpoint_every`` processed
-        regions and on KeyboardInterrupt (then re-raised).
+    checkpoint : where the exploration state is saved every ``checkpoint_every_s`` seconds
+        (between two regions; the state grows to hundreds of MB on a long run, so saving
+        is by time, not by count) and on KeyboardInterrupt (then re-raised).
     resume : continue from ``checkpoint`` when it exists.
     repair_samples, repair_rounds, seed : coverage repair: sampled states in the state box
         where the QP is feasible but no region holds them seed more exploration.
@@ -529,10 +530,13 @@ def solve_mpqp_nd(
                          st.fast_steps, st.elapsed_s, phase)
             )  # fmt: skip
 
+    last_save = [time.perf_counter()]
+
     def save() -> None:
         if checkpoint is not None:
             st.elapsed_s = time.perf_counter() - t_start
             save_checkpoint(checkpoint, st)
+            last_save[0] = time.perf_counter()
 
     def add(aff: _Affine) -> int:
         """Build, record and queue the region of an active set; its index or -1."""
@@ -624,7 +628,7 @@ def solve_mpqp_nd(
             st.processed += 1
             if st.processed % report_every == 0:
                 report("explore")
-            if checkpoint is not None and st.processed % checkpoint_every == 0:
+            if checkpoint is not None and time.perf_counter() - last_save[0] > checkpoint_every_s:
                 save()
 
     try:
@@ -638,9 +642,7 @@ def solve_mpqp_nd(
         while st.repair_round < repair_rounds:
             # one generator per round: a resumed run draws the same points
             rng = np.random.default_rng([seed, st.repair_round])
-            pts = data.box_lo + (data.box_hi - data.box_lo) * rng.random(
-                (repair_samples, data.p)
-            )
+            pts = data.box_lo + (data.box_hi - data.box_lo) * rng.random((repair_samples, data.p))
             holes = uncovered(data, st.regions, pts)
             report("repair")
             for pt in holes:

@@ -196,7 +196,7 @@ def test_interrupted_run_resumes_to_the_same_law(tmp_path: Path) -> None:
 
     with pytest.raises(KeyboardInterrupt):
         solve_mpqp_nd(four_d_qp(), nu=2, progress=stop_early, report_every=50,
-                      checkpoint=ckpt, checkpoint_every=1000)  # fmt: skip
+                      checkpoint=ckpt, checkpoint_every_s=1e9)  # fmt: skip
     assert ckpt.exists()
     assert seen and seen[-1].regions > 0 and seen[-1].queue > 0
     resumed = solve_mpqp_nd(four_d_qp(), nu=2, checkpoint=ckpt, resume=True)

@@ -38,6 +38,8 @@ LEAF_SIZE = 8
 #: ... or at this depth, or when a split leaves more than this fraction on one side
 MAX_DEPTH = 32
 MAX_SHARE = 0.9
+#: split thresholds tried per coordinate: these quantiles of the regions' box centres
+QUANTILES = (0.3, 0.5, 0.7)
 
 
 @dataclass(frozen=True)
@@ -272,27 +274,26 @@ def _build_tree(
     def split(idx: npt.NDArray[np.int64], nlo: Array, nhi: Array, depth: int) -> int:
         if len(idx) <= LEAF_SIZE or depth >= MAX_DEPTH:
             return leaf(idx)
-        best: tuple[int, int, float, npt.NDArray[np.int64], npt.NDArray[np.int64]] | None = None
-        for d in range(len(nlo)):
-            for q in (0.3, 0.5, 0.7):
-                thr = float(np.quantile(centers[idx, d], q))
-                if not nlo[d] < thr < nhi[d]:
-                    thr = 0.5 * (nlo[d] + nhi[d])
-                left = idx[lo[idx, d] < thr]
-                right = idx[hi[idx, d] >= thr]
-                score = max(len(left), len(right))
-                if best is None or score < best[0]:
-                    best = (score, int(d), thr, left, right)
-        assert best is not None
-        score, d, thr, left, right = best
-        if score > MAX_SHARE * len(idx):
+        # candidate thresholds: quantiles of the box centres, per coordinate (3, p)
+        thr = np.quantile(centers[idx], QUANTILES, axis=0)
+        mid = 0.5 * (nlo + nhi)
+        thr = np.where((thr > nlo) & (thr < nhi), thr, mid)
+        n_left = np.sum(lo[idx][:, None, :] < thr[None], axis=0)
+        n_right = np.sum(hi[idx][:, None, :] >= thr[None], axis=0)
+        score = np.maximum(n_left, n_right)
+        flat = int(np.argmin(score))
+        qi, d = divmod(flat, score.shape[1])
+        if score[qi, d] > MAX_SHARE * len(idx):
             return leaf(idx)
+        thr_d = float(thr[qi, d])
+        left = idx[lo[idx, d] < thr_d]
+        right = idx[hi[idx, d] >= thr_d]
         node = len(dims)
         dims.append(d)
-        thrs.append(thr)
+        thrs.append(thr_d)
         child.extend([0, 0])
         lhi, rlo = nhi.copy(), nlo.copy()
-        lhi[d], rlo[d] = thr, thr
+        lhi[d], rlo[d] = thr_d, thr_d
         child[2 * node] = split(left, nlo, lhi, depth + 1)
         child[2 * node + 1] = split(right, rlo, nhi, depth + 1)
         return node

@@ -98,7 +98,7 @@ def cached_sixd_law(
     resume: bool = False,
 ) -> tuple[ExplicitLawND, bool]:
     """The law from the cache, synthesized (checkpointing to ``checkpoint`` or the default
-    path) and stored on a miss. Returns (law, hit)."""
+    path, which is removed once the law is stored) and stored on a miss. Returns (law, hit)."""
     path = law_path(mpc)
     if path.exists():
         try:
@@ -107,9 +107,11 @@ def cached_sixd_law(
                 return law, True
         except (OSError, ValueError, KeyError, SynthesisError):
             pass  # a damaged or foreign file is replaced below
-    ckpt = checkpoint if checkpoint is not None else checkpoint_path(mpc)
+    ckpt = Path(checkpoint) if checkpoint is not None else checkpoint_path(mpc)
     law = synthesize_sixd(mpc, progress=progress, checkpoint=ckpt, resume=resume)
     law.save(path)
+    if checkpoint is None:
+        ckpt.unlink(missing_ok=True)  # hundreds of MB, and the law is cached now
     return law, False
 
 
@@ -125,7 +127,8 @@ def sample_feasible(
     rng = np.random.default_rng(seed)
     cx, cv = mpc.state_halfspaces
     hi = cv[:6]
-    states, inputs = [], []
+    states: list[Array] = []
+    inputs: list[Array] = []
     draws = 0
     while len(states) < n and draws < max_draws:
         batch = (2.0 * rng.random((4096, 6)) - 1.0) * hi

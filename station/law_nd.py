@@ -30,7 +30,7 @@ from station.errors import SynthesisError
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int32]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: a state within this distance of a region (unit-normal rows; m, m/s) belongs to it
 LOCATE_TOL = 1e-8
 #: the tree stops splitting at this many candidates per leaf ...
@@ -56,6 +56,9 @@ class ExplicitLawND:
         children for theta[dim] < thr and >= thr: >= 0 a node, < 0 the leaf -c - 1.
     leaf_ptr : (nleaves + 1,), leaf_idx : the candidate regions of each leaf (CSR).
     box_lo, box_hi : (p,) the box the tree covers (the state box).
+    reg_lo, reg_hi : (L, p) the regions' bounding boxes: a leaf's candidates are first
+        narrowed to those whose box holds the state (12 comparisons each in 6-D) before
+        their rows are checked.
     """
 
     key: str
@@ -70,6 +73,8 @@ class ExplicitLawND:
     leaf_idx: IntArray
     box_lo: Array
     box_hi: Array
+    reg_lo: Array
+    reg_hi: Array
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -113,7 +118,7 @@ class ExplicitLawND:
             key, meta, rows, row_ptr, gain, np.asarray(dims, dtype=np.int32),
             np.asarray(thrs, float),
             np.asarray(child, dtype=np.int32).reshape(-1, 2), leaf_ptr, leaf_idx,
-            np.asarray(box_lo, float), np.asarray(box_hi, float),
+            np.asarray(box_lo, float), np.asarray(box_hi, float), lo, hi,
         )  # fmt: skip
 
     # ---- facts ----------------------------------------------------------------------------
@@ -130,7 +135,7 @@ class ExplicitLawND:
     def nbytes(self) -> int:
         """Bytes of the arrays that evaluation needs (regions, laws and the tree)."""
         arrays = (self.rows, self.row_ptr, self.gain, self.node_dim, self.node_thr, self.node_child,
-                  self.leaf_ptr, self.leaf_idx)  # fmt: skip
+                  self.leaf_ptr, self.leaf_idx, self.reg_lo, self.reg_hi)  # fmt: skip
         return int(sum(a.nbytes for a in arrays))
 
     # ---- evaluation -----------------------------------------------------------------------
@@ -170,6 +175,14 @@ class ExplicitLawND:
 
     def _best(self, cand: IntArray, x: Array) -> tuple[npt.NDArray[np.int64], Array]:
         """The least-violated candidate region of each point x (n, p): (region, violation)."""
+        inbox = np.all(
+            (self.reg_lo[cand][None] <= x[:, None] + LOCATE_TOL)
+            & (self.reg_hi[cand][None] >= x[:, None] - LOCATE_TOL),
+            axis=2,
+        ).any(axis=0)
+        cand = cand[inbox]
+        if len(cand) == 0:
+            return np.full(len(x), -1, dtype=np.int64), np.full(len(x), np.inf)
         counts = self.row_ptr[cand + 1] - self.row_ptr[cand]
         seg = np.zeros(len(cand), dtype=np.int64)
         seg[1:] = np.cumsum(counts)[:-1]
@@ -226,7 +239,7 @@ class ExplicitLawND:
 
     # ---- storage --------------------------------------------------------------------------
     _ARRAYS = ("rows", "row_ptr", "gain", "node_dim", "node_thr", "node_child", "leaf_ptr",
-               "leaf_idx", "box_lo", "box_hi")  # fmt: skip
+               "leaf_idx", "box_lo", "box_hi", "reg_lo", "reg_hi")  # fmt: skip
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the law to an ``.npz`` file (atomically: a partial file never has the name)."""

@@ -163,14 +163,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=30)
     p.add_argument("--no-impc", action="store_true", help="skip the 6-D implicit MPC")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--sixd-explicit", action="store_true",
-                   help="the 6-D explicit MPC (cached; synthesized on a miss) and the comparison")
-    p.add_argument("--checkpoint", default=None, metavar="PATH",
-                   help="with --sixd-explicit: the synthesis checkpoint (default: in the cache)")
-    p.add_argument("--resume", action="store_true",
-                   help="with --sixd-explicit: continue an interrupted synthesis")
-    p.add_argument("--samples", type=int, default=10000,
-                   help="with --sixd-explicit: sampled feasible states checked against the QP")
+    p.add_argument(
+        "--sixd-explicit",
+        action="store_true",
+        help="the 6-D explicit MPC (cached; synthesized on a miss) and the comparison",
+    )
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        metavar="PATH",
+        help="with --sixd-explicit: the synthesis checkpoint (default: in the cache)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="with --sixd-explicit: continue an interrupted synthesis",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=10000,
+        help="with --sixd-explicit: sampled feasible states checked against the QP",
+    )
     p.set_defaults(func=cmd_paper)
 
     for name in PLUGINS:

@@ -8,6 +8,15 @@ the two state samples around it (by the states' ``stamp_ns``); references outsid
 the states are not counted. When the two clocks do not overlap at all (a state source stamping
 with another clock), the receive times (MCAP log times, the recorder's clock) are used instead;
 ``time_base`` in the summary says which.
+
+Separation (``separation`` in the summary). On the union of every drone's state stamps, each
+drone's position is interpolated linearly (per axis) inside the span of its states; a pair is
+counted at the instants when at least one of its drones is airborne (the mode of its newest
+setpoint at or before that instant; a drone without setpoints counts as airborne). Per pair:
+the smallest normalized distance ``||(p_i - p_j) / r_ij||`` (``r_ij`` the larger radius of the
+two per axis, from the recorded fleet, else the defaults) and when it happened. A fleet with
+more than ``SEPARATION_MAX_SAMPLES`` pair-samples is evaluated on every k-th stamp (said in
+``stride``).
 """
 
 from __future__ import annotations
@@ -31,8 +40,13 @@ from station.analysis.logs import (
     TickLog,
     seconds,
 )
+from station.config import SEPARATION_RADII_M
 from station.control.flat import G_MPS2
 from station.errors import ConfigError
+from station.mission.separation import Pairs
+
+SEPARATION_MAX_SAMPLES = 20_000_000
+"""Pair-samples the separation summary evaluates at most (then on every k-th stamp)."""
 
 # --- analysis ---------------------------------------------------------------------------------
 
@@ -204,9 +218,107 @@ def summarize(log: RunLog) -> dict[str, Any]:
             "source": lim.source,
         },
         "per_drone": per_drone,
+        "separation": separation_summary(log, t0),
         "faults": faults,
         "ticks": _tick_summary(log.ticks, t0),
     }
+
+
+@dataclass(frozen=True, eq=False)
+class SeparationSeries:
+    """Every pair's normalized distance over a run (see the module docstring).
+
+    names : the drones with states.  pairs : their pairs (margin 0).  t_ns : (K,) the grid
+    (state stamps).  d : (P, K) normalized distances, NaN where a drone has no state or
+    neither drone of the pair flies.  pos_m : (n, K, 3) the interpolated positions.
+    radii_source : "fleet" or the defaults.  stride : every stride-th stamp was used.
+    """
+
+    names: list[str]
+    pairs: Pairs
+    t_ns: IntArray
+    d: Array
+    pos_m: Array
+    radii_source: str
+    stride: int
+
+
+def separation_series(log: RunLog) -> SeparationSeries | None:
+    """The normalized distance of every pair on the union of the state stamps (None with
+    fewer than two drones with states)."""
+    names = [n for n, d in log.drones.items() if len(d.state_t_ns) >= 1]
+    if len(names) < 2:
+        return None
+    radii, source = {n: SEPARATION_RADII_M for n in names}, "defaults (no valid fleet record)"
+    try:
+        fleet = log.fleet()
+        by_id = dict(zip(fleet.drone_ids, fleet.separation_radii_m, strict=True))
+        radii = {n: by_id.get(n, fleet.separation.radii_m) for n in names}
+        source = "fleet"
+    except ConfigError:
+        pass
+    pairs = Pairs.of(np.array([radii[n] for n in names], dtype=float), 0.0)
+    grid = np.unique(np.concatenate([log.drones[n].state_t_ns for n in names]))
+    stride = max(1, int(np.ceil(pairs.n_pairs * grid.size / SEPARATION_MAX_SAMPLES)))
+    grid = grid[::stride]
+    base = int(grid[0])
+    x = (grid - base).astype(float)
+    pos = np.full((len(names), grid.size, 3), np.nan)
+    air = np.ones((len(names), grid.size), dtype=bool)
+    for k, n in enumerate(names):
+        d = log.drones[n]
+        order = np.argsort(d.state_t_ns, kind="stable")
+        ts, ps = d.state_t_ns[order], d.state_pos_m[order]
+        inside = (grid >= ts[0]) & (grid <= ts[-1])
+        xs = (ts - base).astype(float)
+        for a in range(3):
+            pos[k, inside, a] = np.interp(x[inside], xs, ps[:, a])
+        if len(d.sp_t_ns):
+            so = np.argsort(d.sp_t_ns, kind="stable")
+            flying = np.array([d.sp_mode[i] in CONTROLLED_MODES for i in so])
+            at = np.searchsorted(d.sp_t_ns[so], grid, side="right") - 1
+            air[k] = np.where(at >= 0, flying[np.maximum(at, 0)], False)
+    dist = np.full((pairs.n_pairs, grid.size), np.nan)
+    for p in range(pairs.n_pairs):
+        i, j = int(pairs.i[p]), int(pairs.j[p])
+        dn = np.linalg.norm((pos[i] - pos[j]) / pairs.radii_m[p], axis=1)
+        dist[p] = np.where(air[i] | air[j], dn, np.nan)
+    return SeparationSeries(names, pairs, grid, dist, pos, source, stride)
+
+
+def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
+    """The closest approach of every pair of drones (see the module docstring).
+
+    Returns ``{"radii_source", "stride", "min_normalized", "inside", "pairs": [{"a", "b",
+    "min_normalized", "min_m", "t_s", "t_ns"}, ...]}``, pairs closest first; ``inside`` counts
+    the pairs that came inside their ellipsoid (min_normalized < 1).
+    """
+    out: dict[str, Any] = {"radii_source": None, "stride": 1, "min_normalized": None,
+                           "inside": 0, "pairs": []}  # fmt: skip
+    series = separation_series(log)
+    if series is None:
+        return out
+    rows: list[dict[str, Any]] = []
+    names, pairs = series.names, series.pairs
+    for p in range(pairs.n_pairs):
+        ok = np.isfinite(series.d[p])
+        if not np.any(ok):
+            continue
+        q = int(np.flatnonzero(ok)[np.argmin(series.d[p][ok])])
+        i, j = int(pairs.i[p]), int(pairs.j[p])
+        dist_m = float(np.linalg.norm(series.pos_m[i, q] - series.pos_m[j, q]))
+        rows.append({"a": names[i], "b": names[j], "min_normalized": float(series.d[p, q]),
+                     "min_m": dist_m, "t_s": seconds(series.t_ns[q], t0),
+                     "t_ns": int(series.t_ns[q])})  # fmt: skip
+    rows.sort(key=lambda r: r["min_normalized"])
+    out.update(
+        radii_source=series.radii_source,
+        stride=series.stride,
+        min_normalized=rows[0]["min_normalized"] if rows else None,
+        inside=sum(r["min_normalized"] < 1.0 for r in rows),
+        pairs=rows,
+    )
+    return out
 
 
 _COUNTER_RE = re.compile(r"\b([a-z_]+)=(\d+)\b")

@@ -44,6 +44,42 @@ class RecordSink(Protocol):
         ...
 
 
+class FanOut:
+    """One ``RecordSink`` made of several: every batch goes to each, in order.
+
+    ``station up`` records, serves (``--live``) and echoes the same batches: the runner sees
+    one sink. ``path`` is the log's; ``problems`` are everyone's. Each sink's
+    ``write_batch`` must itself never block (the recorder, the live view and the echo only
+    queue).
+    """
+
+    def __init__(self, sinks: Sequence[RecordSink], path: str | None = None) -> None:
+        if not sinks:
+            raise ValueError("FanOut needs at least one sink")
+        self.sinks = list(sinks)
+        self._path = path
+
+    @property
+    def path(self) -> str:
+        """The log's path: the one given, else the first sink's ("" : nothing recorded)."""
+        return self.sinks[0].path if self._path is None else self._path
+
+    def write_batch(self, records: list[Record]) -> None:
+        for sink in self.sinks:
+            sink.write_batch(records)
+
+    def problems(self) -> list[str]:
+        return [p for sink in self.sinks for p in sink.problems()]
+
+
+def fan_out(*sinks: RecordSink | None) -> RecordSink | None:
+    """The sinks given (None left out) as one sink: None, the only one, or a ``FanOut``."""
+    present = [s for s in sinks if s is not None]
+    if not present:
+        return None
+    return present[0] if len(present) == 1 else FanOut(present)
+
+
 DISK_FAILED_EXIT = 3
 """Exit status of the recording process when the disk refuses a write (full, gone)."""
 
@@ -283,6 +319,7 @@ class TickRecorder:
 
     def __init__(self, sink: RecordSink, drone_ids: Sequence[str]) -> None:
         self.sink = sink
+        self.ids = tuple(drone_ids)
         self.topics = {
             leaf: [rec.drone_topic(d, leaf) for d in drone_ids] for leaf in rec.DRONE_TOPIC_SCHEMAS
         }
@@ -329,6 +366,22 @@ class TickRecorder:
         for e in r.events:
             b((t_mode[e.drone], rec.mode_record(stamp_ns, e.new_name, e.reason), wall_ns, "Mode",
                None))  # fmt: skip
+        if r.separation is not None:
+            self.separation(r, stamp_ns, wall_ns)
+
+    def separation(self, r: StepResult, stamp_ns: int, wall_ns: int) -> None:
+        """The separation monitor's view of this step (``/station/separation``)."""
+        sep = r.separation
+        if sep is None:
+            return
+        ids = self.ids
+        w = sep.worst()
+        pair = [] if w is None else [ids[sep.pairs.i[w]], ids[sep.pairs.j[w]]]
+        conflicts = [(ids[i], ids[j], now, pred, t) for i, j, now, pred, t in sep.conflicts()]
+        payload = rec.separation_record(
+            stamp_ns, None if w is None else float(sep.now[w]), pair, conflicts
+        )
+        self._batch.append((rec.SEPARATION_TOPIC, payload, wall_ns, "Separation", None))
 
     def tick(self, stamp_ns: int, seq: int, tick_ms: float, overrun: bool, overruns: int,
              n: int) -> None:  # fmt: skip
@@ -341,3 +394,20 @@ class TickRecorder:
         if self._batch:
             batch, self._batch = self._batch, []
             self.sink.write_batch(batch)
+
+
+def separation_status(r: StepResult, drone_ids: Sequence[str]) -> str:
+    """The separation part of the live status: the closest pair, or the pairs in conflict."""
+    sep = r.separation
+    if sep is None:
+        return ""
+    conflicts = sep.conflicts()
+    if conflicts:
+        pairs = ", ".join(f"{drone_ids[i]}-{drone_ids[j]}" for i, j, *_ in conflicts[:3])
+        more = f" +{len(conflicts) - 3}" if len(conflicts) > 3 else ""
+        return f" | SEPARATION {pairs}{more}"
+    w = sep.worst()
+    if w is None:
+        return ""
+    a, b = drone_ids[sep.pairs.i[w]], drone_ids[sep.pairs.j[w]]
+    return f" | closest {a}-{b} {sep.now[w]:.1f}"

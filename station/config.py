@@ -33,11 +33,9 @@ error.
 
 from __future__ import annotations
 
-import ipaddress
 import math
 import os
 import re
-import stat
 from collections.abc import Sequence
 from typing import Annotated, Any, Literal, Self
 
@@ -48,13 +46,26 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationError,
-    ValidationInfo,
     field_validator,
     model_validator,
 )
 
 from station.errors import ConfigError
-from station.messages import NAME_PATTERN, Name
+from station.messages import Name
+from station.netconfig import (  # re-exported: part of the fleet file's model
+    ENDPOINT_PROTOCOLS as ENDPOINT_PROTOCOLS,
+)
+from station.netconfig import RESERVED_USERS as RESERVED_USERS
+from station.netconfig import SecuritySettings as SecuritySettings
+from station.netconfig import TlsSettings as TlsSettings
+from station.netconfig import ZenohSettings as ZenohSettings
+from station.netconfig import check_exposure as check_exposure
+from station.netconfig import is_loopback_endpoint as is_loopback_endpoint
+from station.textfiles import (
+    UniqueKeyLoader,
+    read_credentials_file,
+    read_small_text_file,
+)
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -71,7 +82,6 @@ PWM_MIN = 10001
 PWM_MAX = 60000
 """Highest PWM sent (the firmware's rpyt decoder caps the thrust at 60000)."""
 
-ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws")
 
 # Sizes: each limit is far beyond any real flight (a Crazyflie battery lasts ~7 minutes) and
 # low enough that planning the mission stays a matter of seconds and megabytes.
@@ -89,19 +99,7 @@ MAX_WORKSPACE_M = 100.0
 """Largest absolute workspace coordinate (m)."""
 MIN_WAYPOINT_SPEED_MPS = 0.01
 """Slowest waypoint cruise speed (m/s)."""
-MAX_FLEET_FILE_BYTES = 1024 * 1024
-"""Largest fleet (or credentials) file read (1 MiB)."""
-MAX_YAML_DEPTH = 32
-"""Deepest nesting of mappings and lists in a fleet file (real ones use 5)."""
-MAX_YAML_NODES = 200_000
-"""Most YAML nodes in a fleet file, counting every alias at the size of what it repeats."""
 
-MIN_PASSWORD_CHARS = 12
-"""Shortest password accepted in a credentials file."""
-PASSWORD_PATTERN = r"^[!-9;-~]+$"
-"""Passwords: printable ASCII without spaces or ':' (the separator of Zenoh's dictionary)."""
-RESERVED_USERS = ("station",)
-"""User names with a fixed role: the station itself."""
 
 Coordinate = Annotated[float, Field(ge=-MAX_WORKSPACE_M, le=MAX_WORKSPACE_M)]
 Duration = Annotated[float, Field(gt=0.0, le=MAX_PERIOD_S)]
@@ -109,196 +107,6 @@ Duration = Annotated[float, Field(gt=0.0, le=MAX_PERIOD_S)]
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
-
-
-# --- zenoh --------------------------------------------------------------------------------------
-
-
-class ZenohSettings(BaseModel):
-    """How one process joins the Zenoh network.
-
-    ``lease_ms`` is the transport lease this session announces: a peer that hears nothing from
-    it for that long (a frozen or unplugged process) closes the link and its liveliness tokens
-    disappear. ``connect_timeout_ms`` bounds how long opening a session waits for its
-    ``connect`` endpoints (-1: wait forever); a client that cannot reach its router by then
-    fails with ``BusError``. Once connected, a lost link is retried every 200 ms.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    mode: Literal["peer", "client", "router"] = "router"
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = Field(default_factory=list)
-    lease_ms: int = Field(default=1000, ge=100, le=600_000)
-    connect_timeout_ms: int = Field(default=5000, ge=-1, le=600_000)
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, value: list[str]) -> list[str]:
-        for endpoint in value:
-            proto, sep, addr = endpoint.partition("/")
-            if not sep or proto not in ENDPOINT_PROTOCOLS or not addr:
-                raise ValueError(
-                    f"endpoint {endpoint!r} is not '<protocol>/<address>' with protocol one of "
-                    f"{', '.join(ENDPOINT_PROTOCOLS)} (e.g. 'tcp/127.0.0.1:7447')"
-                )
-        return value
-
-    @model_validator(mode="after")
-    def _client_connects(self) -> Self:
-        if self.mode == "client" and not self.connect:
-            raise ValueError("a client must have at least one 'connect' endpoint")
-        if self.mode == "client" and self.listen:
-            raise ValueError("a client cannot 'listen': set listen: [] or use mode peer/router")
-        return self
-
-    def client_of(self) -> ZenohSettings:
-        """Settings for a worker process that connects as a client to this (router) session.
-
-        A worker runs on the station's machine: when the session also listens on loopback,
-        the worker connects there only (never through a remote-facing endpoint).
-        """
-        if not self.listen:
-            raise ValueError("this session listens nowhere: there is nothing to connect to")
-        local = [e for e in self.listen if is_loopback_endpoint(e)]
-        return ZenohSettings(
-            mode="client",
-            listen=[],
-            connect=local or list(self.listen),
-            lease_ms=self.lease_ms,
-            connect_timeout_ms=self.connect_timeout_ms,
-        )
-
-
-def is_loopback_endpoint(endpoint: str) -> bool:
-    """Whether a Zenoh endpoint can only be reached from this machine.
-
-    ``tcp/127.0.0.1:7447``, ``tls/[::1]:7447``, ``tcp/localhost:7447`` and unix sockets are;
-    ``0.0.0.0``, ``[::]``, a LAN address or any other host name are not (a name could resolve
-    to anything, so it counts as remote).
-    """
-    proto, _, addr = endpoint.partition("/")
-    if proto == "unixsock-stream":
-        return True
-    addr = re.split(r"[#?]", addr, maxsplit=1)[0]  # drop Zenoh's endpoint config / metadata
-    host = addr.rsplit(":", 1)[0] if ":" in addr else addr
-    host = host.strip("[]")
-    if host.lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-# --- security ---------------------------------------------------------------------------------
-
-
-def _resolve(value: str, info: ValidationInfo) -> str:
-    """A path from the fleet file, made absolute against the fleet file's directory."""
-    if not value:
-        raise ValueError("must be a path to a file")
-    base = (info.context or {}).get("base_dir")
-    if base is None or os.path.isabs(value):
-        return value
-    return os.path.normpath(os.path.join(base, value))
-
-
-class TlsSettings(_Strict):
-    """TLS on the fleet's Zenoh links (endpoints ``tls/<host>:<port>``), PEM files.
-
-    Paths are relative to the fleet file. ``key_file`` holds a private key: like the
-    credentials file it must not be readable by group or others. With ``mutual`` (default) a
-    client must present a certificate signed by ``ca_file`` too, on top of its password.
-    """
-
-    ca_file: str = Field(description="CA certificate that signed the certificates")
-    cert_file: str = Field(description="this machine's certificate")
-    key_file: str = Field(description="its private key (mode 0600)")
-    mutual: bool = True
-
-    @field_validator("ca_file", "cert_file", "key_file")
-    @classmethod
-    def _paths(cls, value: str, info: ValidationInfo) -> str:
-        return _resolve(value, info)
-
-
-class SecuritySettings(_Strict):
-    """Who may join the fleet's Zenoh network, and from where.
-
-    Without this section the station still runs authenticated, with credentials made for the
-    run (see ``station.io.security``). With it, every process authenticates with a user name
-    and password from ``credentials_file`` (lines ``user:password``; ``#`` comments and blank
-    lines allowed; the file must not be readable by group or others). User names are roles:
-
-    - ``station``: the station (its session is the router, which admits the others);
-    - a worker's name (``sim``, ``sim-<first drone id>``, ``radio<k>``): that worker, which may
-      only publish its own drones' state and status and only receives their setpoints;
-    - each name in ``operators``: may send commands and read everything;
-    - each name in ``monitors``: may only read (dashboards, recorders, replays).
-
-    ``allow_remote: true`` (with ``tls``) lets ``zenoh.listen`` bind beyond loopback.
-    """
-
-    credentials_file: str = Field(description="user:password lines, mode 0600")
-    tls: TlsSettings | None = None
-    allow_remote: bool = False
-    operators: list[Name] = Field(default_factory=lambda: ["operator"], max_length=100)
-    monitors: list[Name] = Field(default_factory=lambda: ["monitor"], max_length=100)
-
-    @field_validator("credentials_file")
-    @classmethod
-    def _path(cls, value: str, info: ValidationInfo) -> str:
-        return _resolve(value, info)
-
-    @model_validator(mode="after")
-    def _distinct_roles(self) -> Self:
-        seen: dict[str, str] = {}
-        for role, names in (("operators", self.operators), ("monitors", self.monitors)):
-            for name in names:
-                if name in RESERVED_USERS:
-                    raise ValueError(f"{role}: {name!r} is reserved for the station itself")
-                if name in seen:
-                    raise ValueError(f"{role}: {name!r} is also in {seen[name]}")
-                seen[name] = role
-        return self
-
-
-def check_exposure(
-    zenoh: ZenohSettings, security: SecuritySettings | None, prefix: str = "zenoh."
-) -> None:
-    """Refuse endpoints that expose the fleet beyond what ``security`` allows.
-
-    A ``listen`` endpoint beyond loopback needs ``security.allow_remote`` and must be
-    ``tls/`` (or ``quic/``) with ``security.tls``; a ``tls/`` endpoint needs ``security.tls``.
-    For a fleet file this runs at load time; a command line that builds its own
-    ``ZenohSettings`` calls it with ``prefix="--"`` (errors then name ``--listen[i]``).
-    Raises ``ValueError`` naming ``<prefix>listen[i]`` (or ``connect[i]``) and the endpoint.
-    """
-    sec = security
-    for i, endpoint in enumerate(zenoh.listen):
-        where = f"{prefix}listen[{i}]"
-        if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
-            raise ValueError(f"{where}: {endpoint!r} is a TLS endpoint: set security.tls")
-        if is_loopback_endpoint(endpoint):
-            continue
-        if sec is None or not sec.allow_remote:
-            raise ValueError(
-                f"{where}: {endpoint!r} is reachable from other machines; binding beyond "
-                "loopback needs a security section with allow_remote: true and tls "
-                "(or listen on tcp/127.0.0.1:<port>)"
-            )
-        if not endpoint.startswith(("tls/", "quic/")) or sec.tls is None:
-            raise ValueError(
-                f"{where}: {endpoint!r} is reachable from other machines: it must be a "
-                "tls/ (or quic/) endpoint with security.tls set, or the fleet's traffic "
-                "could be read and altered on the network"
-            )
-    for i, endpoint in enumerate(zenoh.connect):
-        if endpoint.startswith("tls/") and (sec is None or sec.tls is None):
-            raise ValueError(
-                f"{prefix}connect[{i}]: {endpoint!r} is a TLS endpoint: set security.tls"
-            )
 
 
 # --- controller, workspace --------------------------------------------------------------------
@@ -736,94 +544,6 @@ def _trajectory_duration_s(t: CircleTrajectory | SquareTrajectory | SetpointTraj
 # --- loading ----------------------------------------------------------------------------------
 
 
-_MERGE_TAG = "tag:yaml.org,2002:merge"
-
-
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that rejects a key repeated in one mapping (safe_load keeps the
-    last one silently, which hides typos as surely as an unknown key would), and that refuses
-    documents nested deeper than ``MAX_YAML_DEPTH`` or larger than ``MAX_YAML_NODES`` nodes
-    (aliases counted at the size of what they repeat: no "billion laughs").
-
-    PyYAML's composer and constructor recurse once per nesting level, so a 100k-deep document
-    would end in ``RecursionError``; the depth is checked as each node is composed, before the
-    recursion gets anywhere near Python's limit.
-    """
-
-    def __init__(self, stream: Any) -> None:
-        super().__init__(stream)
-        self._depth = 0
-        self._nodes = 0
-        self._size_of: dict[int, int] = {}  # id(node) -> expanded size, for aliases to it
-
-    def compose_node(self, parent: Any, index: Any) -> Any:
-        alias = self.check_event(yaml.AliasEvent)
-        mark = self.peek_event().start_mark
-        if self._depth >= MAX_YAML_DEPTH:
-            raise yaml.composer.ComposerError(
-                None, None, f"nested deeper than {MAX_YAML_DEPTH} levels (MAX_YAML_DEPTH)", mark
-            )
-        before = self._nodes
-        self._depth += 1
-        try:
-            node = super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
-        if alias:
-            self._nodes += self._size_of.get(id(node), 1)
-        else:
-            self._nodes += 1
-            self._size_of[id(node)] = self._nodes - before
-        if self._nodes > MAX_YAML_NODES:
-            raise yaml.composer.ComposerError(
-                None, None, f"more than {MAX_YAML_NODES} nodes (MAX_YAML_NODES)", mark
-            )
-        return node
-
-
-def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[Any, Any]:
-    # Duplicates are looked for among the keys written in this mapping only: keys brought in by
-    # a merge key (``<<: *base``) are meant to be overridden by the ones written next to it.
-    seen: set[Any] = set()
-    for key_node, _ in node.value:
-        if key_node.tag == _MERGE_TAG:
-            continue
-        key = loader.construct_object(key_node, deep=True)
-        try:
-            duplicate = key in seen
-        except TypeError:  # an unhashable key (a list or mapping): refused below by pydantic
-            continue
-        if duplicate:
-            raise yaml.constructor.ConstructorError(
-                "while constructing a mapping",
-                node.start_mark,
-                f"found duplicate key {key!r}",
-                key_node.start_mark,
-            )
-        seen.add(key)
-    loader.flatten_mapping(node)  # merged pairs first, then this mapping's own: last one wins
-    out: dict[Any, Any] = {}
-    for key_node, value_node in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        try:
-            out[key] = loader.construct_object(value_node, deep=True)
-        except TypeError:
-            raise yaml.constructor.ConstructorError(
-                "while constructing a mapping",
-                node.start_mark,
-                f"found an unhashable key {key!r}",
-                key_node.start_mark,
-            ) from None
-    return out
-
-
-_UniqueKeyLoader.add_constructor(
-    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
-    _construct_mapping,  # type: ignore[arg-type]
-)
-
-# Tags of the discriminated unions: pydantic puts the tag in the error location
-# (drones.2.crazyflie.radio_uri); users wrote drones[2].radio_uri.
 _UNION_TAGS = {
     "drones": {"sim", "crazyflie"},
     "trajectory": {"circle", "square", "setpoint", "waypoints"},
@@ -894,54 +614,7 @@ def parse_fleet(data: Any, source: str = "<fleet>", base_dir: str | None = None)
         raise ConfigError(format_validation_error(source, exc)) from None
 
 
-# --- credentials --------------------------------------------------------------------------------
-
-
-def parse_credentials(text: str, source: str) -> dict[str, str]:
-    """``{user: password}`` from credentials text: ``user:password`` lines, ``#`` comments.
-
-    Raises ``ConfigError`` naming ``source`` and the line for a malformed line, a bad user
-    name, a short or unusable password, or a user given twice. Passwords never appear in
-    messages.
-    """
-    out: dict[str, str] = {}
-    for n, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        user, sep, password = line.partition(":")
-        where = f"{source}: line {n}"
-        if not sep:
-            raise ConfigError(f"{where}: expected 'user:password'")
-        if not re.fullmatch(NAME_PATTERN, user) or len(user) > 64:
-            raise ConfigError(
-                f"{where}: user name {user!r} is not 1-64 letters, digits, '_' or '-'"
-            )
-        if len(password) < MIN_PASSWORD_CHARS:
-            raise ConfigError(
-                f"{where}: the password of {user!r} is shorter than {MIN_PASSWORD_CHARS} characters"
-            )
-        if not re.fullmatch(PASSWORD_PATTERN, password):
-            raise ConfigError(
-                f"{where}: the password of {user!r} may only hold printable ASCII without "
-                "spaces or ':'"
-            )
-        if user in out:
-            raise ConfigError(f"{where}: user {user!r} is given twice")
-        out[user] = password
-    if not out:
-        raise ConfigError(f"{source}: no 'user:password' line")
-    return out
-
-
-def read_credentials_file(path: str | os.PathLike[str]) -> dict[str, str]:
-    """``{user: password}`` from a credentials file that only its owner can read.
-
-    Raises ``ConfigError`` naming the file when it is not a regular file, is readable or
-    writable by its group or others, is over ``MAX_FLEET_FILE_BYTES`` or is malformed.
-    """
-    source = os.fspath(path)
-    return parse_credentials(read_small_text_file(source, "credentials file", private=True), source)
+# --- security files ---------------------------------------------------------------------------
 
 
 def check_security_files(fleet: Fleet, source: str) -> None:
@@ -969,68 +642,6 @@ def check_security_files(fleet: Fleet, source: str) -> None:
         check("tls.key_file", sec.tls.key_file, "private key", True)
 
 
-def _file_kind(mode: int) -> str:
-    for test, kind in (
-        (stat.S_ISDIR, "a directory"),
-        (stat.S_ISFIFO, "a FIFO (named pipe)"),
-        (stat.S_ISCHR, "a character device"),
-        (stat.S_ISBLK, "a block device"),
-        (stat.S_ISSOCK, "a socket"),
-    ):
-        if test(mode):
-            return kind
-    return "not a regular file"
-
-
-def read_small_text_file(
-    path: str | os.PathLike[str],
-    what: str,
-    max_bytes: int = MAX_FLEET_FILE_BYTES,
-    private: bool = False,
-) -> str:
-    """The UTF-8 text of a regular file of at most ``max_bytes``, never blocking.
-
-    The file is checked with ``os.stat`` before it is opened (a FIFO would block ``open``;
-    ``/dev/zero`` would never end), opened with ``O_NONBLOCK`` and checked again on the open
-    descriptor (the path may have been swapped in between), and read up to ``max_bytes + 1``.
-    With ``private``, a file that its group or others can read or write is refused (it holds
-    secrets). Raises ``ConfigError`` naming the file and ``what`` it is.
-    """
-    source = os.fspath(path)
-
-    def refuse(reason: str) -> ConfigError:
-        return ConfigError(f"{source}: cannot read the {what}: {reason}")
-
-    def check(st: os.stat_result) -> None:
-        if not stat.S_ISREG(st.st_mode):
-            raise refuse(f"it is {_file_kind(st.st_mode)}, not a regular file")
-        if st.st_size > max_bytes:
-            raise refuse(f"{st.st_size} bytes, over the limit of {max_bytes}")
-        if private and st.st_mode & 0o077:
-            raise refuse(
-                f"its permissions are {stat.filemode(st.st_mode)}: it holds passwords, so "
-                f"only its owner may read it (chmod 600 {source})"
-            )
-
-    try:
-        check(os.stat(source))
-        fd = os.open(source, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise refuse(exc.strerror or str(exc)) from None
-    try:
-        with os.fdopen(fd, "rb") as f:
-            check(os.fstat(f.fileno()))
-            data = f.read(max_bytes + 1)
-    except OSError as exc:
-        raise refuse(exc.strerror or str(exc)) from None
-    if len(data) > max_bytes:
-        raise refuse(f"over the limit of {max_bytes} bytes")
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise refuse(f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-
-
 def load_fleet(path: str | os.PathLike[str]) -> Fleet:
     """Read, parse and validate a fleet file.
 
@@ -1044,7 +655,7 @@ def load_fleet(path: str | os.PathLike[str]) -> Fleet:
     source = os.fspath(path)
     text = read_small_text_file(source, "fleet file")
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
+        data = yaml.load(text, Loader=UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {exc}") from None
     except RecursionError:  # a backstop: MAX_YAML_DEPTH is checked long before

@@ -17,12 +17,10 @@ from hypothesis import strategies as st
 
 from station.config import (
     MAX_DRONES,
-    MAX_FLEET_FILE_BYTES,
     MAX_LAPS,
     MAX_MISSION_S,
     MAX_PERIOD_S,
     MAX_WAYPOINTS,
-    MAX_YAML_DEPTH,
     MIN_WAYPOINT_SPEED_MPS,
     CrazyflieDrone,
     Fleet,
@@ -32,9 +30,9 @@ from station.config import (
     is_loopback_endpoint,
     load_fleet,
     parse_fleet,
-    read_credentials_file,
 )
 from station.errors import ConfigError
+from station.textfiles import MAX_FLEET_FILE_BYTES, MAX_YAML_DEPTH, read_credentials_file
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SHIPPED = sorted(CONFIGS.glob("*.yaml"))

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("station", "drones", "trajectories")
 
 BASE = {"station", "station.errors", "station.messages", "station.config", "station.topology",
-        "station.identity"}  # fmt: skip
+        "station.identity", "station.textfiles", "station.netconfig"}  # fmt: skip
 
 #: layer -> the layers its modules may import (besides the standard library and dependencies)
 ALLOWED: dict[str, set[str]] = {

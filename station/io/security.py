@@ -49,10 +49,10 @@ from station.config import (
     Fleet,
     TlsSettings,
     ZenohSettings,
-    read_credentials_file,
 )
 from station.errors import ConfigError
 from station.messages import MAX_PAYLOAD_BYTES, check_name, fleet_prefix
+from station.textfiles import read_credentials_file
 
 __all__ = [
     "STATION_USER",

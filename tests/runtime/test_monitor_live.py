@@ -93,7 +93,8 @@ class Screen:
 def test_monitor_shows_the_fleet_modes_and_survives_the_station(run):
     st = run.start()
     mon = Screen([sys.executable, "-m", "station.cli.main", "monitor", "--fleet",
-                  str(run.fleet_path), "--every", "0.2"], run.env)  # fmt: skip
+                  str(run.fleet_path), "--every", "0.2",
+                  "--credentials", str(run.creds / "monitor.credentials")], run.env)  # fmt: skip
     try:
         mon.wait(lambda s: "station monitor: fleet itest, 4 drones" in s, 30.0, "the header")
 

@@ -53,14 +53,13 @@ import numpy as np
 import numpy.typing as npt
 
 from station.control.flat import G_MPS2, input_map
-from station.topology import MOTORS_CUT_AFTER_S
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 LEVEL_AFTER_S = 0.5
 """Firmware watchdog: flying with a setpoint older than this, the drone levels out."""
-CUT_AFTER_S = MOTORS_CUT_AFTER_S["sim"]
+CUT_AFTER_S = 2.0
 """Firmware watchdog: flying with a setpoint older than this, motors cut, Locked for good."""
 FLYING_HYSTERESIS_S = 2.0
 """The supervisor counts a drone as flying until its motors have been off this long."""

@@ -48,6 +48,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from drones.failsafe import LEVEL_AFTER_S, SilencePolicy
 from drones.sim import Commands, SimFleet
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
@@ -73,6 +74,8 @@ from station.topology import sim_worker_name
 logger = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 0.5
+KEEPALIVE_S = 0.1
+"""Longest interval between two setpoints to a drone the worker flies itself (as the radio's)."""
 
 
 def sim_fleet_from_config(drones: Sequence[Any], *, max_substep_s: float, seed: int) -> SimFleet:
@@ -169,6 +172,12 @@ class SimWorker:
         self.dropped = 0
         self.overruns = 0
         self.ticks = 0
+        n = len(self.ids)
+        self.policies = [SilencePolicy() for _ in range(n)]
+        self.ignored = 0  # station setpoints ignored while the worker lands a drone
+        never = np.iinfo(np.int64).min // 2
+        self._last_rx_ns = np.full(n, never, dtype=np.int64)  # station setpoint delivered
+        self._last_sent_ns = np.full(n, never, dtype=np.int64)  # any setpoint delivered
 
     # -- inputs --------------------------------------------------------------------------
 
@@ -209,27 +218,63 @@ class SimWorker:
         return False
 
     def due_commands(self, now_ns: int) -> list[Commands]:
-        """Setpoints due by now as SimFleet deliveries: unlocks first, then the setpoints."""
+        """Deliveries due by now: unlocks first, then the station's setpoints (those the
+        silence policy forwards), then the policy's own setpoints (keep-alive, landing)."""
         n = self.sim.n
         due: dict[int, tuple[float, float, float, float]] = {}
         while self._pending and self._pending[0][0] <= now_ns:
             _, _, i, cmd = heapq.heappop(self._pending)
             due[i] = cmd  # several due at once: the newest wins, as on a real link
-        if not due:
-            return []
-        idx = np.fromiter(due, dtype=np.int64, count=len(due))
-        vals = np.array([due[i] for i in due], dtype=float)
+        for i in list(due):
+            if not self.policies[i].on_station(*due[i], now_ns):
+                del due[i]  # the worker is landing this drone: the station waits
+                self.ignored += 1
         out = []
-        relock = idx[self.sim.locked[idx]]
-        if relock.size:
-            unlock = Commands.none(n)
-            unlock.fresh[relock] = True
-            out.append(unlock)
-        c = Commands.none(n)
-        c.fresh[idx] = True
-        c.thrust_mps2[idx], c.roll_rad[idx], c.pitch_rad[idx], c.yawrate_rad_s[idx] = vals.T
-        out.append(c)
+        if due:
+            idx = np.fromiter(due, dtype=np.int64, count=len(due))
+            vals = np.array([due[i] for i in due], dtype=float)
+            self._last_rx_ns[idx] = now_ns
+            self._last_sent_ns[idx] = now_ns
+            relock = idx[self.sim.locked[idx]]
+            if relock.size:
+                unlock = Commands.none(n)
+                unlock.fresh[relock] = True
+                out.append(unlock)
+            c = Commands.none(n)
+            c.fresh[idx] = True
+            c.thrust_mps2[idx], c.roll_rad[idx], c.pitch_rad[idx], c.yawrate_rad_s[idx] = vals.T
+            out.append(c)
+        own = self.failsafe_commands(now_ns)
+        if own is not None:
+            out.append(own)
         return out
+
+    def failsafe_commands(self, now_ns: int) -> Commands | None:
+        """The silence policy's setpoints for the drones the station has not fed for
+        ``LEVEL_AFTER_S``: levelled keep-alives, then a landing on the simulator's own altitude
+        (true z and vertical speed), then thrust-0 keep-alives (see drones/failsafe.py)."""
+        quiet = np.flatnonzero(now_ns - self._last_rx_ns > int(LEVEL_AFTER_S * 1e9))
+        if quiet.size == 0:
+            return None
+        c: Commands | None = None
+        keepalive_ns = int(KEEPALIVE_S * 1e9)
+        z, vz = self.sim.pos_m[:, 2], self.sim.vel_mps[:, 2]
+        for i in quiet.tolist():
+            policy = self.policies[i]
+            if policy.phase == "idle":
+                continue  # never flown by a station: nothing to keep alive
+            was_landing = policy.in_control
+            send = policy.tick(now_ns, float(z[i]), float(vz[i]))
+            due = now_ns - self._last_sent_ns[i] >= keepalive_ns
+            if not (was_landing or policy.in_control or due):  # touchdown: motors off at once
+                continue
+            if c is None:
+                c = Commands.none(self.sim.n)
+            c.fresh[i] = True
+            c.thrust_mps2[i], c.roll_rad[i] = send.thrust_mps2, send.roll_rad
+            c.pitch_rad[i], c.yawrate_rad_s[i] = send.pitch_rad, send.yawrate_rad_s
+            self._last_sent_ns[i] = now_ns
+        return c
 
     # -- outputs -------------------------------------------------------------------------
 
@@ -251,6 +296,10 @@ class SimWorker:
             )
             self.bus.publish(self._keys[i], encode(msg))
 
+    def failsafe_phases(self) -> list[str]:
+        """Per drone, the silence policy's phase (idle, station, riding, landing, landed)."""
+        return [p.phase for p in self.policies]
+
     def watchdog_states(self) -> list[str]:
         """Per drone: ``ok``, ``level`` (no setpoint for 0.5 s) or ``cut`` (motors off)."""
         cut, level = self.sim.cut, self.sim.leveling
@@ -259,6 +308,7 @@ class SimWorker:
     def publish_status(self, link: Literal["up", "closed"] = "up") -> None:
         """One Status per drone; detail: watchdog state, dropped setpoints, overruns."""
         stamp = time.time_ns()
+        phases = self.failsafe_phases()
         for i, wd in enumerate(self.watchdog_states()):
             self._seq += 1
             msg = Status(
@@ -268,7 +318,8 @@ class SimWorker:
                 drone=self.ids[i],
                 link=link,
                 battery_v=None,
-                detail=f"sim watchdog={wd} dropped={self.dropped} overruns={self.overruns}",
+                detail=f"sim watchdog={wd} failsafe={phases[i]} dropped={self.dropped} "
+                f"overruns={self.overruns}",
             )
             self.bus.publish(self._status_keys[i], encode(msg))
 

@@ -18,10 +18,11 @@ from station.config import CrazyflieDrone, Fleet, SimDrone
 MAX_SIM_PROCS = 4
 """Default number of simulator processes for a fleet of many sim drones."""
 
-MOTORS_CUT_AFTER_S: dict[str, float] = {"sim": 2.0, "radio": 0.5}
-"""Station silence after which a worker's drones have their motors cut: the simulator models
-the firmware's watchdog (cut after 2 s), the radio worker stops a drone after 0.5 s. After a
-longer pause the station never re-lifts such a drone: it is ``stopped``."""
+MOTORS_CUT_AFTER_S: dict[str, float] = {"sim": 0.5, "radio": 0.5}
+"""Station silence after which a worker stops following the station and lands its airborne
+drones itself (``drones.failsafe.RIDE_THROUGH_S``; the simulator and the radio worker share the
+policy). After a longer pause the station never re-lifts such a drone: it is ``stopped``, and
+the worker ignores the station until that drone is on the ground, motors off."""
 
 
 @dataclass(frozen=True)

@@ -183,7 +183,7 @@ class StationRunner:
         kind = {d: w.kind for w in workers for d in w.drone_ids}
         self.cut_after_s = np.array([MOTORS_CUT_AFTER_S.get(kind.get(d, ""), np.inf)
                                      for d in self.ids])  # fmt: skip
-        """Per drone: station silence after which its worker has cut the motors (s)."""
+        """Per drone: station silence after which its worker lands it by itself (s)."""
         self._last_tick_ns: int | None = None
         self.tick_failures = 0
         self._failures_in_row = 0
@@ -356,10 +356,11 @@ class StationRunner:
         return r
 
     def _after_pause(self, now_ns: int) -> list[ModeCommand]:
-        """Stop commands for the flying drones whose worker cut the motors during a pause.
+        """Stop commands for the flying drones whose worker took over during a pause.
 
-        A station that did not tick for longer than a worker's silence limit
-        (``MOTORS_CUT_AFTER_S``) finds those drones on the floor, motors off: they are
+        A station that did not tick for longer than a worker's ride-through
+        (``MOTORS_CUT_AFTER_S``, 0.5 s) finds those drones being landed by their worker
+        (drones/failsafe.py), which ignores the station until they are down: they are
         ``stopped`` and stay so (never re-lifted by a hold), whatever their last state says.
         """
         last, self._last_tick_ns = self._last_tick_ns, now_ns
@@ -370,9 +371,9 @@ class StationRunner:
         if cut.size == 0:
             return []
         ids = [self.ids[i] for i in cut]
-        self.console.line(f"the station paused {gap_s:.1f} s: the workers of {names(ids)} have "
-                          "cut their motors; stopped, not re-lifted")  # fmt: skip
-        self.notes.append(f"paused {gap_s:.1f} s: {len(ids)} drone(s) stopped by their worker")
+        self.console.line(f"the station paused {gap_s:.1f} s: the workers land them; "
+                          f"{names(ids)} stopped, not re-lifted")  # fmt: skip
+        self.notes.append(f"paused {gap_s:.1f} s: {len(ids)} drone(s) landed by their worker")
         return [ModeCommand("stop", int(i), f"station paused {gap_s:.1f} s") for i in cut]
 
     def _measure_latency(self, r: StepResult, sent: Sent, tick_wall_ns: int) -> None:

@@ -146,6 +146,7 @@ class Watch:
         self.states: dict[str, State] = {}
         self.status: dict[str, Status] = {}
         self.watchdog_seen: dict[str, list[str]] = {"a": [], "b": []}
+        self.failsafe_seen: dict[str, list[str]] = {"a": [], "b": []}
         self.alive: dict[str, bool] = {}
         bus.subscribe(state_key("simtest", "*"), self._on_state)
         bus.subscribe(status_key("simtest", "*"), self._on_status)
@@ -165,6 +166,10 @@ class Watch:
             seen = self.watchdog_seen[msg.drone]
             if not seen or seen[-1] != wd:
                 seen.append(wd)
+            fs = msg.detail.split("failsafe=")[1].split()[0]
+            seen = self.failsafe_seen[msg.drone]
+            if not seen or seen[-1] != fs:
+                seen.append(fs)
             self.cond.notify_all()
 
     def _on_alive(self, key: str, alive: bool) -> None:
@@ -228,7 +233,7 @@ def router_and_process(tmp_path):
 
 
 @pytest.mark.integration
-def test_simproc_flies_levels_cuts_and_its_token_dies_with_it(router_and_process):
+def test_simproc_flies_lands_on_silence_and_its_token_dies_with_it(router_and_process):
     bus, watch, proc = router_and_process
     watch.wait(lambda: watch.alive.get("sim") is True, 20.0, "the worker's token")
     watch.wait(lambda: {"a", "b"} <= watch.states.keys(), 5.0, "states of both drones")
@@ -242,11 +247,13 @@ def test_simproc_flies_levels_cuts_and_its_token_dies_with_it(router_and_process
         assert watch.states["b"].pos_m[2] == 0.0  # no setpoints: stays on the ground
     finally:
         sender.close()
-    # the station went silent: level after 0.5 s, cut after 2 s, fall to the ground
-    watch.wait(lambda: watch.watchdog_seen["a"][-2:] == ["ok", "level"], 2.0, "levelling")
-    watch.wait(lambda: watch.watchdog_seen["a"][-1] == "cut", 3.0, "motor cut")
-    assert watch.watchdog_seen["a"][-3:] == ["ok", "level", "cut"]
-    watch.wait(lambda: watch.states["a"].pos_m[2] == 0.0, 5.0, "drone a back on the ground")
+    # the station went silent: after 0.5 s the worker lands the drone itself, motors off at
+    # touchdown; the firmware watchdog never fires (no level-out, no cut)
+    watch.wait(lambda: "landing" in watch.failsafe_seen["a"], 2.0, "the worker's landing")
+    watch.wait(lambda: watch.failsafe_seen["a"][-1] == "landed", 20.0, "touchdown")
+    assert watch.states["a"].pos_m[2] == 0.0
+    seen = watch.watchdog_seen["a"]  # "cut" before the first setpoint: the boot thrust lock
+    assert seen[seen.index("ok") :] == ["ok"]
     assert "dropped=1" in watch.status["a"].detail
     assert proc.poll() is None  # the garbage did not kill it
 

@@ -102,26 +102,28 @@ def test_a_second_station_of_the_fleet_refuses_to_start() -> None:
     assert all(sp.sender == h.runner.station_id for sp in h.setpoints["a"])
 
 
-def test_after_a_pause_longer_than_the_watchdog_no_drone_is_relifted() -> None:
+@pytest.mark.parametrize("pause_s", [1, 3])
+def test_after_a_pause_the_workers_land_in_no_drone_is_relifted(pause_s: int) -> None:
     h = Harness()
     fly_to_tracking(h)
     h.publish_states()  # buffered when the station froze (its Zenoh threads froze too)
-    h.clock.ns += 3 * 10**9  # the station freezes for 3 s: the simulators cut the motors at 2 s
+    h.clock.ns += pause_s * 10**9  # the station freezes: the workers land the drones at 0.5 s
     h.runner.tick(h.clock.ns)  # the states it finds buffered are 3 s old: not trusted
-    assert h.runner.dropped["state"] == 2  # both drones' last states, 3 s old
+    assert h.runner.dropped["state"] == 2  # both drones' last states, 1 or 3 s old
     assert [h.setpoints[d][-1].mode for d in "ab"] == ["stopped", "stopped"]
     for _ in range(5):
         h.clock.sleep(TS)
         h.advance_plant()
         h.runner.tick(h.clock.ns)
         assert all(h.setpoints[d][-1].thrust_mps2 == 0.0 for d in "ab")  # never re-lifted
-    assert "the station paused 3.0 s" in h.out.getvalue()
+    out = h.out.getvalue()
+    assert f"the station paused {pause_s}.0 s" in out and "the workers land them" in out
 
 
 def test_a_short_pause_is_ridden_through() -> None:
     h = Harness()
     fly_to_tracking(h)
-    h.clock.ns += 10**9  # 1 s: under the simulators' 2 s watchdog
+    h.clock.ns += 3 * 10**8  # 0.3 s: under the workers' 0.5 s ride-through
     h.advance_plant()
     h.runner.tick(h.clock.ns)
     assert [h.setpoints[d][-1].mode for d in "ab"] == ["tracking", "tracking"]

@@ -141,6 +141,7 @@ class SilencePolicy:
         self._prev_ns = 0
         self._await_motors_off = False
         self._settled_ns = 0
+        self._descent = Send("setpoint", G_MPS2)
 
     @property
     def in_control(self) -> bool:
@@ -194,6 +195,8 @@ class SilencePolicy:
         self._land_z0_m = self.last_z_m if self.last_z_m is not None else ASSUMED_ALTITUDE_M
         self._closed_loop = z_m is not None and vz_mps is not None
         self._integral = 0.0
+        self._settled_ns = 0
+        self._descent = Send("setpoint", G_MPS2)
         if self.high_level:
             duration = self.high_level_duration_s(self._land_z0_m)
             self._land_end_ns = now_ns + int((duration + 1.0) * 1e9)
@@ -227,6 +230,8 @@ class SilencePolicy:
             return Send("hl_wait")
         if now_ns >= self._land_end_ns:
             return self._touchdown()
+        if self._closed_loop and (z_m is None or vz_mps is None):
+            return self._descent  # between two altitude updates: hold the last thrust
         if self._closed_loop and z_m is not None and vz_mps is not None:
             dt = (now_ns - self._prev_ns) / 1e9
             self._prev_ns = now_ns
@@ -241,7 +246,8 @@ class SilencePolicy:
             )
             thrust = G_MPS2 + DESCENT_KP_PER_S * err + self._integral
             thrust = min(DESCENT_THRUST_MAX_MPS2, max(DESCENT_THRUST_MIN_MPS2, thrust))
-            return Send("setpoint", thrust)
+            self._descent = Send("setpoint", thrust)
+            return self._descent
         t = (now_ns - self._land_start_ns) / 1e9
         under = OPEN_LOOP_START_MPS2 if t < OPEN_LOOP_START_S else OPEN_LOOP_COAST_MPS2
         return Send("setpoint", G_MPS2 - under)

@@ -53,11 +53,12 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from drones.cflib_link import CrazyflieConnection, LinkError
+from drones.failsafe import Send, SilencePolicy
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
 from station.identity import SeqGuard, StationFollower
@@ -134,21 +135,34 @@ class CommanderLike(Protocol):
 
 
 class CrazyflieLike(Protocol):
-    """Anything with a cflib-like ``commander`` (a ``cflib.crazyflie.Crazyflie`` or a fake)."""
+    """Anything with a cflib-like ``commander`` (a ``cflib.crazyflie.Crazyflie`` or a fake);
+    a ``high_level_commander`` (cflib ``HighLevelCommander``: ``land``, ``stop``) is optional."""
 
     @property
     def commander(self) -> CommanderLike: ...
 
 
-Phase = Literal["idle", "flying", "stopped"]
+def failsafe_to_cflib(send: Send, thrust: ThrustModel) -> CflibSetpoint:
+    """A silence-policy setpoint (SI, thrust 0 = motors off) in cflib's units."""
+    if send.thrust_mps2 == 0.0:
+        return UNLOCK
+    return CflibSetpoint(
+        roll_deg=math.degrees(send.roll_rad),
+        pitch_deg=math.degrees(send.pitch_rad),
+        yawrate_deg_s=-math.degrees(send.yawrate_rad_s),
+        thrust_pwm=int(thrust.pwm_from_thrust(send.thrust_mps2)),
+    )
 
 
 class DroneLink:
     """Setpoint forwarding for one drone; the caller supplies the time (monotonic ns).
 
-    Phases: ``idle`` (no station setpoint yet: thrust-0 keep-alives), ``flying`` (forwarding
-    and resending the last setpoint), ``stopped`` (the station went silent: one stop setpoint,
-    then thrust-0 keep-alives). Every call returns quickly; nothing here blocks or sleeps.
+    The worker's policy on station silence is :class:`drones.failsafe.SilencePolicy` (see the
+    module docstrings); ``phase`` is its phase: ``idle`` (no station setpoint yet: thrust-0
+    keep-alives), ``station`` (forwarding, resending the last setpoint), ``riding`` (silent
+    over 0.15 s: the last thrust, levelled), ``landing`` (silent over ``station_timeout_s``:
+    the link lands the drone and ignores the station), ``landed`` (thrust-0 keep-alives until
+    the station sends motors off). Every call returns quickly; nothing here blocks or sleeps.
 
     Parameters
     ----------
@@ -156,7 +170,10 @@ class DroneLink:
     cf : object with ``.commander`` (cflib Crazyflie, or a test fake).
     thrust : the drone's thrust model.
     keepalive_s : longest interval between two sends (s); < 0.5 s, the firmware's levelling.
-    station_timeout_s : station silence after which the drone is stopped (s).
+    station_timeout_s : station silence after which the link lands the drone (s).
+    high_level : land with the firmware's high-level commander (``cf.high_level_commander``;
+        needs an on-board position estimate, ``pose_source: onboard``); else an open-loop
+        descent (or closed loop on an altitude passed to :meth:`tick`).
     """
 
     def __init__(
@@ -167,6 +184,7 @@ class DroneLink:
         *,
         keepalive_s: float = KEEPALIVE_S,
         station_timeout_s: float = STATION_TIMEOUT_S,
+        high_level: bool = False,
     ) -> None:
         if not 0.0 < keepalive_s < 0.5:
             raise ValueError(f"keepalive_s must be in (0, 0.5) s, got {keepalive_s}")
@@ -176,17 +194,24 @@ class DroneLink:
         self.cf = cf
         self.thrust = thrust
         self.keepalive_ns = int(keepalive_s * 1e9)
-        self.station_timeout_ns = int(station_timeout_s * 1e9)
-        self.phase: Phase = "idle"
+        self.policy = SilencePolicy(
+            high_level=high_level and hasattr(cf, "high_level_commander"),
+            ride_through_s=station_timeout_s,
+        )
         self.last: CflibSetpoint = UNLOCK
         self.last_setpoint: Setpoint | None = None
         self._last_send_ns: int | None = None
-        self._last_rx_ns: int | None = None
         self._seq = SeqGuard()
         self.sent = 0  # send_setpoint calls (resends included)
         self.resent = 0  # of which keep-alive resends
         self.dropped = 0  # payloads rejected: malformed, other drone, stale
-        self.stops = 0  # safe stops after station silence
+        self.ignored = 0  # station setpoints ignored while the link lands the drone
+        self.stops = 0  # landings after station silence
+
+    @property
+    def phase(self) -> str:
+        """The silence policy's phase (idle, station, riding, landing, landed)."""
+        return self.policy.phase
 
     def unlock(self, now_ns: int) -> None:
         """Send the thrust unlock (one setpoint with thrust 0); call after (re)connecting."""
@@ -202,7 +227,7 @@ class DroneLink:
         return sp if self.on_setpoint(sp, now_ns) else None
 
     def on_setpoint(self, sp: Setpoint, now_ns: int) -> bool:
-        """Forward a decoded setpoint at once. Returns False if it was dropped."""
+        """Forward a decoded setpoint at once. Returns False if it was dropped or ignored."""
         if sp.drone != self.drone:
             self.drop(f"setpoint for {sp.drone!r} reached the link of {self.drone!r}")
             return False
@@ -210,40 +235,52 @@ class DroneLink:
         if why:
             self.drop(f"stale setpoint: {why}")
             return False
-        if self.phase == "stopped":
-            self.unlock(now_ns)  # the stop may have left thrust locked: unlock before flying
-        self._last_rx_ns = now_ns
+        c = setpoint_to_cflib(sp, self.thrust)
+        thrust = 0.0 if c.thrust_pwm == 0 else sp.thrust_mps2
+        if not self.policy.on_station(thrust, sp.roll_rad, sp.pitch_rad, sp.yawrate_rad_s, now_ns):
+            self.ignored += 1  # the link lands this drone: the station waits
+            return False
         self.last_setpoint = sp
-        self.phase = "flying"
-        self._send(setpoint_to_cflib(sp, self.thrust), now_ns)
+        self._send(c, now_ns)
         return True
 
-    def tick(self, now_ns: int) -> None:
-        """Call often (>= 20 Hz): stop after station silence, resend when a send is due."""
-        if (
-            self.phase == "flying"
-            and self._last_rx_ns is not None
-            and now_ns - self._last_rx_ns > self.station_timeout_ns
-        ):
-            self.phase = "stopped"
+    def tick(self, now_ns: int, z_m: float | None = None, vz_mps: float | None = None) -> None:
+        """Call often (>= 20 Hz): the silence policy, and a resend when a send is due.
+
+        ``z_m``, ``vz_mps``: the drone's altitude and vertical speed if known and fresh.
+        """
+        was_landing = self.policy.in_control
+        send = self.policy.tick(now_ns, z_m, vz_mps)
+        if send.kind == "hl_land":
             self.stops += 1
-            self.last = UNLOCK
-            self.cf.commander.send_stop_setpoint()
+            # hand the commander over: the streamed setpoints keep their priority otherwise
+            self.cf.commander.send_notify_setpoint_stop(0)
+            hl: Any = self.cf.high_level_commander  # type: ignore[attr-defined]
+            hl.land(0.0, send.duration_s, yaw=None)
             self._last_send_ns = now_ns
-            logger.warning(
-                "%s: no setpoint for %.2f s: motors stopped",
-                self.drone,
-                (now_ns - self._last_rx_ns) / 1e9,
-            )
+            logger.warning("%s: station silent: high-level land (%.1f s)", self.drone,
+                           send.duration_s)  # fmt: skip
             return
-        if self._last_send_ns is None or now_ns - self._last_send_ns >= self.keepalive_ns:
+        if send.kind == "hl_wait":
+            return  # the high-level commander flies (and feeds the watchdog)
+        if send.kind == "hl_stop":
+            self.cf.high_level_commander.stop()  # type: ignore[attr-defined]
+            self._send(UNLOCK, now_ns)  # then thrust-0 keep-alives (never Locked)
+            logger.warning("%s: landed by the worker, motors off", self.drone)
+            return
+        if self.policy.in_control and not was_landing:
+            self.stops += 1
+            logger.warning("%s: station silent: the worker lands it", self.drone)
+        c = failsafe_to_cflib(send, self.thrust)
+        if was_landing or self.policy.in_control or c != self.last:
+            self._send(c, now_ns)
+        elif self._last_send_ns is None or now_ns - self._last_send_ns >= self.keepalive_ns:
             self.resent += 1
             self._send(self.last, now_ns)
 
     def shutdown(self) -> None:
         """Motors off before the link closes (the firmware watchdog would cut them later)."""
         self.cf.commander.send_stop_setpoint()
-        self.phase = "stopped"
         self.last = UNLOCK
 
     def _send(self, c: CflibSetpoint, now_ns: int) -> None:
@@ -386,7 +423,12 @@ class RadioWorker:
             if drone.id in unlock:
                 link = self.links.get(drone.id)
                 if link is None:
-                    link = DroneLink(drone.id, conn.cf, ThrustModel(drone.mass_kg, drone.hover_pwm))
+                    link = DroneLink(
+                        drone.id,
+                        conn.cf,
+                        ThrustModel(drone.mass_kg, drone.hover_pwm),
+                        high_level=drone.pose_source == "onboard",
+                    )
                     self.links[drone.id] = link
                 link.cf = conn.cf
                 link.unlock(now)
@@ -412,10 +454,12 @@ class RadioWorker:
                     link.drop(why)
                     continue
                 link.on_setpoint(sp, now)
-            link.tick(now)
             estimate = conn.take_estimate() if drone.pose_source == "onboard" else None
-            if estimate is not None:
+            if estimate is None:
+                link.tick(now)
+            else:
                 pos, vel, yaw = estimate
+                link.tick(now, pos[2], vel[2])  # the altitude sizes a worker landing
                 self._seq += 1
                 msg = State(
                     seq=self._seq,
@@ -433,7 +477,10 @@ class RadioWorker:
             link_state, battery, detail = self.connections[drone.id].snapshot()
             link = self.links.get(drone.id)
             if link is not None:
-                counters = f"phase={link.phase} dropped={link.dropped} stops={link.stops}"
+                counters = (
+                    f"phase={link.phase} dropped={link.dropped} ignored={link.ignored} "
+                    f"landings={link.stops}"
+                )
                 detail = f"{detail}; {counters}" if detail else counters
             if battery is not None and not np.isfinite(battery):
                 battery = None

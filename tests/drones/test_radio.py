@@ -20,6 +20,7 @@ from cflib.crazyflie.commander import Commander
 from cflib.utils.callbacks import Caller
 
 from drones.cflib_link import CrazyflieConnection, LinkError
+from drones.failsafe import DESCENT_MPS, RIDE_THROUGH_S
 from drones.radio import (
     UNLOCK,
     CflibSetpoint,
@@ -181,7 +182,7 @@ def test_unlock_sends_one_zero_thrust_setpoint_first():
     assert cf.commander.calls[1][4] == 42000
 
 
-def test_keepalive_resends_the_last_setpoint_at_10_hz_at_least():
+def test_keepalive_resends_the_last_setpoint_at_10_hz_then_levelled():
     cf = FakeCrazyflie()
     link = DroneLink("cf1", cf, MODEL)
     link.unlock(0)
@@ -192,10 +193,13 @@ def test_keepalive_resends_the_last_setpoint_at_10_hz_at_least():
         link.tick(t * MS)
         if len(cf.commander.calls) > n:
             sends_ns.append(t * MS)
-    assert len(sends_ns) == 4 and link.resent == 4  # at 100, 200, 300, 400 ms
-    assert np.all(np.diff([0, *sends_ns]) <= 100 * MS)
-    for call in cf.commander.calls[1:]:
-        assert call == ("setpoint", pytest.approx(math.degrees(0.05)), 0.0, -0.0, 42000)
+    assert np.all(np.diff([0, *sends_ns]) <= 100 * MS) and len(sends_ns) == 4
+    assert cf.commander.calls[2] == ("setpoint", pytest.approx(math.degrees(0.05)), 0.0, -0.0,
+                                     42000)  # fmt: skip
+    # after 0.15 s of silence: the last thrust, levelled (the firmware watchdog never fires)
+    for call in cf.commander.calls[3:]:
+        assert call == ("setpoint", 0.0, 0.0, -0.0, 42000)
+    assert link.phase == "riding" and link.stops == 0
 
 
 def test_idle_link_keeps_the_drone_unlocked_with_motors_off():
@@ -209,35 +213,78 @@ def test_idle_link_keeps_the_drone_unlocked_with_motors_off():
     assert ("stop",) not in cf.commander.calls
 
 
-def test_safe_stop_after_station_silence_then_resume_unlocks_first():
+class FakeHighLevel:
+    def __init__(self, calls: list[tuple]) -> None:
+        self.calls = calls
+
+    def land(self, absolute_height_m, duration_s, group_mask=0, yaw=0.0) -> None:
+        self.calls.append(("land", absolute_height_m, duration_s, yaw))
+
+    def stop(self, group_mask=0) -> None:
+        self.calls.append(("hl_stop",))
+
+
+class FakeHighLevelCrazyflie(FakeCrazyflie):
+    def __init__(self) -> None:
+        super().__init__()
+        self.high_level_commander = FakeHighLevel(self.commander.calls)
+
+
+def test_station_silence_hands_the_drone_to_the_high_level_land_never_a_stop():
+    cf = FakeHighLevelCrazyflie()
+    link = DroneLink("cf1", cf, MODEL, high_level=True)
+    link.unlock(0)
+    link.on_setpoint(sp(seq=1, thrust=11.0), 0)
+    for t in range(1, 12_000):  # 1 ms ticks; the on-board estimate says 1.2 m
+        link.tick(t * MS, 1.2, 0.0)
+    calls = cf.commander.calls
+    land = calls.index(("land", 0.0, pytest.approx(1.2 / DESCENT_MPS), None))
+    assert calls[land - 1] == ("notify", 0)  # the streamed setpoints give up their priority
+    notify_at = [i for i, c in enumerate(calls) if c[0] == "notify"]
+    assert len(notify_at) == 1 and link.stops == 1
+    assert all(c[0] == "setpoint" and c[4] > 0 for c in calls[1 : land - 1])  # flying
+    hl_stop = calls.index(("hl_stop",))
+    assert calls[land + 1 : hl_stop] == []  # nothing streamed while the firmware lands it
+    assert calls[hl_stop + 1 :] and all(c == ("setpoint", 0.0, 0.0, 0.0, 0) for c in
+                                        calls[hl_stop + 1 :])  # fmt: skip
+    assert ("stop",) not in calls  # never a stop setpoint while flying
+    assert link.phase == "landed"
+
+
+def test_high_level_land_starts_after_the_ride_through_and_ignores_the_station():
+    cf = FakeHighLevelCrazyflie()
+    link = DroneLink("cf1", cf, MODEL, high_level=True)
+    link.on_setpoint(sp(seq=1, thrust=11.0), 0)
+    link.tick(int(RIDE_THROUGH_S * 1e9))
+    assert link.phase == "riding"
+    link.tick(int(RIDE_THROUGH_S * 1e9) + 1)
+    assert link.phase == "landing" and cf.commander.calls[-1][0] == "land"
+    assert not link.on_setpoint(sp(seq=2, thrust=11.0), 600 * MS)  # the station came back
+    assert link.ignored == 1 and cf.commander.calls[-1][0] == "land"  # ... and waits
+
+
+def test_without_high_level_an_open_loop_descent_then_motors_off_never_a_stop():
     cf = FakeCrazyflie()
     link = DroneLink("cf1", cf, MODEL)
     link.unlock(0)
-    link.on_setpoint(sp(seq=1, thrust=11.0), 0)
-    for t in range(1, 1001):
+    link.on_setpoint(sp(seq=1, thrust=G_MPS2), 0)
+    link.tick(1 * MS, 1.0, 0.0)  # the last altitude known: 1 m
+    for t in range(2, 8000):
         link.tick(t * MS)
-    stops = [i for i, c in enumerate(cf.commander.calls) if c == ("stop",)]
-    assert len(stops) == 1 and link.stops == 1 and link.phase == "stopped"
-    stop_at = stops[0]
-    before, after = cf.commander.calls[:stop_at], cf.commander.calls[stop_at + 1 :]
-    assert all(c[4] > 0 for c in before[1:])  # flying until the stop
-    assert after and all(c == ("setpoint", 0.0, 0.0, 0.0, 0) for c in after)  # then off
-    # the station returns (restarted: a new session, seq from 0)
-    n = len(cf.commander.calls)
-    assert link.on_setpoint(sp(seq=0, thrust=11.0, sender="b0"), 1100 * MS)
-    assert cf.commander.calls[n] == ("setpoint", 0.0, 0.0, 0.0, 0)  # unlock
-    assert cf.commander.calls[n + 1][4] == MODEL.pwm_from_thrust(11.0)
-    assert link.phase == "flying"
-
-
-def test_stop_timing_is_half_a_second_after_the_last_setpoint():
-    cf = FakeCrazyflie()
-    link = DroneLink("cf1", cf, MODEL)
-    link.on_setpoint(sp(), 0)
-    link.tick(500 * MS)
-    assert link.phase == "flying"
-    link.tick(501 * MS)
-    assert link.phase == "stopped"
+    calls = setpoints(cf)
+    hover = MODEL.pwm_from_thrust(G_MPS2)
+    off = next(i for i, c in enumerate(calls) if i > 1 and c[4] == 0)
+    descent = calls[2:off]
+    assert all(c[1] == c[2] == 0.0 for c in descent)  # levelled
+    assert all(MODEL.pwm_from_thrust(0.9 * G_MPS2) < c[4] <= hover for c in descent)
+    assert min(c[4] for c in descent) < hover  # under hover: it descends
+    assert all(c[4] == 0 for c in calls[off:]) and ("stop",) not in cf.commander.calls
+    assert link.phase == "landed"
+    # the station returns (restarted: a new session) and says stopped, then flies again
+    assert not link.on_setpoint(sp(seq=0, thrust=11.0, sender="b0"), 9000 * MS)
+    assert link.on_setpoint(sp(seq=1, thrust=0.0, mode="stopped", sender="b0"), 9100 * MS)
+    assert link.on_setpoint(sp(seq=2, thrust=11.0, sender="b0"), 9200 * MS)
+    assert cf.commander.calls[-1][4] == MODEL.pwm_from_thrust(11.0) and link.phase == "station"
 
 
 def test_malformed_foreign_and_stale_setpoints_are_dropped_and_counted():
@@ -403,7 +450,9 @@ def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
         assert wait_for(lambda: seen.update(status.take()) or len(seen) == 2)
         s1 = decode(Status, seen[status_key("lab", "cf1")])
         assert s1.link == "up" and s1.battery_v == 3.9
-        assert wait_for(lambda: ("stop",) in cf1.calls, 2.0)  # station silent: safe stop
+        # station silent: after 0.5 s the worker lands the drone itself, never a stop setpoint
+        assert wait_for(lambda: worker.links["cf1"].phase == "landing", 2.0)
+        assert ("stop",) not in cf1.calls and worker.links["cf1"].stops == 1
     finally:
         stop.set()
         thread.join(5.0)

@@ -428,7 +428,7 @@ def test_killing_a_drone_process_is_noticed_within_a_second_then_ctrl_c_lands(ru
     assert "final modes: landed 4" in summary_of(out)
 
 
-def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
+def test_killing_the_station_leaves_the_drones_to_their_workers_landing(run):
     st = run.start()
     obs = Observer(run.fleet_path, run.creds)
     try:
@@ -442,22 +442,28 @@ def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
     st.wait(10.0)
     # take the router's place so the orphaned drone processes can be heard again
     fleet = load_fleet(run.fleet_path)
-    seen: dict[str, list[str]] = {d: [] for d in DRONES}
+    seen: dict[str, list[str]] = {d: [] for d in DRONES}  # the firmware watchdog's states
+    phases: dict[str, list[str]] = {d: [] for d in DRONES}  # the worker's silence policy
     z: dict[str, list[float]] = {d: [] for d in DRONES}
+    vz: dict[str, list[float]] = {d: [] for d in DRONES}
     cond = threading.Condition()
 
     def on_status(key: str, payload: bytes) -> None:
         s = decode(Status, payload)
         wd = s.detail.split("watchdog=")[1].split()[0]
+        fs = s.detail.split("failsafe=")[1].split()[0]
         with cond:
             if not seen[s.drone] or seen[s.drone][-1] != wd:
                 seen[s.drone].append(wd)
+            if not phases[s.drone] or phases[s.drone][-1] != fs:
+                phases[s.drone].append(fs)
             cond.notify_all()
 
     def on_state(key: str, payload: bytes) -> None:
         s = decode(State, payload)
         with cond:
             z[s.drone].append(s.pos_m[2])
+            vz[s.drone].append(s.vel_mps[2])
             cond.notify_all()
 
     # a router on the station's port admitting the run's users (the killed station left its
@@ -468,14 +474,15 @@ def test_killing_the_station_leaves_the_drones_to_their_firmware_watchdog(run):
         bus.subscribe(status_key("itest", "*"), on_status)
         bus.subscribe(state_key("itest", "*"), on_state)
         with cond:
-            # level after 0.5 s without a setpoint, motors cut after 2 s, then on the floor
-            # (z within the 2 mm position noise of 0)
-            ok = cond.wait_for(lambda: all(seen[d][-1:] == ["cut"] and z[d] and abs(z[d][-1]) < 0.01
-                                           for d in DRONES), 10.0)  # fmt: skip
-        assert ok, (seen, {d: z[d][-1:] for d in DRONES})
+            # after 0.5 s without a setpoint each worker lands its drones (0.3 m/s), motors
+            # off on the floor (z within the 2 mm position noise of 0)
+            ok = cond.wait_for(lambda: all(phases[d][-1:] == ["landed"] and z[d]
+                                           and abs(z[d][-1]) < 0.01 for d in DRONES),
+                               20.0)  # fmt: skip
+        assert ok, (phases, seen, {d: z[d][-1:] for d in DRONES})
     for d in DRONES:
-        assert seen[d] == ["level", "cut"], seen  # never "ok" again, levelled before the cut
-        assert max(z[d]) > 0.3  # still up while levelled: the thrust was kept
+        assert seen[d] == ["ok"], seen  # the firmware watchdog never levelled nor cut them
+        assert min(vz[d]) > -0.6, min(vz[d])  # a controlled descent, never a free fall
     for name, pid in pids.items():  # the drone processes still run (real drones would)
         if name != "recorder":
             assert _alive(pid), name

@@ -4,7 +4,8 @@ Layers (the core is testable without a radio)::
 
     setpoint_to_cflib()   pure unit conversion, Setpoint (SI) -> cflib send_setpoint arguments
     DroneLink             per-drone logic against any object with a cflib-like ``.commander``:
-                          unlock, forward, keep-alive, safe stop; never reads the clock itself
+                          unlock, forward, keep-alive, land on station silence
+                          (drones.failsafe); never reads the clock itself
     CrazyflieConnection   one real cflib link: open with a timeout, log battery / estimate
     RadioWorker           the process loop: bus <-> DroneLinks on absolute deadlines
     main(argv)            ``python -m drones.radio --fleet FLEET.yaml [--drones a,b]``
@@ -32,14 +33,32 @@ controller):
 Watchdog handling (firmware tag 2026.08, supervisor.c, supervisor_state_machine.c,
 crtp_commander_rpyt.c): while flying, 500 ms without a setpoint levels the drone and keeps its
 thrust; 2 s cuts the motors (free fall) and the drone stays Locked until it is rebooted: no
-setpoint, thrust 0 included, recovers it. On the ground silence is harmless. Thrust is locked
-at boot, before the first packet, and one setpoint with thrust 0 unlocks it; nothing locks it
-again. A flying drone that measures under 0.5 g for over 1 s is marked crashed (motors off).
-So a link unlocks on connection, resends its last setpoint whenever ``keepalive_s`` (0.1 s)
-passes without a send, and when the station has been silent for ``station_timeout_s`` (0.5 s)
-it sends ``send_stop_setpoint()`` (motors off) and from then on thrust-0 setpoints, which feed
-the watchdog (the drone is never Locked) and keep it on the ground; when the station comes
-back it sends a thrust-0 setpoint again (harmless: the boot lock is long gone) and forwards.
+setpoint, thrust 0 included, recovers it. Thrust is locked at boot, before the first packet,
+and one setpoint with thrust 0 unlocks it; nothing locks it again. A flying drone that
+measures under 0.5 g for over 1 s is marked crashed (motors off). So a link unlocks on
+connection and resends its last setpoint whenever ``keepalive_s`` (0.1 s) passes without a
+send, and on station silence follows :class:`drones.failsafe.SilencePolicy` (shared with the
+simulator process):
+
+* silent over 0.15 s: the last thrust, levelled (roll = pitch = 0, yaw rate 0); a station
+  back within 0.5 s just takes over again (a short pause changes nothing visible);
+* silent over ``station_timeout_s`` (0.5 s, ``MOTORS_CUT_AFTER_S["radio"]``): the link lands
+  the drone. ``pose_source: onboard`` (a position estimate on board) and a cflib
+  ``high_level_commander``: ``commander.send_notify_setpoint_stop(0)`` (the streamed
+  setpoints give up their priority), ``high_level_commander.land(0.0, z / 0.3 m/s,
+  yaw=None)`` (``crtp_commander_high_level.c`` plans the land from the current estimate),
+  nothing streamed while it lands (the high-level commander feeds the watchdog), and after
+  the duration + 1 s ``high_level_commander.stop()`` and thrust-0 keep-alives. Otherwise
+  (mocap: the worker has no altitude) an open-loop levelled descent under the hover thrust
+  of the thrust model, motors off after the time a descent from the last known altitude
+  needs (see drones/failsafe.py); with an altitude passed to :meth:`DroneLink.tick`, the
+  closed-loop descent;
+* while it lands, station setpoints are ignored; once down, airborne ones stay ignored until
+  the station sends a motors-off one (its ``stopped`` after the pause, or a new session's
+  ``waiting``). Never a stop setpoint in the air; thrust-0 keep-alives on the floor keep the
+  watchdog fed, so the drone is never Locked.
+
+``shutdown`` (the worker itself stopping) still sends ``send_stop_setpoint()``.
 """
 
 from __future__ import annotations

@@ -17,10 +17,16 @@ What a simulated drone receives is what the radio worker would send: the thrust 
 the drone's PWM model (clipped to 10001..60000, so floored at ~0.24 g and capped at
 ``60000 / hover_pwm`` g), and the modes waiting / landed / stopped mean motors off. Like the
 radio worker, a setpoint for a drone still under its boot thrust lock is preceded by the unlock
-(a thrust-0 setpoint). Unlike the radio worker, nothing here resends setpoints or stops the
-drone when the station goes silent: the plant's firmware failsafes act, as on a real Crazyflie
-whose ground link dies: while flying it levels after 0.5 s, and after 2 s cuts the motors and
-stays Locked until reboot (here: until the process restarts); on the ground nothing happens.
+(a thrust-0 setpoint). On station silence the simulator process follows the radio worker's
+policy, :class:`drones.failsafe.SilencePolicy` (one per drone, fed at delivery time, after
+``latency_s``): after 0.15 s it resends the last thrust levelled, after 0.5 s it lands the
+drone on the simulator's own altitude (true z and vertical speed: a PI vertical-speed loop,
+0.3 m/s, 0.1 m/s near the floor, motors off at contact) and ignores the station until the
+drone is down and the station sends motors off; thrust-0 keep-alives every 0.1 s keep the
+plant's firmware watchdog fed (it levels after 0.5 s and after 2 s cuts the motors and stays
+Locked until reboot, here: until the process restarts). Status ``detail`` names the policy's
+phase (``failsafe=station|riding|landing|landed``). Only drones silent for 0.15 s go through
+the per-drone Python loop, so normal flight costs nothing extra.
 Each sim drone's ``model`` picks the plant (:func:`plant_from_config`): ``first_order``
 (:class:`drones.sim.SimFleet`) or ``firmware`` (:class:`drones.firmware.FirmwareFleet`).
 

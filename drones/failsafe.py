@@ -25,8 +25,9 @@ free fall from height. A worker outlives its station, so the worker owns the fai
                 firmware's high-level commander ``land(0, duration)``; see drones/radio.py.
               * altitude known (the simulator's own state, a Crazyflie's logged estimate):
                 closed-loop vertical speed control, levelled, ``-DESCENT_MPS`` (0.3 m/s,
-                slowing to 0.1 m/s under 7 cm) with a PI loop around the believed hover thrust
-                (so a mass error is integrated out), thrust clipped to [0.6 g, 1.4 g] (never
+                slowing to 0.1 m/s under 7 cm) with a PI loop around the believed hover thrust,
+                its integral starting at the station's last thrust minus that hover (so a
+                mass error is integrated out), thrust clipped to [0.6 g, 1.4 g] (never
                 under the 0.5 g tumble check). Ground contact: altitude under ``TOUCHDOWN_M``
                 (5 mm), or resting under 5 cm for 0.2 s; then motors off. At the latest
                 ``LANDING_TIMEOUT_MARGIN_S`` after the nominal descent time, motors off.
@@ -194,7 +195,9 @@ class SilencePolicy:
         self._land_start_ns = self._prev_ns = now_ns
         self._land_z0_m = self.last_z_m if self.last_z_m is not None else ASSUMED_ALTITUDE_M
         self._closed_loop = z_m is not None and vz_mps is not None
-        self._integral = 0.0
+        # the station's last thrust is its best hover estimate: start the integral there
+        bias = self.last.thrust_mps2 - G_MPS2
+        self._integral = min(DESCENT_I_MAX_MPS2, max(-DESCENT_I_MAX_MPS2, bias))
         self._settled_ns = 0
         self._descent = Send("setpoint", G_MPS2)
         if self.high_level:

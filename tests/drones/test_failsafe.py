@@ -34,8 +34,8 @@ FIRMWARE = [
     pytest.mark.firmware,
     pytest.mark.skipif(not _bindings_built(), reason=BUILD_HINT),
 ]
-MAX_DESCENT_MPS = 0.6
-"""Bound on the descent speed of a worker landing (nominal 0.3 m/s)."""
+MAX_DESCENT_MPS = 0.45
+"""Bound on the descent speed of a worker landing (nominal 0.3 m/s; measured 0.34)."""
 
 
 @dataclass
@@ -46,8 +46,8 @@ class Flight:
     phases: list[str] = field(default_factory=list)
 
 
-def worker(model: str) -> SimWorker:
-    extra: dict[str, object] = {"model": model}
+def worker(model: str, **extra: object) -> SimWorker:
+    extra["model"] = model
     if model == "firmware":
         extra["hover_pwm"] = round(hover_pwm(0.033))  # the station's belief, the true mass
     doc = fleet_doc(7447, **extra)
@@ -58,11 +58,15 @@ def worker(model: str) -> SimWorker:
 
 
 def fly(
-    model: str, pause_s: float, total_s: float = 16.0, station_stops: bool = True
+    model: str,
+    pause_s: float,
+    total_s: float = 16.0,
+    station_stops: bool = True,
+    **drone: object,
 ) -> tuple[SimWorker, Flight]:
     """Take off to 1 m, hover, pause the station at PAUSE_AT_S for pause_s (inf: killed);
     after the pause the station stops the drone (``station_stops``) or just flies on."""
-    w = worker(model)
+    w = worker(model, **drone)
     out = Flight()
     seq, last_tick, stopped = 0, 0.0, False
     key = setpoint_key("simtest", "a")
@@ -113,8 +117,8 @@ def check_short_pause(model: str) -> None:
     assert w.policies[0].phase == "station"
 
 
-def check_long_pause(model: str, pause_s: float) -> None:
-    w, f = fly(model, pause_s)
+def check_long_pause(model: str, pause_s: float, **drone: object) -> None:
+    w, f = fly(model, pause_s, **drone)
     z, vz, t = np.array(f.z), np.array(f.vz), np.array(f.t)
     after = t > PAUSE_AT_S
     assert z[after][-1] < 0.05 and w.policies[0].landings == 1
@@ -122,7 +126,8 @@ def check_long_pause(model: str, pause_s: float) -> None:
     assert motors_off(w)
     assert not_locked(w)
     assert vz[after].min() > -MAX_DESCENT_MPS  # bounded descent, never a free fall
-    assert w.ignored > 0 or math.isinf(pause_s) or pause_s < 2.0  # the station waited
+    if pause_s == 1.0:
+        assert w.ignored > 0  # back while the worker was landing: the station waited
     land = np.flatnonzero(np.array(f.phases) == "landing")
     last_rx = PAUSE_AT_S - STATION_EVERY * PERIOD_NS / 1e9  # the last tick before the pause
     assert t[land[0]] == pytest.approx(last_rx + RIDE_THROUGH_S, abs=0.025)
@@ -139,6 +144,13 @@ def test_a_short_pause_changes_nothing_visible(model: str) -> None:
 @pytest.mark.parametrize("model", ["first_order", pytest.param("firmware", marks=FIRMWARE)])
 def test_a_long_pause_or_a_killed_station_lands_under_control(model: str, pause_s: float) -> None:
     check_long_pause(model, pause_s)
+
+
+@pytest.mark.firmware
+@pytest.mark.skipif(not _bindings_built(), reason=BUILD_HINT)
+def test_firmware_plant_heavier_than_believed_still_lands_under_control() -> None:
+    """10 % more mass than the thrust model believes: the descent loop integrates it out."""
+    check_long_pause("firmware", 3.0, plant_mass_kg=0.0363)
 
 
 def test_a_station_that_missed_the_pause_cannot_relift() -> None:
@@ -192,4 +204,5 @@ def test_policy_open_loop_descent_from_the_last_known_altitude() -> None:
         fleet.step(PERIOD_NS / 1e9)
         vmin = min(vmin, float(fleet.vel_mps[0, 2]))
     assert sent_off_at == pytest.approx(RIDE_THROUGH_S + open_loop_descent_s(1.0) + 0.5, abs=0.02)
-    assert vmin > -MAX_DESCENT_MPS and fleet.pos_m[0, 2] == 0.0
+    # open loop, 0.1 m/s^2 under hover after the start: 0.52 m/s at the floor from 1 m
+    assert vmin > -0.6 and fleet.pos_m[0, 2] == 0.0

@@ -55,7 +55,8 @@ from station.control.flat import G_MPS2
 LEVEL_AFTER_S = 0.15
 """Silence after which the last airborne setpoint is resent levelled."""
 RIDE_THROUGH_S = 0.5
-"""Silence after which the worker lands the drone itself (the station's MOTORS_CUT_AFTER_S)."""
+"""Silence after which the worker lands the drone itself (the station's MOTORS_CUT_AFTER_S,
+0.6 s, is 0.1 s later on purpose: station.topology)."""
 DESCENT_MPS = 0.3
 """Nominal descent speed of a worker landing (m/s)."""
 FINAL_DESCENT_MPS = 0.1

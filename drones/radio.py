@@ -42,7 +42,7 @@ simulator process):
 
 * silent over 0.15 s: the last thrust, levelled (roll = pitch = 0, yaw rate 0); a station
   back within 0.5 s just takes over again (a short pause changes nothing visible);
-* silent over ``station_timeout_s`` (0.5 s, ``MOTORS_CUT_AFTER_S["radio"]``): the link lands
+* silent over ``station_timeout_s`` (0.5 s, ``RIDE_THROUGH_S``): the link lands
   the drone. ``pose_source: onboard`` (a position estimate on board) and a cflib
   ``high_level_commander``: ``commander.send_notify_setpoint_stop(0)`` (the streamed
   setpoints give up their priority), ``high_level_commander.land(0.0, z / 0.3 m/s,
@@ -77,7 +77,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from drones.cflib_link import CrazyflieConnection, LinkError
-from drones.failsafe import Send, SilencePolicy
+from drones.failsafe import RIDE_THROUGH_S, Send, SilencePolicy
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError
 from station.identity import SeqGuard, StationFollower
@@ -97,12 +97,12 @@ from station.messages import (
     status_key,
     worker_alive_key,
 )
-from station.topology import MOTORS_CUT_AFTER_S, radio_index, radio_worker_name
+from station.topology import radio_index, radio_worker_name
 
 logger = logging.getLogger(__name__)
 
 KEEPALIVE_S = 0.1
-STATION_TIMEOUT_S = MOTORS_CUT_AFTER_S["radio"]
+STATION_TIMEOUT_S = RIDE_THROUGH_S
 
 
 # --- conversion -------------------------------------------------------------------------------

@@ -18,11 +18,15 @@ from station.config import CrazyflieDrone, Fleet, SimDrone
 MAX_SIM_PROCS = 4
 """Default number of simulator processes for a fleet of many sim drones."""
 
-MOTORS_CUT_AFTER_S: dict[str, float] = {"sim": 0.5, "radio": 0.5}
-"""Station silence after which a worker stops following the station and lands its airborne
-drones itself (``drones.failsafe.RIDE_THROUGH_S``; the simulator and the radio worker share the
-policy). After a longer pause the station never re-lifts such a drone: it is ``stopped``, and
-the worker ignores the station until that drone is on the ground, motors off."""
+MOTORS_CUT_AFTER_S: dict[str, float] = {"sim": 0.6, "radio": 0.6}
+"""Station silence after which the station counts a worker's airborne drones as taken over:
+the workers (simulator and radio, one policy: ``drones.failsafe``) land them by themselves
+after 0.5 s (``RIDE_THROUGH_S``) and ignore the station until they are down, motors off. The
+station assumes so only after 0.6 s, 0.1 s of margin for latency and loop jitter: a pause in
+between leaves a drone landed by its worker while the station still tracks it (the worker
+ignores its airborne setpoints until it sends motors off: safe), whereas the other way round
+the station's ``stopped`` (motors off) would reach a drone its worker still flies. After a
+longer pause the station never re-lifts such a drone: it is ``stopped``."""
 
 
 @dataclass(frozen=True)

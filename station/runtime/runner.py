@@ -358,8 +358,8 @@ class StationRunner:
     def _after_pause(self, now_ns: int) -> list[ModeCommand]:
         """Stop commands for the flying drones whose worker took over during a pause.
 
-        A station that did not tick for longer than a worker's ride-through
-        (``MOTORS_CUT_AFTER_S``, 0.5 s) finds those drones being landed by their worker
+        A station that did not tick for longer than ``MOTORS_CUT_AFTER_S`` (0.6 s; the workers
+        take over after 0.5 s) finds those drones being landed by their worker
         (drones/failsafe.py), which ignores the station until they are down: they are
         ``stopped`` and stay so (never re-lifted by a hold), whatever their last state says.
         """

@@ -120,10 +120,13 @@ def test_after_a_pause_the_workers_land_in_no_drone_is_relifted(pause_s: int) ->
     assert f"the station paused {pause_s}.0 s" in out and "the workers land them" in out
 
 
-def test_a_short_pause_is_ridden_through() -> None:
+@pytest.mark.parametrize("pause_ns", [3 * 10**8, 55 * 10**7])
+def test_a_short_pause_is_ridden_through(pause_ns: int) -> None:
     h = Harness()
     fly_to_tracking(h)
-    h.clock.ns += 3 * 10**8  # 0.3 s: under the workers' 0.5 s ride-through
+    # 0.3 s: under the workers' 0.5 s ride-through; 0.55 s: the workers may have taken over,
+    # but the station, under its 0.6 s, never sends a stop to a drone a worker may still fly
+    h.clock.ns += pause_ns
     h.advance_plant()
     h.runner.tick(h.clock.ns)
     assert [h.setpoints[d][-1].mode for d in "ab"] == ["tracking", "tracking"]

@@ -42,6 +42,12 @@ class SeqGuard:
         self._last[key] = (sender, seq)
         return ""
 
+    def is_old(self, key: str, sender: str, seq: int) -> bool:
+        """True when ``check`` would refuse ``seq`` as repeated or older (remembers nothing;
+        safe from another thread than the one calling ``check``)."""
+        last = self._last.get(key)
+        return last is not None and last[0] == sender and seq <= last[1]
+
     def forget(self, key: str) -> None:
         self._last.pop(key, None)
 

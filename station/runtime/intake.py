@@ -131,8 +131,10 @@ class StateIntake:
             msg = decode(State, payload)
         except MessageError:
             return False
-        return msg.drone == self.ids[i] and not freshness(
-            msg.stamp_ns, self.wall_ns(), self.stale_s
+        return (
+            msg.drone == self.ids[i]
+            and not freshness(msg.stamp_ns, self.wall_ns(), self.stale_s)
+            and not self.seqs.is_old(key, msg.sender, msg.seq)  # a replay hides nothing either
         )
 
     def take(self, now_ns: int) -> list[Fresh]:

@@ -54,6 +54,21 @@ def test_old_future_and_replayed_states_are_dropped_and_counted() -> None:
     assert by_sender[("state", "77")] == 4
 
 
+def test_a_replayed_state_never_hides_a_newer_good_one() -> None:
+    h = Harness()
+    now = h.clock.wall()
+    key = state_key("looptest", "a")
+    h.bus.publish(key, state(h, 5, now))
+    h.runner.tick(h.clock.ns)
+    h.clock.sleep(TS)
+    # between two ticks: the worker's next state, then a replay of an old one (same sender)
+    h.bus.publish(key, state(h, 6, h.clock.wall(), z=0.9))
+    h.bus.publish(key, state(h, 3, h.clock.wall(), z=0.5))
+    h.runner.tick(h.clock.ns)
+    assert h.runner.intake.states.pos_m[0, 2] == 0.9  # the good one was taken, not hidden
+    assert h.runner.dropped["state"] == 1  # the replay, counted
+
+
 def test_an_out_of_range_stamp_costs_its_message_only() -> None:
     h = Harness()
     h.publish_states()

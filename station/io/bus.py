@@ -253,7 +253,11 @@ class ZenohBus(_BusBase):
             self._session = zenoh.open(zenoh_config(settings, security))
         except zenoh.ZError as exc:
             who = f" as user {security.user!r}" if security is not None else ""
-            hint = " (or the router refused the credentials)" if security is not None else ""
+            hint = (
+                " (or the router refused the credentials)"
+                if security is not None and settings.mode != "router"
+                else ""
+            )
             raise BusError(
                 f"cannot open Zenoh {settings.mode} session{who} "
                 f"(listen={settings.listen}, connect={settings.connect}): {exc}{hint}"

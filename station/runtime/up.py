@@ -39,11 +39,12 @@ from station.config import Fleet
 from station.control.tracking import TrackingController
 from station.errors import StationError
 from station.io import recorder as rec
-from station.io.bus import ZenohBus
+from station.io.bus import BusError, ZenohBus
 from station.io.console import Console, names
 from station.io.live import LiveSettings, LiveView, SceneSpec, scene_spec, topics_for
 from station.io.security import (
     RunCredentials,
+    SessionSecurity,
     fleet_credentials,
     join_instructions,
     remove_run_credentials,
@@ -143,6 +144,21 @@ def run_station(
         remove_run_credentials(creds)
 
 
+def open_router(fleet: Fleet, security: SessionSecurity) -> ZenohBus:
+    """The station's router session; a listen address in use is most likely another station
+    of the fleet (whose liveliness token this one cannot query without its credentials)."""
+    try:
+        return ZenohBus(fleet.zenoh, security)
+    except BusError as exc:
+        if "Address already in use" not in str(exc):
+            raise
+        raise BusError(
+            f"cannot listen on {', '.join(fleet.zenoh.listen)}: the address is in use, most "
+            f"likely by another station of fleet {fleet.name!r} (one station per fleet: stop "
+            f"it first), else by another program; Zenoh said: {exc}"
+        ) from None
+
+
 def _fly(
     fleet: Fleet, options: UpOptions, console: Console, plan: MissionPlan,
     controller: TrackingController, workers: list[WorkerSpec], creds: RunCredentials,
@@ -152,7 +168,7 @@ def _fly(
     log_dir = Path(options.log_dir)
     fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else ""
     security = station_security(fleet, {w.name: w.drone_ids for w in workers}, creds)
-    with ZenohBus(fleet.zenoh, security) as bus, Children(log_dir, stem) as children:
+    with open_router(fleet, security) as bus, Children(log_dir, stem) as children:
         recorder = (
             RecorderProcess(
                 log_dir / f"{stem}.mcap",

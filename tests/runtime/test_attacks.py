@@ -315,8 +315,8 @@ def test_a_station_frozen_0_3_s_is_ridden_through(run):
 
 def test_a_station_frozen_longer_than_the_zenoh_lease_lands_everyone_under_control(run):
     # 1.5 s: longer than the fleet's Zenoh lease (1 s), shorter than the sim watchdog (2 s).
-    # The router (in the frozen station) expires every worker's session on waking: their
-    # tokens vanish, so every drone holds, then lands, and the workers reconnect meanwhile.
+    # On waking, the station finds every state 1.5 s old, and its router expires the workers'
+    # sessions (their tokens vanish; they reconnect): every drone holds, then lands.
     # (A 1.0 s freeze sits on the lease itself and goes either way: bench/bench_attacks.py.)
     st, obs, code = _pause(run, 1.5)
     out = st.text
@@ -327,7 +327,9 @@ def test_a_station_frozen_longer_than_the_zenoh_lease_lands_everyone_under_contr
     for d in DRONES:
         assert [m for _, m in obs.modes[d]] == ["takeoff", "tracking", "hold", "landing",
                                                 "landed"], obs.modes  # fmt: skip
-        assert re.search(rf"{d}\s+landed .* worker sim-{d} lost", summary), summary
+        # whichever the first tick after waking sees first: the buffered states 1.5 s old, or
+        # the worker's token gone; either way a fault of that drone, named
+        assert re.search(rf"{d}\s+landed .* (worker sim-{d} lost|stale state)", summary), summary
         assert all(t > 0.0 for m, t in obs.thrust[d] if m == "hold")  # held in the air
 
 

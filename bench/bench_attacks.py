@@ -35,7 +35,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "runtime"))
 
 from test_attacks import Watch, dropped, figures  # noqa: E402
-from test_integration import DRONES, Proc, Run, operator, station_argv, summary_of  # noqa: E402
+from test_integration import (  # noqa: E402
+    DRONES,
+    Proc,
+    Run,
+    operator,
+    station_argv,
+    summary_of,
+    write_fleet,
+)
 
 from station.config import load_fleet  # noqa: E402
 from station.io.bus import BusError, ZenohBus  # noqa: E402
@@ -234,6 +242,8 @@ def run_case(name: str, cache: Path, duration_s: float) -> dict[str, object]:
                "modes_seen": {d: [m for _, m in obs.modes[d]] for d in DRONES}}  # fmt: skip
         out["errors"] = re.findall(r"ERROR: (.*)", summary)
         out["notes"] = [ln.strip() for ln in summary.splitlines() if "paused" in ln]
+        out["faults"] = sorted(set(re.findall(r"^  cf\d\s+\w+\s+[\d.]+ cm\s+[\d.]+%  (.+)$",
+                                              summary, re.M)) - {"-"})  # fmt: skip
         return out
     finally:
         run.cleanup()
@@ -245,6 +255,7 @@ def run_case(name: str, cache: Path, duration_s: float) -> dict[str, object]:
 def ramp(cache: Path, step_s: float, max_rate: float) -> dict[str, object]:
     tmp = Path(tempfile.mkdtemp(prefix="bench-ramp-"))
     run = Run(tmp, cache)
+    write_fleet(run.fleet_path, run.port, laps=40)  # 200 s of tracking: the ramp ends it
     fleet = load_fleet(run.fleet_path)
     results: dict[str, object] = {}
     try:
@@ -340,7 +351,7 @@ def main() -> None:
         rms = "-" if r["worst_rms_cm"] is None else f"{r['worst_rms_cm']:.2f} cm"
         print(f"{name:<16} {r['exit']:>4} {r['overruns']:>4}/{r['ticks']:<3} "
               f"{r['max_tick_ms']:>6.2f} ms {rms:>9}  {r['final']}  | {r['dropped']}  "
-              f"[{r['attack']}]", flush=True)  # fmt: skip
+              f"[{r['attack']}] faults {r['faults'] or '-'}", flush=True)  # fmt: skip
     out: dict[str, object] = {"cases": rows}
     if not args.no_ramp:
         out["flood"] = ramp(cache, args.step_s, args.max_rate)

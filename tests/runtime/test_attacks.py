@@ -302,8 +302,8 @@ def test_a_station_frozen_3_s_finds_its_drones_stopped_and_never_relifts_them(ru
         assert obs.z[d] < 0.06  # on the floor
 
 
-def test_a_station_frozen_0_3_s_is_ridden_through(run):
-    st, obs, code = _pause(run, 0.3)
+def test_a_station_frozen_0_1_s_is_ridden_through(run):
+    st, obs, code = _pause(run, 0.1)
     out = st.text
     summary = summary_of(out)
     assert code == 0, out
@@ -311,6 +311,25 @@ def test_a_station_frozen_0_3_s_is_ridden_through(run):
     assert "paused" not in out and "lost" not in out
     for d in DRONES:
         assert [m for _, m in obs.modes[d]] == ["takeoff", "tracking", "landing", "landed"]
+
+
+def test_a_station_frozen_0_3_s_flies_on_or_lands_and_says_which(run):
+    # 0.3 s is the stale limit itself: the first tick after waking sees states last taken
+    # 0.3-0.4 s ago unless Zenoh delivered the buffered ones first (a race: both outcomes were
+    # measured). Either the flight goes on (exit 0), or every drone whose state went stale
+    # holds, then lands, the summary names the fault, exit 1. Never motors cut, never a crash.
+    st, obs, code = _pause(run, 0.3)
+    out = st.text
+    summary = summary_of(out)
+    assert "final modes: landed 4" in summary
+    assert "paused" not in out and "stopped" not in summary
+    faulted = [d for d in DRONES if re.search(rf"{d}\s+landed .* stale state", summary)]
+    assert code == (1 if faulted else 0), out
+    for d in DRONES:
+        seq = [m for _, m in obs.modes[d]]
+        want = ["takeoff", "tracking", "hold", "landing", "landed"] if d in faulted else [
+            "takeoff", "tracking", "landing", "landed"]  # fmt: skip
+        assert seq == want, (d, seq)
 
 
 def test_a_station_frozen_longer_than_the_zenoh_lease_lands_everyone_under_control(run):

@@ -14,7 +14,7 @@ overrun or the publisher cannot go faster. Keys: ``swarm/itest/cf1/state`` from 
 ``sim-cf1`` worker's credentials (states stamped a day ago: refused, counted) and
 ``swarm/itest/@command`` from the operator's (fresh ``start`` commands, new seq each).
 
-Usage: python bench/bench_attacks.py [--cases all|name,name] [--no-ramp] [--step-s 2]
+Usage: python bench/bench_attacks.py [--cases all|none|name,name] [--no-ramp] [--step-s 2]
 Stops by itself (every process it starts is stopped by PID); all traffic on 127.0.0.1.
 """
 
@@ -286,8 +286,18 @@ def ramp(cache: Path, step_s: float, max_rate: float) -> dict[str, object]:
                                                          sender=cmd_sender, command="start"))),
             }  # fmt: skip
             for label, publish in floods.items():
+                # settle first: 20 ticks in a row without an overrun (the last flood's backlog)
+                with obs.cond:
+                    calm = {"since": overruns["ticks"], "o": overruns["n"]}
+
+                def settled(calm=calm) -> bool:
+                    if overruns["n"] != calm["o"]:
+                        calm["since"], calm["o"] = overruns["ticks"], overruns["n"]
+                    return overruns["ticks"] >= calm["since"] + 20
+
+                obs.wait(settled, 30.0, "20 ticks without an overrun")
                 steps = []
-                rate, survived = 500.0, 0.0
+                rate, survived, limit = 500.0, 0.0, f"max rate {max_rate:g}/s reached"
                 seq_base = [0]
 
                 def pub(k: int, publish=publish, seq_base=seq_base) -> None:
@@ -312,12 +322,15 @@ def ramp(cache: Path, step_s: float, max_rate: float) -> dict[str, object]:
                         flush=True,
                     )
                     if o1 - o0 > 0:
+                        limit = f"overruns at {got:.0f}/s"
                         break
                     survived = got
                     if got < 0.8 * rate:
-                        break  # the publisher's own ceiling: the loop outlasts it
+                        limit = "the publisher's ceiling (one Python client): at least this"
+                        break
                     rate *= 2
-                results[label] = {"survived_rate": round(survived), "steps": steps}
+                results[label] = {"survived_rate": round(survived), "limit": limit,
+                                  "steps": steps}  # fmt: skip
             w.close()
             op.close()
             st.proc.send_signal(signal.SIGINT)  # land
@@ -341,7 +354,8 @@ def main() -> None:
     args = ap.parse_args()
     cache = Path(os.environ.get("STATION_CACHE_DIR") or tempfile.mkdtemp(prefix="bench-cache-"))
     os.environ["STATION_CACHE_DIR"] = str(cache)
-    names = list(CASES) if args.cases == "all" else args.cases.split(",")
+    choice = {"all": list(CASES), "none": []}
+    names = choice[args.cases] if args.cases in choice else args.cases.split(",")
     rows = []
     print(f"{'case':<16} {'exit':>4} {'overruns':>8} {'max tick':>9} {'worst rms':>9}  final modes"
           "  | dropped")  # fmt: skip
@@ -357,7 +371,8 @@ def main() -> None:
         out["flood"] = ramp(cache, args.step_s, args.max_rate)
         for label, v in out["flood"].items():  # type: ignore[union-attr]
             if label != "run":
-                print(f"flood {label}: survives {v['survived_rate']}/s with 0 overruns")
+                print(f"flood {label}: survives {v['survived_rate']}/s with 0 overruns "
+                      f"(ramp ended by {v['limit']})")  # fmt: skip
     print(json.dumps(out))
 
 

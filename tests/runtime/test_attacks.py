@@ -294,7 +294,7 @@ def test_a_station_frozen_3_s_finds_its_drones_stopped_and_never_relifts_them(ru
     assert re.search(r"the station paused 3\.\d s: the workers of cf1\.\.cf4|the station paused "
                      r"3\.\d s", out), out  # fmt: skip
     assert "final modes: stopped 4" in summary, summary
-    assert re.search(r"paused 3\.\d s: 4 drone\(s\) stopped by their worker", summary), summary
+    assert re.search(r"paused 3\.\d s: 4 drone\(s\) landed by their worker", summary), summary
     for d in DRONES:  # once stopped, only motors-off setpoints: never re-lifted
         seq = obs.thrust[d]
         first = next(i for i, (m, _) in enumerate(seq) if m == "stopped")
@@ -332,24 +332,23 @@ def test_a_station_frozen_0_3_s_flies_on_or_lands_and_says_which(run):
         assert seq == want, (d, seq)
 
 
-def test_a_station_frozen_longer_than_the_zenoh_lease_lands_everyone_under_control(run):
-    # 1.5 s: longer than the fleet's Zenoh lease (1 s), shorter than the sim watchdog (2 s).
-    # On waking, the station finds every state 1.5 s old, and its router expires the workers'
-    # sessions (their tokens vanish; they reconnect): every drone holds, then lands.
-    # (A 1.0 s freeze sits on the lease itself and goes either way: bench/bench_attacks.py.)
+def test_a_station_frozen_1_5_s_has_its_drones_landed_by_their_workers(run):
+    # 1.5 s: longer than the workers' ride-through (0.5 s, drones/failsafe.py) and the Zenoh
+    # lease (1 s). Each worker lands its drones itself under control; on waking the station
+    # marks them stopped (a pause over 0.6 s) and never re-lifts them.
     st, obs, code = _pause(run, 1.5)
     out = st.text
     summary = summary_of(out)
-    assert code == 1, out  # drones faulted: the exit status says so
-    assert "final modes: landed 4" in summary
-    assert "paused" not in out  # under the watchdog: no motors were cut
+    assert code == 1, out  # the mission did not end as flown: the exit status says so
+    assert "final modes: stopped 4" in summary, summary
+    assert re.search(r"paused 1\.\d s: 4 drone\(s\) landed by their worker", summary), summary
     for d in DRONES:
-        assert [m for _, m in obs.modes[d]] == ["takeoff", "tracking", "hold", "landing",
-                                                "landed"], obs.modes  # fmt: skip
-        # whichever the first tick after waking sees first: the buffered states 1.5 s old, or
-        # the worker's token gone; either way a fault of that drone, named
-        assert re.search(rf"{d}\s+landed .* (worker sim-{d} lost|stale state)", summary), summary
-        assert all(t > 0.0 for m, t in obs.thrust[d] if m == "hold")  # held in the air
+        seq = obs.thrust[d]
+        first = next(i for i, (m, _) in enumerate(seq) if m == "stopped")
+        assert all(m == "stopped" and t == 0.0 for m, t in seq[first:]), seq[first:]
+        # coming down under its worker when the station ends (from 1 m at 0.3 m/s, started
+        # 0.5 s into the pause; the descent speed is tested in tests/drones/test_failsafe.py)
+        assert obs.z[d] < 0.5, obs.z
 
 
 # --- Recording -------------------------------------------------------------------------------

@@ -55,6 +55,7 @@ import numpy as np
 from station.config import Fleet
 from station.errors import ConfigError
 from station.io import recorder as rec
+from station.io.handoff import DropOldest
 
 logger = logging.getLogger(__name__)
 
@@ -368,15 +369,10 @@ class LiveView:
         self.port = self._server.port
         self.path = f"{'wss' if settings.tls_cert else 'ws'}://{settings.host}:{self.port}"
         self.services_enabled = bool(services)
-        self.dropped_batches = 0
         self.batches = 0
         self.failures = 0
         self.commands = 0
-        self._pending: deque[list[Record]] = deque()
-        self._max_pending = max_pending
-        self._cond = threading.Condition()
-        self._closed = False
-        self._busy = False  # the sender is publishing a batch (``wait_idle``)
+        self._queue: DropOldest[list[Record]] = DropOldest(max_pending)
         self._last_scene_ns = -(1 << 62)
         self._last_stats_s = 0.0
         self._sender = threading.Thread(target=self._send, name="live-send", daemon=True)
@@ -386,14 +382,12 @@ class LiveView:
 
     def write_batch(self, records: list[Record]) -> None:
         """Queue one tick's records; drops the oldest queued batch when full. Never blocks."""
-        with self._cond:
-            if self._closed:
-                return
-            if len(self._pending) >= self._max_pending:
-                self._pending.popleft()
-                self.dropped_batches += 1
-            self._pending.append(records)
-            self._cond.notify()
+        self._queue.put(records)
+
+    @property
+    def dropped_batches(self) -> int:
+        """Batches dropped because the sender fell behind (the oldest go first)."""
+        return self._queue.dropped
 
     def problems(self) -> list[str]:
         out = []
@@ -405,16 +399,12 @@ class LiveView:
 
     def wait_idle(self, timeout_s: float = 5.0) -> bool:
         """Wait until every queued batch has been sent (tests, the end of a replay)."""
-        with self._cond:
-            return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout_s)
+        return self._queue.wait_idle(timeout_s)
 
     def close(self) -> None:
         """Send what is queued (up to 2 s), stop the sender and the server. Idempotent."""
-        with self._cond:
-            if self._closed:
-                return
-            self._closed = True
-            self._cond.notify_all()
+        if not self._queue.close():
+            return
         self._sender.join(2.0)
         self._server.stop()
 
@@ -447,15 +437,7 @@ class LiveView:
     # -- the sender thread ---------------------------------------------------------------------
 
     def _send(self) -> None:
-        while True:
-            with self._cond:
-                self._busy = False
-                self._cond.notify_all()
-                self._cond.wait_for(lambda: self._pending or self._closed)
-                if not self._pending:
-                    return
-                batch = self._pending.popleft()
-                self._busy = True
+        while (batch := self._queue.take()) is not None:
             try:
                 self._publish(batch)
             except Exception:  # one bad batch costs itself, never the sender

@@ -16,12 +16,12 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
 from station import messages
 from station.io.bus import Bus
+from station.io.handoff import DropOldest
 from station.runtime.recording import Record
 
 logger = logging.getLogger(__name__)
@@ -42,24 +42,19 @@ class BusEcho:
         }
         self.keys["/station/tick"] = messages.station_record_key(fleet, "tick")
         self.path = f"{messages.fleet_prefix(fleet)}/..."
-        self.dropped_batches = 0
         self.failures = 0
-        self._pending: deque[list[Record]] = deque()
-        self._cond = threading.Condition()
-        self._closed = False
+        self._queue: DropOldest[list[Record]] = DropOldest(MAX_PENDING_BATCHES)
         self._thread = threading.Thread(target=self._run, name="station-echo", daemon=True)
         self._thread.start()
 
     def write_batch(self, records: list[Record]) -> None:
         """Queue one tick's records (the oldest queued batch goes when full). Never blocks."""
-        with self._cond:
-            if self._closed:
-                return
-            if len(self._pending) >= MAX_PENDING_BATCHES:
-                self._pending.popleft()
-                self.dropped_batches += 1
-            self._pending.append(records)
-            self._cond.notify()
+        self._queue.put(records)
+
+    @property
+    def dropped_batches(self) -> int:
+        """Batches dropped because the puts fell behind (the oldest go first)."""
+        return self._queue.dropped
 
     def problems(self) -> list[str]:
         out = []
@@ -71,12 +66,7 @@ class BusEcho:
 
     def _run(self) -> None:
         keys = self.keys
-        while True:
-            with self._cond:
-                self._cond.wait_for(lambda: self._pending or self._closed)
-                if not self._pending:
-                    return
-                batch = self._pending.popleft()
+        while (batch := self._queue.take()) is not None:
             for topic, payload, *_ in batch:
                 key = keys.get(topic)
                 if key is None:
@@ -88,9 +78,7 @@ class BusEcho:
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Put what is queued (up to ``timeout_s``) and stop the thread. Idempotent."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
+        self._queue.close()
         self._thread.join(timeout_s)
 
 

@@ -50,9 +50,18 @@ from station.runtime.up import UpOptions, run_station  # noqa: E402
 BENCH_STATION = Path(__file__).resolve().parent / "bench_station.py"
 
 
-def viewer(url: str, seconds: float) -> None:
-    """Connect (retrying until the server is up), subscribe to all, count; print JSON."""
+LAYOUT_TOPICS = r"^/scene$|^/live/fleet$|/tracking$|/setpoint$"
+"""What ``configs/foxglove-layout.json``'s panels subscribe to (3-D, plots, table, modes)."""
+
+
+def viewer(url: str, seconds: float, topics: str | None = None) -> None:
+    """Connect (retrying until the server is up), subscribe to every channel (or those whose
+    topic matches the regex ``topics``), count; print JSON."""
+    import re
+
     import websockets
+
+    want = re.compile(topics) if topics else None
 
     async def main() -> dict:
         deadline = time.monotonic() + 120.0
@@ -91,10 +100,13 @@ def viewer(url: str, seconds: float) -> None:
                     new = []
                     for ch in msg["channels"]:
                         channels[ch["id"]] = ch["topic"]
+                        if want is not None and not want.search(ch["topic"]):
+                            continue
                         subs[n_sub] = ch["topic"]
                         new.append({"id": n_sub, "channelId": ch["id"]})
                         n_sub += 1
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    if new:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
         span = (time.monotonic() - first) if first else 0.0
         per_s = {k: round(v / span, 1) for k, v in counts.items()} if span else {}
         return {"channels": len(channels), "seconds": round(span, 1), "messages": counts,
@@ -103,7 +115,7 @@ def viewer(url: str, seconds: float) -> None:
     print(json.dumps(asyncio.run(main())), flush=True)
 
 
-def one_run(path: Path, seconds: float, log_dir: Path, live: bool) -> dict:
+def one_run(path: Path, seconds: float, log_dir: Path, live: bool) -> tuple[dict, list[float]]:
     fleet = load_fleet(path)
     flat = subprocess.Popen([sys.executable, str(BENCH_STATION), "--flat-drones", str(path),
                              "--state-hz", str(fleet.sim.state_rate_hz)])  # fmt: skip
@@ -145,16 +157,31 @@ def one_run(path: Path, seconds: float, log_dir: Path, live: bool) -> dict:
     return out, runner.tick_ms
 
 
-class NullSink:
-    """A record sink that keeps nothing (the in-process runs measure the live view alone)."""
+class CpuSink:
+    """A record sink that keeps nothing but the tick thread's CPU clock at each batch.
+
+    The runner hands over one batch per tick, from the tick thread: the differences of
+    ``time.thread_time_ns()`` between batches are the CPU one whole tick cycle took in that
+    thread (its work and bookkeeping; its sleep and its waits for the GIL cost no CPU)."""
 
     path = ""
 
+    def __init__(self) -> None:
+        self.cpu_ns: list[int] = []
+
     def write_batch(self, records: list) -> None:
-        pass
+        self.cpu_ns.append(time.thread_time_ns())
 
     def problems(self) -> list[str]:
         return []
+
+    def tick_cpu_ms(self) -> np.ndarray:
+        return np.diff(np.asarray(self.cpu_ns, dtype=float)) / 1e6
+
+
+CONDITIONS = ("off", "idle", "layout", "all")
+"""No live view; the live view without a viewer; a viewer subscribed to what the shipped
+layout shows (``LAYOUT_TOPICS``); a viewer subscribed to every channel."""
 
 
 def plant(bus, fleet, stop: threading.Event, rate_hz: float = 20.0) -> None:
@@ -190,9 +217,10 @@ def plant(bus, fleet, stop: threading.Event, rate_hz: float = 20.0) -> None:
         stop.wait(max(0.0, next_t - time.monotonic()))
 
 
-def inproc_run(path: Path, seconds: float, live: bool) -> tuple[dict, list[float]]:
-    """The real runner over an in-process bus (no Zenoh, no recorder process): the tick's
-    work with a null sink, or with the null sink and the live view (read by a viewer)."""
+def inproc_run(path: Path, seconds: float, condition: str) -> tuple[dict, dict]:
+    """The real runner over an in-process bus (no Zenoh, no recorder process) with a sink
+    that only reads the tick thread's CPU clock, with or without the live view (and its
+    viewer, ``condition``). Returns the run's entry and its per-tick figures."""
     from station.io.bus import MemoryBus
     from station.io.live import LiveView, topics_for
     from station.runtime.recording import FanOut
@@ -205,14 +233,22 @@ def inproc_run(path: Path, seconds: float, live: bool) -> tuple[dict, list[float
     bus = MemoryBus()
     stop = threading.Event()
     view = lv = None
-    sink: object = NullSink()
-    if live:
+    cpu = CpuSink()
+    sink: object = cpu
+    if condition != "off":
         port = free_port()
         lv = LiveView(LiveSettings(port=port), topics_for(plan.drone_ids), scene=scene_of(fleet))
-        sink = FanOut([NullSink(), lv])
-        view = subprocess.Popen([sys.executable, __file__, "--viewer", f"ws://127.0.0.1:{port}",
-                                 "--seconds", str(seconds)], stdout=subprocess.PIPE,
-                                text=True)  # fmt: skip
+        sink = FanOut([cpu, lv])
+    if condition in ("layout", "all"):
+        argv = [
+            sys.executable,
+            __file__,
+            "--viewer",
+            f"ws://127.0.0.1:{port}",
+            "--seconds",
+            str(seconds),
+        ] + (["--topics", LAYOUT_TOPICS] if condition == "layout" else [])
+        view = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)  # fmt: skip
     runner = StationRunner(fleet, plan, controller, bus, recorder=sink,  # type: ignore[arg-type]
                            console=Console(io.StringIO(), live=False))  # fmt: skip
     th = threading.Thread(target=plant, args=(bus, fleet, stop), daemon=True)
@@ -225,29 +261,74 @@ def inproc_run(path: Path, seconds: float, live: bool) -> tuple[dict, list[float
                 if time.monotonic() > deadline or view.poll() is not None:
                     raise RuntimeError("the viewer did not subscribe")
                 time.sleep(0.1)
+        sender0 = _thread_cpu_s(lv._sender) if lv is not None else 0.0
+        batches0 = lv.batches if lv is not None else 0
+        proc0 = time.process_time()
         summary = runner.run(duration_s=seconds, handle_signals=False)
-        sender_cpu_s = None
         if lv is not None:
-            clk = time.pthread_getcpuclockid(lv._sender.ident)
-            sender_cpu_s = time.clock_gettime(clk)
+            lv.wait_idle(5.0)
+        proc_s = time.process_time() - proc0
+        sender_s = _thread_cpu_s(lv._sender) - sender0 if lv is not None else 0.0
     finally:
         stop.set()
         th.join(5.0)
         if lv is not None:
             lv.close()
+    tick_cpu = cpu.tick_cpu_ms()
+    ticks = max(1, summary.ticks)
     out = {
-        "live": live, "ticks": summary.ticks, "overruns": summary.overruns,
+        "condition": condition, "ticks": summary.ticks, "overruns": summary.overruns,
         "tick_work_ms": stats_ms(np.array(runner.tick_ms)),
-        "tick_work_mean_ms": round(float(np.mean(runner.tick_ms)), 3),
-        "sections_ms": {k: stats_ms(np.array(v)) for k, v in runner.section_ms.items()},
+        "tick_cpu_ms": stats_ms(tick_cpu),
+        "tick_cpu_mean_ms": round(float(tick_cpu.mean()), 3),
+        "process_cpu_ms_per_tick": round(1e3 * proc_s / ticks, 3),
+        "sender_cpu_ms_per_tick": round(1e3 * sender_s / ticks, 3),
     }  # fmt: skip
     if lv is not None:
-        out["live_sender_cpu_ms_per_tick"] = round(1e3 * sender_cpu_s / max(1, lv.batches), 3)
+        out["live_batches"] = lv.batches - batches0
         out["live_dropped_batches"] = lv.dropped_batches
     if view is not None:
         text, _ = view.communicate(timeout=60.0)
         out["viewer"] = json.loads(text.strip().splitlines()[-1]) if text.strip() else None
-    return out, runner.tick_ms
+    figures = {"tick_cpu_median_ms": float(np.median(tick_cpu)),
+               "tick_work_median_ms": float(np.median(runner.tick_ms)),
+               "process_cpu_ms_per_tick": 1e3 * proc_s / ticks,
+               "sender_cpu_ms_per_tick": 1e3 * sender_s / ticks}  # fmt: skip
+    return out, figures
+
+
+def _thread_cpu_s(thread: threading.Thread) -> float:
+    assert thread.ident is not None
+    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+
+
+def _spread(values: list[float]) -> dict[str, float]:
+    x = np.asarray(values, dtype=float)
+    return {"median": round(float(np.median(x)), 3), "min": round(float(x.min()), 3),
+            "max": round(float(x.max()), 3)}  # fmt: skip
+
+
+def overhead(figures: dict[str, list[dict]]) -> dict:
+    """Per condition, the median (and min/max over the repetitions) of each figure, and
+    against ``off`` in the same repetition: the tick thread's CPU ratio and the process CPU
+    added per tick (paired: a repetition's conditions ran back to back)."""
+    out: dict = {}
+    off = figures["off"]
+    for cond, runs in figures.items():
+        entry = {k: _spread([r[k] for r in runs]) for k in runs[0]}
+        if cond != "off":
+            pairs = list(zip(runs, off, strict=False))
+            entry["tick_cpu_ratio"] = _spread(
+                [a["tick_cpu_median_ms"] / b["tick_cpu_median_ms"] for a, b in pairs]
+            )
+            entry["tick_work_ratio"] = _spread(
+                [a["tick_work_median_ms"] / b["tick_work_median_ms"] for a, b in pairs]
+            )
+            entry["process_cpu_added_ms_per_tick"] = _spread(
+                [a["process_cpu_ms_per_tick"] - b["process_cpu_ms_per_tick"] for a, b in pairs]
+            )
+        out[cond] = entry  # fmt: skip
+    return out
 
 
 def main() -> None:
@@ -259,33 +340,51 @@ def main() -> None:
     ap.add_argument("--e2e", action="store_true",
                     help="over Zenoh with the recorder and a drone process (noisier)")  # fmt: skip
     ap.add_argument("--viewer", metavar="URL", help=argparse.SUPPRESS)
+    ap.add_argument("--topics", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.viewer:
-        viewer(args.viewer, args.seconds)
+        viewer(args.viewer, args.seconds, args.topics)
         return
     n = args.drones
     result: dict = {"drones": n, "cpus": os.cpu_count(), "seconds": args.seconds,
                     "mode": "e2e" if args.e2e else "in-process", "runs": []}  # fmt: skip
-    work: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
         path = Path(tmp) / f"fleet{n}.yaml"
         doc = fleet_doc(n, free_port(), args.horizon, 50.0, hold_s=args.seconds + 10.0)
         path.write_text(yaml.safe_dump(doc, sort_keys=False))
         fleet = load_fleet(path)  # the laws into the cache first: the drones wait only 5 s
         build_controller(fleet, build_mission(fleet))
-        for rep in range(args.reps):
-            for live in (False, True):
-                doc["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
-                path.write_text(yaml.safe_dump(doc, sort_keys=False))
-                if args.e2e:
-                    entry, ticks = one_run(path, args.seconds, Path(tmp) / f"l{rep}{live}", live)
-                else:
-                    entry, ticks = inproc_run(path, args.seconds, live)
-                # the take-off transient and the landing are the same in both: all ticks count
-                work[live].extend(ticks)
-                result["runs"].append(entry)
-                print(f"rep {rep} live={live}: {entry['tick_work_ms']}", file=sys.stderr,
-                      flush=True)  # fmt: skip
+        if args.e2e:
+            e2e(args, doc, path, Path(tmp), result)
+        else:
+            figures: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
+            for rep in range(args.reps):  # interleaved: each repetition runs every condition
+                for cond in CONDITIONS:
+                    entry, fig = inproc_run(path, args.seconds, cond)
+                    entry["rep"] = rep
+                    figures[cond].append(fig)
+                    result["runs"].append(entry)
+                    print(f"rep {rep} {cond}: tick cpu {entry['tick_cpu_ms']} process cpu/tick "
+                          f"{entry['process_cpu_ms_per_tick']} sender cpu/tick "
+                          f"{entry['sender_cpu_ms_per_tick']}", file=sys.stderr,
+                          flush=True)  # fmt: skip
+            result["overhead"] = overhead(figures)
+    print(json.dumps(result, indent=1))
+
+
+def e2e(args: argparse.Namespace, doc: dict, path: Path, tmp: Path, result: dict) -> None:
+    """``--e2e``: the whole station with and without ``--live`` (wall-clock tick work)."""
+    work: dict[bool, list[float]] = {False: [], True: []}
+    for rep in range(args.reps):
+        for live in (False, True):
+            doc["zenoh"]["listen"] = [f"tcp/127.0.0.1:{free_port()}"]
+            path.write_text(yaml.safe_dump(doc, sort_keys=False))
+            entry, ticks = one_run(path, args.seconds, tmp / f"l{rep}{live}", live)
+            # the take-off transient and the landing are the same in both: all ticks count
+            work[live].extend(ticks)
+            result["runs"].append(entry)
+            print(f"rep {rep} live={live}: {entry['tick_work_ms']}", file=sys.stderr,
+                  flush=True)  # fmt: skip
     off, on = np.array(work[False]), np.array(work[True])
     result["overhead"] = {
         "without_ms": {"median": round(float(np.median(off)), 3),
@@ -295,7 +394,6 @@ def main() -> None:
         "ratio_median": round(float(np.median(on) / np.median(off)), 4),
         "ratio_mean": round(float(on.mean() / off.mean()), 4),
     }  # fmt: skip
-    print(json.dumps(result, indent=1))
 
 
 if __name__ == "__main__":

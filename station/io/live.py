@@ -50,8 +50,6 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from station.config import Fleet
 from station.errors import ConfigError
 from station.io import recorder as rec
@@ -73,7 +71,13 @@ TRACKING_LEAF = "tracking"
 TRAIL_POINTS = 30
 """Positions kept per drone for its trail (at 10 Hz: the last 3 s)."""
 SCENE_PERIOD_NS = 100_000_000
-"""At most one scene per this log time (the tick period)."""
+"""At most one frame (scene, tracking, table) per this log time (the tick period)."""
+SLOW_PERIOD_NS = 500_000_000
+"""The trails and the workspace box go into a scene at most once per this log time: the
+viewer keeps an entity until it is replaced, and they cost most of a scene's primitives."""
+ELLIPSOID_ALPHA = 0.12
+CONFLICT_ALPHA = 0.35
+"""Opacity of a separation ellipsoid, and of one whose drone is in a conflict (red)."""
 SERVICES = ("start", "land", "stop")
 YIELD_EVERY = 64
 """The sender gives the GIL away every this many records: a waiting tick gets it at once
@@ -208,8 +212,10 @@ class SceneSpec:
     """What the 3-D scene shows besides the drones.
 
     workspace_lo_m, workspace_hi_m : (3,) the workspace box (m), or None.
-    ellipsoid_radii_m : (3,) semi-axes of the separation ellipsoid around each drone, or None.
+    ellipsoid_radii_m : (3,) semi-axes (m) of the separation ellipsoid drawn around each drone,
+        or None (no ellipsoids).
     tmax_mps2, eps_max_rad : the input limits (``Tracking``'s use of each limit).
+    drone_radii_m : ``{drone: (3,) semi-axes}`` for drones whose ellipsoid differs.
     """
 
     workspace_lo_m: tuple[float, float, float] | None = None
@@ -217,26 +223,34 @@ class SceneSpec:
     ellipsoid_radii_m: tuple[float, float, float] | None = None
     tmax_mps2: float | None = None
     eps_max_rad: float | None = None
+    drone_radii_m: Mapping[str, tuple[float, float, float]] = field(default_factory=dict)
+
+    def radii_of(self, drone: str) -> tuple[float, float, float] | None:
+        """The separation ellipsoid's semi-axes (m) drawn around ``drone``, or None."""
+        return self.drone_radii_m.get(drone, self.ellipsoid_radii_m)
+
+
+def _vec3(v: Sequence[float]) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 def scene_spec(fleet: Fleet | None, tmax_mps2: float | None = None,
                eps_max_rad: float | None = None) -> SceneSpec:  # fmt: skip
-    """A fleet's scene: its workspace box, the input limits given, its separation ellipsoids.
-
-    Ellipsoids are drawn only for a fleet with a ``separation`` section giving ``radii_m``
-    (no fleet file has one yet: this is the seam for collision avoidance).
-    """
+    """A fleet's scene: its workspace box, the input limits given, its separation ellipsoids
+    (``separation.radii_m``, or a drone's own ``separation_radii_m``)."""
     if fleet is None:
         return SceneSpec(tmax_mps2=tmax_mps2, eps_max_rad=eps_max_rad)
-    separation: Any = getattr(fleet, "separation", None)
-    radii = getattr(separation, "radii_m", None)
     lo, hi = fleet.workspace.lo_m, fleet.workspace.hi_m
+    own = _vec3(fleet.separation.radii_m)
+    radii = {d.id: _vec3(r) for d, r in zip(fleet.drones, fleet.separation_radii_m, strict=True)
+             if _vec3(r) != own}  # fmt: skip
     return SceneSpec(
-        workspace_lo_m=(float(lo[0]), float(lo[1]), float(lo[2])),
-        workspace_hi_m=(float(hi[0]), float(hi[1]), float(hi[2])),
-        ellipsoid_radii_m=(float(radii[0]), float(radii[1]), float(radii[2])) if radii else None,
+        workspace_lo_m=_vec3(lo),
+        workspace_hi_m=_vec3(hi),
+        ellipsoid_radii_m=own,
         tmax_mps2=tmax_mps2,
         eps_max_rad=eps_max_rad,
+        drone_radii_m=radii,
     )
 
 
@@ -265,27 +279,43 @@ def _as_dict(payload: Any) -> dict[str, Any] | None:
     return out if isinstance(out, dict) else None
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+"""One encoder for every dict record (``json.dumps`` with options builds one per call)."""
+
+
 def _encode(payload: Any) -> bytes:
     if isinstance(payload, (bytes, bytearray, memoryview)):
         return bytes(payload)
     try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+        return _JSON(payload).encode()
     except ValueError:  # NaN: null, as in the log
-        return json.dumps(rec._finite(payload), separators=(",", ":")).encode()
+        return _JSON(rec._finite(payload)).encode()
+
+
+_FOLDED = ("input", "pose", "reference", "setpoint")
+"""Per-drone leaves the scene follows: only the newest payload of each is kept (not parsed)
+until a frame is drawn for someone watching."""
 
 
 @dataclass
 class _Fleet3D:
-    """The scene's state, per drone in first-seen order, updated from records."""
+    """The scene's state, per drone in first-seen order.
+
+    ``new[leaf][i]`` is drone i's newest unparsed payload of that leaf since the last frame
+    (None: nothing new); ``pos``/``ref``/``use`` are what the last frame parsed (NaN: unknown).
+    """
 
     ids: list[str] = field(default_factory=list)
     index: dict[str, int] = field(default_factory=dict)
-    pos: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
-    ref: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
+    pos: list[list[float]] = field(default_factory=list)
+    ref: list[list[float]] = field(default_factory=list)
+    use: list[list[float]] = field(default_factory=list)
     trail: list[deque[Any]] = field(default_factory=list)  # foxglove Point3, newest last
     has_input: list[bool] = field(default_factory=list)
     mode: list[str] = field(default_factory=list)
-    use: np.ndarray = field(default_factory=lambda: np.full((0, 3), np.nan))
+    new: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in _FOLDED})
+    separation: Any = None
+    """The newest ``/station/separation`` payload (its conflicts colour the ellipsoids)."""
 
     def add(self, drone: str) -> int:
         i = self.index.get(drone)
@@ -293,13 +323,44 @@ class _Fleet3D:
             return i
         i = self.index[drone] = len(self.ids)
         self.ids.append(drone)
-        self.pos = np.vstack([self.pos, np.full((1, 3), np.nan)])
-        self.ref = np.vstack([self.ref, np.full((1, 3), np.nan)])
-        self.use = np.vstack([self.use, np.full((1, 3), np.nan)])
+        for arr in (self.pos, self.ref, self.use):
+            arr.append([math.nan] * 3)
         self.trail.append(deque(maxlen=TRAIL_POINTS))
         self.has_input.append(False)
         self.mode.append("waiting")
+        for latest in self.new.values():
+            latest.append(None)
         return i
+
+    def in_conflict(self) -> set[str]:
+        """Drones in a conflicting pair of the newest separation record (now or predicted)."""
+        msg = _as_dict(self.separation) if self.separation is not None else None
+        out: set[str] = set()
+        for c in (msg or {}).get("conflicts") or ():
+            if isinstance(c, dict):
+                out.update(str(c.get(k)) for k in ("a", "b"))
+        return out
+
+
+def _parse_all(payloads: Sequence[Any]) -> dict[int, Any]:
+    """``{i: dict}`` of the payloads that are not None; JSON bytes parsed in one call."""
+    idx = [i for i, p in enumerate(payloads) if p is not None]
+    raw = [payloads[i] for i in idx]
+    if raw and all(type(p) is bytes for p in raw):
+        try:
+            return dict(zip(idx, json.loads(b"[" + b",".join(raw) + b"]"), strict=True))
+        except ValueError:  # a bad record: each alone, the bad one skipped
+            pass
+    out = {}
+    for i, p in zip(idx, raw, strict=True):
+        m = _as_dict(p)
+        if m is not None:
+            out[i] = m
+    return out
+
+
+def _finite3(v: Sequence[float]) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
 class LiveView:
@@ -350,7 +411,7 @@ class LiveView:
             if len(parts) == 3 and parts[1] != "station":
                 self._fleet.add(parts[1])
         self._tracking: dict[str, Any] = {}
-        self._routes: dict[str, Any] = {}
+        self._routes: dict[str, tuple[str, int] | None] = {}
         self._bases: dict[str, Any] = {}
         for d in self._fleet.ids:
             self._tracking[d] = self._channel(f"/{d}/{TRACKING_LEAF}", "Tracking")
@@ -374,6 +435,9 @@ class LiveView:
         self.commands = 0
         self._queue: DropOldest[list[Record]] = DropOldest(max_pending)
         self._last_scene_ns = -(1 << 62)
+        self._last_slow_ns = -(1 << 62)
+        self._scene_consts: dict[str, Any] | None = None
+        self._ellipsoid_sizes: dict[str, Any] = {}
         self._last_stats_s = 0.0
         self._sender = threading.Thread(target=self._send, name="live-send", daemon=True)
         self._sender.start()
@@ -446,129 +510,183 @@ class LiveView:
                     logger.exception("live view: a batch failed (%d so far)", self.failures)
 
     def _publish(self, batch: list[Record]) -> None:
+        """One batch: each record to its channel if someone subscribed to it (no encoding
+        otherwise), the scene's inputs kept unparsed; then a frame (scene, tracking, table)
+        at most once per ``SCENE_PERIOD_NS`` of log time, only for what is watched."""
         self.batches += 1
+        bases, routes, new = self._bases, self._routes, self._fleet.new
         changed = False
         last_ns = 0
         for k, (topic, payload, log_ns, schema, _pub) in enumerate(batch):
             if k % YIELD_EVERY == YIELD_EVERY - 1:
                 time.sleep(0)  # hand the GIL to a tick that is waiting for it, now
-            ch = self._bases.get(topic)
+            ch = bases.get(topic)
             if ch is None:
-                ch = self._bases[topic] = self._channel(topic, schema).base
-            try:
-                ch.log(_encode(payload), int(log_ns), None)  # the SDK's channel, no wrapper
-            except Exception:
-                self.failures += 1
-                continue
-            last_ns = max(last_ns, int(log_ns))
-            changed |= self._update(topic, payload, schema)
+                ch = bases[topic] = self._channel(topic, schema).base
+            log_ns = int(log_ns)
+            if ch.has_sinks():  # the SDK's channel, no wrapper
+                try:
+                    ch.log(payload if type(payload) is bytes else _encode(payload), log_ns, None)
+                except Exception:
+                    self.failures += 1
+            if log_ns > last_ns:
+                last_ns = log_ns
+            if topic in routes:
+                route = routes[topic]
+            else:
+                route = routes[topic] = self._route(topic, schema)
+            if route is not None:
+                leaf, i = route
+                if leaf == "mode":
+                    msg = _as_dict(payload)
+                    if msg is not None and "mode" in msg:
+                        self._fleet.mode[i] = str(msg["mode"])
+                elif leaf == "separation":
+                    self._fleet.separation = payload
+                else:
+                    new[leaf][i] = payload
+                changed = True
         if changed and last_ns - self._last_scene_ns >= SCENE_PERIOD_NS * 0.9:
-            self._last_scene_ns = last_ns
-            self._scene_channel.log(self.scene(last_ns), log_time=last_ns)
-            self._fleet_channel.log(json.dumps(self.fleet_table(last_ns)).encode(),
-                                    log_time=last_ns)  # fmt: skip
+            self._frame(last_ns)
         now = time.monotonic()
-        if now - self._last_stats_s >= 1.0:
+        if now - self._last_stats_s >= 1.0 and self._stats_channel.has_sinks():
             self._last_stats_s = now
             stats = {"stamp_ns": time.time_ns(), "batches": self.batches,
                      "dropped_batches": self.dropped_batches}  # fmt: skip
             self._stats_channel.log(json.dumps(stats).encode())
 
-    def _update(self, topic: str, payload: Any, schema: str) -> bool:
-        """Fold one record into the scene state; True when the scene changed."""
-        route = self._routes.get(topic, _UNKNOWN)
-        if route is _UNKNOWN:
-            route = self._routes[topic] = self._route(topic)
-        if route is None:
-            return False
-        drone, leaf = route
-        f = self._fleet
-        i = f.index[drone]
-        if leaf == "pose" and f.has_input[i]:
-            return False  # the controller's input places the drone (and costs no parse)
-        msg = _as_dict(payload)
-        if msg is None:
-            return False
-        try:
-            if leaf == "input":
-                f.has_input[i] = True
-                f.pos[i] = msg["pos_m"]
-                self._push_trail(i)
-                self._log_tracking(drone, i, int(msg["stamp_ns"]))
-            elif leaf == "pose" and schema == "foxglove.PoseInFrame":
-                p = msg["pose"]["position"]
-                f.pos[i] = (p["x"], p["y"], p["z"])
-            elif leaf == "reference":
-                f.ref[i] = msg["pos_m"]
-            elif leaf == "mode":
-                f.mode[i] = str(msg["mode"])
-            elif leaf == "setpoint":
-                f.mode[i] = str(msg["mode"])
-                s = self.scene_spec
-                if s.tmax_mps2 and s.eps_max_rad:
-                    f.use[i] = (msg["thrust_mps2"] / s.tmax_mps2,
-                                abs(msg["roll_rad"]) / s.eps_max_rad,
-                                abs(msg["pitch_rad"]) / s.eps_max_rad)  # fmt: skip
-        except (KeyError, TypeError, ValueError):
-            return False
-        return True
+    def _frame(self, stamp_ns: int) -> None:
+        """Parse the newest records and send the scene, tracking and table that are watched."""
+        scene = self._scene_channel.has_sinks()
+        table = self._fleet_channel.has_sinks()
+        tracking = [self._tracking[d].has_sinks() for d in self._fleet.ids]
+        if not (scene or table or any(tracking)):
+            return  # nobody watches: nothing parsed, nothing built
+        self._last_scene_ns = stamp_ns
+        self.refresh(tracking)
+        if scene:
+            slow = stamp_ns - self._last_slow_ns >= SLOW_PERIOD_NS * 0.9
+            if slow:
+                self._last_slow_ns = stamp_ns
+            self._scene_channel.log(self.scene(stamp_ns, slow=slow), log_time=stamp_ns)
+        if table:
+            self._fleet_channel.log(json.dumps(self.fleet_table(stamp_ns)).encode(),
+                                    log_time=stamp_ns)  # fmt: skip
 
-    def _route(self, topic: str) -> tuple[str, str] | None:
-        """``(drone, leaf)`` of a topic the scene follows, else None (a new drone is added)."""
+    def _route(self, topic: str, schema: str) -> tuple[str, int] | None:
+        """``(leaf, drone index)`` of a topic the scene follows, else None (a new drone is
+        added)."""
+        if topic == rec.SEPARATION_TOPIC:
+            return "separation", -1
         parts = topic.split("/")
         if len(parts) != 3 or parts[1] == "station":
             return None
-        if parts[2] not in ("input", "pose", "reference", "mode", "setpoint"):
+        leaf = parts[2]
+        if leaf not in _FOLDED and leaf != "mode":
+            return None
+        if leaf == "pose" and schema != "foxglove.PoseInFrame":
             return None
         drone = parts[1]
         if drone not in self._fleet.index:
             self._fleet.add(drone)
             self._tracking[drone] = self._channel(f"/{drone}/{TRACKING_LEAF}", "Tracking")
-        return drone, parts[2]
+        return leaf, self._fleet.index[drone]
 
-    def _push_trail(self, i: int) -> None:
-        # one Point3 per drone per tick, kept: a scene builds no trail point again
+    def refresh(self, tracking: Sequence[bool] | None = None) -> None:
+        """Parse each drone's newest records into the scene state (a trail point per drone
+        that moved); log ``Tracking`` for the drones whose ``tracking[i]`` is true."""
         from foxglove.messages import Point3
 
-        x, y, z = self._fleet.pos[i].tolist()
-        self._fleet.trail[i].append(Point3(x=x, y=y, z=z))
-
-    def _log_tracking(self, drone: str, i: int, stamp_ns: int) -> None:
         f = self._fleet
-        e = (f.pos[i] - f.ref[i]).tolist()
-        u = f.use[i].tolist()
-        vals = (math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]), *e)
-        if not all(math.isfinite(v) for v in vals):
-            return
-        text = _TRACKING % (stamp_ns, *vals, f.mode[i])
-        if all(math.isfinite(v) for v in u):
-            text += _USE % tuple(u)
-        self._tracking[drone].log((text + "}").encode(), log_time=stamp_ns)
+        n = len(f.ids)
+        new = f.new
+        refs = _parse_all(new["reference"])
+        sps = _parse_all(new["setpoint"])
+        ins = _parse_all(new["input"])
+        poses = new["pose"]
+        for leaf in _FOLDED:
+            new[leaf] = [None] * n
+        s = self.scene_spec
+        tmax, eps = s.tmax_mps2, s.eps_max_rad
+        for i, m in refs.items():
+            try:
+                p = m["pos_m"]
+                f.ref[i] = [float(p[0]), float(p[1]), float(p[2])]
+            except (KeyError, TypeError, ValueError, IndexError):
+                pass
+        for i, m in sps.items():
+            try:
+                f.mode[i] = str(m["mode"])
+                if tmax and eps:
+                    f.use[i] = [m["thrust_mps2"] / tmax, abs(m["roll_rad"]) / eps,
+                                abs(m["pitch_rad"]) / eps]  # fmt: skip
+            except (KeyError, TypeError, ValueError):
+                pass
+        moved: list[tuple[int, int | None]] = []
+        for i, m in ins.items():
+            try:
+                p = m["pos_m"]
+                f.pos[i] = [float(p[0]), float(p[1]), float(p[2])]
+                f.has_input[i] = True  # the controller's input places the drone from now on
+                moved.append((i, int(m["stamp_ns"])))
+            except (KeyError, TypeError, ValueError, IndexError):
+                pass
+        for i, payload in enumerate(poses):
+            if payload is None or f.has_input[i] or (m := _as_dict(payload)) is None:
+                continue
+            try:
+                p = m["pose"]["position"]
+                f.pos[i] = [float(p["x"]), float(p["y"]), float(p["z"])]
+                moved.append((i, None))
+            except (KeyError, TypeError, ValueError):
+                pass
+        pos, ref, use, mode, ids = f.pos, f.ref, f.use, f.mode, f.ids
+        channels = self._tracking
+        for i, stamp in moved:
+            x, y, z = pos[i]
+            f.trail[i].append(Point3(x=x, y=y, z=z))
+            if stamp is None or tracking is None or not tracking[i]:
+                continue
+            r = ref[i]
+            ex, ey, ez = x - r[0], y - r[1], z - r[2]
+            err = math.sqrt(ex * ex + ey * ey + ez * ez)
+            if not math.isfinite(err):
+                continue
+            text = _TRACKING % (stamp, err, ex, ey, ez, mode[i])
+            u = use[i]
+            if _finite3(u):
+                text += _USE % (u[0], u[1], u[2])
+            channels[ids[i]].log((text + "}").encode(), log_time=stamp)
 
     # -- the scene -----------------------------------------------------------------------------
 
     def fleet_table(self, stamp_ns: int) -> dict[str, Any]:
         """``FleetTable``: per drone its mode, tracking error (cm) and height (m)."""
         f = self._fleet
-        err = np.linalg.norm(f.pos - f.ref, axis=1)
         rows = []
         for i, d in enumerate(f.ids):
-            e, z = float(err[i]), float(f.pos[i, 2])
+            p, r = f.pos[i], f.ref[i]
+            e = math.dist(p, r)
             rows.append({"drone": d, "mode": f.mode[i],
                          "err_cm": round(100 * e, 2) if math.isfinite(e) else None,
-                         "z_m": round(z, 3) if math.isfinite(z) else None})  # fmt: skip
+                         "z_m": round(p[2], 3) if math.isfinite(p[2]) else None})  # fmt: skip
         return {"stamp_ns": int(stamp_ns), "drones": rows}
 
-    def scene(self, stamp_ns: int) -> Any:
-        """The ``foxglove.SceneUpdate`` of the fleet now (frame "world")."""
+    def scene(self, stamp_ns: int, *, slow: bool = True) -> Any:
+        """The ``foxglove.SceneUpdate`` of the fleet now (frame "world"), from the state the
+        last ``refresh`` parsed.
+
+        Every frame: per drone the entity ``drone/<id>``: its body coloured by mode, its label,
+        its reference point and its separation ellipsoid (translucent, red while the drone is
+        in a conflict of the newest separation record). With ``slow``: also ``trail/<id>`` and
+        ``workspace`` (the viewer keeps an entity until it is replaced, so these are sent at a
+        lower rate: ``SLOW_PERIOD_NS``).
+        """
         from foxglove.messages import (
-            Color,
-            CubePrimitive,
             LinePrimitive,
             LinePrimitiveLineType,
             Point3,
             Pose,
-            Quaternion,
             SceneEntity,
             SceneUpdate,
             SpherePrimitive,
@@ -579,64 +697,113 @@ class LiveView:
 
         f = self._fleet
         s = self.scene_spec
+        c = self._consts()
+        identity, colours = c["identity"], c["colours"]
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         ts = Timestamp(sec, nsec)
-        identity = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
-
-        def pose(p: Sequence[float]) -> Any:
-            return Pose(position=Vector3(x=p[0], y=p[1], z=p[2]), orientation=identity)
-
-        origin = pose((0.0, 0.0, 0.0))
-        body = Vector3(x=0.1, y=0.1, z=0.04)
-        ref_size = Vector3(x=0.04, y=0.04, z=0.04)
-        ref_colour = Color(r=1.0, g=1.0, b=1.0, a=0.8)
-        ell = s.ellipsoid_radii_m
-        ell_size = Vector3(x=2 * ell[0], y=2 * ell[1], z=2 * ell[2]) if ell else None
+        body, ref_size, ref_colour = c["body"], c["ref_size"], c["ref_colour"]
+        conflict = f.in_conflict() if f.separation is not None else set()
         entities = []
-        pos, ref = f.pos.tolist(), f.ref.tolist()
         for i, d in enumerate(f.ids):
-            r, g, b = MODE_COLOURS.get(f.mode[i], (1.0, 1.0, 1.0))
-            spheres, texts, lines = [], [], []
-            if all(math.isfinite(c) for c in pos[i]):
-                spheres.append(SpherePrimitive(pose=pose(pos[i]), size=body,
-                                               color=Color(r=r, g=g, b=b, a=1.0)))  # fmt: skip
-                label = pose((pos[i][0], pos[i][1], pos[i][2] + 0.08))
+            mode = f.mode[i]
+            solid, line, ellipse = colours.get(mode) or colours[None]
+            spheres, texts = [], []
+            x, y, z = f.pos[i]
+            if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+                here = Pose(position=Vector3(x=x, y=y, z=z), orientation=identity)
+                spheres.append(SpherePrimitive(pose=here, size=body, color=solid))
+                size = self._ellipsoid_size(d)
+                if size is not None:
+                    spheres.append(SpherePrimitive(pose=here, size=size, color=c["conflict"]
+                                                   if d in conflict else ellipse))  # fmt: skip
+                label = Pose(position=Vector3(x=x, y=y, z=z + 0.08), orientation=identity)
                 texts.append(TextPrimitive(pose=label, billboard=True, font_size=12.0,
-                                           scale_invariant=True, text=f"{d} {f.mode[i]}",
-                                           color=Color(r=1.0, g=1.0, b=1.0, a=1.0)))  # fmt: skip
-                if ell_size is not None:
-                    spheres.append(SpherePrimitive(pose=pose(pos[i]), size=ell_size,
-                                                   color=Color(r=r, g=g, b=b, a=0.15)))  # fmt: skip
-            if all(math.isfinite(c) for c in ref[i]):
-                spheres.append(SpherePrimitive(pose=pose(ref[i]), size=ref_size, color=ref_colour))
-            if len(f.trail[i]) >= 2:
-                pts = list(f.trail[i])
-                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=origin,
-                                           thickness=0.01, points=pts,
-                                           color=Color(r=r, g=g, b=b, a=0.6)))  # fmt: skip
+                                           scale_invariant=True, text=f"{d} {mode}",
+                                           color=c["white"]))  # fmt: skip
+            rx, ry, rz = f.ref[i]
+            if math.isfinite(rx) and math.isfinite(ry) and math.isfinite(rz):
+                at = Pose(position=Vector3(x=rx, y=ry, z=rz), orientation=identity)
+                spheres.append(SpherePrimitive(pose=at, size=ref_size, color=ref_colour))
             entities.append(SceneEntity(timestamp=ts, frame_id="world", id=f"drone/{d}",
-                                        spheres=spheres, texts=texts, lines=lines))  # fmt: skip
-        if s.workspace_lo_m is not None and s.workspace_hi_m is not None:
+                                        spheres=spheres, texts=texts))  # fmt: skip
+            if slow and len(f.trail[i]) >= 2:
+                trail = LinePrimitive(
+                    type=LinePrimitiveLineType.LineStrip,
+                    pose=c["origin"],
+                    thickness=0.01,
+                    points=list(f.trail[i]),
+                    color=line,
+                )
+                entities.append(SceneEntity(timestamp=ts, frame_id="world", id=f"trail/{d}",
+                                            lines=[trail]))  # fmt: skip
+        if slow and s.workspace_lo_m is not None and s.workspace_hi_m is not None:
             lo, hi = s.workspace_lo_m, s.workspace_hi_m
-            centre = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
-            size = Vector3(x=hi[0] - lo[0], y=hi[1] - lo[1], z=hi[2] - lo[2])
             corners = [(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                        for z in (lo[2], hi[2])]  # fmt: skip
             # the 12 edges: corner pairs that differ in one coordinate
             edges = [(a, b) for a in range(8) for b in range(a + 1, 8)
                      if sum(p != q for p, q in zip(corners[a], corners[b], strict=True))
                      == 1]  # fmt: skip
-            pts = [Point3(x=c[0], y=c[1], z=c[2])
-                   for a, b in edges for c in (corners[a], corners[b])]  # fmt: skip
-            entities.append(SceneEntity(
-                timestamp=ts, frame_id="world", id="workspace",
-                cubes=[CubePrimitive(pose=pose(centre), size=size,
-                                     color=Color(r=0.3, g=0.5, b=1.0, a=0.04))],
-                lines=[LinePrimitive(type=LinePrimitiveLineType.LineList, pose=origin,
-                                     thickness=0.01, points=pts,
-                                     color=Color(r=0.3, g=0.5, b=1.0, a=0.8))],
-            ))  # fmt: skip
+            pts = [Point3(x=k[0], y=k[1], z=k[2])
+                   for a, b in edges for k in (corners[a], corners[b])]  # fmt: skip
+            entities.append(self._workspace(ts, lo, hi, pts))
         return SceneUpdate(entities=entities)
+
+    def _ellipsoid_size(self, drone: str) -> Any:
+        size = self._ellipsoid_sizes.get(drone, _UNKNOWN)
+        if size is _UNKNOWN:
+            from foxglove.messages import Vector3
+
+            r = self.scene_spec.radii_of(drone)  # the sphere's size is its diameter per axis
+            size = None if r is None else Vector3(x=2 * r[0], y=2 * r[1], z=2 * r[2])
+            self._ellipsoid_sizes[drone] = size
+        return size
+
+    def _workspace(self, ts: Any, lo: Sequence[float], hi: Sequence[float], pts: list[Any]) -> Any:
+        from foxglove.messages import (
+            Color,
+            CubePrimitive,
+            LinePrimitive,
+            LinePrimitiveLineType,
+            Pose,
+            SceneEntity,
+            Vector3,
+        )
+
+        identity = self._consts()["identity"]
+        centre = Vector3(x=(lo[0] + hi[0]) / 2, y=(lo[1] + hi[1]) / 2, z=(lo[2] + hi[2]) / 2)
+        size = Vector3(x=hi[0] - lo[0], y=hi[1] - lo[1], z=hi[2] - lo[2])
+        return SceneEntity(
+            timestamp=ts, frame_id="world", id="workspace",
+            cubes=[CubePrimitive(pose=Pose(position=centre, orientation=identity), size=size,
+                                 color=Color(r=0.3, g=0.5, b=1.0, a=0.04))],
+            lines=[LinePrimitive(type=LinePrimitiveLineType.LineList, pose=self._consts()["origin"],
+                                 thickness=0.01, points=pts,
+                                 color=Color(r=0.3, g=0.5, b=1.0, a=0.8))],
+        )  # fmt: skip
+
+    def _consts(self) -> dict[str, Any]:
+        """The scene's unchanging SDK objects, built once (colours per mode, sizes, poses)."""
+        if self._scene_consts is None:
+            from foxglove.messages import Color, Pose, Quaternion, Vector3
+
+            identity = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+            colours: dict[str | None, tuple[Any, ...]] = {}
+            for mode, (r, g, b) in [*MODE_COLOURS.items(), (None, (1.0, 1.0, 1.0))]:
+                colours[mode] = tuple(
+                    Color(r=r, g=g, b=b, a=a) for a in (1.0, 0.6, ELLIPSOID_ALPHA)
+                )
+            self._scene_consts = {
+                "identity": identity,
+                "origin": Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=identity),
+                "body": Vector3(x=0.1, y=0.1, z=0.04),
+                "ref_size": Vector3(x=0.04, y=0.04, z=0.04),
+                "ref_colour": Color(r=1.0, g=1.0, b=1.0, a=0.8),
+                "white": Color(r=1.0, g=1.0, b=1.0, a=1.0),
+                "conflict": Color(r=1.0, g=0.1, b=0.1, a=CONFLICT_ALPHA),
+                "colours": colours,
+            }
+        return self._scene_consts
 
     # -- services ------------------------------------------------------------------------------
 

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import math
+import struct
 import threading
 import time
+from pathlib import Path
 
 import pytest
+import yaml
 
 from station.errors import ConfigError
 from station.io import recorder as rec
@@ -69,20 +73,142 @@ def test_a_stuck_sender_drops_the_oldest_batches_and_never_blocks_the_tick() -> 
         live.close()
 
 
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    shift = value = 0
+    while True:
+        byte = buf[i]
+        i += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if not byte & 0x80:
+            return value, i
+
+
+def pb(buf: bytes) -> dict[int, list]:
+    """The protobuf wire format as ``{field number: [values]}`` (64-bit fields as doubles,
+    length-delimited ones as bytes, to decode again): enough to read a ``SceneUpdate``."""
+    out: dict[int, list] = {}
+    i = 0
+    while i < len(buf):
+        key, i = _varint(buf, i)
+        wire = key & 7
+        value: object
+        if wire == 0:
+            value, i = _varint(buf, i)
+        elif wire == 1:
+            value, i = struct.unpack_from("<d", buf, i)[0], i + 8
+        elif wire == 2:
+            n, i = _varint(buf, i)
+            value, i = buf[i : i + n], i + n
+        elif wire == 5:
+            value, i = struct.unpack_from("<f", buf, i)[0], i + 4
+        else:
+            raise ValueError(f"wire type {wire}")
+        out.setdefault(key >> 3, []).append(value)
+    return out
+
+
+def vec(buf: bytes, fields: tuple[int, ...] = (1, 2, 3)) -> tuple[float, ...]:
+    """A foxglove Vector3 (x, y, z: fields 1-3) or Color (r, g, b, a: 1-4); proto3 leaves
+    out zeros."""
+    d = pb(buf)
+    return tuple(d.get(k, [0.0])[0] for k in fields)
+
+
+def entities(scene: object) -> dict[str, dict[int, list]]:
+    """``{entity id: entity fields}`` of an SDK ``SceneUpdate`` (its protobuf encoding, as
+    sent: SceneUpdate.entities = 2; SceneEntity.id = 3, spheres = 9, lines = 11,
+    texts = 13; SpherePrimitive.pose = 1, size = 2, color = 3; Pose.position = 1)."""
+    out = {}
+    for raw in pb(scene.encode()).get(2, []):  # type: ignore[attr-defined]
+        e = pb(raw)
+        out[e[3][0].decode()] = e
+    return out
+
+
+def spheres(entity: dict[int, list]) -> list[tuple[tuple, tuple, tuple]]:
+    """(position, size, colour) of each sphere of an entity."""
+    out = []
+    for raw in entity.get(9, []):
+        sp = pb(raw)
+        out.append((vec(pb(sp[1][0])[1][0]), vec(sp[2][0]), vec(sp[3][0], (1, 2, 3, 4))))
+    return out
+
+
 def test_the_scene_follows_the_records() -> None:
     spec = SceneSpec((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (0.1, 0.1, 0.2), 14.2, 0.17)
     with LiveView(LiveSettings(port=0), topics_for(["cf1", "cf2"]), scene=spec) as live:
         for k in range(3):
             live.write_batch(records(k, 10**9 + k * 10**8))
+            assert live.wait_idle(5.0)
+            live.refresh()  # what a frame does for a viewer (none is connected here)
         live.write_batch([("/cf2/mode", rec.mode_record(0, "hold", "stale"), 2 * 10**9, "Mode",
                            None)])  # fmt: skip
         assert live.wait_idle(5.0)
         f = live._fleet
         assert f.ids == ["cf1", "cf2"] and f.mode == ["waiting", "hold"]
-        assert f.pos[0].tolist() == [0.02, 0.0, 1.0] and [len(t) for t in f.trail] == [3, 3]
-        scene = live.scene(2 * 10**9)
-        assert scene is not None
+        assert f.pos[0] == [0.02, 0.0, 1.0] and [len(t) for t in f.trail] == [3, 3]
+        scene = entities(live.scene(2 * 10**9))
+        assert set(scene) == {"drone/cf1", "drone/cf2", "trail/cf1", "trail/cf2", "workspace"}
+        body, ellipsoid, reference = spheres(scene["drone/cf1"])
+        assert body[0] == pytest.approx((0.02, 0.0, 1.0)) and body[2][3] == 1.0
+        assert reference[0] == pytest.approx((0.0, 0.0, 1.0))
+        # only the drones change at the tick rate: trails and the box go at SLOW_PERIOD_NS
+        assert set(entities(live.scene(2 * 10**9, slow=False))) == {"drone/cf1", "drone/cf2"}
         assert live.problems() == []
+
+
+def test_nothing_is_parsed_or_built_while_nobody_watches() -> None:
+    with LiveView(LiveSettings(port=0), topics_for(["cf1", "cf2"])) as live:
+        for k in range(3):
+            live.write_batch(records(k, 10**9 + k * 2 * 10**8))  # a frame's worth apart
+        assert live.wait_idle(5.0)
+        f = live._fleet
+        assert all(math.isnan(c) for c in f.pos[0]) and [len(t) for t in f.trail] == [0, 0]
+        assert f.new["input"][0] is not None  # the newest input, kept as it came
+        live.refresh()
+        assert f.pos[0] == [0.02, 0.0, 1.0] and f.new["input"] == [None, None]
+
+
+def test_the_scene_carries_each_drones_separation_ellipsoid_red_in_a_conflict(
+    tmp_path,
+) -> None:
+    from station.config import load_fleet
+    from station.io.live import CONFLICT_ALPHA, ELLIPSOID_ALPHA, scene_spec
+
+    repo = Path(__file__).resolve().parents[2]
+    doc = yaml.safe_load((repo / "configs" / "fleet.yaml").read_text())
+    doc["separation"] = {"radii_m": [0.15, 0.15, 0.35]}
+    doc["drones"][1]["separation_radii_m"] = [0.2, 0.2, 0.4]
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    fleet = load_fleet(path)
+    a, b, c = fleet.drone_ids[:3]
+    spec = scene_spec(fleet)
+    assert spec.radii_of(a) == (0.15, 0.15, 0.35) and spec.radii_of(b) == (0.2, 0.2, 0.4)
+    with LiveView(LiveSettings(port=0), topics_for(fleet.drone_ids), scene=spec) as live:
+        now = 10**9
+        batch = [(f"/{d}/input", rec.input_record(now, [0.1 * k, 0, 1], [0] * 3, 0.0, False),
+                  now, "Input", None) for k, d in enumerate(fleet.drone_ids)]  # fmt: skip
+        batch.append((rec.SEPARATION_TOPIC, rec.separation_record(now, 0.8, [a, c],
+                      [(a, c, 1.2, 0.8, 0.5)]), now, "Separation", None))  # fmt: skip
+        live.write_batch(batch)
+        assert live.wait_idle(5.0)
+        live.refresh()
+        scene = entities(live.scene(now))
+    for k, d in enumerate(fleet.drone_ids):
+        body, ellipsoid = spheres(scene[f"drone/{d}"])  # no reference yet: no third sphere
+        radii = spec.radii_of(d)
+        assert radii is not None
+        # centred on the drone, the sphere's size is the ellipsoid's diameter on each axis
+        assert ellipsoid[0] == pytest.approx((0.1 * k, 0.0, 1.0))
+        assert ellipsoid[1] == pytest.approx(tuple(2 * r for r in radii))
+        alpha = ellipsoid[2][3]
+        if d in (a, c):  # the pair of the predicted conflict: red
+            assert ellipsoid[2][0] == 1.0 and alpha == pytest.approx(CONFLICT_ALPHA)
+        else:
+            assert ellipsoid[2][:3] == body[2][:3] and alpha == pytest.approx(ELLIPSOID_ALPHA)
+        assert 0.0 < alpha < 1.0  # translucent: the drone inside stays visible
 
 
 def test_fan_out_gives_every_sink_every_batch() -> None:

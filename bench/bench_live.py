@@ -1,23 +1,30 @@
-"""What the live view costs the station: tick work with and without ``--live`` (one JSON object).
+"""What the live view costs the station, in CPU time (one JSON object).
 
-The real runner flies N simulated drones (default 100), alternately without the live view and
-with it, the latter read by a Foxglove viewer in another process (``--viewer URL``: a
-``websockets`` client speaking ``foxglove.sdk.v1``, subscribed to every channel and reading
-everything, so the SDK encodes and sends every message).
+The real runner flies N simulated drones (default 100) over the in-process bus with a
+flat-model plant thread (states at 20 Hz) and a sink that only reads the tick thread's CPU
+clock. Each repetition runs four conditions back to back (interleaved, so a load change on a
+shared machine hits all of them):
 
-- default, in-process: ``StationRunner`` over the in-process bus with a flat-model plant thread
-  (states at 20 Hz) and a null record sink, against the same plus the live view: what the
-  live view alone adds to the tick (the enqueue, and the GIL its sender thread takes).
-- ``--e2e``: ``run_station`` over a Zenoh router on 127.0.0.1 with the MCAP recording and
-  the light drone process of ``bench_station.py`` (states at 50 Hz): the whole station, with
-  far more noise from the other processes.
+- ``off``: no live view;
+- ``idle``: the live view, no viewer;
+- ``layout``: a viewer (another process, ``--viewer URL``: a ``websockets`` client speaking
+  ``foxglove.sdk.v1``) subscribed to what ``configs/foxglove-layout.json`` shows (``/scene``,
+  ``/live/fleet``, ``/<drone>/tracking``, ``/<drone>/setpoint``);
+- ``all``: a viewer subscribed to every channel, reading everything.
 
-Per run: the tick work (start of the tick to its records handed over: what an overrun is
-judged on), overruns, the live sender's CPU per tick, what the viewer received. ``overhead``
-compares the medians and means of the tick work of all runs with and without, in this one
-invocation.
+Per run: the tick thread's CPU per tick (``time.thread_time`` between the runner's batches:
+its work, not its sleep nor its waits for the GIL), the process CPU per tick
+(``time.process_time``: every thread, with the live sender and the SDK's), the sender
+thread's CPU per tick, the tick's wall-clock work, what the viewer received. ``overhead``: per
+condition the median and min/max over the repetitions, and against ``off`` of the same
+repetition the tick-CPU ratio, the tick-work (wall) ratio and the process CPU added per tick.
+The viewer's own CPU is not counted (it runs where the user watches).
 
-Usage: python bench/bench_live.py [--drones 100] [--seconds 15] [--reps 2] [--horizon 30]
+``--e2e``: ``run_station`` over a Zenoh router on 127.0.0.1 with the MCAP recording and the
+light drone process of ``bench_station.py``, with and without ``--live`` and a viewer of every
+channel: wall-clock tick work only, far noisier.
+
+Usage: python bench/bench_live.py [--drones 100] [--seconds 15] [--reps 3] [--horizon 30]
        [--e2e]
 """
 
@@ -179,6 +186,24 @@ class CpuSink:
         return np.diff(np.asarray(self.cpu_ns, dtype=float)) / 1e6
 
 
+class Timed:
+    """A sink wrapper that sums the tick thread's CPU inside the wrapped ``write_batch``: all
+    the live view itself asks of the tick (the rest is the sender thread's)."""
+
+    def __init__(self, sink: object) -> None:
+        self.sink = sink
+        self.path = ""
+        self.cpu_ns: list[int] = []
+
+    def write_batch(self, records: list) -> None:
+        t0 = time.thread_time_ns()
+        self.sink.write_batch(records)  # type: ignore[attr-defined]
+        self.cpu_ns.append(time.thread_time_ns() - t0)
+
+    def problems(self) -> list[str]:
+        return []
+
+
 CONDITIONS = ("off", "idle", "layout", "all")
 """No live view; the live view without a viewer; a viewer subscribed to what the shipped
 layout shows (``LAYOUT_TOPICS``); a viewer subscribed to every channel."""
@@ -232,13 +257,14 @@ def inproc_run(path: Path, seconds: float, condition: str) -> tuple[dict, dict]:
     controller = build_controller(fleet, plan)
     bus = MemoryBus()
     stop = threading.Event()
-    view = lv = None
+    view = lv = timed = None
     cpu = CpuSink()
     sink: object = cpu
     if condition != "off":
         port = free_port()
         lv = LiveView(LiveSettings(port=port), topics_for(plan.drone_ids), scene=scene_of(fleet))
-        sink = FanOut([cpu, lv])
+        timed = Timed(lv)
+        sink = FanOut([cpu, timed])
     if condition in ("layout", "all"):
         argv = [
             sys.executable,
@@ -284,16 +310,22 @@ def inproc_run(path: Path, seconds: float, condition: str) -> tuple[dict, dict]:
         "process_cpu_ms_per_tick": round(1e3 * proc_s / ticks, 3),
         "sender_cpu_ms_per_tick": round(1e3 * sender_s / ticks, 3),
     }  # fmt: skip
+    figures = {"tick_cpu_median_ms": float(np.median(tick_cpu)),
+               "tick_work_median_ms": float(np.median(runner.tick_ms)),
+               "process_cpu_ms_per_tick": 1e3 * proc_s / ticks,
+               "sender_cpu_ms_per_tick": 1e3 * sender_s / ticks}  # fmt: skip
+    if timed is not None:
+        out["enqueue_cpu_us"] = stats_ms(np.array(timed.cpu_ns) / 1e3)  # us, not ms
+        figures["enqueue_cpu_us_per_tick"] = float(np.mean(timed.cpu_ns)) / 1e3
+        figures["enqueue_share_of_tick_cpu"] = (
+            figures["enqueue_cpu_us_per_tick"] / 1e3 / figures["tick_cpu_median_ms"]
+        )
     if lv is not None:
         out["live_batches"] = lv.batches - batches0
         out["live_dropped_batches"] = lv.dropped_batches
     if view is not None:
         text, _ = view.communicate(timeout=60.0)
         out["viewer"] = json.loads(text.strip().splitlines()[-1]) if text.strip() else None
-    figures = {"tick_cpu_median_ms": float(np.median(tick_cpu)),
-               "tick_work_median_ms": float(np.median(runner.tick_ms)),
-               "process_cpu_ms_per_tick": 1e3 * proc_s / ticks,
-               "sender_cpu_ms_per_tick": 1e3 * sender_s / ticks}  # fmt: skip
     return out, figures
 
 
@@ -335,7 +367,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--drones", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=15.0)
-    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--horizon", type=int, default=30)
     ap.add_argument("--e2e", action="store_true",
                     help="over Zenoh with the recorder and a drone process (noisier)")  # fmt: skip

@@ -14,7 +14,9 @@ the same in Foxglove. What a viewer gets:
   ``/reference``, ``/setpoint``, ``/input``, ``/mode``, ``/status``, ``/station/tick``,
   ``/station/command``);
 - ``/scene`` (``foxglove.SceneUpdate``): per drone a sphere coloured by mode with its name,
-  its reference point, its trail; the workspace box; the separation ellipsoids if given;
+  its reference point and its separation ellipsoid (translucent, red while the drone is in a
+  conflict of ``/station/separation``), at the tick rate; its trail and the workspace box at
+  2 Hz (a viewer keeps an entity until it is replaced);
 - ``/<drone>/tracking`` (``Tracking``, live only): the tracking error (m, per axis and its
   norm) and the setpoint's use of each input limit (thrust / Tmax, |roll| / eps_max,
   |pitch| / eps_max: 1.0 is the limit), derived from the records, for the plots of
@@ -24,11 +26,15 @@ the same in Foxglove. What a viewer gets:
 - ``/live/stats`` (``LiveStats``, about once a second): batches dropped here so far.
 
 Costs. The tick only appends its batch to a bounded deque under a lock (``write_batch``,
-a few microseconds); a sender thread encodes, logs and builds the scene. When the sender falls
-behind, the *oldest* batches are dropped (counted in ``dropped_batches``), never the tick's
-time. Each WebSocket client has its own bounded queue in the SDK (``message_backlog_size``,
-oldest data message dropped when full; Rust threads, no GIL), so a slow or stuck viewer costs
-nothing here.
+a few microseconds); a sender thread does the rest, and only for what some viewer subscribed
+to: a record goes to the SDK (encoded if it is a dict) only if its channel has a subscriber;
+the records the scene needs are kept unparsed (the newest per drone) and parsed, once per
+frame, only when ``/scene``, ``/live/fleet`` or a ``/<drone>/tracking`` is watched. With no
+viewer the sender costs about 1 ms of CPU per tick at 100 drones, with a viewer about 3-4 ms
+(``bench/bench_live.py``). When the sender falls behind, the *oldest* batches are dropped
+(counted in ``dropped_batches``), never the tick's time. Each WebSocket client has its own
+bounded queue in the SDK (``message_backlog_size``, oldest data message dropped when full;
+Rust threads, no GIL), so a slow or stuck viewer costs nothing here.
 
 Services (``start``, ``land``, ``stop``; request ``{"drone": "cf1"}`` or ``{}`` for the
 fleet) exist only with ``LiveSettings.services`` and a command callback. Anyone who reaches
@@ -48,12 +54,15 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 from station.config import Fleet
 from station.errors import ConfigError
 from station.io import recorder as rec
 from station.io.handoff import DropOldest
+
+if TYPE_CHECKING:
+    from foxglove.websocket import ServerListener
 
 logger = logging.getLogger(__name__)
 
@@ -363,6 +372,23 @@ def _finite3(v: Sequence[float]) -> bool:
     return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
+class _Watchers:
+    """The SDK's ``ServerListener``: how many (client, channel) subscriptions are open. The
+    SDK calls ``on_unsubscribe`` for an unsubscribe, a disconnect or a removed channel."""
+
+    def __init__(self) -> None:
+        self.subscriptions = 0
+        self._lock = threading.Lock()
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self.subscriptions += 1
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        with self._lock:
+            self.subscriptions = max(0, self.subscriptions - 1)
+
+
 class LiveView:
     """A ``RecordSink`` that serves the records on a Foxglove WebSocket server.
 
@@ -417,10 +443,12 @@ class LiveView:
             self._tracking[d] = self._channel(f"/{d}/{TRACKING_LEAF}", "Tracking")
         services = self._services() if settings.services and on_command is not None else None
         capabilities = [foxglove.Capability.Services] if services else None
+        self._watchers = _Watchers()
+        listener = cast("ServerListener", self._watchers)  # the SDK's protocol, two methods
         try:
             self._server = foxglove.start_server(
                 name=settings.name, host=settings.host, port=settings.port,
-                capabilities=capabilities, services=services,
+                capabilities=capabilities, services=services, server_listener=listener,
                 supported_encodings=["json"] if services else None, context=self._ctx,
                 message_backlog_size=settings.backlog, tls_cert=settings.tls_cert,
                 tls_key=settings.tls_key,
@@ -514,6 +542,8 @@ class LiveView:
         otherwise), the scene's inputs kept unparsed; then a frame (scene, tracking, table)
         at most once per ``SCENE_PERIOD_NS`` of log time, only for what is watched."""
         self.batches += 1
+        if self._watchers.subscriptions == 0:
+            return  # nobody watches anything: the next frame parses the newest records again
         bases, routes, new = self._bases, self._routes, self._fleet.new
         changed = False
         last_ns = 0
@@ -564,6 +594,7 @@ class LiveView:
             return  # nobody watches: nothing parsed, nothing built
         self._last_scene_ns = stamp_ns
         self.refresh(tracking)
+        time.sleep(0)  # a waiting tick gets the GIL between the parts of a frame
         if scene:
             slow = stamp_ns - self._last_slow_ns >= SLOW_PERIOD_NS * 0.9
             if slow:

@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import json
 import math
 import struct
+import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "runtime"))
+from foxglove_client import FoxgloveClient  # noqa: E402  (the protocol client of the tests)
 
 from station.errors import ConfigError
 from station.io import recorder as rec
@@ -120,7 +125,8 @@ def entities(scene: object) -> dict[str, dict[int, list]]:
     sent: SceneUpdate.entities = 2; SceneEntity.id = 3, spheres = 9, lines = 11,
     texts = 13; SpherePrimitive.pose = 1, size = 2, color = 3; Pose.position = 1)."""
     out = {}
-    for raw in pb(scene.encode()).get(2, []):  # type: ignore[attr-defined]
+    data = scene if isinstance(scene, bytes) else scene.encode()  # type: ignore[attr-defined]
+    for raw in pb(data).get(2, []):
         e = pb(raw)
         out[e[3][0].decode()] = e
     return out
@@ -135,39 +141,75 @@ def spheres(entity: dict[int, list]) -> list[tuple[tuple, tuple, tuple]]:
     return out
 
 
+def wait_for(predicate, timeout_s: float = 10.0) -> None:
+    """Poll a condition the server's threads change (the SDK offers no event for it)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+def watch(live: LiveView, topics: set[str]) -> FoxgloveClient:
+    """A viewer over the protocol subscribed to ``topics``, once the server counts them."""
+    before = live._watchers.subscriptions
+    client = FoxgloveClient(live.path, topics=lambda t: t in topics)
+    wait_for(lambda: live._watchers.subscriptions >= before + len(topics))
+    return client
+
+
 def test_the_scene_follows_the_records() -> None:
     spec = SceneSpec((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (0.1, 0.1, 0.2), 14.2, 0.17)
     with LiveView(LiveSettings(port=0), topics_for(["cf1", "cf2"]), scene=spec) as live:
-        for k in range(3):
-            live.write_batch(records(k, 10**9 + k * 10**8))
+        viewer = watch(live, {"/scene"})
+        try:
+            for k in range(3):  # a tick apart: a frame each
+                live.write_batch(records(k, 10**9 + k * 10**8))
+            live.write_batch([("/cf2/mode", rec.mode_record(0, "hold", "stale"), 2 * 10**9,
+                               "Mode", None)])  # fmt: skip
             assert live.wait_idle(5.0)
-            live.refresh()  # what a frame does for a viewer (none is connected here)
-        live.write_batch([("/cf2/mode", rec.mode_record(0, "hold", "stale"), 2 * 10**9, "Mode",
-                           None)])  # fmt: skip
-        assert live.wait_idle(5.0)
-        f = live._fleet
-        assert f.ids == ["cf1", "cf2"] and f.mode == ["waiting", "hold"]
-        assert f.pos[0] == [0.02, 0.0, 1.0] and [len(t) for t in f.trail] == [3, 3]
-        scene = entities(live.scene(2 * 10**9))
-        assert set(scene) == {"drone/cf1", "drone/cf2", "trail/cf1", "trail/cf2", "workspace"}
-        body, ellipsoid, reference = spheres(scene["drone/cf1"])
-        assert body[0] == pytest.approx((0.02, 0.0, 1.0)) and body[2][3] == 1.0
-        assert reference[0] == pytest.approx((0.0, 0.0, 1.0))
-        # only the drones change at the tick rate: trails and the box go at SLOW_PERIOD_NS
-        assert set(entities(live.scene(2 * 10**9, slow=False))) == {"drone/cf1", "drone/cf2"}
-        assert live.problems() == []
+            viewer.wait(lambda: len(viewer.received(["/scene"])) >= 4, 10.0, "4 scenes")
+            f = live._fleet
+            assert f.ids == ["cf1", "cf2"] and f.mode == ["waiting", "hold"]
+            assert f.pos[0] == [0.02, 0.0, 1.0] and [len(t) for t in f.trail] == [3, 3]
+            # scenes at 1.0, 1.1, 1.2 and 2.0 s; trails and the box only at 1.0 and 2.0 s
+            # (SLOW_PERIOD_NS: a viewer keeps an entity until it is replaced), a trail once
+            # it has two points
+            scenes = [entities(p) for *_, p in viewer.received(["/scene"])]
+            drones = {"drone/cf1", "drone/cf2"}
+            assert [set(e) for e in scenes] == [
+                drones | {"workspace"},
+                drones,
+                drones,
+                drones | {"workspace", "trail/cf1", "trail/cf2"},
+            ]
+            last = scenes[-1]
+            body, ellipsoid, reference = spheres(last["drone/cf1"])
+            assert body[0] == pytest.approx((0.02, 0.0, 1.0)) and body[2][3] == 1.0
+            assert reference[0] == pytest.approx((0.0, 0.0, 1.0))
+            assert live.problems() == []
+        finally:
+            viewer.close()
 
 
-def test_nothing_is_parsed_or_built_while_nobody_watches() -> None:
+def test_nothing_is_parsed_or_sent_while_nobody_watches() -> None:
     with LiveView(LiveSettings(port=0), topics_for(["cf1", "cf2"])) as live:
         for k in range(3):
-            live.write_batch(records(k, 10**9 + k * 2 * 10**8))  # a frame's worth apart
+            live.write_batch(records(k, 10**9 + k * 10**8))
         assert live.wait_idle(5.0)
         f = live._fleet
         assert all(math.isnan(c) for c in f.pos[0]) and [len(t) for t in f.trail] == [0, 0]
-        assert f.new["input"][0] is not None  # the newest input, kept as it came
-        live.refresh()
-        assert f.pos[0] == [0.02, 0.0, 1.0] and f.new["input"] == [None, None]
+        assert f.new["input"] == [None, None] and live.batches == 3
+        viewer = watch(live, {"/cf1/tracking"})  # one drone's plot: only its tracking is sent
+        try:
+            live.write_batch(records(3, 10**9 + 3 * 10**8))
+            assert live.wait_idle(5.0)
+            viewer.wait(lambda: bool(viewer.received()), 10.0, "tracking")
+            assert f.pos[0] == [0.03, 0.0, 1.0]
+            got = viewer.received()
+            assert [m[1] for m in got] == ["/cf1/tracking"]
+            assert json.loads(got[0][3])["err_x_m"] == pytest.approx(0.03)
+        finally:
+            viewer.close()
 
 
 def test_the_scene_carries_each_drones_separation_ellipsoid_red_in_a_conflict(
@@ -187,15 +229,18 @@ def test_the_scene_carries_each_drones_separation_ellipsoid_red_in_a_conflict(
     spec = scene_spec(fleet)
     assert spec.radii_of(a) == (0.15, 0.15, 0.35) and spec.radii_of(b) == (0.2, 0.2, 0.4)
     with LiveView(LiveSettings(port=0), topics_for(fleet.drone_ids), scene=spec) as live:
-        now = 10**9
-        batch = [(f"/{d}/input", rec.input_record(now, [0.1 * k, 0, 1], [0] * 3, 0.0, False),
-                  now, "Input", None) for k, d in enumerate(fleet.drone_ids)]  # fmt: skip
-        batch.append((rec.SEPARATION_TOPIC, rec.separation_record(now, 0.8, [a, c],
-                      [(a, c, 1.2, 0.8, 0.5)]), now, "Separation", None))  # fmt: skip
-        live.write_batch(batch)
-        assert live.wait_idle(5.0)
-        live.refresh()
-        scene = entities(live.scene(now))
+        viewer = watch(live, {"/scene"})
+        try:
+            now = 10**9
+            batch = [(f"/{d}/input", rec.input_record(now, [0.1 * k, 0, 1], [0] * 3, 0.0, False),
+                      now, "Input", None) for k, d in enumerate(fleet.drone_ids)]  # fmt: skip
+            batch.append((rec.SEPARATION_TOPIC, rec.separation_record(now, 0.8, [a, c],
+                          [(a, c, 1.2, 0.8, 0.5)]), now, "Separation", None))  # fmt: skip
+            live.write_batch(batch)
+            viewer.wait(lambda: bool(viewer.received(["/scene"])), 10.0, "a scene")
+            scene = entities(viewer.received(["/scene"])[-1][3])  # as the viewer got it
+        finally:
+            viewer.close()
     for k, d in enumerate(fleet.drone_ids):
         body, ellipsoid = spheres(scene[f"drone/{d}"])  # no reference yet: no third sphere
         radii = spec.radii_of(d)

@@ -542,9 +542,15 @@ class LiveView:
         otherwise), the scene's inputs kept unparsed; then a frame (scene, tracking, table)
         at most once per ``SCENE_PERIOD_NS`` of log time, only for what is watched."""
         self.batches += 1
-        if self._watchers.subscriptions == 0:
-            return  # nobody watches anything: the next frame parses the newest records again
         bases, routes, new = self._bases, self._routes, self._fleet.new
+        if self._watchers.subscriptions == 0:
+            # nobody watches anything: only a new topic is advertised (a viewer must see it to
+            # subscribe); the first frame for a viewer parses the newest records again
+            for topic, _payload, _log_ns, schema, _pub in batch:
+                if topic not in bases:
+                    bases[topic] = self._channel(topic, schema).base
+                    routes[topic] = self._route(topic, schema)
+            return
         changed = False
         last_ns = 0
         for k, (topic, payload, log_ns, schema, _pub) in enumerate(batch):

@@ -199,8 +199,14 @@ def test_nothing_is_parsed_or_sent_while_nobody_watches() -> None:
         f = live._fleet
         assert all(math.isnan(c) for c in f.pos[0]) and [len(t) for t in f.trail] == [0, 0]
         assert f.new["input"] == [None, None] and live.batches == 3
+        # a drone first seen while nobody watches is still advertised (to be subscribed to)
+        live.write_batch([("/cf3/input", rec.input_record(1, [0, 0, 1], [0] * 3, 0.0, False),
+                           10**9, "Input", None)])  # fmt: skip
+        assert live.wait_idle(5.0)
         viewer = watch(live, {"/cf1/tracking"})  # one drone's plot: only its tracking is sent
         try:
+            viewer.wait(lambda: {"/cf3/input", "/cf3/tracking"} <= set(viewer.topics()), 10.0,
+                        "the new drone's channels")  # fmt: skip
             live.write_batch(records(3, 10**9 + 3 * 10**8))
             assert live.wait_idle(5.0)
             viewer.wait(lambda: bool(viewer.received()), 10.0, "tracking")

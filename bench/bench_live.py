@@ -16,9 +16,10 @@ Per run: the tick thread's CPU per tick (``time.thread_time`` between the runner
 its work, not its sleep nor its waits for the GIL), the process CPU per tick
 (``time.process_time``: every thread, with the live sender and the SDK's), the sender
 thread's CPU per tick, the tick thread's CPU inside the live view's ``write_batch`` (all the
-live view itself asks of the tick), the tick's wall-clock work, what the viewer received. ``overhead``: per
-condition the median and min/max over the repetitions, and against ``off`` of the same
-repetition the tick-CPU ratio, the tick-work (wall) ratio and the process CPU added per tick.
+live view itself asks of the tick), the tick's wall-clock work, what the viewer received.
+``overhead``: per condition the median and min/max over the repetitions, and against ``off``
+of the same repetition the tick-CPU ratio, the tick-work (wall) ratio and the process CPU
+added per tick.
 The viewer's own CPU is not counted (it runs where the user watches).
 
 ``--e2e``: ``run_station`` over a Zenoh router on 127.0.0.1 with the MCAP recording and the

@@ -18,6 +18,11 @@ import pytest
 from foxglove_client import FoxgloveClient
 from test_integration import DRONES, Proc, Run, free_port
 
+from station.config import SEPARATION_RADII_M
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "io"))
+from test_live_sink import entities, spheres  # noqa: E402  (a SceneUpdate as the viewer got it)
+
 pytestmark = pytest.mark.integration
 
 LOG_TOPICS = {
@@ -89,6 +94,13 @@ def test_station_up_live_and_replay_live_serve_the_same_channels(run, tmp_path):
         assert 8.0 <= rate_hz(scenes) <= 12.0
         tracking = json.loads(viewer.received(["/cf1/tracking"])[-1][3])
         assert tracking["err_m"] < 0.2 and 0.0 < tracking["thrust_use"] < 1.0
+        # each drone inside its separation ellipsoid (the fleet's default radii), translucent
+        scene = entities(viewer.received(["/scene"])[-1][3])
+        for d in DRONES:
+            body, ellipsoid, _reference = spheres(scene[f"drone/{d}"])
+            assert ellipsoid[0] == pytest.approx(body[0])
+            assert ellipsoid[1] == pytest.approx(tuple(2 * r for r in SEPARATION_RADII_M))
+            assert 0.0 < ellipsoid[2][3] < 1.0
 
         # the stuck viewer changes nothing in the station's tick timing
         before, after = ticks(viewer, t_a, t_b), ticks(viewer, t_b, t_c)

@@ -599,7 +599,7 @@ class LiveView:
         if not (scene or table or any(tracking)):
             return  # nobody watches: nothing parsed, nothing built
         self._last_scene_ns = stamp_ns
-        self.refresh(tracking)
+        self._refresh(tracking)
         time.sleep(0)  # a waiting tick gets the GIL between the parts of a frame
         if scene:
             slow = stamp_ns - self._last_slow_ns >= SLOW_PERIOD_NS * 0.9
@@ -629,7 +629,7 @@ class LiveView:
             self._tracking[drone] = self._channel(f"/{drone}/{TRACKING_LEAF}", "Tracking")
         return leaf, self._fleet.index[drone]
 
-    def refresh(self, tracking: Sequence[bool] | None = None) -> None:
+    def _refresh(self, tracking: Sequence[bool] | None = None) -> None:
         """Parse each drone's newest records into the scene state (a trail point per drone
         that moved); log ``Tracking`` for the drones whose ``tracking[i]`` is true."""
         from foxglove.messages import Point3
@@ -711,7 +711,7 @@ class LiveView:
 
     def scene(self, stamp_ns: int, *, slow: bool = True) -> Any:
         """The ``foxglove.SceneUpdate`` of the fleet now (frame "world"), from the state the
-        last ``refresh`` parsed.
+        last frame parsed.
 
         Every frame: per drone the entity ``drone/<id>``: its body coloured by mode, its label,
         its reference point and its separation ellipsoid (translucent, red while the drone is

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -71,6 +72,9 @@ class CrazyflieConnection:
         self._vel: tuple[float, float, float] | None = None
         self._estimate_seq = 0
         self._estimate_taken = 0
+        self.last_rx_ns: int | None = None
+        """Monotonic time of the last packet from the drone (cflib's latency pings echo at
+        10 Hz): when cflib reports a loss, the link was last known to work then."""
 
     def open(self, timeout_s: float) -> None:
         """Connect and start logging; raises LinkError after ``timeout_s`` without success.
@@ -78,6 +82,13 @@ class CrazyflieConnection:
         cflib's ``open_link`` has no timeout and can block forever against a silent link, so
         the link is opened from a helper thread and abandoned (closed) on timeout.
         """
+        with self._lock:
+            old, self.cf = self.cf, None
+        if old is not None:  # a reconnect: the lost link's Crazyflie is closed first
+            try:
+                old.close_link()
+            except Exception:
+                logger.debug("close_link of the lost link raised", exc_info=True)
         if self._factory is None:
             init_drivers_once()
             from cflib.crazyflie import Crazyflie
@@ -105,6 +116,10 @@ class CrazyflieConnection:
                 self.link = "lost"
                 self.detail = f"link lost: {msg}"
 
+        def received(pk: Any) -> None:
+            self.last_rx_ns = time.monotonic_ns()
+
+        cf.packet_received.add_callback(received)
         cf.connected.add_callback(connected)
         cf.connection_failed.add_callback(failed)
         cf.connection_lost.add_callback(lost)

@@ -211,6 +211,12 @@ class SilencePolicy:
             total = open_loop_descent_s(self._land_z0_m) + OPEN_LOOP_MARGIN_S
             self._land_end_ns = now_ns + int(total * 1e9)
 
+    def grounded(self) -> None:
+        """The drone is down with its motors off whatever the phase (the firmware cut them, e.g.
+        after a radio link loss): motors off, and airborne station setpoints ignored until
+        the station sends a motors-off one, as after a worker landing."""
+        self._touchdown()
+
     @staticmethod
     def high_level_duration_s(z0_m: float) -> float:
         """Duration of the high-level land from z0_m at the nominal speed (>= 1 s)."""

@@ -175,6 +175,8 @@ def compensate_battery(i_thrust: npt.ArrayLike, supply_v: float) -> Array:
 # --- packet ---------------------------------------------------------------------------------
 
 CRTP_PORT_SETPOINT = 3
+CRTP_PORT_SUPERVISOR = 9
+SUPERVISOR_CH_COMMAND, CMD_ARM_SYSTEM = 1, 0x01  # crtp_supervisor.c (cflib supervisor.py)
 
 
 class _CaptureLink:
@@ -780,6 +782,24 @@ class FirmwareFleet:
         ob.commander = ob.decoder.decode(payload, self.tick)
         self.last_payload[i] = payload
         self.packets += 1
+
+    def deliver_crtp(self, i: int, port: int, channel: int, data: bytes) -> bool:
+        """One CRTP packet as cflib sent it, arriving at drone i now: an RPYT setpoint
+        (port 3, channel 0) or an arming request (supervisor port 9, channel 1,
+        ``CMD_ARM_SYSTEM``, cflib ``supervisor.send_arming_request``). Returns False for a
+        packet this model does not handle (it is ignored, as a firmware without that
+        subsystem would)."""
+        if port == CRTP_PORT_SETPOINT and channel == 0:
+            self.deliver_packet(i, data)
+            return True
+        if (
+            port == CRTP_PORT_SUPERVISOR
+            and channel == SUPERVISOR_CH_COMMAND
+            and data[:1] == bytes([CMD_ARM_SYSTEM])
+        ):
+            self.request_arming(i, bool(data[1]) if len(data) > 1 else False)
+            return True
+        return False
 
     def deliver(self, c: Commands) -> None:
         """SI setpoints (SimFleet's Commands) arriving now, sent as the radio worker would.

@@ -103,6 +103,13 @@ logger = logging.getLogger(__name__)
 
 KEEPALIVE_S = 0.1
 STATION_TIMEOUT_S = RIDE_THROUGH_S
+FIRMWARE_CUT_S = 2.0
+"""The firmware's watchdog cuts a flying drone's motors (and locks it) after this silence."""
+ARM_RESEND_S = 1.0
+"""While a drone that needs arming flies, its arming request is repeated this often (a lost
+request would leave it unable to spin; one that arrives twice is harmless)."""
+POSE_FRESH_S = 0.2
+"""A motion-capture state older than this is not forwarded nor used to land the drone."""
 
 
 # --- conversion -------------------------------------------------------------------------------
@@ -193,6 +200,25 @@ class DroneLink:
     high_level : land with the firmware's high-level commander (``cf.high_level_commander``;
         needs an on-board position estimate, ``pose_source: onboard``); else an open-loop
         descent (or closed loop on an altitude passed to :meth:`tick`).
+    requires_arming : the platform needs an arming request (2.1 Brushless, Bolt): the link
+        sends ``cf.supervisor.send_arming_request(True)`` with the first airborne setpoint
+        after motors off (and again every ``ARM_RESEND_S`` while airborne), and ``False`` with
+        the first motors-off one after that (station landed/stopped, the worker's touchdown,
+        shutdown).
+
+    Link loss (:meth:`link_lost`, :meth:`reconnected`): while the link is down nothing is
+    sent and the silence policy is frozen (station setpoints still update it). On reconnect,
+    by what the firmware did meanwhile (its watchdog: the last setpoint for 0.5 s, levelled up
+    to 2 s, then motors cut and Locked):
+
+    * motors off when the link went (on the ground): the thrust unlock, then as before;
+    * airborne, down for at most ``station_timeout_s``: as before (the station, or the
+      silence policy if the station is silent too, flies it);
+    * airborne, down for longer but under ``FIRMWARE_CUT_S``: the worker lands it at once
+      (its silence-policy landing) and ignores the station until it says motors off;
+    * airborne, down for ``FIRMWARE_CUT_S`` or more: the firmware has cut the motors and
+      Locked the drone: thrust-0 keep-alives only, station setpoints ignored until motors
+      off; ``locked`` is set (it flies again only after a reboot).
     """
 
     def __init__(
@@ -204,6 +230,7 @@ class DroneLink:
         keepalive_s: float = KEEPALIVE_S,
         station_timeout_s: float = STATION_TIMEOUT_S,
         high_level: bool = False,
+        requires_arming: bool = False,
     ) -> None:
         if not 0.0 < keepalive_s < 0.5:
             raise ValueError(f"keepalive_s must be in (0, 0.5) s, got {keepalive_s}")
@@ -225,7 +252,16 @@ class DroneLink:
         self.resent = 0  # of which keep-alive resends
         self.dropped = 0  # payloads rejected: malformed, other drone, stale
         self.ignored = 0  # station setpoints ignored while the link lands the drone
-        self.stops = 0  # landings after station silence
+        self.stops = 0  # landings after station silence (or after a link loss)
+        self.requires_arming = requires_arming
+        self.armed = False  # an arming request was sent (and no disarm since)
+        self._armed_ns = 0
+        self.link_up = True
+        self._lost_ns: int | None = None
+        self.losses = 0
+        self.locked = False  # a link loss long enough for the firmware to lock the drone
+        self.reconnect_rule = ""
+        self.poses = 0  # external poses forwarded
 
     @property
     def phase(self) -> str:
@@ -263,11 +299,69 @@ class DroneLink:
         self._send(c, now_ns)
         return True
 
+    def link_lost(self, now_ns: int) -> None:
+        """cflib reported the link lost: send nothing until :meth:`reconnected`."""
+        if self.link_up:
+            self.link_up = False
+            self._lost_ns = now_ns
+            self.losses += 1
+            logger.warning("%s: link lost (phase %s)", self.drone, self.phase)
+
+    def reconnected(
+        self, cf: CrazyflieLike, now_ns: int, z_m: float | None = None,
+        vz_mps: float | None = None,
+    ) -> str:  # fmt: skip
+        """The link is up again on ``cf`` (see the class docstring); returns the rule applied."""
+        self.cf = cf
+        down_s = 0.0 if self._lost_ns is None else (now_ns - self._lost_ns) / 1e9
+        self.link_up, self._lost_ns = True, None
+        self.armed = False  # the request may have been lost with the link: asked again
+        airborne = self.last.thrust_pwm > 0
+        if not airborne:
+            rule = "on the ground: unlock and resume"
+            self.unlock(now_ns)
+        elif down_s <= self.policy.ride_through_ns / 1e9:
+            rule = f"down {down_s:.2f} s in flight: resume"
+            self._send(self.last, now_ns)
+        elif down_s < FIRMWARE_CUT_S:
+            rule = f"down {down_s:.2f} s in flight (levelled by the firmware): the worker lands it"
+            # as if the station had been silent for the whole ride-through: the policy lands
+            self.policy.last_rx_ns = now_ns - self.policy.ride_through_ns - 1
+            self.tick(now_ns, z_m, vz_mps)
+        else:
+            rule = (
+                f"down {down_s:.2f} s in flight: the firmware has cut the motors and locked "
+                "the drone (reboot it)"
+            )
+            self.locked = True
+            self.policy.grounded()
+            self._send(UNLOCK, now_ns)
+        self.reconnect_rule = rule
+        logger.warning("%s: link up again: %s", self.drone, rule)
+        return rule
+
+    def send_pose(self, pos_m: Sequence[float], quat_xyzw: Sequence[float] | None = None) -> None:
+        """Forward a motion-capture pose to the on-board estimator: ``cf.extpos.send_extpose``
+        with a full attitude quaternion (x, y, z, w), else ``send_extpos`` (position only)."""
+        if not self.link_up:
+            return
+        x, y, z = (float(v) for v in pos_m)
+        ext: Any = self.cf.extpos  # type: ignore[attr-defined]
+        if quat_xyzw is None:
+            ext.send_extpos(x, y, z)
+        else:
+            qx, qy, qz, qw = (float(v) for v in quat_xyzw)
+            ext.send_extpose(x, y, z, qx, qy, qz, qw)
+        self.poses += 1
+
     def tick(self, now_ns: int, z_m: float | None = None, vz_mps: float | None = None) -> None:
         """Call often (>= 20 Hz): the silence policy, and a resend when a send is due.
 
         ``z_m``, ``vz_mps``: the drone's altitude and vertical speed if known and fresh.
+        Nothing happens while the link is down.
         """
+        if not self.link_up:
+            return
         was_landing = self.policy.in_control
         send = self.policy.tick(now_ns, z_m, vz_mps)
         if send.kind == "hl_land":
@@ -299,11 +393,33 @@ class DroneLink:
 
     def shutdown(self) -> None:
         """Motors off before the link closes (the firmware watchdog would cut them later)."""
+        if not self.link_up:
+            return
         self.cf.commander.send_stop_setpoint()
         self.last = UNLOCK
+        self._arm(False, 0)
+
+    def _arm(self, do_arm: bool, now_ns: int) -> None:
+        if not self.requires_arming:
+            return
+        if do_arm and (not self.armed or now_ns - self._armed_ns >= ARM_RESEND_S * 1e9):
+            self.cf.supervisor.send_arming_request(True)  # type: ignore[attr-defined]
+            if not self.armed:
+                logger.info("%s: arming", self.drone)
+            self.armed, self._armed_ns = True, now_ns
+        elif not do_arm and self.armed:
+            self.cf.supervisor.send_arming_request(False)  # type: ignore[attr-defined]
+            self.armed = False
+            logger.info("%s: disarmed", self.drone)
 
     def _send(self, c: CflibSetpoint, now_ns: int) -> None:
+        if not self.link_up:
+            return  # ``last`` stays what the drone last received: the reconnect rule needs it
+        if c.thrust_pwm > 0:
+            self._arm(True, now_ns)  # before the setpoint: the supervisor must be armed
         self.cf.commander.send_setpoint(c.roll_deg, c.pitch_deg, c.yawrate_deg_s, c.thrust_pwm)
+        if c.thrust_pwm == 0:
+            self._arm(False, now_ns)
         self.last = c
         self._last_send_ns = now_ns
         self.sent += 1
@@ -327,6 +443,8 @@ class RadioDrone:
     mass_kg: float
     hover_pwm: float
     pose_source: str = "mocap"
+    requires_arming: bool = False
+    mocap_bridge: bool = False  # its States come from drones.mocap: forward them as extpos
 
 
 class RadioWorker:
@@ -373,6 +491,7 @@ class RadioWorker:
         )
         self.connections = {d.id: factory(d) for d in self.drones}
         self.links: dict[str, DroneLink] = {}
+        self.poses: dict[str, tuple[State, int]] = {}  # the bridge's newest State, rx time
         self._pending_unlock: set[str] = set()
         self._lock = threading.Lock()
         self._seq = 0
@@ -403,6 +522,11 @@ class RadioWorker:
         subs = {
             d.id: self.bus.subscribe_latest(setpoint_key(self.fleet, d.id)) for d in self.drones
         }
+        pose_subs = {
+            d.id: self.bus.subscribe_latest(state_key(self.fleet, d.id))
+            for d in self.drones
+            if d.mocap_bridge
+        }
         connectors = [
             threading.Thread(
                 target=self._connect_loop, args=(d, stop), name=f"connect {d.id}", daemon=True
@@ -416,6 +540,7 @@ class RadioWorker:
         try:
             while not stop.is_set():
                 now = time.monotonic_ns()
+                self._take_poses(pose_subs, now)
                 self._serve(subs, now)
                 if now >= next_status_ns:
                     self._publish_status()
@@ -426,7 +551,7 @@ class RadioWorker:
         finally:
             for link in self.links.values():
                 link.shutdown()
-            for sub in subs.values():
+            for sub in [*subs.values(), *pose_subs.values()]:
                 sub.undeclare()
             for conn in self.connections.values():
                 conn.close()
@@ -434,24 +559,52 @@ class RadioWorker:
             stations.undeclare()
             token.undeclare()
 
+    def _take_poses(self, pose_subs: dict[str, Any], now: int) -> None:
+        """The bridge's newest States: forwarded at once to each drone's estimator."""
+        for drone_id, sub in pose_subs.items():
+            for key, payload in sub.take().items():
+                try:
+                    st = decode(State, payload)
+                except MessageError:
+                    continue
+                if st.drone != drone_id or drone_of_key(key) != drone_id:
+                    continue
+                self.poses[drone_id] = (st, now)
+                link = self.links.get(drone_id)
+                if link is not None:
+                    link.send_pose(st.pos_m)  # State carries yaw only: position, not extpose
+
+    def _fresh_pose(self, drone_id: str, now: int) -> tuple[float | None, float | None]:
+        """(z, vz) of a bridge State younger than POSE_FRESH_S, else (None, None)."""
+        got = self.poses.get(drone_id)
+        if got is None or now - got[1] > POSE_FRESH_S * 1e9:
+            return None, None
+        return got[0].pos_m[2], got[0].vel_mps[2]
+
     def _serve(self, subs: dict[str, Any], now: int) -> None:
         with self._lock:
             unlock, self._pending_unlock = self._pending_unlock, set()
         for drone in self.drones:
             conn = self.connections[drone.id]
+            link = self.links.get(drone.id)
+            if link is not None and link.link_up and conn.snapshot()[0] != "up":
+                # counted from the last packet heard: cflib reports a loss only after
+                # many lost packets, and the firmware's watchdog counts from the last one
+                last_rx = getattr(conn, "last_rx_ns", None)
+                link.link_lost(min(now, last_rx) if last_rx is not None else now)
             if drone.id in unlock:
-                link = self.links.get(drone.id)
                 if link is None:
                     link = DroneLink(
                         drone.id,
                         conn.cf,
                         ThrustModel(drone.mass_kg, drone.hover_pwm),
                         high_level=drone.pose_source == "onboard",
+                        requires_arming=drone.requires_arming,
                     )
                     self.links[drone.id] = link
-                link.cf = conn.cf
-                link.unlock(now)
-            link = self.links.get(drone.id)
+                    link.unlock(now)
+                else:
+                    link.reconnected(conn.cf, now, *self._fresh_pose(drone.id, now))
             payloads = subs[drone.id].take()
             if link is None:
                 continue  # not connected yet: the setpoints would have nowhere to go
@@ -475,7 +628,7 @@ class RadioWorker:
                 link.on_setpoint(sp, now)
             estimate = conn.take_estimate() if drone.pose_source == "onboard" else None
             if estimate is None:
-                link.tick(now)
+                link.tick(now, *self._fresh_pose(drone.id, now))  # mocap altitude, if any
             else:
                 pos, vel, yaw = estimate
                 link.tick(now, pos[2], vel[2])  # the altitude sizes a worker landing
@@ -500,6 +653,13 @@ class RadioWorker:
                     f"phase={link.phase} dropped={link.dropped} ignored={link.ignored} "
                     f"landings={link.stops}"
                 )
+                if drone.requires_arming:
+                    counters += f" armed={int(link.armed)}"
+                if drone.mocap_bridge:
+                    fresh = self._fresh_pose(drone.id, time.monotonic_ns())[0] is not None
+                    counters += f" mocap={'ok' if fresh else 'none'} poses={link.poses}"
+                if link.losses:
+                    counters += f" losses={link.losses}; {link.reconnect_rule}"
                 detail = f"{detail}; {counters}" if detail else counters
             if battery is not None and not np.isfinite(battery):
                 battery = None
@@ -527,6 +687,7 @@ def load_radio_drones(path: str, wanted: Sequence[str] | None) -> tuple[str, Any
     from station.config import CrazyflieDrone, load_fleet
 
     fleet = load_fleet(path)
+    bridged = {d.id for d in fleet.mocap_drones}
     drones = []
     for d in fleet.drones:
         if not isinstance(d, CrazyflieDrone):
@@ -539,6 +700,8 @@ def load_radio_drones(path: str, wanted: Sequence[str] | None) -> tuple[str, Any
                     mass_kg=d.mass_kg,
                     hover_pwm=d.hover_pwm,
                     pose_source=d.pose_source,
+                    requires_arming=d.requires_arming,
+                    mocap_bridge=d.id in bridged,
                 )
             )
     missing = sorted(set(wanted or ()) - {d.id for d in drones})

@@ -15,6 +15,7 @@ Structure (see ``configs/fleet.yaml`` for a commented example)::
     mission     take-off height, a trajectory (circle | square | setpoint | waypoints), land
     separation  the separation ellipsoid between drones and the margin kept for tracking errors
     sim         settings of the simulator process (only used by sim drones)
+    mocap       optional: the motion-capture bridge (system, host, rate; see ``MocapSettings``)
     security    optional: credentials file, TLS, remote access (see ``SecuritySettings``)
     drones      list of sim or crazyflie drones, discriminated by ``kind``
 
@@ -337,10 +338,33 @@ class SimDrone(_DroneBase):
 
 
 class CrazyflieDrone(_DroneBase):
-    """A real Crazyflie reached through a Crazyradio."""
+    """A real Crazyflie reached through a Crazyradio.
+
+    ``requires_arming``: the platform is built with ``CONFIG_MOTORS_REQUIRE_ARMING``
+    (Crazyflie 2.1 Brushless, Bolt): the radio worker arms it before take-off and disarms it
+    once its motors are off; a Crazyflie 2.1 (brushed) arms itself (default False).
+    ``mocap_body``: its rigid body's name in the motion-capture system (default: the drone
+    id), used when the fleet has a ``mocap`` section and ``pose_source`` is ``mocap``.
+    """
 
     kind: Literal["crazyflie"]
     radio_uri: str
+    requires_arming: bool = False
+    mocap_body: str | None = Field(default=None, min_length=1, max_length=64)
+
+    @field_validator("mocap_body")
+    @classmethod
+    def _body(cls, body: str | None) -> str | None:
+        if body is not None and re.fullmatch(MOCAP_BODY_PATTERN, body) is None:
+            raise ValueError(
+                f"{body!r}: a rigid body name is letters, digits, '_', '-' and '.' only"
+            )
+        return body
+
+    @property
+    def body_name(self) -> str:
+        """The rigid body the motion-capture bridge reads for this drone."""
+        return self.mocap_body or self.id
 
     @field_validator("radio_uri")
     @classmethod
@@ -357,6 +381,55 @@ class CrazyflieDrone(_DroneBase):
 
 
 Drone = Annotated[SimDrone | CrazyflieDrone, Field(discriminator="kind")]
+
+
+MOCAP_BODY_PATTERN = r"^[A-Za-z0-9_.-]+$"
+
+
+class MocapSettings(_Strict):
+    """The motion-capture bridge (``python -m drones.mocap``, started by ``station up``).
+
+    It reads the rigid bodies of the Crazyflies whose ``pose_source`` is ``mocap`` (body name
+    ``drones[k].mocap_body``, default the drone id) at the system's frame rate, publishes each
+    drone's State (velocity from a low-pass filtered difference, yaw from the quaternion) and
+    reports bodies lost for over ``lost_after_s``; the radio workers forward each pose to its
+    Crazyflie as an external position (cflib ``extpos``) so the on-board estimate follows it.
+    ``system`` is a libmotioncapture type; ``mock`` needs no hardware: it serves each drone's
+    body at its ``initial_pos_m``, level, every frame (for tests and a dry run).
+    """
+
+    system: Literal[
+        "vicon", "optitrack", "optitrack_closed_source", "qualisys", "vrpn", "nokov",
+        "motionanalysis", "fzmotion", "mock",
+    ]  # fmt: skip
+    host: str = Field(
+        default="localhost", min_length=1, max_length=253, pattern=r"^[A-Za-z0-9_.:-]+$",
+        description="the motion-capture server (libmotioncapture's hostname)",
+    )  # fmt: skip
+    rate_hz: int = Field(
+        default=100, ge=1, le=1000, description="the system's frame rate (the mock's frequency)"
+    )
+    lost_after_s: float = Field(
+        default=0.1, gt=0.0, le=1.0, description="a body unseen for longer is reported lost"
+    )
+    velocity_tau_s: float = Field(
+        default=0.02, ge=0.0, le=1.0, description="low-pass time constant of the velocity"
+    )
+    options: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")],
+                  Annotated[str, Field(max_length=253)]] = Field(
+        default_factory=dict,
+        description="further libmotioncapture settings (strings), e.g. port, interface_ip",
+    )  # fmt: skip
+
+    @model_validator(mode="after")
+    def _no_reserved_options(self) -> Self:
+        for key in ("hostname", "frequency", "rigid_bodies"):
+            if key in self.options:
+                raise ValueError(
+                    f"options.{key}: set by the bridge itself (host, rate_hz, the drones' "
+                    "bodies); remove it"
+                )
+        return self
 
 
 class SimSettings(_Strict):
@@ -380,6 +453,7 @@ class Fleet(_Strict):
     mission: Mission
     sim: SimSettings = Field(default_factory=lambda: SimSettings())
     security: SecuritySettings | None = None
+    mocap: MocapSettings | None = None
     separation: SeparationSettings = Field(default_factory=lambda: SeparationSettings())
     drones: list[Drone] = Field(min_length=1, max_length=MAX_DRONES)
 
@@ -406,6 +480,15 @@ class Fleet(_Strict):
         own = self.separation.radii_m
         return [d.separation_radii_m or own for d in self.drones]
 
+    @property
+    def mocap_drones(self) -> list[CrazyflieDrone]:
+        """The Crazyflies the motion-capture bridge serves (none without a ``mocap`` section)."""
+        if self.mocap is None:
+            return []
+        return [
+            d for d in self.drones if isinstance(d, CrazyflieDrone) and d.pose_source == "mocap"
+        ]
+
     def drone(self, drone_id: str) -> SimDrone | CrazyflieDrone:
         for d in self.drones:
             if d.id == drone_id:
@@ -416,8 +499,32 @@ class Fleet(_Strict):
     def _fleet_rules(self) -> Self:
         self._check_network()
         self._check_drones()
+        self._check_mocap()
         self._check_mission()
         return self
+
+    def _check_mocap(self) -> None:
+        bodies: dict[str, int] = {}
+        for i, d in enumerate(self.drones):
+            if not isinstance(d, CrazyflieDrone):
+                continue
+            if d.mocap_body is not None and d.pose_source != "mocap":
+                raise ValueError(
+                    f"drones[{i}].mocap_body: drone {d.id!r} has pose_source {d.pose_source}; "
+                    "a rigid body is read only for pose_source mocap"
+                )
+            if d.pose_source == "mocap":
+                if d.body_name in bodies:
+                    raise ValueError(
+                        f"drones[{i}].mocap_body: rigid body {d.body_name!r} is also the body "
+                        f"of drones[{bodies[d.body_name]}]"
+                    )
+                bodies[d.body_name] = i
+        if self.mocap is not None and not self.mocap_drones:
+            raise ValueError(
+                "mocap: no crazyflie drone has pose_source mocap: the bridge would serve none "
+                "(remove the section, or set pose_source: mocap)"
+            )
 
     def _check_network(self) -> None:
         check_exposure(self.zenoh, self.security)

@@ -6,6 +6,9 @@ The station expects a worker's liveliness token under its name, and a worker sta
     sim              one simulator process serving every sim drone of the fleet
     sim-<first id>   one of several simulator processes (contiguous groups of drones)
     radio<k>         the cflib worker of Crazyradio ``k`` (``radio`` for non-radio URIs)
+    mocap            the motion-capture bridge (``drones.mocap``), when the fleet has a
+                     ``mocap`` section: it publishes the states of its Crazyflies, whose radio
+                     worker still sends their setpoints
 """
 
 from __future__ import annotations
@@ -14,6 +17,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 from station.config import CrazyflieDrone, Fleet, SimDrone
+
+MOCAP_WORKER = "mocap"
+"""The motion-capture bridge's name (liveliness token and user)."""
 
 MAX_SIM_PROCS = 4
 """Default number of simulator processes for a fleet of many sim drones."""
@@ -34,7 +40,7 @@ class WorkerSpec:
     """One worker process: its liveliness name, kind and the drones it serves."""
 
     name: str
-    kind: Literal["sim", "radio"]
+    kind: Literal["sim", "radio", "mocap"]
     drone_ids: tuple[str, ...]
 
 
@@ -60,10 +66,15 @@ def plan_workers(fleet: Fleet, sim_procs: int | None = None) -> list[WorkerSpec]
     """The worker processes of a fleet.
 
     Sim drones are split into ``sim_procs`` contiguous groups (default: one per drone up to
-    ``MAX_SIM_PROCS``, else that many); Crazyflies get one worker per Crazyradio.
+    ``MAX_SIM_PROCS``, else that many); Crazyflies get one worker per Crazyradio; a fleet with
+    a ``mocap`` section gets the bridge, listed *first*: its drones also have a radio worker,
+    and whoever maps a drone to one worker kind (``{d: w.kind ...}``) must end on the radio.
     """
     sims = [d.id for d in fleet.drones if isinstance(d, SimDrone)]
     specs: list[WorkerSpec] = []
+    bridged = tuple(d.id for d in fleet.mocap_drones)
+    if bridged:
+        specs.append(WorkerSpec(MOCAP_WORKER, "mocap", bridged))
     if sims:
         k = (
             min(len(sims), MAX_SIM_PROCS)

@@ -16,8 +16,11 @@ Mechanisms (all Zenoh's own, measured with eclipse-zenoh 1.10):
 Roles (user names; see ``station.config.SecuritySettings``)::
 
     station      the station; when its session is the router, rules do not apply to it
-    <worker>     puts swarm/<f>/<its drone>/state|status, receives only its drones' setpoints,
+    <worker>     puts swarm/<f>/<its drone>/state|status, receives only its drones' setpoints
+                 and states (a radio worker forwards the bridge's states to its Crazyflies),
                  liveliness token swarm/<f>/@alive/<worker>, watches swarm/<f>/@alive/station/*
+    mocap        the motion-capture bridge: puts swarm/<f>/<its drone>/state only (no status,
+                 no setpoint), liveliness token swarm/<f>/@alive/mocap
     operator(s)  puts swarm/<f>/@command; reads everything
     monitor(s)   reads everything (states, setpoints, status, commands, liveliness); puts nothing
 
@@ -53,6 +56,7 @@ from station.config import (
 from station.errors import ConfigError
 from station.messages import MAX_PAYLOAD_BYTES, check_name, fleet_prefix
 from station.textfiles import read_credentials_file
+from station.topology import MOCAP_WORKER
 
 __all__ = [
     "STATION_USER",
@@ -95,6 +99,7 @@ def acl_rules(
     operators: Sequence[str] = ("operator",),
     monitors: Sequence[str] = ("monitor",),
     station: str = STATION_USER,
+    bridges: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, Any]:
     """Zenoh's ``access_control`` block for a fleet: deny by default, allow per role.
 
@@ -104,6 +109,9 @@ def acl_rules(
     workers : worker name -> the ids of the drones it serves (``plan_workers``); every drone
         belongs to at most one worker.
     operators, monitors : user names of those roles.
+    bridges : motion-capture bridge name -> the drones whose states it publishes (their
+        radio worker in ``workers`` still serves them: a drone has one worker and at most one
+        bridge).
     station : the station's user name. Its rules only matter when the station's session is
         not the router itself (the router's own session is not checked).
 
@@ -143,6 +151,14 @@ def acl_rules(
             if d in owner:
                 raise ValueError(f"drone {d!r} is served by both {owner[d]!r} and {worker!r}")
             owner[d] = worker
+    bridged: dict[str, str] = {}
+    for bridge, drones in (bridges or {}).items():
+        claim(bridge, "bridge")
+        for d in drones:
+            check_name(d, "drone id")
+            if d in bridged:
+                raise ValueError(f"drone {d!r} is in both bridges {bridged[d]!r} and {bridge!r}")
+            bridged[d] = bridge
     for user in operators:
         claim(user, "operator")
     for user in monitors:
@@ -216,7 +232,18 @@ def acl_rules(
                     "ingress",
                     [f"{p}/{d}/setpoint" for d in own] + [f"{p}/*/setpoint"],
                 ),
-                allow(f"{sid}-receive", ["put"], "egress", [f"{p}/{d}/setpoint" for d in own]),
+                allow(
+                    f"{sid}-states",
+                    ["declare_subscriber"],
+                    "ingress",
+                    [f"{p}/{d}/state" for d in own],
+                ),
+                allow(
+                    f"{sid}-receive",
+                    ["put"],
+                    "egress",
+                    [f"{p}/{d}/{leaf}" for d in own for leaf in ("setpoint", "state")],
+                ),
             ]
         ids += [
             allow(
@@ -229,6 +256,14 @@ def acl_rules(
             announce,
         ]
         subject(sid, [worker], ids)
+
+    # Each motion-capture bridge: its drones' states out, nothing in.
+    for bridge, drones in (bridges or {}).items():
+        sid = f"bridge-{bridge}"
+        ids = [allow(f"{sid}-token", ["liveliness_token"], "ingress", [f"{p}/@alive/{bridge}"])]
+        if drones:
+            ids.append(allow(f"{sid}-put", ["put"], "ingress", [f"{p}/{d}/state" for d in drones]))
+        subject(sid, [bridge], [*ids, announce])
 
     # Readers: everything in, nothing out; operators may also send commands.
     read = [
@@ -459,8 +494,13 @@ def station_security(
 ) -> SessionSecurity:
     """The station's (router's) session: admits ``creds``' users, enforces ``acl_rules``."""
     operators, monitors = _roles(fleet)
+    # the bridge is planned as a worker (topology.plan_workers) but serves no setpoints
+    bridges = {k: v for k, v in workers.items() if k == MOCAP_WORKER}
+    workers = {k: v for k, v in workers.items() if k != MOCAP_WORKER}
     try:
-        acl = acl_rules(fleet.name, workers, operators=operators, monitors=monitors)
+        acl = acl_rules(
+            fleet.name, workers, operators=operators, monitors=monitors, bridges=bridges
+        )
     except ValueError as exc:
         raise ConfigError(f"{fleet.source_path or fleet.name}: security: {exc}") from None
     return SessionSecurity(

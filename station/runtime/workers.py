@@ -1,8 +1,9 @@
-"""The worker processes the station starts: simulated drones and cflib radio workers.
+"""The worker processes the station starts: simulated drones, cflib radio workers and the
+motion-capture bridge.
 
 Which workers a fleet has, and their names, is ``station.topology``'s rule; here they are
-started as ``python -m drones.simproc`` / ``python -m drones.radio`` child processes, their
-output going to log files beside the recording, and always stopped by PID.
+started as ``python -m drones.simproc`` / ``drones.radio`` / ``drones.mocap`` child processes,
+their output going to log files beside the recording, and always stopped by PID.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ logger = logging.getLogger(__name__)
 STOP_TIMEOUT_S = 3.0
 """How long a worker may take to exit after SIGTERM before it is killed."""
 
-WORKER_MODULES = {"sim": "drones.simproc", "radio": "drones.radio"}
+WORKER_MODULES = {"sim": "drones.simproc", "radio": "drones.radio", "mocap": "drones.mocap"}
 """The module each kind of worker runs (``python -m``)."""
 
 

@@ -1,0 +1,297 @@
+"""The radio worker through cflib's real classes, over a fake CRTP link (tests/drones/fakecf.py).
+
+cflib's ``Crazyflie`` connects (platform version, log TOC, memories, parameter TOC), its
+``Log`` blocks deliver battery and estimate, its ``Commander`` / ``Supervisor`` /
+``Localization`` pack the packets, its link-error path reports a lost link; the packets that
+reach the fake firmware are decoded with the firmware model's RPYT decoder
+(``drones.firmware.RpytDecoder``) to check what would fly.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from drones.cflib_link import CrazyflieConnection
+from drones.firmware import RpytDecoder
+from drones.radio import DroneLink, RadioDrone, RadioWorker
+from drones.thrust import ThrustModel
+from station.control.flat import G_MPS2
+from station.io.bus import MemoryBus
+from station.messages import (
+    Setpoint,
+    State,
+    Status,
+    decode,
+    encode,
+    setpoint_key,
+    state_key,
+    station_alive_key,
+    status_key,
+)
+from tests.drones.fakecf import FakeFirmware, register, unregister
+
+MS = 1_000_000
+MODEL = ThrustModel(mass_kg=0.033, hover_pwm=44200)
+
+
+@pytest.fixture
+def fw(request) -> Iterator[FakeFirmware]:
+    f = register(FakeFirmware(f"fakecf://{request.node.name}"))
+    yield f
+    unregister(f)
+
+
+def sp(seq: int, thrust: float = G_MPS2, mode: str = "tracking", roll: float = 0.0,
+       pitch: float = 0.0, yawrate: float = 0.0, sender: str = "5a") -> Setpoint:  # fmt: skip
+    return Setpoint(seq=seq, stamp_ns=seq, sender=sender, drone="cf1", thrust_mps2=thrust,
+                    roll_rad=roll, pitch_rad=pitch, yawrate_rad_s=yawrate,
+                    v_mps2=(0.0, 0.0, 0.0), mode=mode)  # fmt: skip
+
+
+def wait_for(predicate, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+def decoded(fw: FakeFirmware) -> list:
+    """Every RPYT packet the fake firmware got, through the firmware's decoder in order."""
+    dec = RpytDecoder()
+    return [dec.decode(p, k) for k, (_, p) in enumerate(fw.setpoints())]
+
+
+@pytest.fixture
+def conn(fw: FakeFirmware) -> Iterator[CrazyflieConnection]:
+    c = CrazyflieConnection(fw.uri, log_estimate=True)
+    yield c
+    c.close()
+
+
+def test_cflib_connects_logs_and_sends_what_the_firmware_decodes(fw, conn):
+    fw.values.update({"pm.vbat": 3.85, "stateEstimate.z": 0.42, "stabilizer.yaw": 90.0,
+                      "stateEstimate.vz": -0.1})  # fmt: skip
+    conn.open(5.0)
+    assert conn.snapshot()[0] == "up" and fw.connects == 1
+    assert wait_for(lambda: conn.snapshot()[1] is not None and conn.take_estimate() is not None)
+    assert conn.snapshot()[1] == pytest.approx(3.85, rel=1e-6)  # float32 on the wire
+    fw.values["stateEstimate.z"] = 0.5
+    assert wait_for(lambda: (e := conn.take_estimate()) is not None and e[0][2] > 0.45)
+    pos, vel, yaw = conn.take_estimate() or ((0, 0, 0.5), (0, 0, -0.1), math.pi / 2)
+    assert yaw == pytest.approx(math.pi / 2, rel=1e-6)  # degrees on board, radians here
+    link = DroneLink("cf1", conn.cf, MODEL)
+    link.unlock(0)
+    # forward: +x acceleration (positive pitch), a counter-clockwise yaw rate, 1.1 g
+    link.on_setpoint(sp(1, thrust=1.1 * G_MPS2, pitch=0.1, roll=-0.05, yawrate=0.3), 1 * MS)
+    assert wait_for(lambda: len(fw.setpoints()) >= 2)
+    first, fly = decoded(fw)[:2]
+    assert first.thrust == 0.0  # the unlock
+    assert fly.thrust == MODEL.pwm_from_thrust(1.1 * G_MPS2)  # unlocked: the PWM flies
+    assert fly.roll_deg == pytest.approx(math.degrees(-0.05), rel=1e-6)
+    # the firmware's legacy frame: a right-handed +pitch arrives as a negative wire pitch
+    assert fly.pitch_deg == pytest.approx(-math.degrees(0.1), rel=1e-6)
+    # after the decoder's inversion the firmware turns at +0.3 rad/s (counter-clockwise)
+    assert -fly.yawrate_deg_s == pytest.approx(-math.degrees(0.3), rel=1e-6)
+
+
+def test_a_lost_link_is_reported_by_cflib_and_reopened(fw, conn):
+    conn.open(5.0)
+    fw.go_silent(report=True)
+    assert wait_for(lambda: conn.snapshot()[0] == "lost")
+    assert "Too many packets lost" in conn.snapshot()[2]
+    with pytest.raises(Exception, match="no answer within 0.3 s"):
+        conn.open(0.3)  # still off the air: the bounded open gives up
+    fw.come_back()
+    conn.open(5.0)
+    assert conn.snapshot()[0] == "up" and fw.connects == 2
+
+
+def run_worker(fw: FakeFirmware, drone: RadioDrone, bus: MemoryBus):
+    bus.declare_token(station_alive_key("lab", "5a"))  # the station the setpoints come from
+    worker = RadioWorker("lab", "radio0", [drone], bus, connect_timeout_s=0.2, retry_s=0.05,
+                         connection_factory=lambda d: CrazyflieConnection(fw.uri),
+                         status_hz=20.0)  # fmt: skip
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+    thread.start()
+    return worker, stop, thread
+
+
+def statuses(bus: MemoryBus, seen: list[Status]):
+    return bus.subscribe(status_key("lab", "cf1"), lambda k, p: seen.append(decode(Status, p)))
+
+
+def station_sends(bus: MemoryBus, stop: threading.Event, thrust: list[float], sender="5a"):
+    """A 10 Hz station thread: airborne setpoints at thrust[0] (0: motors off, stopped)."""
+
+    def loop() -> None:
+        seq = 0
+        while not stop.wait(0.1):
+            seq += 1
+            mode = "stopped" if thrust[0] == 0.0 else "tracking"
+            bus.publish(setpoint_key("lab", "cf1"),
+                        encode(sp(seq, thrust=thrust[0], mode=mode, sender=sender)))  # fmt: skip
+
+    t = threading.Thread(target=loop, daemon=True)
+    t.start()
+    return t
+
+
+def test_worker_short_loss_in_flight_resumes_long_one_lands_and_waits_for_motors_off(fw):
+    bus = MemoryBus()
+    seen: list[Status] = []
+    sub = statuses(bus, seen)
+    drone = RadioDrone("cf1", fw.uri, 0.033, 44200, pose_source="mocap")
+    worker, stop, thread = run_worker(fw, drone, bus)
+    station_stop = threading.Event()
+    thrust = [1.05 * G_MPS2]
+    station = station_sends(bus, station_stop, thrust)
+    try:
+        assert wait_for(lambda: any(s.thrust > 0 for s in decoded(fw)))
+        # a loss of 0.7-1.5 s in flight: cflib reports it, the worker says so
+        lost_at = time.monotonic()
+        fw.go_silent(report=True)
+        assert wait_for(lambda: any(s.link == "lost" for s in seen))
+        n_before = len(fw.setpoints())
+        time.sleep(0.7)  # the outage itself; reopening adds up to 0.25 s (timeout + retry)
+        fw.come_back()
+        assert wait_for(lambda: worker.links["cf1"].reconnect_rule != "")
+        down_s = time.monotonic() - lost_at
+        link = worker.links["cf1"]
+        assert link.losses == 1 and "the worker lands it" in link.reconnect_rule, down_s
+        assert link.phase in ("landing", "landed")
+        # what reached the drone after the reconnect: a levelled descent under hover, then
+        # motors off, never the station's 1.05 g again (ignored until it says motors off)
+        assert wait_for(lambda: link.phase == "landed", 8.0)
+        after = decoded(fw)[n_before:]
+        hover = MODEL.pwm_from_thrust(G_MPS2)
+        flying = [s for s in after if s.thrust > 0]
+        assert flying and all(s.thrust < hover for s in flying)
+        assert all(s.roll_deg == 0.0 and s.pitch_deg == 0.0 for s in flying)
+        assert after[-1].thrust == 0.0
+        assert link.ignored > 0
+        # the station says motors off (stopped), then may fly again
+        thrust[0] = 0.0
+        assert wait_for(lambda: link.phase == "station")
+        thrust[0] = 1.05 * G_MPS2
+        assert wait_for(lambda: decoded(fw)[-1].thrust == MODEL.pwm_from_thrust(1.05 * G_MPS2))
+        assert any("losses=1" in s.detail for s in seen if s.link == "up")
+    finally:
+        station_stop.set()
+        station.join(2.0)
+        stop.set()
+        thread.join(5.0)
+        sub.undeclare()
+    assert not thread.is_alive()
+
+
+def test_worker_loss_over_two_seconds_in_flight_is_a_locked_drone_motors_off(fw):
+    bus = MemoryBus()
+    drone = RadioDrone("cf1", fw.uri, 0.033, 44200, pose_source="mocap")
+    worker, stop, thread = run_worker(fw, drone, bus)
+    station_stop = threading.Event()
+    station = station_sends(bus, station_stop, [1.05 * G_MPS2])
+    try:
+        assert wait_for(lambda: any(s.thrust > 0 for s in decoded(fw)))
+        fw.go_silent(report=True)
+        assert wait_for(lambda: "cf1" in worker.links and not worker.links["cf1"].link_up)
+        n_before = len(fw.setpoints())
+        time.sleep(2.1)  # past the firmware's 2 s cut: it is Locked on the floor
+        fw.come_back()
+        link = worker.links["cf1"]
+        assert wait_for(lambda: link.reconnect_rule != "")
+        assert "locked the drone" in link.reconnect_rule and link.locked
+        time.sleep(0.3)  # the station keeps sending 1.05 g meanwhile
+        after = decoded(fw)[n_before:]
+        assert after and all(s.thrust == 0.0 for s in after)  # keep-alives, motors off
+    finally:
+        station_stop.set()
+        station.join(2.0)
+        stop.set()
+        thread.join(5.0)
+
+
+def test_ground_loss_unlocks_again_and_a_short_flying_loss_resumes():
+    link_cf = []
+
+    class Rec:
+        def __init__(self) -> None:
+            self.calls: list[tuple] = []
+            self.commander = self
+
+        def send_setpoint(self, r, p, y, t):
+            self.calls.append((r, p, y, t))
+
+        def send_stop_setpoint(self):
+            self.calls.append("stop")
+
+    cf = Rec()
+    link_cf.append(cf)
+    link = DroneLink("cf1", cf, MODEL)
+    link.unlock(0)
+    link.link_lost(10 * MS)
+    assert link.reconnected(Rec(), 500 * MS).startswith("on the ground")
+    assert link.cf.calls == [(0.0, 0.0, 0.0, 0)]  # the unlock again (a reboot needs it)
+    link.on_setpoint(sp(1, thrust=G_MPS2), 600 * MS)
+    link.link_lost(610 * MS)
+    link.on_setpoint(sp(2, thrust=1.1 * G_MPS2), 700 * MS)  # the station flies on meanwhile
+    fresh = Rec()
+    assert "resume" in link.reconnected(fresh, 900 * MS)  # 0.29 s: the firmware held it
+    assert fresh.calls[0][3] == MODEL.pwm_from_thrust(G_MPS2)  # the last received, resent
+    link.on_setpoint(sp(3, thrust=1.1 * G_MPS2), 950 * MS)
+    assert fresh.calls[-1][3] == MODEL.pwm_from_thrust(1.1 * G_MPS2) and link.phase == "station"
+
+
+def test_worker_forwards_the_bridge_states_as_extpos_and_lands_on_their_altitude(fw):
+    bus = MemoryBus()
+    drone = RadioDrone("cf1", fw.uri, 0.033, 44200, pose_source="mocap", mocap_bridge=True)
+    worker, stop, thread = run_worker(fw, drone, bus)
+    z = [0.8]
+    bridge_stop = threading.Event()
+
+    def bridge() -> None:  # 100 Hz states, as drones.mocap publishes them
+        seq = 0
+        while not bridge_stop.wait(0.01):
+            seq += 1
+            bus.publish(state_key("lab", "cf1"), encode(State(
+                seq=seq, sender="bc", stamp_ns=seq, drone="cf1", pos_m=(0.1, -0.2, z[0]),
+                vel_mps=(0.0, 0.0, -0.3 if z[0] > 0 else 0.0), yaw_rad=0.0)))  # fmt: skip
+            z[0] = max(0.0, z[0] - 0.003) if worker.links.get("cf1") and worker.links[
+                "cf1"].phase == "landing" else z[0]  # fmt: skip
+
+    b = threading.Thread(target=bridge, daemon=True)
+    b.start()
+    try:
+        assert wait_for(lambda: len(fw.extpos()) >= 10)
+        _, pose = fw.extpos()[-1]
+        np.testing.assert_allclose(pose, (0.1, -0.2, 0.8), rtol=1e-6)  # float32 on the wire
+        # one station setpoint, then silence: the worker lands it closed loop on the mocap z
+        bus.publish(setpoint_key("lab", "cf1"), encode(sp(1, thrust=G_MPS2)))
+        assert wait_for(lambda: worker.links["cf1"].phase == "landed", 10.0)
+        assert z[0] <= 0.06  # touchdown judged on the bridge's altitude
+        assert worker.links["cf1"].policy._closed_loop  # noqa: SLF001 (closed, not open loop)
+    finally:
+        bridge_stop.set()
+        b.join(2.0)
+        stop.set()
+        thread.join(5.0)
+
+
+def test_extpose_packs_a_full_pose_through_cflib(fw, conn):
+    conn.open(5.0)
+    link = DroneLink("cf1", conn.cf, MODEL)
+    link.send_pose((1.0, 2.0, 0.5), (0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5)))
+    link.send_pose((1.0, 2.0, 0.5))
+    assert wait_for(lambda: fw.extposes() and fw.packets(6, 0))
+    np.testing.assert_allclose(fw.extposes()[0][1], (1, 2, 0.5, 0, 0, 0.5**0.5, 0.5**0.5),
+                               rtol=1e-6)  # fmt: skip
+    assert struct.unpack("<fff", fw.packets(6, 0)[0][1]) == (1.0, 2.0, 0.5)

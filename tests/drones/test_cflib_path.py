@@ -295,3 +295,68 @@ def test_extpose_packs_a_full_pose_through_cflib(fw, conn):
     np.testing.assert_allclose(fw.extposes()[0][1], (1, 2, 0.5, 0, 0, 0.5**0.5, 0.5**0.5),
                                rtol=1e-6)  # fmt: skip
     assert struct.unpack("<fff", fw.packets(6, 0)[0][1]) == (1.0, 2.0, 0.5)
+
+
+# --- arming: through cflib and the fake link into the firmware model ------------------------
+
+from tests.drones.test_firmware import firmware  # noqa: E402 (the firmware marker + skip)
+
+
+def _fly_through_the_firmware(requires_arming: bool, auto_arming: bool):
+    """A DroneLink on cflib's Crazyflie over the fake link; every packet the fake firmware
+    gets goes to a FirmwareFleet (the firmware's decoder, supervisor, PID, rigid body).
+    1 s on the ground (thrust-0 keep-alives), 2 s at 1.3 g, then motors off, 1 s."""
+    from drones.firmware import FirmwareFleet
+
+    plant = FirmwareFleet([[0.0, 0.0, 0.0]], believed_hover_pwm=44200, auto_arming=auto_arming)
+    lock = threading.Lock()
+
+    def on_packet(port: int, ch: int, data: bytes) -> None:
+        with lock:
+            plant.deliver_crtp(0, port, ch, data)
+
+    f = register(FakeFirmware(f"fakecf://arming-{requires_arming}-{auto_arming}",
+                              on_packet=on_packet))  # fmt: skip
+    conn = CrazyflieConnection(f.uri)
+    try:
+        conn.open(5.0)
+        link = DroneLink("cf1", conn.cf, MODEL, requires_arming=requires_arming)
+        link.unlock(0)
+        z_max = 0.0
+        for k in range(400):  # 10 ms steps of simulated time; packets go through at once
+            t_ns = k * 10 * MS
+            if k == 100:
+                link.on_setpoint(sp(1, thrust=1.3 * G_MPS2), t_ns)
+            elif 100 < k < 300 and k % 10 == 0:
+                link.on_setpoint(sp(k, thrust=1.3 * G_MPS2), t_ns)
+            elif k == 300:
+                link.on_setpoint(sp(k, thrust=0.0, mode="landed"), t_ns)
+            link.tick(t_ns)
+            with lock:
+                plant.step(0.01)
+                z_max = max(z_max, float(plant.pos_m[0, 2]))
+        return z_max, f.arming_requests(), plant.supervisor_states[0], link
+    finally:
+        conn.close()
+        unregister(f)
+
+
+@firmware
+def test_a_brushless_drone_is_armed_before_take_off_and_disarmed_once_down():
+    z_max, requests, state, link = _fly_through_the_firmware(True, auto_arming=False)
+    assert z_max > 0.3  # 2 s at 1.3 g: it flew
+    assert [arm for _, arm in requests][0] is True and requests[-1][1] is False
+    assert not link.armed
+
+
+@firmware
+def test_an_unarmed_brushless_drone_does_not_spin():
+    z_max, requests, state, _ = _fly_through_the_firmware(False, auto_arming=False)
+    assert requests == [] and z_max == 0.0  # no arming request: the supervisor keeps it off
+    assert state == "PRE_FL_CHECKS_PASSED"
+
+
+@firmware
+def test_a_brushed_drone_arms_itself_and_gets_no_request():
+    z_max, requests, _, _ = _fly_through_the_firmware(False, auto_arming=True)
+    assert requests == [] and z_max > 0.3

@@ -1,0 +1,195 @@
+"""The motion-capture bridge: filter, lost bodies, libmotioncapture's mock, fleet file, ACL."""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drones.mocap import (
+    BridgeDrone,
+    MocapBridge,
+    PoseFilter,
+    connect_config,
+    open_system,
+    run_bridge,
+    yaw_of_quaternion,
+)
+from station.config import parse_fleet
+from station.errors import ConfigError, StationError
+from station.io.bus import MemoryBus
+from station.io.security import acl_rules
+from station.messages import State, decode, state_key, worker_alive_key
+from station.runtime.workers import worker_argv
+from station.topology import plan_workers
+
+MS = 1_000_000
+
+
+def fleet_doc(**mocap: object) -> dict:
+    cf = {"kind": "crazyflie", "pose_source": "mocap"}
+    return {
+        "name": "lab",
+        "mission": {"trajectory": {"shape": "setpoint",
+                                   "targets_m": {"cf1": [0, 0, 1], "cf2": [1, 0, 1]}}},
+        "mocap": {"system": "mock", **mocap},
+        "drones": [
+            {**cf, "id": "cf1", "radio_uri": "radio://0/80/2M/E7E7E7E701",
+             "initial_pos_m": [0.25, -0.5, 0.0]},
+            {**cf, "id": "cf2", "radio_uri": "radio://0/80/2M/E7E7E7E702",
+             "initial_pos_m": [1.0, 0.0, 0.0], "mocap_body": "cf2.body"},
+        ],
+    }  # fmt: skip
+
+
+def test_yaw_of_quaternion_matches_a_rotation_about_z_and_ignores_tilt():
+    for yaw in np.linspace(-3.1, 3.1, 13):
+        q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        assert yaw_of_quaternion(*q) == pytest.approx(yaw, abs=1e-12)
+    # yaw 0.7 then roll 0.2 (ZYX): the yaw is still 0.7
+    cy, sy, cr, sr = math.cos(0.35), math.sin(0.35), math.cos(0.1), math.sin(0.1)
+    q = (cy * cr, cy * sr, sy * sr, sy * cr)
+    assert yaw_of_quaternion(*q) == pytest.approx(0.7, abs=1e-12)
+
+
+def test_pose_filter_converges_to_a_constant_velocity_and_restarts_after_reset():
+    f = PoseFilter(tau_s=0.02)
+    v = f.update(0, (0.0, 0.0, 0.0))
+    assert v == (0.0, 0.0, 0.0)
+    for k in range(1, 101):  # 100 Hz, 1 m/s along x, -0.5 along z
+        v = f.update(k * 10 * MS, (0.01 * k, 0.0, -0.005 * k))
+    # 1 s is 50 time constants: the low-pass has settled to the raw difference (float rounding)
+    np.testing.assert_allclose(v, (1.0, 0.0, -0.5), atol=1e-9)
+    f.reset()
+    assert f.update(2000 * MS, (5.0, 5.0, 5.0)) == (0.0, 0.0, 0.0)  # no jump across a gap
+
+
+def test_bridge_reports_lost_bodies_and_restarts_their_velocity():
+    drones = [BridgeDrone("cf1", "cf1"), BridgeDrone("cf2", "b2")]
+    bridge = MocapBridge(drones, lost_after_s=0.1, velocity_tau_s=0.0, sender="ab")
+    pose = lambda x: ((x, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0))  # noqa: E731
+    states, lost, back = bridge.on_frame(0, {"cf1": pose(0.0), "b2": pose(1.0)})
+    assert [s.drone for s in states] == ["cf1", "cf2"] and back == ["cf1", "cf2"] and not lost
+    states, lost, back = bridge.on_frame(10 * MS, {"cf1": pose(0.01)})  # b2 occluded
+    assert [s.drone for s in states] == ["cf1"] and not lost
+    assert states[0].vel_mps[0] == pytest.approx(1.0)
+    states, lost, _ = bridge.on_frame(90 * MS, {"cf1": pose(0.09), "b2": pose(math.nan)})
+    assert not lost  # 90 ms: not yet (NaN is not a pose)
+    states, lost, _ = bridge.on_frame(110 * MS, {"cf1": pose(0.11)})
+    assert lost == ["cf2"] and bridge.lost == {"cf2"}
+    states, lost, back = bridge.on_frame(500 * MS, {"cf1": pose(0.5), "b2": pose(3.0)})
+    assert back == ["cf2"]
+    assert next(s for s in states if s.drone == "cf2").vel_mps == (0.0, 0.0, 0.0)
+
+
+def test_fleet_mocap_section_is_validated():
+    fleet = parse_fleet(fleet_doc(host="10.0.0.5", rate_hz=120))
+    assert [d.id for d in fleet.mocap_drones] == ["cf1", "cf2"]
+    assert [d.body_name for d in fleet.mocap_drones] == ["cf1", "cf2.body"]
+    bad = [
+        (fleet_doc(system="kinect"), "mocap.system"),
+        (fleet_doc(rate_hz=0), "mocap.rate_hz"),
+        (fleet_doc(options={"hostname": "x"}), "options.hostname: set by the bridge"),
+        (fleet_doc(host="a b"), "mocap.host"),
+        (fleet_doc(extra=1), "mocap.extra: unknown key"),
+    ]
+    doc = fleet_doc()
+    doc["drones"][1]["mocap_body"] = "cf1"
+    bad.append((doc, "drones[1].mocap_body: rigid body 'cf1' is also the body of drones[0]"))
+    doc = fleet_doc()
+    doc["drones"][0]["pose_source"] = "onboard"
+    doc["drones"][0]["mocap_body"] = "x"
+    bad.append((doc, "drones[0].mocap_body: drone 'cf1' has pose_source onboard"))
+    doc = fleet_doc()
+    for d in doc["drones"]:
+        d["pose_source"] = "onboard"
+        d.pop("mocap_body", None)
+    bad.append((doc, "mocap: no crazyflie drone has pose_source mocap"))
+    doc = fleet_doc()
+    doc["drones"][0]["mocap_body"] = "cf(1)"
+    bad.append((doc, "drones[0].mocap_body"))
+    for d, msg in bad:
+        with pytest.raises(ConfigError, match=re.escape(msg)):
+            parse_fleet(d, "f.yaml")
+    doc = fleet_doc()
+    doc["drones"][0]["requires_arming"] = True
+    assert parse_fleet(doc).drones[0].requires_arming is True
+    assert parse_fleet(fleet_doc()).drones[1].requires_arming is False  # safe default: 2.1
+
+
+def test_station_up_plans_the_bridge_first_and_starts_drones_mocap():
+    fleet = parse_fleet(fleet_doc())
+    specs = plan_workers(fleet)
+    assert [(s.name, s.kind, s.drone_ids) for s in specs] == [
+        ("mocap", "mocap", ("cf1", "cf2")),
+        ("radio0", "radio", ("cf1", "cf2")),
+    ]
+    # per drone the last spec wins: the radio, whose failsafe timing the station uses
+    assert {d: s.kind for s in specs for d in s.drone_ids} == {"cf1": "radio", "cf2": "radio"}
+    argv = worker_argv(specs[0], "f.yaml")
+    assert argv[1:3] == ["-m", "drones.mocap"] and "--worker" in argv
+    doc = fleet_doc()
+    del doc["mocap"]
+    assert [s.kind for s in plan_workers(parse_fleet(doc))] == ["radio"]  # no section, no bridge
+
+
+def test_bridge_acl_puts_only_its_drones_states():
+    acl = acl_rules("lab", {"radio0": ["cf1", "cf2"], "radio1": ["cf3"]},
+                    bridges={"mocap": ["cf1", "cf2"]})  # fmt: skip
+    rules = {r["id"]: r for r in acl["rules"]}
+    policy = next(p for p in acl["policies"] if p["subjects"] == ["bridge-mocap"])
+    puts = [rules[r] for r in policy["rules"] if "put" in rules[r]["messages"]]
+    assert len(puts) == 1 and puts[0]["flows"] == ["ingress"]
+    assert puts[0]["key_exprs"] == ["swarm/lab/cf1/state", "swarm/lab/cf2/state"]
+    # and the radio worker may now receive its own drones' states (to forward them)
+    assert "swarm/lab/cf1/state" in rules["worker-radio0-receive"]["key_exprs"]
+    assert "swarm/lab/cf3/state" not in rules["worker-radio0-receive"]["key_exprs"]
+    with pytest.raises(ValueError, match="both bridges"):
+        acl_rules("lab", {"radio0": ["cf1"]}, bridges={"m1": ["cf1"], "m2": ["cf1"]})
+    with pytest.raises(ValueError, match="cannot be both"):
+        acl_rules("lab", {"mocap": ["cf1"]}, bridges={"mocap": ["cf1"]})
+
+
+def test_bridge_on_libmotioncapture_mock_publishes_states_at_the_frame_rate():
+    fleet = parse_fleet(fleet_doc(rate_hz=100))
+    system, cfg = connect_config(fleet)
+    assert system == "mock" and "cf2.body(1.0,0.0,0.0,1,0,0,0)" in cfg["rigid_bodies"]
+    # a third drone whose body the system does not have: reported lost, never published
+    cfg["rigid_bodies"] = cfg["rigid_bodies"].replace("cf1(", "other(")
+    mc = open_system(system, cfg)
+    bridge = MocapBridge([BridgeDrone("cf1", "cf1"), BridgeDrone("cf2", "cf2.body")])
+    bus = MemoryBus()
+    got: list[tuple[int, State]] = []
+    alive: list[tuple[str, bool]] = []
+    bus.watch_liveliness(worker_alive_key("lab", "*"), lambda k, a: alive.append((k, a)))
+    subs = [bus.subscribe(state_key("lab", d), lambda k, p: got.append((time.monotonic_ns(),
+            decode(State, p)))) for d in ("cf1", "cf2")]  # fmt: skip
+    stop = threading.Event()
+    t = threading.Thread(target=run_bridge, args=("lab", bridge, mc, bus, stop), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5.0
+    while len(got) < 50 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    t.join(2.0)
+    for s in subs:
+        s.undeclare()
+    assert not t.is_alive() and len(got) >= 50
+    assert {s.drone for _, s in got} == {"cf2"}  # cf1's body is not in the system
+    assert bridge.lost == {"cf1"}
+    last = got[-1][1]
+    np.testing.assert_allclose(last.pos_m, (1.0, 0.0, 0.0))
+    assert last.vel_mps == (0.0, 0.0, 0.0) and last.yaw_rad == 0.0
+    # one State per frame: the mock's 10 ms frames (its sleep; the machine may be slower)
+    dt = np.diff([t for t, _ in got]) / 1e6
+    assert 9.5 < float(np.median(dt)) < 30.0
+    assert alive[0] == ("swarm/lab/@alive/mocap", True) and alive[-1][1] is False
+
+
+def test_unknown_system_fails_naming_it():
+    with pytest.raises(StationError, match="motion capture vicon2 at 'h': Unknown"):
+        open_system("vicon2", {"hostname": "h"})

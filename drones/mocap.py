@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -222,10 +223,12 @@ def run_bridge(
     *,
     worker: str = BRIDGE_NAME,
     read: Callable[[Any], dict[str, Pose]] = bodies_of,
-) -> None:
+) -> bool:
     """Publish every frame's States until ``stop``; frames are read on a daemon thread
     (``waitForNextFrame`` blocks in C and cannot be interrupted: a stuck system must not keep
-    the process from stopping)."""
+    the process from stopping). Returns False when that thread is still blocked in the
+    system after one more second: the process must then leave with ``os._exit`` (a Python
+    exit with a thread inside libmotioncapture aborts)."""
     frames: list[tuple[int, dict[str, Pose]]] = []
     ready = threading.Condition()
     failure: list[BaseException] = []
@@ -264,6 +267,9 @@ def run_bridge(
                     logger.info("%s: rigid body tracked", d)
     finally:
         token.undeclare()
+        stop.set()
+        thread.join(1.0)  # one frame at the system's rate
+    return not thread.is_alive()
 
 
 def load_bridge(path: str, wanted: Sequence[str] | None) -> tuple[Any, list[BridgeDrone]]:
@@ -313,7 +319,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
         with ZenohBus(fleet.zenoh.client_of(), security) as bus:
-            run_bridge(fleet.name, bridge, mc, bus, stop, worker=args.worker)
+            stopped = run_bridge(fleet.name, bridge, mc, bus, stop, worker=args.worker)
+        if not stopped:
+            logger.warning("the motion-capture system did not return a frame: exiting anyway")
+            logging.shutdown()
+            os._exit(0)
+        del mc  # the system's connection closes before the interpreter does
     except StationError as exc:
         print(f"mocap bridge: {exc}", file=sys.stderr)
         return 2

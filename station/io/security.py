@@ -17,7 +17,7 @@ Roles (user names; see ``station.config.SecuritySettings``)::
 
     station      the station; when its session is the router, rules do not apply to it
     <worker>     puts swarm/<f>/<its drone>/state|status, receives only its drones' setpoints
-                 and states (a radio worker forwards the bridge's states to its Crazyflies),
+                 (and the bridge's states of its drones: a radio worker forwards them),
                  liveliness token swarm/<f>/@alive/<worker>, watches swarm/<f>/@alive/station/*
     mocap        the motion-capture bridge: puts swarm/<f>/<its drone>/state only (no status,
                  no setpoint), liveliness token swarm/<f>/@alive/mocap
@@ -232,18 +232,13 @@ def acl_rules(
                     "ingress",
                     [f"{p}/{d}/setpoint" for d in own] + [f"{p}/*/setpoint"],
                 ),
-                allow(
-                    f"{sid}-states",
-                    ["declare_subscriber"],
-                    "ingress",
-                    [f"{p}/{d}/state" for d in own],
-                ),
-                allow(
-                    f"{sid}-receive",
-                    ["put"],
-                    "egress",
-                    [f"{p}/{d}/{leaf}" for d in own for leaf in ("setpoint", "state")],
-                ),
+                allow(f"{sid}-receive", ["put"], "egress", [f"{p}/{d}/setpoint" for d in own]),
+            ]
+        states = [f"{p}/{d}/state" for d in own if d in bridged]  # from the bridge, to forward
+        if states:
+            ids += [
+                allow(f"{sid}-states", ["declare_subscriber"], "ingress", states),
+                allow(f"{sid}-bridged", ["put"], "egress", states),
             ]
         ids += [
             allow(

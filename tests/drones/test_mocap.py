@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import math
 import re
+import signal
+import socket
+import subprocess
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from drones.mocap import (
     BridgeDrone,
@@ -19,15 +24,30 @@ from drones.mocap import (
     run_bridge,
     yaw_of_quaternion,
 )
-from station.config import parse_fleet
+from station.config import load_fleet, parse_fleet
 from station.errors import ConfigError, StationError
-from station.io.bus import MemoryBus
-from station.io.security import acl_rules
-from station.messages import State, decode, state_key, worker_alive_key
+from station.io.bus import MemoryBus, ZenohBus
+from station.io.security import (
+    acl_rules,
+    fleet_credentials,
+    remove_run_credentials,
+    station_security,
+    worker_security,
+)
+from station.messages import (
+    State,
+    decode,
+    drone_of_key,
+    encode,
+    setpoint_key,
+    state_key,
+    worker_alive_key,
+)
 from station.runtime.workers import worker_argv
 from station.topology import plan_workers
 
 MS = 1_000_000
+REPO = Path(__file__).resolve().parents[2]
 
 
 def fleet_doc(**mocap: object) -> dict:
@@ -146,8 +166,10 @@ def test_bridge_acl_puts_only_its_drones_states():
     assert len(puts) == 1 and puts[0]["flows"] == ["ingress"]
     assert puts[0]["key_exprs"] == ["swarm/lab/cf1/state", "swarm/lab/cf2/state"]
     # and the radio worker may now receive its own drones' states (to forward them)
-    assert "swarm/lab/cf1/state" in rules["worker-radio0-receive"]["key_exprs"]
-    assert "swarm/lab/cf3/state" not in rules["worker-radio0-receive"]["key_exprs"]
+    assert rules["worker-radio0-bridged"]["key_exprs"] == ["swarm/lab/cf1/state",
+                                                           "swarm/lab/cf2/state"]  # fmt: skip
+    assert rules["worker-radio0-bridged"]["flows"] == ["egress"]
+    assert "worker-radio1-bridged" not in rules  # cf3 is not bridged: its worker gets none
     with pytest.raises(ValueError, match="both bridges"):
         acl_rules("lab", {"radio0": ["cf1"]}, bridges={"m1": ["cf1"], "m2": ["cf1"]})
     with pytest.raises(ValueError, match="cannot be both"):
@@ -193,3 +215,83 @@ def test_bridge_on_libmotioncapture_mock_publishes_states_at_the_frame_rate():
 def test_unknown_system_fails_naming_it():
     with pytest.raises(StationError, match="motion capture vicon2 at 'h': Unknown"):
         open_system("vicon2", {"hostname": "h"})
+
+
+# --- a real bridge process behind the station's secured router ------------------------------
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.integration
+def test_bridge_process_publishes_through_the_acl_and_may_put_nothing_else(tmp_path):
+    """``python -m drones.mocap`` as ``station up`` starts it (its spec, argv and credentials),
+    on the mock system: the station's router receives both drones' states; the radio worker
+    (user radio0) receives them too; the bridge's user cannot put a setpoint."""
+    doc = fleet_doc(rate_hz=50)
+    doc["zenoh"] = {"mode": "router", "listen": [f"tcp/127.0.0.1:{free_port()}"],
+                    "lease_ms": 1000}  # fmt: skip
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    fleet = load_fleet(path)
+    specs = plan_workers(fleet)
+    workers = {s.name: s.drone_ids for s in specs}
+    creds = fleet_credentials(fleet, workers, tmp_path / "run")
+    states: dict[str, State] = {}
+    worker_states: list[str] = []
+    setpoints: list[bytes] = []
+    log = open(tmp_path / "mocap.log", "wb")  # noqa: SIM115 (closed below)
+    with ZenohBus(fleet.zenoh, station_security(fleet, workers, creds)) as station:
+
+        def on_state(key: str, payload: bytes) -> None:
+            st = decode(State, payload)
+            states[drone_of_key(key)] = st
+            if st.sender == "ee":
+                heard_marked.append(st)
+
+        heard_marked: list[State] = []
+        station.subscribe(state_key("lab", "*"), on_state)
+        station.subscribe(setpoint_key("lab", "*"), lambda k, p: setpoints.append(p))
+        with ZenohBus(
+            fleet.zenoh.client_of(), worker_security(fleet, "radio0", creds.files["radio0"])
+        ) as radio:
+            radio.subscribe(state_key("lab", "cf1"), lambda k, p: worker_states.append(k))
+            proc = subprocess.Popen(worker_argv(specs[0], str(path), creds.files["mocap"]),
+                                    stdout=log, stderr=subprocess.STDOUT, cwd=REPO)  # fmt: skip
+            try:
+                deadline = time.monotonic() + 20.0
+                while time.monotonic() < deadline and not (
+                    {"cf1", "cf2"} <= states.keys() and worker_states
+                ):
+                    assert proc.poll() is None, (tmp_path / "mocap.log").read_text()
+                    time.sleep(0.02)
+                assert {"cf1", "cf2"} <= states.keys(), (tmp_path / "mocap.log").read_text()
+                np.testing.assert_allclose(states["cf1"].pos_m, (0.25, -0.5, 0.0))
+                np.testing.assert_allclose(states["cf2"].pos_m, (1.0, 0.0, 0.0))
+                assert worker_states  # the radio worker hears its drone's bridge states
+                # the bridge's user: its drones' states go through, a setpoint does not
+                marked = State(seq=1, sender="ee", stamp_ns=1, drone="cf1", pos_m=(0, 0, 9),
+                               vel_mps=(0, 0, 0), yaw_rad=0.0)  # fmt: skip
+                with ZenohBus(
+                    fleet.zenoh.client_of(), worker_security(fleet, "mocap", creds.files["mocap"])
+                ) as rogue:
+                    deadline = time.monotonic() + 5.0
+                    while not heard_marked and time.monotonic() < deadline:
+                        rogue.publish(setpoint_key("lab", "cf1"), b"x")
+                        rogue.publish(state_key("lab", "cf1"), encode(marked))
+                        time.sleep(0.01)
+                assert heard_marked, "the bridge user's own state put never arrived"
+                assert setpoints == []
+            finally:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    assert proc.wait(5.0) == 0
+                finally:
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+                    log.close()
+    remove_run_credentials(creds)

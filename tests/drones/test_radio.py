@@ -327,6 +327,7 @@ class SilentCrazyflie:
         self.connected = Caller()
         self.connection_failed = Caller()
         self.connection_lost = Caller()
+        self.packet_received = Caller()
         self.commander = FakeCommander()
         self.closed = threading.Event()
 

@@ -36,7 +36,16 @@ mission:
     spin_s: 2.0
   land: true
 
+# The motion-capture bridge (python -m drones.mocap, started by station up): uncomment and
+# set your system; without it, your own program must publish each drone's State.
+# mocap:
+#   system: vicon               # or optitrack, qualisys, vrpn, nokov, ..., mock (no hardware)
+#   host: 192.168.1.10
+#   rate_hz: 100
+
 drones:
+  # requires_arming: true for a Crazyflie 2.1 Brushless or a Bolt (they spin only when armed)
+  # mocap_body: the rigid body's name in the motion-capture system (default: the drone id)
   # radio_uri: radio://<radio index>/<channel 0-125>/<rate 250K|1M|2M>/<address, 10 hex digits>
   # All four share channel 80 at 2M on radio 0 and differ by address.
   - kind: crazyflie

@@ -59,6 +59,16 @@ simulator process):
   watchdog fed, so the drone is never Locked.
 
 ``shutdown`` (the worker itself stopping) still sends ``send_stop_setpoint()``.
+
+Radio link loss (cflib's ``connection_lost``): the link sends nothing until it is reopened;
+the time down counts from the last packet heard (``CrazyflieConnection.last_rx_ns``), and on
+reconnect :meth:`DroneLink.reconnected` resumes, lands the drone or keeps it motors-off by
+what the firmware's watchdog did meanwhile (see DroneLink). Arming (``requires_arming``,
+2.1 Brushless and Bolt): ``supervisor.send_arming_request(True)`` before the first airborne
+setpoint after motors off, ``False`` with the first motors-off one after it. Motion capture
+(a fleet ``mocap`` section, ``drones.mocap``): the worker subscribes to the bridge's States
+of its drones, forwards each to the Crazyflie as ``extpos.send_extpos`` and lands on their
+altitude (closed loop) after a station pause.
 """
 
 from __future__ import annotations

@@ -502,6 +502,7 @@ class RadioWorker:
         self.connections = {d.id: factory(d) for d in self.drones}
         self.links: dict[str, DroneLink] = {}
         self.poses: dict[str, tuple[State, int]] = {}  # the bridge's newest State, rx time
+        self._pose_new: set[str] = set()  # drones with a State not yet given to their link
         self._pending_unlock: set[str] = set()
         self._lock = threading.Lock()
         self._seq = 0
@@ -580,6 +581,7 @@ class RadioWorker:
                 if st.drone != drone_id or drone_of_key(key) != drone_id:
                     continue
                 self.poses[drone_id] = (st, now)
+                self._pose_new.add(drone_id)
                 link = self.links.get(drone_id)
                 if link is not None:
                     link.send_pose(st.pos_m)  # State carries yaw only: position, not extpose
@@ -638,7 +640,10 @@ class RadioWorker:
                 link.on_setpoint(sp, now)
             estimate = conn.take_estimate() if drone.pose_source == "onboard" else None
             if estimate is None:
-                link.tick(now, *self._fresh_pose(drone.id, now))  # mocap altitude, if any
+                # a bridge altitude once per State (the landing's loop integrates per update)
+                new = drone.id in self._pose_new
+                self._pose_new.discard(drone.id)
+                link.tick(now, *(self._fresh_pose(drone.id, now) if new else (None, None)))
             else:
                 pos, vel, yaw = estimate
                 link.tick(now, pos[2], vel[2])  # the altitude sizes a worker landing

@@ -360,3 +360,110 @@ def test_an_unarmed_brushless_drone_does_not_spin():
 def test_a_brushed_drone_arms_itself_and_gets_no_request():
     z_max, requests, _, _ = _fly_through_the_firmware(False, auto_arming=True)
     assert requests == [] and z_max > 0.3
+
+
+# --- a simulated drone in the whole loop ----------------------------------------------------
+
+
+class _PlantCapture:
+    """The motion capture of a FirmwareFleet: frames at 100 Hz of its true pose."""
+
+    def __init__(self, plant, lock: threading.Lock) -> None:
+        self.plant, self.lock = plant, lock
+
+    def waitForNextFrame(self) -> None:  # noqa: N802 (libmotioncapture's name)
+        time.sleep(0.01)
+
+    def read(self, _mc) -> dict:
+        from scipy.spatial.transform import Rotation
+
+        with self.lock:
+            pos = tuple(float(v) for v in self.plant.pos_m[0])
+            x, y, z, w = Rotation.from_matrix(self.plant.rot[0]).as_quat()
+        return {"cf1": (pos, (w, x, y, z))}
+
+
+@firmware
+def test_mocap_drone_in_the_loop_lands_on_the_bridge_states_when_the_station_dies():
+    """Station (10 Hz altitude PD on the bridge's states) -> bus -> radio worker -> cflib ->
+    fake link -> firmware model -> its true pose -> bridge -> bus -> station and worker. The
+    station lifts the drone to 1 m and dies; the worker lands it closed loop on the bridge's
+    altitude (not open loop), the firmware never levels, cuts or locks it."""
+    from drones.firmware import FirmwareFleet
+    from drones.mocap import BridgeDrone, MocapBridge, run_bridge
+
+    plant = FirmwareFleet([[0.0, 0.0, 0.0]], believed_hover_pwm=44200)
+    lock = threading.Lock()
+
+    def on_packet(port: int, ch: int, data: bytes) -> None:
+        with lock:
+            plant.deliver_crtp(0, port, ch, data)
+
+    f = register(FakeFirmware("fakecf://in-the-loop", on_packet=on_packet))
+    bus = MemoryBus()
+    stop = threading.Event()
+    trace: list[tuple[float, float, float, str]] = []  # t, z, vz, supervisor state
+
+    def physics() -> None:  # the plant in real time
+        t0 = time.monotonic()
+        while not stop.is_set():
+            time.sleep(0.002)
+            with lock:
+                plant.step(max(1e-9, time.monotonic() - t0 - plant.t_s))
+                trace.append((plant.t_s, float(plant.pos_m[0, 2]), float(plant.vel_mps[0, 2]),
+                              plant.supervisor_states[0]))  # fmt: skip
+
+    cap = _PlantCapture(plant, lock)
+    bridge = MocapBridge([BridgeDrone("cf1", "cf1")], sender="bc")
+    states: list[State] = []
+    bus.subscribe(state_key("lab", "cf1"), lambda k, p: states.append(decode(State, p)))
+    threads = [
+        threading.Thread(target=physics, daemon=True),
+        threading.Thread(
+            target=run_bridge,
+            args=("lab", bridge, cap, bus, stop),
+            kwargs={"read": cap.read},
+            daemon=True,
+        ),  # fmt: skip
+    ]
+    for t in threads:
+        t.start()
+    drone = RadioDrone("cf1", f.uri, 0.033, 44200, pose_source="mocap", mocap_bridge=True)
+    worker, wstop, wthread = run_worker(f, drone, bus)
+    try:
+        assert wait_for(lambda: "cf1" in worker.links and len(states) > 5)
+        seq = 0
+        settled = 0
+        deadline = time.monotonic() + 15.0
+        while settled < 10 and time.monotonic() < deadline:  # 1 s within 5 cm of 1 m
+            st = states[-1]
+            z, vz = st.pos_m[2], st.vel_mps[2]
+            thrust = G_MPS2 + 2.0 * (1.0 - z) - 2.0 * vz
+            seq += 1
+            bus.publish(setpoint_key("lab", "cf1"), encode(sp(seq, thrust=min(max(
+                thrust, 0.6 * G_MPS2), 1.3 * G_MPS2))))  # fmt: skip
+            settled = settled + 1 if abs(z - 1.0) < 0.05 and abs(vz) < 0.1 else 0
+            time.sleep(0.1)
+        assert settled >= 10, states[-1]
+        killed = len(trace)  # the station dies here
+        link = worker.links["cf1"]
+        assert wait_for(lambda: link.phase == "landed", 12.0)
+        assert link.policy._closed_loop  # noqa: SLF001 (on the bridge's altitude)
+        time.sleep(0.5)
+        with lock:
+            after = trace[killed:]
+            z_end = float(plant.pos_m[0, 2])
+        assert z_end < 0.01
+        k = min(range(len(after)), key=lambda j: after[j][2])
+        # never a fall (0.3 m/s nominal; a drop from the 5 cm "resting" rule would be ~1 m/s)
+        assert after[k][2] > -0.6, after[max(0, k - 30) : k + 5 : 5]
+        visited = {s for *_, s in after}
+        assert visited <= {"FLYING", "LANDED", "READY_TO_FLY"}, visited  # no level-out or lock
+        assert len(f.extpos()) > 100  # the estimator got the bridge's positions meanwhile
+    finally:
+        wstop.set()
+        wthread.join(5.0)
+        stop.set()
+        for t in threads:
+            t.join(2.0)
+        unregister(f)

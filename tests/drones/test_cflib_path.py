@@ -118,7 +118,8 @@ def test_a_lost_link_is_reported_by_cflib_and_reopened(fw, conn):
 def run_worker(fw: FakeFirmware, drone: RadioDrone, bus: MemoryBus):
     bus.declare_token(station_alive_key("lab", "5a"))  # the station the setpoints come from
     worker = RadioWorker("lab", "radio0", [drone], bus, connect_timeout_s=0.2, retry_s=0.05,
-                         connection_factory=lambda d: CrazyflieConnection(fw.uri),
+                         connection_factory=lambda d: CrazyflieConnection(
+                             fw.uri, log_estimate=d.pose_source == "onboard"),
                          status_hz=20.0)  # fmt: skip
     stop = threading.Event()
     thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
@@ -467,3 +468,28 @@ def test_mocap_drone_in_the_loop_lands_on_the_bridge_states_when_the_station_die
         for t in threads:
             t.join(2.0)
         unregister(f)
+
+
+def test_onboard_drone_states_stop_with_the_link_so_the_station_holds_it(fw):
+    """pose_source onboard: the worker publishes the logged estimate as the drone's State;
+    with the link gone no State comes, so the station's stale-state rule (stale_state_s,
+    0.3 s by default) holds, then lands the drone; after the reconnect the States resume."""
+    fw.values.update({"stateEstimate.z": 0.0})
+    bus = MemoryBus()
+    got: list[int] = []
+    bus.subscribe(state_key("lab", "cf1"), lambda k, p: got.append(time.monotonic_ns()))
+    drone = RadioDrone("cf1", fw.uri, 0.033, 44200, pose_source="onboard")
+    worker, stop, thread = run_worker(fw, drone, bus)
+    try:
+        assert wait_for(lambda: len(got) > 20)  # the 100 Hz estimate log block
+        fw.go_silent(report=True)
+        assert wait_for(lambda: "cf1" in worker.links and not worker.links["cf1"].link_up)
+        n = len(got)
+        time.sleep(0.5)
+        assert len(got) == n  # nothing while the link is down: the station's state goes stale
+        fw.come_back()
+        assert wait_for(lambda: len(got) > n + 20)
+        assert "on the ground" in worker.links["cf1"].reconnect_rule
+    finally:
+        stop.set()
+        thread.join(5.0)

@@ -36,6 +36,7 @@ from station.messages import (
     status_key,
 )
 from tests.drones.fakecf import FakeFirmware, register, unregister
+from tests.drones.test_firmware import firmware  # the marker, skipped without the bindings
 
 MS = 1_000_000
 MODEL = ThrustModel(mass_kg=0.033, hover_pwm=44200)
@@ -300,8 +301,6 @@ def test_extpose_packs_a_full_pose_through_cflib(fw, conn):
 
 # --- arming: through cflib and the fake link into the firmware model ------------------------
 
-from tests.drones.test_firmware import firmware  # noqa: E402 (the firmware marker + skip)
-
 
 def _fly_through_the_firmware(requires_arming: bool, auto_arming: bool):
     """A DroneLink on cflib's Crazyflie over the fake link; every packet the fake firmware
@@ -493,3 +492,25 @@ def test_onboard_drone_states_stop_with_the_link_so_the_station_holds_it(fw):
     finally:
         stop.set()
         thread.join(5.0)
+
+
+def test_arming_is_repeated_in_flight_and_dropped_at_the_workers_touchdown(fw, conn):
+    """cflib's Supervisor packs the requests (protocol 12: the supervisor port); the worker's
+    own landing after station silence ends with a disarm, as the station's landing does."""
+    conn.open(5.0)
+    link = DroneLink("cf1", conn.cf, MODEL, requires_arming=True)
+    link.unlock(0)
+    assert fw.arming_requests() == []  # never armed on the ground
+    link.on_setpoint(sp(1, thrust=G_MPS2), 0)
+    for k in range(1, 26):  # 2.5 s of station setpoints at 10 Hz
+        link.on_setpoint(sp(k + 1, thrust=G_MPS2), k * 100 * MS)
+        link.tick(k * 100 * MS)
+    assert wait_for(lambda: len(fw.arming_requests()) == 3)  # at 0, 1 and 2 s
+    assert all(arm for _, arm in fw.arming_requests())
+    t = 2500 * MS
+    while link.phase != "landed" and t < 15_000 * MS:  # silent: the worker lands it
+        t += 10 * MS
+        link.tick(t)
+    assert link.phase == "landed" and not link.armed
+    assert wait_for(lambda: fw.arming_requests()[-1][1] is False)
+    assert decoded(fw)[-1].thrust == 0.0

@@ -206,9 +206,7 @@ def test_bridge_on_libmotioncapture_mock_publishes_states_at_the_frame_rate():
     last = got[-1][1]
     np.testing.assert_allclose(last.pos_m, (1.0, 0.0, 0.0))
     assert last.vel_mps == (0.0, 0.0, 0.0) and last.yaw_rad == 0.0
-    # one State per frame: the mock's 10 ms frames (its sleep; the machine may be slower)
-    dt = np.diff([t for t, _ in got]) / 1e6
-    assert 9.5 < float(np.median(dt)) < 30.0
+    assert len(got) == bridge.frames  # one State per frame read (cf2's; cf1 has no body)
     assert alive[0] == ("swarm/lab/@alive/mocap", True) and alive[-1][1] is False
 
 

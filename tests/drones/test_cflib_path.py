@@ -223,7 +223,6 @@ def test_worker_loss_over_two_seconds_in_flight_is_a_locked_drone_motors_off(fw)
 
 
 def test_ground_loss_unlocks_again_and_a_short_flying_loss_resumes():
-    link_cf = []
 
     class Rec:
         def __init__(self) -> None:
@@ -237,7 +236,6 @@ def test_ground_loss_unlocks_again_and_a_short_flying_loss_resumes():
             self.calls.append("stop")
 
     cf = Rec()
-    link_cf.append(cf)
     link = DroneLink("cf1", cf, MODEL)
     link.unlock(0)
     link.link_lost(10 * MS)

@@ -276,7 +276,9 @@ def test_worker_forwards_the_bridge_states_as_extpos_and_lands_on_their_altitude
         np.testing.assert_allclose(pose, (0.1, -0.2, 0.8), rtol=1e-6)  # float32 on the wire
         # one station setpoint, then silence: the worker lands it closed loop on the mocap z
         bus.publish(setpoint_key("lab", "cf1"), encode(sp(1, thrust=G_MPS2)))
-        assert wait_for(lambda: worker.links["cf1"].phase == "landed", 10.0)
+        # 0.8 m at 3 mm per bridge period is ~2.7 s on a quiet machine; 20 s leaves room for
+        # a loaded CI machine where the 10 ms bridge waits stretch (it failed once at 10 s)
+        assert wait_for(lambda: worker.links["cf1"].phase == "landed", 20.0)
         assert z[0] <= 0.06  # touchdown judged on the bridge's altitude
         assert worker.links["cf1"].policy._closed_loop  # noqa: SLF001 (closed, not open loop)
     finally:

@@ -113,6 +113,36 @@ class _Strict(BaseModel):
 # --- controller, workspace --------------------------------------------------------------------
 
 
+class HoverEstimate(_Strict):
+    """Offset-free altitude: an online estimate of each drone's hover-thrust error.
+
+    The station estimates a constant vertical acceleration disturbance d per drone (in the
+    flat space: z'' = v3 + d; a drone heavier than ``hover_pwm`` says has d < 0) by a
+    first-order filter of the measured acceleration minus the flat input sent
+    (station/control/disturbance.py), and subtracts it from the reference input. The
+    tracking box is built with |d| <= ``bound_g`` g set aside, so the inputs stay certified
+    in U; an estimate that reaches the bound is held there and reported.
+    """
+
+    enabled: bool = Field(default=True, description="estimate and compensate (false: off)")
+    bound_g: float = Field(
+        default=0.15,
+        gt=0.0,
+        le=0.5,
+        description="largest |estimate|, in g (0.15: a hover thrust within 15 % of hover_pwm's)",
+    )
+    time_constant_s: float = Field(
+        default=1.0, ge=0.1, le=60.0, description="time constant of the estimate's filter"
+    )
+    above_ground_m: float = Field(
+        default=0.1,
+        ge=0.0,
+        le=2.0,
+        description="the estimate learns only above this height over the floor (the floor "
+        "carries a drone that is still on it)",
+    )
+
+
 class ControllerSettings(_Strict):
     """Parameters of the per-axis explicit MPC (spec ``method.md`` sections 3-8).
 
@@ -137,6 +167,14 @@ class ControllerSettings(_Strict):
     eps_max_rad: float = Field(
         default=0.1745, gt=0.0, lt=math.pi / 4, description="roll/pitch bound"
     )
+    tmin_g: float = Field(
+        default=0.6,
+        ge=0.0,
+        lt=1.0,
+        description="minimum thrust in flight, in g, part of U: the firmware calls a flying "
+        "drone that measures under 0.5 g for over 1 s a crash; 0.6 g keeps a drone up to "
+        "20 % heavier than its hover_pwm says above 0.5 g (0: the paper's U)",
+    )
     l1: int = Field(
         default=9, ge=4, le=64,
         description="Vc~ approximation: angles per ring (9 = 8 distinct headings, x-y symmetric)",
@@ -147,6 +185,17 @@ class ControllerSettings(_Strict):
     stale_state_s: float = Field(
         default=0.3, gt=0.0, le=5.0, description="a drone whose newest state is older is held"
     )
+    hover_estimate: HoverEstimate = Field(default_factory=lambda: HoverEstimate())
+
+    @model_validator(mode="after")
+    def _tmin_below_the_ring(self) -> Self:
+        ring_g = self.tmax_g * math.cos(self.eps_max_rad)
+        if self.tmin_g >= ring_g:
+            raise ValueError(
+                f"tmin_g ({self.tmin_g}) must be below tmax_g cos(eps_max_rad) = {ring_g:.4f}: "
+                "the thrust a drone at full tilt can use"
+            )
+        return self
 
     @model_validator(mode="after")
     def _stale_after_a_period(self) -> Self:

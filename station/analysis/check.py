@@ -39,7 +39,9 @@ class TickInputs:
     """What the controller was fed for a batch of k setpoints.
 
     index : (k, 2) rows of (drone number in ``drones``, setpoint index in that drone's log).
-    pos_m, vel_mps : (k, 3).  yaw_rad : (k,).  ref_pos_m, ref_vel_mps, ref_acc_mps2 : (k, 3).
+    pos_m, vel_mps : (k, 3).  yaw_rad : (k,).  ref_pos_m, ref_vel_mps, ref_acc_mps2 : (k, 3);
+    ref_acc_mps2 is the reference input the controller got: the recorded reference's
+    acceleration minus the recorded hover-thrust estimate (``/<drone>/input`` dist_mps2).
     tick_ns : (k,) the setpoint stamp (one tick shares one stamp).
     explicit : (k,) bool, the state came from an ``/<drone>/input`` record.
     maybe_dead_reckoned : (k,) bool, an inferred state old enough that the station may have
@@ -121,7 +123,8 @@ def inputs_of(log: RunLog, stale_s: float = math.inf, ts_s: float = 0.1) -> Tick
             rows.append((di, j))
             rp.append(d.ref_pos_m[ri])
             rv.append(d.ref_vel_mps[ri])
-            ra.append(d.ref_acc_mps2[ri])
+            # the controller got the reference input minus the hover-thrust estimate
+            ra.append(np.asarray(d.ref_acc_mps2[ri]) - np.asarray(d.input_dist.get(stamp, 0.0)))
             tick.append(stamp)
     return TickInputs(
         drones=names,

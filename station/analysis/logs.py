@@ -74,6 +74,8 @@ class DroneLog:
     links : ``(stamp_ns, link, detail)`` of the drone's Status records whose link changed.
     inputs : explicit controller inputs by setpoint stamp (``/<drone>/input``), if recorded:
     ``{stamp_ns: (pos_m (3,), vel_mps (3,), yaw_rad, dead_reckoned)}``.
+    input_dist : the hover-thrust (disturbance) estimate of those records by stamp,
+    ``{stamp_ns: dist_mps2 (3,)}`` (zeros in logs from before it existed).
     last_status : the newest Status record ``(stamp_ns, link, detail, battery_v)``.
     """
 
@@ -99,6 +101,7 @@ class DroneLog:
     modes: list[ModeChange]
     links: list[tuple[int, str, str]] = field(default_factory=list)
     inputs: dict[int, tuple[Any, Any, float, bool]] = field(default_factory=dict)
+    input_dist: dict[int, Any] = field(default_factory=dict)
     last_status: tuple[int, str, str, float | None] | None = None
 
 
@@ -179,6 +182,7 @@ class _Collect:
         self.modes: list[tuple[int, str, str]] = []
         self.status: list[tuple[int, str, str, float | None]] = []
         self.inputs: list[tuple[int, Any, Any, float, bool]] = []
+        self.input_dist: dict[int, Any] = {}
 
 
 def split_topic(topic: str) -> tuple[str, str] | None:
@@ -322,6 +326,7 @@ def _dispatch(
         _finite(i.pos_m, i.vel_mps, (i.yaw_rad,))
         c = collect.setdefault(drone, _Collect())
         c.inputs.append((i.stamp_ns, i.pos_m, i.vel_mps, i.yaw_rad, i.dead_reckoned))
+        c.input_dist[i.stamp_ns] = i.dist_mps2
 
 
 def _check_drone(inside: str, topic_drone: str) -> None:
@@ -373,6 +378,7 @@ def _drone_arrays(drone: str, c: _Collect) -> DroneLog:
         links=_link_changes(c.status),
         last_status=max(c.status, key=lambda r: r[0]) if c.status else None,
         inputs={t: (p, v, yaw, dead) for t, p, v, yaw, dead in c.inputs},
+        input_dist=c.input_dist,
     )
 
 

@@ -22,11 +22,27 @@ G_MPS2 = 9.81
 
 @dataclass(frozen=True)
 class InputLimits:
-    """The input set U (spec eq. 3): 0 <= T <= tmax_mps2, |phi|, |theta| <= eps_max_rad."""
+    """The input set U (spec eq. 3): tmin_mps2 <= T <= tmax_mps2, |phi|, |theta| <= eps_max_rad.
+
+    ``tmin_mps2`` (default 0, the paper's U) is a minimum thrust in flight: the Crazyflie
+    firmware calls a flying drone that measures under 0.5 g for over 1 s a crash, so the
+    station's certified inputs keep T >= Tmin. The flat sets follow: Vc and Vc~ gain the floor
+    v3 >= Tmin - g (every v with v3 + g >= Tmin has T = |v + g e3| >= Tmin), and it must lie
+    below the ring of Vc~ (Tmin < Tmax cos eps_max) and below hover (Tmin < g).
+    """
 
     tmax_mps2: float = 1.45 * G_MPS2
     eps_max_rad: float = 0.1745
     g_mps2: float = G_MPS2
+    tmin_mps2: float = 0.0
+
+    def __post_init__(self) -> None:
+        ceiling = min(self.g_mps2, self.tmax_mps2 * np.cos(self.eps_max_rad))
+        if not 0.0 <= self.tmin_mps2 < ceiling:
+            raise ValueError(
+                f"InputLimits: tmin_mps2 {self.tmin_mps2:.4g} must lie in [0, {ceiling:.4g}) "
+                "(below hover thrust g and below Tmax cos(eps_max), the ring of Vc~)"
+            )
 
     @classmethod
     def paper(cls) -> InputLimits:
@@ -82,10 +98,10 @@ def inverse_map(v: npt.ArrayLike, yaw_rad: npt.ArrayLike, g_mps2: float = G_MPS2
 
 
 def in_U(u: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray[np.bool_]:
-    """Membership in U (spec eq. 3). u: (n, 3). Returns (n,) bool."""
+    """Membership in U (spec eq. 3, with T >= tmin_mps2). u: (n, 3). Returns (n,) bool."""
     u = np.atleast_2d(np.asarray(u, dtype=float))
     inside: npt.NDArray[np.bool_] = (
-        (u[:, 0] >= -tol)
+        (u[:, 0] >= limits.tmin_mps2 - tol)
         & (u[:, 0] <= limits.tmax_mps2 + tol)
         & (np.abs(u[:, 1]) <= limits.eps_max_rad + tol)
         & (np.abs(u[:, 2]) <= limits.eps_max_rad + tol)
@@ -94,20 +110,27 @@ def in_U(u: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray
 
 
 def in_Vc(v: npt.ArrayLike, limits: InputLimits, tol: float = 0.0) -> npt.NDArray[np.bool_]:
-    """Membership in the convex inner set Vc (spec eq. 5). v: (n, 3). Returns (n,) bool."""
+    """Membership in the convex inner set Vc (spec eq. 5; with a Tmin, also v3 + g >= Tmin).
+    v: (n, 3). Returns (n,) bool."""
     v = np.atleast_2d(np.asarray(v, dtype=float))
     vz = v[:, 2] + limits.g_mps2
     r2 = v[:, 0] ** 2 + v[:, 1] ** 2
     inside: npt.NDArray[np.bool_] = (
         (r2 + vz**2 <= limits.tmax_mps2**2 + tol)
         & (r2 <= vz**2 * np.tan(limits.eps_max_rad) ** 2 + tol)
-        & (vz >= -tol)
+        & (vz >= limits.tmin_mps2 - tol)
     )
     return inside
 
 
 def vc_tilde_vertices(limits: InputLimits, l1: int = 5, l2: int = 2) -> Array:
     """Vertices of the polytope Vc~ (spec eq. 6), duplicates removed.
+
+    With a minimum thrust (``limits.tmin_mps2 > 0``) the apex [0, 0, -g] is cut off by the
+    plane v3 = Tmin - g: the hull's only edges from the apex run to the ring (the cone's
+    generators; the cap lies above the ring), so the cut polytope is the hull of the ring, the
+    cap and the ring scaled about the apex to height Tmin, i.e. (Tmin / (Tmax cos eps)) times
+    the ring's offset from the apex. Those points lie on the cone of Vc with T >= Tmin.
 
     Returns
     -------
@@ -129,7 +152,12 @@ def vc_tilde_vertices(limits: InputLimits, l1: int = 5, l2: int = 2) -> Array:
             (np.sqrt(tmax**2 - rr**2) - g).ravel(),
         ]
     )
-    pts = np.vstack([[[0.0, 0.0, -g]], ring, cap])
+    if limits.tmin_mps2 > 0.0:
+        apex = np.array([0.0, 0.0, -g])
+        floor = apex + (limits.tmin_mps2 / (tmax * np.cos(eps))) * (ring - apex)
+    else:
+        floor = np.array([[0.0, 0.0, -g]])
+    pts = np.vstack([floor, ring, cap])
     # linspace(0, 2 pi) repeats its first angle and r = 0 repeats the apex of the cap.
     return np.unique(np.round(pts, 12), axis=0)
 
@@ -150,6 +178,11 @@ def vc_tilde_halfspaces(limits: InputLimits, l1: int = 5, l2: int = 2) -> tuple[
 def box_B(limits: InputLimits) -> Array:
     """Half-widths vB of the maximum-volume box B = {|v_i| <= vB_i} inside Vc (spec eq. 7).
 
+    With a minimum thrust the box's floor -vB_3 may not go under Tmin - g: vB_3 is capped at
+    g - Tmin (lowering vB_3 only moves the box's corners away from the cone and the sphere,
+    so vB_1 = vB_2 stay valid; the box is then inside Vc, not of maximum volume). Tmin = 0
+    (the paper) changes nothing.
+
     Returns
     -------
     (3,) half-widths (m/s^2): (vB_1, vB_2, vB_3) with vB_1 = vB_2.
@@ -162,4 +195,5 @@ def box_B(limits: InputLimits) -> Array:
     else:
         v3 = g / 3.0
         v12 = tan_e * np.sqrt(v3 * (g - v3))
+    v3 = min(v3, g - limits.tmin_mps2)
     return np.array([v12, v12, v3])

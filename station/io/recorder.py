@@ -84,6 +84,9 @@ class InputRecord(_Record):
     yaw_rad: float
     dead_reckoned: bool = False
     state_stamp_ns: int = 0
+    dist_mps2: messages.Vec3 = (0.0, 0.0, 0.0)
+    """The disturbance (hover-thrust) estimate d_hat compensated: the controller was given
+    the reference input ``acc_mps2 - dist_mps2`` (station/control/disturbance.py)."""
 
 
 def input_record(
@@ -93,8 +96,9 @@ def input_record(
     yaw_rad: float,
     dead_reckoned: bool,
     state_stamp_ns: int = 0,
+    dist_mps2: Any = (0.0, 0.0, 0.0),
 ) -> dict[str, Any]:
-    """An ``InputRecord`` dict; vectors (3,) in m and m/s."""
+    """An ``InputRecord`` dict; vectors (3,) in m, m/s and m/s^2."""
     return {
         "stamp_ns": int(stamp_ns),
         "pos_m": [float(c) for c in pos_m],
@@ -102,6 +106,7 @@ def input_record(
         "yaw_rad": float(yaw_rad),
         "dead_reckoned": bool(dead_reckoned),
         "state_stamp_ns": int(state_stamp_ns),
+        "dist_mps2": [float(c) for c in dist_mps2],
     }
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -236,6 +237,12 @@ def separation_note(plan: MissionPlan) -> str:
     return text
 
 
+def hover_bound_mps2(c: Any) -> float:
+    """The bound D on the hover estimate of ``controller.hover_estimate`` (m/s^2; 0 when off)."""
+    h = c.hover_estimate
+    return float(h.bound_g * G_MPS2) if h.enabled else 0.0
+
+
 def build_controller(
     fleet: Fleet, plan: MissionPlan, on_synthesize: Callable[[AxisProblem], None] | None = None
 ) -> TrackingController:
@@ -244,13 +251,16 @@ def build_controller(
     from station.errors import InfeasibleError
 
     c = fleet.controller
-    limits = InputLimits(tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad)
+    limits = InputLimits(
+        tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad, tmin_mps2=c.tmin_g * G_MPS2
+    )
 
     try:
         return TrackingController.from_reference(
             plan.reference, limits=limits, l1=c.l1, l2=c.l2, horizon=c.horizon,
             p_err_max_m=c.p_err_max_m, v_err_max_mps=c.v_err_max_mps, q=c.q, r=c.r,
             ts_s=c.ts_s, on_synthesize=on_synthesize,
+            dist_bound_mps2=(0.0, 0.0, hover_bound_mps2(c)),
         )  # fmt: skip
     except InfeasibleError as exc:
         raise ConfigError(f"{fleet.source_path or '<fleet>'}: mission.trajectory: {exc}") from None

@@ -49,6 +49,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from station.control.disturbance import DisturbanceObserver
 from station.control.flat import G_MPS2, InputLimits, in_U
 from station.mission.modes import (
     HOLD,
@@ -64,7 +65,7 @@ from station.mission.modes import (
     airborne,
     own_reference,
 )
-from station.mission.planning import MissionPlan, pairs_of
+from station.mission.planning import MissionPlan, hover_bound_mps2, pairs_of
 from station.mission.separation import MonitorResult, Pairs, monitor
 
 Array = npt.NDArray[np.float64]
@@ -110,18 +111,30 @@ class StepConfig:
     pairs: Pairs | None = None
     """The drone pairs the separation monitor watches (None: no monitor)."""
     sep_horizon_s: float = 1.0
+    observer: DisturbanceObserver | None = None
+    """The hover-thrust (vertical disturbance) estimate (None: none, the law alone)."""
+    observe_above_m: float = 0.1
+    """The estimate learns only from states this high above the floor (m)."""
 
     @classmethod
     def from_fleet(cls, fleet: Any) -> StepConfig:
         c, ws = fleet.controller, fleet.workspace
         lo, hi = np.asarray(ws.lo_m, dtype=float), np.asarray(ws.hi_m, dtype=float)
         margin = np.minimum(HOLD_MARGIN_M, 0.25 * (hi - lo))
+        he, bound = c.hover_estimate, hover_bound_mps2(c)
+        observer = (
+            DisturbanceObserver((0.0, 0.0, bound), he.time_constant_s, max_dt_s=5.0 * c.ts_s)
+            if bound > 0.0
+            else None
+        )
         hold_lo = (lo[0] + margin[0], lo[1] + margin[1], lo[2])
         hold_hi = tuple(float(x) for x in hi - margin)
         return cls(
             ts_s=c.ts_s,
             stale_s=c.stale_state_s,
-            limits=InputLimits(tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad),
+            limits=InputLimits(
+                tmax_mps2=c.tmax_g * G_MPS2, eps_max_rad=c.eps_max_rad, tmin_mps2=c.tmin_g * G_MPS2
+            ),
             ws_lo_m=tuple(float(x) for x in lo),  # type: ignore[arg-type]
             ws_hi_m=tuple(float(x) for x in hi),  # type: ignore[arg-type]
             params=ModeParams(
@@ -131,6 +144,8 @@ class StepConfig:
             ),
             pairs=pairs_of(fleet),
             sep_horizon_s=fleet.separation.horizon_s,
+            observer=observer,
+            observe_above_m=he.above_ground_m,
         )
 
 
@@ -165,6 +180,10 @@ class LoopState:
 
     t_s : time of the previous step (NaN before the first).
     pos_m, vel_mps : (n, 3) the state used at that step.  v_mps2 : (n, 3) the flat input sent.
+    dist_mps2 : (n, 3) the disturbance (hover-thrust) estimate d_hat (None: zeros).
+    observed : (n,) bool, that step's state was a fresh measurement of a drone in free
+        flight, usable as the first of a pair for the estimate (None: none).
+    dist_flagged : (n,) bool, the estimate has reached its bound once (reported once).
     """
 
     modes: ModeState
@@ -172,12 +191,25 @@ class LoopState:
     pos_m: Array
     vel_mps: Array
     v_mps2: Array
+    dist_mps2: Array | None = None
+    observed: BoolArray | None = None
+    dist_flagged: BoolArray | None = None
 
     @classmethod
     def initial(cls, plan: MissionPlan) -> LoopState:
         n = plan.n
         return cls(ModeState.initial(n), float("nan"), plan.initial_pos_m.copy(),
-                   np.zeros((n, 3)), np.zeros((n, 3)))  # fmt: skip
+                   np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)),
+                   np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))  # fmt: skip
+
+    def dist(self) -> tuple[Array, BoolArray, BoolArray]:
+        """(dist_mps2, observed, dist_flagged), zeros where not set."""
+        n = len(self.pos_m)
+        return (
+            np.zeros((n, 3)) if self.dist_mps2 is None else self.dist_mps2,
+            np.zeros(n, dtype=bool) if self.observed is None else self.observed,
+            np.zeros(n, dtype=bool) if self.dist_flagged is None else self.dist_flagged,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -190,8 +222,13 @@ class StepResult:
         flying without a new state).  yaw_rad : (n,) the yaw used (a missing one is 0).
     stale, outside, dead_reckoned : (n,) bool.
     err_m : (n,) |measured position - reference| for flying drones with a fresh state, else NaN.
-    inside_U : (n,) bool, u in U.  in_law : (n, 3) bool.  fallback : (n,) bool.
+    inside_U : (n,) bool, u in U (a motors-off setpoint counts as inside: its T = 0 is the
+        motors-off command, not a flight input under Tmin).
+    in_law : (n, 3) bool.  fallback : (n,) bool.
     replaced : (n,) bool, a non-finite output was replaced by level hover thrust.
+    dist_mps2 : (n, 3) the disturbance estimate d_hat compensated at this step (the
+        controller got the reference input ref_acc_mps2 - dist_mps2; zeros on the ground).
+    dist_saturated : (n,) bool, the estimate is at its bound (the offset is not removed).
     events : mode changes.  notices : refused or ignored commands.  state : for the next step.
     separation : the separation monitor's view of every pair (None without a monitor).
     """
@@ -220,6 +257,8 @@ class StepResult:
     events: tuple[ModeEvent, ...]
     notices: tuple[str, ...]
     separation: MonitorResult | None = None
+    dist_mps2: Array | None = None
+    dist_saturated: BoolArray | None = None
 
 
 def _separation_faults(
@@ -301,13 +340,15 @@ def _dead_reckoned(
     """Where each drone is by the model since the previous step: (pos (n, 3), vel (n, 3)).
 
     The exact-linearized model (a double integrator per axis) advanced from the last used
-    state with the flat input actually sent; the floor is a hard stop (touchdown stops it).
+    state with the flat input actually sent plus the disturbance estimate (the acceleration
+    the model expects: p'' = v + d_hat); the floor is a hard stop (touchdown stops it).
     """
     dt = t_s - prev.t_s if np.isfinite(prev.t_s) else 0.0
     dt = min(max(dt, 0.0), MAX_DEAD_RECKON_STEP_S)
     fly_col = flying[:, None]
-    pos = prev.pos_m + np.where(fly_col, prev.vel_mps * dt + 0.5 * dt * dt * prev.v_mps2, 0.0)
-    vel = np.where(fly_col, prev.vel_mps + prev.v_mps2 * dt, 0.0)
+    acc = prev.v_mps2 + prev.dist()[0]
+    pos = prev.pos_m + np.where(fly_col, prev.vel_mps * dt + 0.5 * dt * dt * acc, 0.0)
+    vel = np.where(fly_col, prev.vel_mps + acc * dt, 0.0)
     below = pos[:, 2] < floor_z_m
     pos[below, 2] = floor_z_m
     vel[below] = 0.0
@@ -325,6 +366,45 @@ def _commanded(out: Any, flying: BoolArray, g_mps2: float) -> tuple[Array, Array
     u[~flying] = 0.0
     v_cmd[~flying] = (0.0, 0.0, -g_mps2)
     return u, v_cmd, replaced
+
+
+def _estimate(
+    prev: LoopState,
+    t_s: float,
+    pos: Array,
+    vel: Array,
+    fly0: BoolArray,
+    measured: BoolArray,
+    config: StepConfig,
+) -> tuple[Array, BoolArray, BoolArray, BoolArray, list[str]]:
+    """The disturbance (hover-thrust) estimate of this step (``station.control.disturbance``).
+
+    A drone contributes a sample when this step's and the previous step's states are fresh
+    measurements (not dead-reckoned) of it airborne (its mode at the previous step, under
+    which the input was sent) at least ``observe_above_m`` above the floor (on the floor the
+    ground carries it: the acceleration is not the input's). The estimate is held otherwise,
+    also on the ground between flights.
+
+    Returns (dist (n, 3), observed (n,), flagged (n,), saturated (n,), notices).
+    """
+    d_prev, obs_prev, flagged = prev.dist()
+    obs = config.observer
+    n = len(pos)
+    if obs is None:
+        z = np.zeros(n, dtype=bool)
+        return np.zeros((n, 3)), z, z.copy(), z.copy(), []
+    high = pos[:, 2] - config.params.ground_z_m >= config.observe_above_m
+    observed = fly0 & measured & high
+    dt = float(t_s - prev.t_s) if np.isfinite(prev.t_s) else 0.0
+    dist, saturated = obs.update(d_prev, prev.vel_mps, vel, prev.v_mps2, dt, observed & obs_prev)
+    new = saturated & ~flagged
+    notes = [
+        f"drone {i}: hover-thrust estimate at its bound ({dist[i, 2] / G_MPS2:+.3f} g, at most "
+        f"{obs.bound_mps2[2] / G_MPS2:.3f} g): the thrust model (hover_pwm, mass_kg) is off by "
+        "more than that; the altitude offset is no longer removed"
+        for i in np.flatnonzero(new)
+    ]
+    return dist, observed, flagged | saturated, saturated, notes
 
 
 def control_step(
@@ -387,7 +467,12 @@ def control_step(
     fly = airborne(mode)
     ref_pos, ref_vel, ref_acc = references(modes, t_s, plan, pos) if events else ref_before
 
-    out = controller.step(pos, vel, yaw, ref_pos, ref_vel, ref_acc)
+    dist, observed, flagged, saturated, dist_notes = _estimate(
+        prev, t_s, pos, vel, fly0, use_meas & ~dead, config
+    )
+    notices = [*notices, *dist_notes]
+    comp = np.where(fly[:, None], dist, 0.0)
+    out = controller.step(pos, vel, yaw, ref_pos, ref_vel, ref_acc - comp)
     u, v_cmd, replaced = _commanded(out, fly, config.limits.g_mps2)
 
     tracked = (mode == TAKEOFF) | (mode == TRACKING) | (mode == LANDING) | (mode == HOLD)
@@ -395,7 +480,7 @@ def control_step(
     err = np.full(n, np.nan)
     err[fresh] = np.linalg.norm(states.pos_m[fresh] - ref_pos[fresh], axis=1)
     return StepResult(
-        state=LoopState(modes, float(t_s), pos, vel, v_cmd),
+        state=LoopState(modes, float(t_s), pos, vel, v_cmd, dist, observed, flagged),
         mode=mode,
         thrust_mps2=u[:, 0],
         roll_rad=u[:, 1],
@@ -412,13 +497,15 @@ def control_step(
         outside=outside,
         dead_reckoned=dead,
         err_m=err,
-        inside_U=in_U(u, config.limits),
+        inside_U=in_U(u, config.limits) | ~fly,
         in_law=np.asarray(out.in_law, dtype=bool),
         fallback=np.asarray(out.fallback, dtype=bool) & fly,
         replaced=replaced,
         events=tuple(events),
         notices=tuple(notices),
         separation=sep,
+        dist_mps2=comp,
+        dist_saturated=saturated & fly,
     )
 
 

@@ -355,13 +355,15 @@ class TickRecorder:
         t_ref, t_sp, t_in = self.topics["reference"], self.topics["setpoint"], self.topics["input"]
         pos, vel, yaw = r.pos_m.tolist(), r.vel_mps.tolist(), r.yaw_rad.tolist()
         dead = r.dead_reckoned.tolist()
+        dist = [[0.0, 0.0, 0.0]] * len(sent) if r.dist_mps2 is None else r.dist_mps2.tolist()
         schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
         for i, payload in enumerate(sent):
             b((t_ref[i], reference_json(stamp_ns, ref_p[i], ref_v[i], ref_a[i]), wall_ns,
                "Reference", None))  # fmt: skip
             b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
             b((t_in[i], rec.input_record(stamp_ns, pos[i], vel[i], yaw[i], dead[i],
-                                         state_stamp_ns[i]), wall_ns, schema_in, None))  # fmt: skip
+                                         state_stamp_ns[i], dist[i]), wall_ns, schema_in,
+               None))  # fmt: skip
         t_mode = self.topics["mode"]
         for e in r.events:
             b((t_mode[e.drone], rec.mode_record(stamp_ns, e.new_name, e.reason), wall_ns, "Mode",

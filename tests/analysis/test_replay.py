@@ -111,6 +111,7 @@ def write_log(
     malformed: bool = True,
     worker_dies: bool = False,
     inputs: bool = False,
+    dist_z_mps2: float = 0.0,
 ) -> Truth:
     """A closed-loop run of two drones recorded as the station records one.
 
@@ -118,7 +119,9 @@ def write_log(
     ``worker_dies``: cf2's states stop when it is put on hold; once its newest state is older
     than ``stale_state_s`` (0.3 s) the station flies it on a dead-reckoned state, which is not
     in the log. ``inputs``: the proposed ``/<drone>/input`` record of what was fed to the
-    controller is written each tick.
+    controller is written each tick. ``dist_z_mps2``: the station compensates that hover-thrust
+    estimate (it feeds the controller the reference input minus it, and records it in the
+    input record only).
     """
     ctrl = controller()
     ref = reference()
@@ -190,14 +193,17 @@ def write_log(
             for i in range(2):
                 if dead[i]:  # some dead-reckoned state: not the logged one
                     fed_pos[i] += 0.01 * (k - hold_from)
-            out = ctrl.step(fed_pos, fed_vel, [0.1, 0.2], rp, rv, ra)
+            dist = np.array([0.0, 0.0, dist_z_mps2])
+            out = ctrl.step(fed_pos, fed_vel, [0.1, 0.2], rp, rv, ra - dist)
             if inputs:
                 for i, d in enumerate(DRONES):
                     events.append(
                         (
                             tick,
                             f"/{d}/input",
-                            rec.input_record(tick, fed_pos[i], fed_vel[i], 0.1 * (i + 1), dead[i]),
+                            rec.input_record(
+                                tick, fed_pos[i], fed_vel[i], 0.1 * (i + 1), dead[i], dist_mps2=dist
+                            ),  # fmt: skip
                             "Input",
                         )
                     )
@@ -459,6 +465,23 @@ def test_check_with_recorded_inputs_reproduces_dead_reckoned_setpoints(
     write_log(path, worker_dies=True, inputs=True, tamper=tamper)
     res = checking.check(replay.load_log(path), factory=controller)
     assert not res.ok and res.exceed == 1 and res.worst["quantity"] == "thrust"
+
+
+def test_check_applies_the_recorded_hover_estimate(cache, tmp_path, input_schema):
+    path = tmp_path / "estimate.mcap"
+    truth = write_log(path, inputs=True, dist_z_mps2=-0.7)
+    log = replay.load_log(path)
+    assert {tuple(v) for v in log.drones["cf1"].input_dist.values()} == {(0.0, 0.0, -0.7)}
+    res = checking.check(log, factory=controller)
+    assert res.ok, res.problems
+    assert res.compared == res.explicit == 2 * (truth.ticks - 2)
+    assert max(res.max_abs.values()) == 0.0
+    # the same setpoints without the estimate in the record: every one differs
+    write_log(path, inputs=True)
+    plain = replay.load_log(path)
+    for d in plain.drones.values():
+        d.input_dist = {t: (0.0, 0.0, -0.7) for t in d.input_dist}
+    assert not checking.check(plain, factory=controller).ok
 
 
 # --- truncated files --------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Flat-output maps and constraint sets (spec sections 2 to 4)."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
@@ -104,3 +105,58 @@ def test_vc_tilde_grows_towards_vc():
         a, b = vc_tilde_halfspaces(LIM, l1, l2)
         shares.append(np.mean(np.all(v @ a.T <= b + 1e-12, axis=1)))
     assert shares[0] < shares[1] < shares[2] and shares[2] > 0.95
+
+
+# --- a minimum thrust Tmin in U -----------------------------------------------------------------
+
+TMIN = InputLimits(tmax_mps2=1.42 * G_MPS2, eps_max_rad=0.1745, tmin_mps2=0.6 * G_MPS2)
+
+
+def test_tmin_cuts_vc_tilde_at_its_floor_and_nothing_else():
+    plain = InputLimits(tmax_mps2=TMIN.tmax_mps2, eps_max_rad=TMIN.eps_max_rad)
+    a0, b0 = vc_tilde_halfspaces(plain, 9, 3)
+    a1, b1 = vc_tilde_halfspaces(TMIN, 9, 3)
+    floor = TMIN.tmin_mps2 - G_MPS2
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-3, -3, -G_MPS2 - 0.5], [3, 3, 5.0], size=(200_000, 3))
+    inside_new = np.all(pts @ a1.T <= b1, axis=1)
+    expected = np.all(pts @ a0.T <= b0, axis=1) & (pts[:, 2] >= floor)
+    # the same set: points further than 1e-9 m/s^2 from every facet agree exactly
+    near = np.min(np.abs(np.hstack([pts @ a1.T - b1, (pts[:, 2] - floor)[:, None]])), axis=1)
+    far = near > 1e-9
+    np.testing.assert_array_equal(inside_new[far], expected[far])
+    assert len(b1) == len(b0) + 1  # one new facet: the floor v3 = Tmin - g
+    assert np.isclose(vc_tilde_vertices(TMIN)[:, 2].min(), floor, atol=1e-12)
+
+
+def test_every_point_of_vc_tilde_with_tmin_maps_into_U_for_every_yaw():
+    verts = vc_tilde_vertices(TMIN, 9, 3)
+    rng = np.random.default_rng(4)
+    w = rng.dirichlet(np.ones(len(verts)) * 0.3, size=20000)
+    pts = np.vstack([verts, w @ verts])  # the vertices and convex combinations of them
+    yaw = rng.uniform(-np.pi, np.pi, len(pts))
+    u = inverse_map(pts, yaw)
+    # trigonometry of |v| ~ 10 m/s^2: a few ulps
+    assert in_U(u, TMIN, tol=1e-12).all()
+    assert in_Vc(pts, TMIN, tol=1e-9).all()  # in squares of m/s^2: ~1e-11 of Tmax^2
+    assert u[:, 0].min() >= TMIN.tmin_mps2 - 1e-12
+    # and U itself: a thrust under Tmin is out
+    assert not in_U([[0.59 * G_MPS2, 0.0, 0.0]], TMIN)[0]
+    assert in_U([[0.61 * G_MPS2, 0.0, 0.0]], TMIN)[0]
+
+
+def test_tmin_bounds_and_box_b():
+    with pytest.raises(ValueError, match="tmin_mps2"):
+        InputLimits(tmin_mps2=G_MPS2)  # no hover left
+    with pytest.raises(ValueError, match="tmin_mps2"):
+        # under g but above the ring Tmax cos(eps) = 0.965 g
+        InputLimits(tmax_mps2=1.01 * G_MPS2, eps_max_rad=0.3, tmin_mps2=0.98 * G_MPS2)
+    # Tmin = 0 is the paper: box_B unchanged (spec section 8)
+    # (the paper prints vB = (0.8154, 0.8154, 3.27): 2e-4 covers its rounding of the x, y)
+    np.testing.assert_allclose(box_B(InputLimits.paper()), [0.8154, 0.8154, 3.27], atol=2e-4)
+    # a Tmin above g - vB_3 caps the box's floor at Tmin - g and keeps it inside Vc
+    high = InputLimits(tmin_mps2=0.8 * G_MPS2)
+    vb = box_B(high)
+    assert vb[2] == pytest.approx(0.2 * G_MPS2)
+    corners = np.array(np.meshgrid(*[[-w, w] for w in vb])).reshape(3, -1).T
+    assert in_Vc(corners, high, tol=1e-12).all()

@@ -279,3 +279,44 @@ def test_unknown_scenario_and_plant() -> None:
         scenario_reference("spiral")
     with pytest.raises(ConfigError, match="plant"):
         run_scenario("setpoint", plant="quantum")
+
+
+# --- a minimum thrust and a disturbance estimate -----------------------------------------------
+
+
+def test_tmin_and_a_disturbance_estimate_keep_u_in_U_and_the_laws_exact(cache) -> None:  # type: ignore[no-untyped-def]
+    """Tmin 0.75 g binds the box's floor once 0.15 g of estimate is set aside: every input
+    with v_ref in Vref, an estimate anywhere in [-D, D] and an error in the feasible set asks
+    for T >= Tmin, and the laws of the smaller box still equal the online QP."""
+    from station.control.verify import verify
+
+    g = LIMITS.g_mps2
+    lim = InputLimits(tmax_mps2=1.42 * g, eps_max_rad=0.1745, tmin_mps2=0.75 * g)
+    ref = scenario_reference("circle")
+    dist = np.array([0.0, 0.0, 0.15 * g])
+    ctrl = TrackingController.from_reference(ref, horizon=HORIZON, limits=lim,
+                                             dist_bound_mps2=dist)  # fmt: skip
+    free = TrackingController.from_reference(ref, horizon=HORIZON, dist_bound_mps2=dist)
+    assert ctrl.box.lo_mps2[2] > free.box.lo_mps2[2]  # Tmin is what bounds the box here
+    assert ctrl.vref_lo is not None and ctrl.vref_hi is not None
+    # the floor is met exactly at the worst corner: box floor + Vref floor - D = Tmin - g
+    assert_allclose(
+        ctrl.box.lo_mps2[2] + ctrl.vref_lo[2] - dist[2], lim.tmin_mps2 - g, atol=1e-6
+    )  # fmt: skip  (the barrier solver stops 1e-10 in log-volume)
+    rng = np.random.default_rng(11)
+    n = 4000
+    v_ref = rng.uniform(ctrl.vref_lo, ctrl.vref_hi, size=(n, 3))
+    v_ref[:8] = _box_corners(ctrl.vref_lo, ctrl.vref_hi)
+    d_hat = np.zeros((n, 3))
+    d_hat[:, 2] = rng.uniform(-dist[2], dist[2], n)
+    d_hat[:8:2, 2], d_hat[1:8:2, 2] = dist[2], -dist[2]  # the estimate at its bounds
+    err = _sample_feasible(ctrl, rng, n)
+    ref_pos = rng.uniform(-1.0, 1.0, size=(n, 3))
+    out = ctrl.step(ref_pos + err[:, :, 0].T, err[:, :, 1].T, rng.uniform(-np.pi, np.pi, n),
+                    ref_pos, np.zeros((n, 3)), v_ref - d_hat)  # fmt: skip
+    assert not out.clipped.any() and not out.fallback.any()
+    assert np.all(in_U(out.u, lim))  # no tolerance: T >= Tmin, T <= Tmax, tilt
+    assert out.u[:, 0].min() >= lim.tmin_mps2
+    for problem, law in zip(ctrl.problems, ctrl.laws, strict=True):
+        res = verify(problem, law, samples=2000)
+        assert not res.failures, (problem.axis, res.failures)

@@ -18,6 +18,8 @@ controller:
   horizon: 30
   ts_s: 0.1
   stale_state_s: 0.3            # motion-capture dropouts longer than this: hold, then land
+  tmin_g: 0.6                   # never command under 0.6 g in flight (firmware crash check: 0.5 g)
+  hover_estimate: {enabled: true, bound_g: 0.15}   # learns each drone's hover thrust in flight
 
 workspace:                      # keep a margin to the nets/walls of your flight area
   lo_m: [-1.5, -1.5, 0.0]

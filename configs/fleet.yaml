@@ -43,6 +43,15 @@ controller:
   p_err_max_m: [1.5, 1.5, 1.5]  # tracking-error bounds the law is computed on
   v_err_max_mps: [1.0, 1.0, 1.5]
   stale_state_s: 0.3            # no fresh state for this long: the drone holds, then lands
+  tmin_g: 0.6                   # minimum thrust in flight, in g (part of U): the firmware calls
+                                # a flying drone under 0.5 g for over 1 s a crash; 0.6 g stays
+                                # above that for a drone up to 20 % heavier than believed
+  hover_estimate:               # offset-free altitude: each drone's hover-thrust error, learnt
+    enabled: true               # in flight and compensated (README "Offset-free hover")
+    bound_g: 0.15               # largest estimate (in g), set aside in the tracking box; an
+                                # estimate at the bound is held there and reported
+    time_constant_s: 1.0        # how fast it learns (converged ~4 time constants)
+    above_ground_m: 0.1         # it learns only above this height (the floor carries the drone)
 
 # Every reference and every drone must stay inside this box.
 workspace:

@@ -22,7 +22,7 @@ from drones.simproc import plant_from_config
 from station.config import Fleet, parse_fleet
 from station.control.disturbance import DisturbanceObserver
 from station.control.flat import G_MPS2, in_U, inverse_map
-from station.mission.modes import TRACKING, WAITING, ModeCommand, airborne
+from station.mission.modes import TRACKING, ModeCommand, airborne
 from station.mission.planning import build_controller, build_mission
 from station.mission.step import LoopState, RunStats, StateBatch, StepConfig, control_step
 from tests.drones.test_firmware import _bindings_built
@@ -134,7 +134,7 @@ def hold_figures(f: Flight) -> dict[str, float]:
     first_ok = 0 if bad.size == 0 else bad[-1] + 1
     settle_s = float(t_hold[first_ok]) if first_ok < t_hold.size else np.inf
     late = hold & (f.t_s >= t_hold[0] + 5.0)
-    fly = f.mode[:, 0] != WAITING
+    fly = airborne(f.mode[:, 0])
     return {
         "takeoff_end_s": float(t_hold[0]),
         "settle_s": settle_s,
@@ -162,7 +162,7 @@ def check_offset_free(model: str) -> None:
     # than the workspace ceiling margin (2.5 m); 5 mm: the law's own transient
     assert on["max_z_m"] < 1.0 + 0.005
     assert on["inside_U"] == 1.0
-    fly_now = on_flight.mode[:, 0] != WAITING
+    fly_now = airborne(on_flight.mode[:, 0])
     assert np.all(on_flight.thrust_mps2[fly_now, 0] >= 0.6 * G_MPS2)  # Tmin, default 0.6 g
     assert not on_flight.notices
 
@@ -179,7 +179,7 @@ def test_an_estimate_at_its_bound_is_held_there_reported_and_stays_certified() -
     doc = hover_doc("first_order", wind_mps2=[0.0, 0.0, -0.17 * G_MPS2], hold_s=10.0)
     doc["controller"]["tmax_g"] = 1.42
     f = fly(parse_fleet(doc), 14.0)
-    fly_now = f.mode[:, 0] != WAITING
+    fly_now = airborne(f.mode[:, 0])
     assert np.all(f.inside_U[fly_now, 0])
     np.testing.assert_allclose(f.dist_mps2[-1, 0, 2], -0.15 * G_MPS2, rtol=1e-12)
     assert len(f.notices) == 1 and "hover-thrust estimate at its bound" in f.notices[0]

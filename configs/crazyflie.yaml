@@ -19,7 +19,8 @@ controller:
   ts_s: 0.1
   stale_state_s: 0.3            # motion-capture dropouts longer than this: hold, then land
   tmin_g: 0.6                   # never command under 0.6 g in flight (firmware crash check: 0.5 g)
-  hover_estimate: {enabled: true, bound_g: 0.15}   # learns each drone's hover thrust in flight
+  hover_estimate: {enabled: true, heavier_g: 0.15, lighter_g: 0.05}   # learns each drone's
+                                # hover thrust in flight, from 15 % heavier to 5 % lighter
 
 workspace:                      # keep a margin to the nets/walls of your flight area
   lo_m: [-1.5, -1.5, 0.0]
@@ -55,7 +56,8 @@ drones:
     radio_uri: radio://0/80/2M/E7E7E7E701
     initial_pos_m: [0.6, 0.0, 0.0]
     mass_kg: 0.033              # with the motion-capture markers
-    hover_pwm: 42000            # tune per drone: the PWM that holds it in hover
+    hover_pwm: 42000            # the thrust model (~1,339 PWM per gram); no tuning needed: the
+                                # hover estimate corrects up to 15 % in flight (README)
     pose_source: mocap
   - kind: crazyflie
     id: cf2

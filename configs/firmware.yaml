@@ -63,7 +63,8 @@ drones:
     initial_pos_m: [0.6, 0.0, 0.0]
     mass_kg: 0.033
     hover_pwm: 44200            # the station's thrust model: 33 g at 1,339 PWM per gram
-    plant_mass_kg: 0.033        # the simulated airframe's true mass
+    plant_mass_kg: 0.033        # the simulated airframe's true mass (try 0.0363: 10 % heavier
+                                # than hover_pwm says; the hover estimate takes it up)
     noise_pos_m: 0.002
   - kind: sim
     id: cf2

@@ -48,8 +48,10 @@ controller:
                                 # above that for a drone up to 20 % heavier than believed
   hover_estimate:               # offset-free altitude: each drone's hover-thrust error, learnt
     enabled: true               # in flight and compensated (README "Offset-free hover")
-    bound_g: 0.15               # largest estimate (in g), set aside in the tracking box; an
-                                # estimate at the bound is held there and reported
+    heavier_g: 0.15             # it covers a drone up to 15 % heavier than hover_pwm says ...
+    lighter_g: 0.05             # ... and 5 % lighter (in g, set aside in the tracking box:
+                                # room below hover narrows the x-y box); an estimate at a
+                                # bound is held there and reported
     time_constant_s: 1.0        # how fast it learns (converged ~4 time constants)
     above_ground_m: 0.1         # it learns only above this height (the floor carries the drone)
 

@@ -120,16 +120,25 @@ class HoverEstimate(_Strict):
     flat space: z'' = v3 + d; a drone heavier than ``hover_pwm`` says has d < 0) by a
     first-order filter of the measured acceleration minus the flat input sent
     (station/control/disturbance.py), and subtracts it from the reference input. The
-    tracking box is built with |d| <= ``bound_g`` g set aside, so the inputs stay certified
-    in U; an estimate that reaches the bound is held there and reported.
+    tracking box is built with room for -``heavier_g`` g <= d <= ``lighter_g`` g, so the
+    inputs stay certified in U; an estimate that reaches a bound is held there and reported.
+    The room is one-sided on purpose: room for a lighter drone (less thrust) narrows the
+    x-y box (Vc~ is a cone pointing down), room for a heavier one hardly costs anything.
     """
 
     enabled: bool = Field(default=True, description="estimate and compensate (false: off)")
-    bound_g: float = Field(
+    heavier_g: float = Field(
         default=0.15,
-        gt=0.0,
+        ge=0.0,
         le=0.5,
-        description="largest |estimate|, in g (0.15: a hover thrust within 15 % of hover_pwm's)",
+        description="the estimate covers a hover thrust up to this much (in g) above what "
+        "hover_pwm gives: 0.15, a drone up to 15 % heavier than believed",
+    )
+    lighter_g: float = Field(
+        default=0.05,
+        ge=0.0,
+        le=0.5,
+        description="... and up to this much below it (a drone up to 5 % lighter)",
     )
     time_constant_s: float = Field(
         default=1.0, ge=0.1, le=60.0, description="time constant of the estimate's filter"

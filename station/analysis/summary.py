@@ -58,13 +58,14 @@ class Limits:
     tmax_mps2: float
     eps_max_rad: float
     source: str  # "fleet" or "paper defaults (no valid fleet record)"
+    tmin_mps2: float = 0.0
 
 
 def limits_of(log: RunLog) -> Limits:
     """Tmax = tmax_g * g and eps_max of the recorded fleet, else the paper's values."""
     try:
         ctrl = log.fleet().controller
-        return Limits(ctrl.tmax_g * G_MPS2, ctrl.eps_max_rad, "fleet")
+        return Limits(ctrl.tmax_g * G_MPS2, ctrl.eps_max_rad, "fleet", ctrl.tmin_g * G_MPS2)
     except ConfigError:
         return Limits(1.45 * G_MPS2, 0.1745, "paper defaults (no valid fleet record)")
 
@@ -180,6 +181,7 @@ def summarize(log: RunLog) -> dict[str, Any]:
             "references": int(len(d.ref_t_ns)),
             "setpoints": int(len(d.sp_t_ns)),
             "input_use": use,
+            "hover_estimate_g": _hover_estimate_g(d),
             "modes": modes,
             "worker": _worker(d),
             "links": [
@@ -214,6 +216,7 @@ def summarize(log: RunLog) -> dict[str, Any]:
         "time_base": base,
         "limits": {
             "tmax_mps2": lim.tmax_mps2,
+            "tmin_mps2": lim.tmin_mps2,
             "eps_max_rad": lim.eps_max_rad,
             "source": lim.source,
         },
@@ -337,6 +340,14 @@ def _worker(d: DroneLog) -> dict[str, Any] | None:
 def _num(x: float | np.floating) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def _hover_estimate_g(d: DroneLog) -> float | None:
+    """The drone's last hover-thrust estimate in flight, as the vertical disturbance in g
+    (``/<drone>/input`` dist_mps2[2]: -0.1 for a drone needing 10 % more thrust than its
+    hover_pwm gives); None when the log has no estimate (off, or an older station)."""
+    flying = [t for t in sorted(d.input_dist) if d.input_dist[t][2] != 0.0]
+    return float(d.input_dist[flying[-1]][2]) / G_MPS2 if flying else None
 
 
 def _input_use(d: DroneLog, lim: Limits, t0: int) -> dict[str, Any]:

@@ -198,7 +198,8 @@ def _print_summary(s: dict[str, Any]) -> None:
         )
     lim = s["limits"]
     print(
-        f"limits    Tmax {lim['tmax_mps2']:.4g} m/s^2, eps_max {lim['eps_max_rad']:.4g} rad "
+        f"limits    Tmax {lim['tmax_mps2']:.4g} m/s^2, Tmin {lim.get('tmin_mps2', 0.0):.4g} m/s^2, "
+        f"eps_max {lim['eps_max_rad']:.4g} rad "
         f"({lim['source']})"
     )
     rows = []
@@ -214,6 +215,7 @@ def _print_summary(s: dict[str, Any]) -> None:
                 "T/Tmax": _f(use["thrust"] and use["thrust"]["max"], ".3f"),
                 "|roll|/eps": _f(use["roll"] and use["roll"]["max"], ".3f"),
                 "|pitch|/eps": _f(use["pitch"] and use["pitch"]["max"], ".3f"),
+                "hover_est_g": _f(d.get("hover_estimate_g"), "+.4f"),
                 "modes": len(d["modes"]),
             }
         )

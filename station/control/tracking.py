@@ -181,8 +181,9 @@ class TrackingController:
         self.horizon, self.ts_s = horizon, ts_s
         self.vref_lo: Array | None = None
         self.vref_hi: Array | None = None
-        #: room set aside in the box for a disturbance estimate (``from_reference``)
-        self.dist_bound_mps2: Array = np.zeros(3)
+        #: the range of disturbance estimates the box has room for (``from_reference``)
+        self.dist_lo_mps2: Array = np.zeros(3)
+        self.dist_hi_mps2: Array = np.zeros(3)
         self._lawset = LawSet(self.laws)
         halves = [_hull_halfplanes(law) for law in self.laws]
         m = max(len(h) for _, h in halves)
@@ -202,7 +203,8 @@ class TrackingController:
         limits: InputLimits | None = None,
         l1: int = DEFAULT_L1,
         l2: int = DEFAULT_L2,
-        dist_bound_mps2: Sequence[float] = (0.0, 0.0, 0.0),
+        dist_lo_mps2: Sequence[float] = (0.0, 0.0, 0.0),
+        dist_hi_mps2: Sequence[float] = (0.0, 0.0, 0.0),
         **kwargs: object,
     ) -> TrackingController:
         """The controller for a mission: one box for the fleet, inside Vc~ (-) Vref.
@@ -211,10 +213,10 @@ class TrackingController:
         ``symmetric`` (default) asks for the maximum-volume box {|d_v_i| <= w_i}: the
         unconstrained maximum-volume box of the cone Vc~ slides up until its lower z bound
         is ``min_half_width_mps2`` (0.1 m/s^2: hardly any authority to descend), while the
-        tracking error needs authority both ways. ``dist_bound_mps2`` (3,) sets aside room
-        for a disturbance estimate d_hat with |d_hat_i| <= D_i that the caller subtracts
-        from v_ref (``station.control.disturbance``): the box is built inside
-        Vc~ (-) [-D, D] (-) Vref, so v = d_v + v_ref - d_hat stays in Vc~. Other keyword
+        tracking error needs authority both ways. ``dist_lo_mps2 <= 0 <= dist_hi_mps2``
+        (3,) set aside room for a disturbance estimate d_hat in [lo, hi] that the caller
+        subtracts from v_ref (``station.control.disturbance``): the box is built inside
+        Vc~ (-) [-hi, -lo] (-) Vref, so v = d_v + v_ref - d_hat stays in Vc~. Other keyword
         arguments go to the constructor.
 
         Raises
@@ -224,17 +226,22 @@ class TrackingController:
         """
         lim = limits or InputLimits.paper()
         a, b = vc_tilde_halfspaces(lim, l1, l2)
-        dist = np.asarray(dist_bound_mps2, dtype=float).reshape(-1)
-        if dist.shape != (3,) or np.any(dist < 0.0) or not np.all(np.isfinite(dist)):
-            raise ConfigError(f"dist_bound_mps2 must be 3 values >= 0, got {dist_bound_mps2}")
-        b = b - np.abs(a) @ dist  # Vc~ (-) [-D, D]: exact for a box (support function)
+        d_lo = np.asarray(dist_lo_mps2, dtype=float).reshape(-1)
+        d_hi = np.asarray(dist_hi_mps2, dtype=float).reshape(-1)
+        shaped = d_lo.shape == (3,) and d_hi.shape == (3,)
+        if not (shaped and np.all(d_lo <= 0.0) and np.all(d_hi >= 0.0)):  # NaN fails too
+            raise ConfigError(
+                f"dist_lo_mps2 {dist_lo_mps2} <= 0 <= dist_hi_mps2 {dist_hi_mps2}: 3 values each"
+            )
+        # Vc~ (-) [-hi, -lo], the room for -d_hat: exact for a box (support function)
+        b = b - (np.maximum(a, 0.0) @ -d_lo + np.minimum(a, 0.0) @ -d_hi)
         box = cast(
             TrackingBox,  # per_drone=False: one box for the fleet
             tracking_box(ref, a, b, symmetric=symmetric, min_half_width_mps2=min_half_width_mps2),
         )
         ctrl = cls(box, limits=lim, l1=l1, l2=l2, **kwargs)  # type: ignore[arg-type]
         ctrl.vref_lo, ctrl.vref_hi = vref_box(ref)
-        ctrl.dist_bound_mps2 = dist
+        ctrl.dist_lo_mps2, ctrl.dist_hi_mps2 = d_lo, d_hi
         return ctrl
 
     # ---- identity -------------------------------------------------------------------------

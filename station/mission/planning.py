@@ -237,10 +237,14 @@ def separation_note(plan: MissionPlan) -> str:
     return text
 
 
-def hover_bound_mps2(c: Any) -> float:
-    """The bound D on the hover estimate of ``controller.hover_estimate`` (m/s^2; 0 when off)."""
+def hover_bounds_mps2(c: Any) -> tuple[float, float]:
+    """The range [lo, hi] of the vertical disturbance estimate of ``controller.hover_estimate``
+    (m/s^2; (0, 0) when off): lo = -heavier_g g (a drone needing more thrust than its
+    hover_pwm gives), hi = +lighter_g g."""
     h = c.hover_estimate
-    return float(h.bound_g * G_MPS2) if h.enabled else 0.0
+    if not h.enabled:
+        return 0.0, 0.0
+    return -float(h.heavier_g * G_MPS2), float(h.lighter_g * G_MPS2)
 
 
 def build_controller(
@@ -260,7 +264,8 @@ def build_controller(
             plan.reference, limits=limits, l1=c.l1, l2=c.l2, horizon=c.horizon,
             p_err_max_m=c.p_err_max_m, v_err_max_mps=c.v_err_max_mps, q=c.q, r=c.r,
             ts_s=c.ts_s, on_synthesize=on_synthesize,
-            dist_bound_mps2=(0.0, 0.0, hover_bound_mps2(c)),
+            dist_lo_mps2=(0.0, 0.0, hover_bounds_mps2(c)[0]),
+            dist_hi_mps2=(0.0, 0.0, hover_bounds_mps2(c)[1]),
         )  # fmt: skip
     except InfeasibleError as exc:
         raise ConfigError(f"{fleet.source_path or '<fleet>'}: mission.trajectory: {exc}") from None

@@ -65,7 +65,7 @@ from station.mission.modes import (
     airborne,
     own_reference,
 )
-from station.mission.planning import MissionPlan, hover_bound_mps2, pairs_of
+from station.mission.planning import MissionPlan, hover_bounds_mps2, pairs_of
 from station.mission.separation import MonitorResult, Pairs, monitor
 
 Array = npt.NDArray[np.float64]
@@ -121,10 +121,12 @@ class StepConfig:
         c, ws = fleet.controller, fleet.workspace
         lo, hi = np.asarray(ws.lo_m, dtype=float), np.asarray(ws.hi_m, dtype=float)
         margin = np.minimum(HOLD_MARGIN_M, 0.25 * (hi - lo))
-        he, bound = c.hover_estimate, hover_bound_mps2(c)
+        he, (d_lo, d_hi) = c.hover_estimate, hover_bounds_mps2(c)
         observer = (
-            DisturbanceObserver((0.0, 0.0, bound), he.time_constant_s, max_dt_s=5.0 * c.ts_s)
-            if bound > 0.0
+            DisturbanceObserver(
+                (0.0, 0.0, d_lo), (0.0, 0.0, d_hi), he.time_constant_s, max_dt_s=5.0 * c.ts_s
+            )
+            if d_lo < d_hi
             else None
         )
         hold_lo = (lo[0] + margin[0], lo[1] + margin[1], lo[2])
@@ -398,10 +400,11 @@ def _estimate(
     dt = float(t_s - prev.t_s) if np.isfinite(prev.t_s) else 0.0
     dist, saturated = obs.update(d_prev, prev.vel_mps, vel, prev.v_mps2, dt, observed & obs_prev)
     new = saturated & ~flagged
+    lo, hi = obs.lo_mps2[2] / G_MPS2, obs.hi_mps2[2] / G_MPS2
     notes = [
-        f"drone {i}: hover-thrust estimate at its bound ({dist[i, 2] / G_MPS2:+.3f} g, at most "
-        f"{obs.bound_mps2[2] / G_MPS2:.3f} g): the thrust model (hover_pwm, mass_kg) is off by "
-        "more than that; the altitude offset is no longer removed"
+        f"drone {i}: hover-thrust estimate at its bound ({dist[i, 2] / G_MPS2:+.3f} g, range "
+        f"{lo:+.3f} to {hi:+.3f} g): the thrust model (hover_pwm, mass_kg) is off by more than "
+        "that; the altitude offset is no longer removed"
         for i in np.flatnonzero(new)
     ]
     return dist, observed, flagged | saturated, saturated, notes

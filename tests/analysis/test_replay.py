@@ -472,6 +472,9 @@ def test_check_applies_the_recorded_hover_estimate(cache, tmp_path, input_schema
     truth = write_log(path, inputs=True, dist_z_mps2=-0.7)
     log = replay.load_log(path)
     assert {tuple(v) for v in log.drones["cf1"].input_dist.values()} == {(0.0, 0.0, -0.7)}
+    # the summary shows it (in g: the z component over g)
+    got = summary.summarize(log)["per_drone"]["cf1"]["hover_estimate_g"]
+    assert got == pytest.approx(-0.7 / 9.81, rel=1e-12)
     res = checking.check(log, factory=controller)
     assert res.ok, res.problems
     assert res.compared == res.explicit == 2 * (truth.ticks - 2)

@@ -295,8 +295,9 @@ def test_tmin_and_a_disturbance_estimate_keep_u_in_U_and_the_laws_exact(cache) -
     ref = scenario_reference("circle")
     dist = np.array([0.0, 0.0, 0.15 * g])
     ctrl = TrackingController.from_reference(ref, horizon=HORIZON, limits=lim,
-                                             dist_bound_mps2=dist)  # fmt: skip
-    free = TrackingController.from_reference(ref, horizon=HORIZON, dist_bound_mps2=dist)
+                                             dist_lo_mps2=-dist, dist_hi_mps2=dist)  # fmt: skip
+    free = TrackingController.from_reference(ref, horizon=HORIZON, dist_lo_mps2=-dist,
+                                             dist_hi_mps2=dist)  # fmt: skip
     assert ctrl.box.lo_mps2[2] > free.box.lo_mps2[2]  # Tmin is what bounds the box here
     assert ctrl.vref_lo is not None and ctrl.vref_hi is not None
     # the floor is met exactly at the worst corner: box floor + Vref floor - D = Tmin - g

@@ -190,7 +190,7 @@ def test_an_estimate_at_its_bound_is_held_there_reported_and_stays_certified() -
 
 
 def test_the_estimate_converges_on_the_double_integrator_whatever_the_law_does() -> None:
-    obs = DisturbanceObserver((0.0, 0.0, 2.0), time_constant_s=1.0)
+    obs = DisturbanceObserver((0.0, 0.0, -2.0), (0.0, 0.0, 2.0), time_constant_s=1.0)
     rng = np.random.default_rng(1)
     d_true = np.array([[0.0, 0.0, -0.9], [0.0, 0.0, 0.4]])
     d_hat, vel, ts = np.zeros((2, 3)), np.zeros((2, 3)), 0.1
@@ -208,7 +208,7 @@ def test_the_estimate_converges_on_the_double_integrator_whatever_the_law_does()
 
 
 def test_the_estimate_is_clipped_held_when_not_observed_and_ignores_bad_samples() -> None:
-    obs = DisturbanceObserver((0.0, 0.0, 1.0), time_constant_s=0.1)
+    obs = DisturbanceObserver((0.0, 0.0, -1.0), (0.0, 0.0, 0.5), time_constant_s=0.1)
     d = np.zeros((3, 3))
     vel0 = np.zeros((3, 3))
     vel1 = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, np.nan]])
@@ -221,22 +221,29 @@ def test_the_estimate_is_clipped_held_when_not_observed_and_ignores_bad_samples(
     assert d[2, 2] == 0.0 and not sat[2]  # a NaN velocity gives no sample
     held, _ = obs.update(d, vel0, vel1, sent, 2.0, np.ones(3, bool))  # a gap: no sample
     np.testing.assert_array_equal(held, d)
-    with pytest.raises(ValueError, match="bound_mps2"):
-        DisturbanceObserver((0.0, -1.0, 0.0))
+    up = d
+    for _ in range(30):  # a lighter drone: clipped to the other, smaller bound
+        up, sat = obs.update(up, vel0, -vel1, sent, 0.1, ok)
+    assert up[0, 2] == 0.5 and sat[0]
+    with pytest.raises(ValueError, match="must hold 0"):
+        DisturbanceObserver((0.0, 0.0, 0.1), (0.0, 0.0, 1.0))
 
 
 def test_the_box_sets_aside_room_for_the_estimate() -> None:
     fleet = parse_fleet(heavy_doc("first_order"))
     plan = build_mission(fleet)
     ctrl = build_controller(fleet, plan)
-    assert ctrl.dist_bound_mps2[2] == pytest.approx(0.15 * G_MPS2)
-    # every corner of box + Vref + [-D, D] lies in Vc~ (with Tmin): v = d_v + v_ref - d_hat
+    assert ctrl.dist_lo_mps2[2] == pytest.approx(-0.15 * G_MPS2)
+    assert ctrl.dist_hi_mps2[2] == pytest.approx(0.05 * G_MPS2)
+    # every corner of box + Vref - [lo, hi] lies in Vc~ (with Tmin): v = d_v + v_ref - d_hat
     # is certified for every estimate the step can hold
     assert ctrl.vref_lo is not None and ctrl.vref_hi is not None
-    lo = ctrl.box.lo_mps2 + ctrl.vref_lo - ctrl.dist_bound_mps2
-    hi = ctrl.box.hi_mps2 + ctrl.vref_hi + ctrl.dist_bound_mps2
+    lo = ctrl.box.lo_mps2 + ctrl.vref_lo - ctrl.dist_hi_mps2
+    hi = ctrl.box.hi_mps2 + ctrl.vref_hi - ctrl.dist_lo_mps2
     corners = np.array(np.meshgrid(*zip(lo, hi, strict=True))).reshape(3, -1).T
     assert np.all(corners @ ctrl.vc_a.T <= ctrl.vc_b + 1e-9)  # 1e-9: the barrier's margin
     assert np.all(in_U(inverse_map(corners, 0.3), ctrl.limits, tol=1e-9))
     off = build_controller(parse_fleet(heavy_doc("first_order", enabled=False)), plan)
-    assert np.all(off.box.hi_mps2 > ctrl.box.hi_mps2)  # the room is taken from the box
+    # the room is taken from the box: the maximum-volume box of a smaller set (its shape may
+    # change: with room above hover only, z gives up more than x-y)
+    assert off.box.volume > ctrl.box.volume

@@ -8,8 +8,9 @@ hover-thrust estimate on and off, in closed loop in-process (the station's contr
 Prints, per plant and setting: a one-drone hold at 1 m with the plant needing 10 % more
 thrust than the fleet file believes (hold error 5 s into the hold, time from the end of the
 climb until the error stays under 1 cm, highest altitude, the estimate), and the four-drone
-circle of configs/fleet.yaml (configs/firmware.yaml for the firmware plant) with the correct
-thrust model: RMS error per drone over take-off, tracking and landing.
+circle of configs/fleet.yaml (configs/firmware.yaml for the firmware plant), with the exact
+thrust model and 10 % heavier: RMS error per drone over take-off, tracking and landing, and the
+largest error of the tracking after 12 s (the climb ends at ~6 s).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -26,8 +28,23 @@ sys.path.insert(0, str(REPO))
 
 from station.config import parse_fleet  # noqa: E402
 from station.control.flat import G_MPS2  # noqa: E402
-from station.mission.modes import airborne  # noqa: E402
-from tests.mission.test_hover_estimate import fly, heavy_doc, hold_figures  # noqa: E402
+from station.mission.modes import TRACKING, airborne  # noqa: E402
+from tests.mission.test_hover_estimate import HEAVY, fly, heavy_doc, hold_figures  # noqa: E402
+
+
+def circle_doc(model: str, enabled: bool, heavy: bool) -> dict[str, Any]:
+    """The shipped four-drone circle of the plant; ``heavy``: each drone needs 10 % more
+    thrust than its hover_pwm gives (firmware: true mass 36.3 g; first-order: -0.1 g)."""
+    name = "firmware.yaml" if model == "firmware" else "fleet.yaml"
+    raw = yaml.safe_load((REPO / "configs" / name).read_text())
+    raw["controller"].setdefault("hover_estimate", {})["enabled"] = enabled
+    if heavy:
+        for d in raw["drones"]:
+            if model == "firmware":
+                d["plant_mass_kg"] = 0.033 * HEAVY
+            else:
+                d["wind_mps2"] = [0.0, 0.0, -G_MPS2 * (HEAVY - 1.0)]
+    return dict(raw)
 
 
 def main() -> int:
@@ -50,17 +67,19 @@ def main() -> int:
                 f"after the climb, max z {h['max_z_m']:.4f} m, estimate {h['dist_g']:+.4f} g, "
                 f"inside U {100 * h['inside_U']:.1f} %"
             )
-            name = "firmware.yaml" if model == "firmware" else "fleet.yaml"
-            raw = yaml.safe_load((REPO / "configs" / name).read_text())
-            raw["controller"].setdefault("hover_estimate", {})["enabled"] = enabled
-            f = fly(parse_fleet(raw), 40.0)
-            rms = " ".join(f"{100 * r:.2f}" for r in f.stats.rms_err_m)
-            fly_steps = airborne(f.mode)
-            print(
-                f"{'':11s} {'':12s} | circle, 4 drones: RMS {rms} cm, "
-                f"inside U {100 * np.mean(f.inside_U[fly_steps]):.1f} %, min T "
-                f"{f.thrust_mps2[fly_steps].min() / G_MPS2:.3f} g"
-            )
+            for heavy in (False, True):
+                f = fly(parse_fleet(circle_doc(model, enabled, heavy)), 40.0)
+                rms = " ".join(f"{100 * r:.2f}" for r in f.stats.rms_err_m)
+                fly_steps = airborne(f.mode)
+                late = (f.mode == TRACKING) & (f.t_s[:, None] > 12.0)
+                err = np.linalg.norm(f.pos_m - f.ref_m, axis=2)[late]
+                what = "10 % heavier" if heavy else "exact model "
+                print(
+                    f"{'':11s} {'':12s} | circle, 4 drones, {what}: RMS {rms} cm (max "
+                    f"{100 * err.max():.2f} cm after 12 s), inside U "
+                    f"{100 * np.mean(f.inside_U[fly_steps]):.1f} %, min T "
+                    f"{f.thrust_mps2[fly_steps].min() / G_MPS2:.3f} g"
+                )
     return 0
 
 

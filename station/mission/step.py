@@ -42,6 +42,7 @@ and counted in ``StepResult.replaced``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -49,7 +50,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from station.control.disturbance import DisturbanceObserver
+from station.control.disturbance import HoverObserver
 from station.control.flat import G_MPS2, InputLimits, in_U
 from station.mission.modes import (
     HOLD,
@@ -111,8 +112,8 @@ class StepConfig:
     pairs: Pairs | None = None
     """The drone pairs the separation monitor watches (None: no monitor)."""
     sep_horizon_s: float = 1.0
-    observer: DisturbanceObserver | None = None
-    """The hover-thrust (vertical disturbance) estimate (None: none, the law alone)."""
+    observer: HoverObserver | None = None
+    """The hover-thrust (thrust scale) estimate (None: none, the law alone)."""
     observe_above_m: float = 0.1
     """The estimate learns only from states this high above the floor (m)."""
 
@@ -123,8 +124,12 @@ class StepConfig:
         margin = np.minimum(HOLD_MARGIN_M, 0.25 * (hi - lo))
         he, (d_lo, d_hi) = c.hover_estimate, hover_bounds_mps2(c)
         observer = (
-            DisturbanceObserver(
-                (0.0, 0.0, d_lo), (0.0, 0.0, d_hi), he.time_constant_s, max_dt_s=5.0 * c.ts_s
+            HoverObserver(
+                d_lo,
+                d_hi,
+                he.time_constant_s,
+                max_dt_s=5.0 * c.ts_s,
+                settle_samples=math.ceil(he.time_constant_s / c.ts_s),
             )
             if d_lo < d_hi
             else None
@@ -186,6 +191,9 @@ class LoopState:
     observed : (n,) bool, that step's state was a fresh measurement of a drone in free
         flight, usable as the first of a pair for the estimate (None: none).
     dist_flagged : (n,) bool, the estimate has reached its bound once (reported once).
+    dist_samples : (n,) int, samples the estimate has taken (None: none).
+    hover_scale : (n,) the thrust scale estimate theta (None: zeros): the drone's thrust is
+        1 + theta times what its thrust model says (``station.control.disturbance``).
     """
 
     modes: ModeState
@@ -196,21 +204,27 @@ class LoopState:
     dist_mps2: Array | None = None
     observed: BoolArray | None = None
     dist_flagged: BoolArray | None = None
+    dist_samples: npt.NDArray[np.int64] | None = None
+    hover_scale: Array | None = None
 
     @classmethod
     def initial(cls, plan: MissionPlan) -> LoopState:
         n = plan.n
         return cls(ModeState.initial(n), float("nan"), plan.initial_pos_m.copy(),
                    np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)),
-                   np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))  # fmt: skip
+                   np.zeros(n, dtype=bool), np.zeros(n, dtype=bool),
+                   np.zeros(n, dtype=np.int64), np.zeros(n))  # fmt: skip
 
-    def dist(self) -> tuple[Array, BoolArray, BoolArray]:
-        """(dist_mps2, observed, dist_flagged), zeros where not set."""
+    def dist(self) -> tuple[Array, BoolArray, BoolArray, npt.NDArray[np.int64], Array]:
+        """(dist_mps2, observed, dist_flagged, dist_samples, hover_scale), zeros where not
+        set."""
         n = len(self.pos_m)
         return (
             np.zeros((n, 3)) if self.dist_mps2 is None else self.dist_mps2,
             np.zeros(n, dtype=bool) if self.observed is None else self.observed,
             np.zeros(n, dtype=bool) if self.dist_flagged is None else self.dist_flagged,
+            np.zeros(n, dtype=np.int64) if self.dist_samples is None else self.dist_samples,
+            np.zeros(n) if self.hover_scale is None else self.hover_scale,
         )
 
 
@@ -378,7 +392,7 @@ def _estimate(
     fly0: BoolArray,
     measured: BoolArray,
     config: StepConfig,
-) -> tuple[Array, BoolArray, BoolArray, BoolArray, list[str]]:
+) -> tuple[Array, BoolArray, BoolArray, BoolArray, npt.NDArray[np.int64], Array, list[str]]:
     """The disturbance (hover-thrust) estimate of this step (``station.control.disturbance``).
 
     A drone contributes a sample when this step's and the previous step's states are fresh
@@ -387,27 +401,33 @@ def _estimate(
     ground carries it: the acceleration is not the input's). The estimate is held otherwise,
     also on the ground between flights.
 
-    Returns (dist (n, 3), observed (n,), flagged (n,), saturated (n,), notices).
+    Returns (dist (n, 3), observed (n,), flagged (n,), saturated (n,), samples (n,),
+    theta (n,), notices).
     """
-    d_prev, obs_prev, flagged = prev.dist()
+    _, obs_prev, flagged, count, theta = prev.dist()
     obs = config.observer
     n = len(pos)
     if obs is None:
         z = np.zeros(n, dtype=bool)
-        return np.zeros((n, 3)), z, z.copy(), z.copy(), []
+        return np.zeros((n, 3)), z, z.copy(), z.copy(), count, theta, []
     high = pos[:, 2] - config.params.ground_z_m >= config.observe_above_m
     observed = fly0 & measured & high
     dt = float(t_s - prev.t_s) if np.isfinite(prev.t_s) else 0.0
-    dist, saturated = obs.update(d_prev, prev.vel_mps, vel, prev.v_mps2, dt, observed & obs_prev)
+    v3_prev = prev.v_mps2[:, 2]
+    theta, saturated, count = obs.update(
+        theta, prev.vel_mps[:, 2], vel[:, 2], v3_prev, dt, observed & obs_prev, count
+    )
+    dist = obs.compensation(theta, v3_prev)
     new = saturated & ~flagged
-    lo, hi = obs.lo_mps2[2] / G_MPS2, obs.hi_mps2[2] / G_MPS2
+    lo, hi = obs.theta_range
     notes = [
-        f"drone {i}: hover-thrust estimate at its bound ({dist[i, 2] / G_MPS2:+.3f} g, range "
-        f"{lo:+.3f} to {hi:+.3f} g): the thrust model (hover_pwm, mass_kg) is off by more than "
-        "that; the altitude offset is no longer removed"
+        f"drone {i}: hover-thrust estimate at its bound (hover thrust x{1 / (1 + theta[i]):.3f} "
+        f"of its hover_pwm's, range x{1 / (1 + hi):.3f} to x{1 / (1 + lo):.3f}): the thrust "
+        "model (hover_pwm, mass_kg) is off by more than that; the altitude offset is no longer "
+        "removed"
         for i in np.flatnonzero(new)
     ]
-    return dist, observed, flagged | saturated, saturated, notes
+    return dist, observed, flagged | saturated, saturated, count, theta, notes
 
 
 def control_step(
@@ -470,7 +490,7 @@ def control_step(
     fly = airborne(mode)
     ref_pos, ref_vel, ref_acc = references(modes, t_s, plan, pos) if events else ref_before
 
-    dist, observed, flagged, saturated, dist_notes = _estimate(
+    dist, observed, flagged, saturated, samples, theta, dist_notes = _estimate(
         prev, t_s, pos, vel, fly0, use_meas & ~dead, config
     )
     notices = [*notices, *dist_notes]
@@ -483,7 +503,9 @@ def control_step(
     err = np.full(n, np.nan)
     err[fresh] = np.linalg.norm(states.pos_m[fresh] - ref_pos[fresh], axis=1)
     return StepResult(
-        state=LoopState(modes, float(t_s), pos, vel, v_cmd, dist, observed, flagged),
+        state=LoopState(
+            modes, float(t_s), pos, vel, v_cmd, dist, observed, flagged, samples, theta
+        ),
         mode=mode,
         thrust_mps2=u[:, 0],
         roll_rad=u[:, 1],

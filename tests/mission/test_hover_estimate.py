@@ -20,7 +20,7 @@ from drones.firmware_bindings import BUILD_HINT
 from drones.sim import Commands
 from drones.simproc import plant_from_config
 from station.config import Fleet, parse_fleet
-from station.control.disturbance import DisturbanceObserver
+from station.control.disturbance import HoverObserver
 from station.control.flat import G_MPS2, in_U, inverse_map
 from station.mission.modes import TRACKING, ModeCommand, airborne
 from station.mission.planning import build_controller, build_mission
@@ -152,15 +152,19 @@ def check_offset_free(model: str) -> None:
     # without the estimate the explicit law sags by d / k_p ~ 0.98 / 2 m (no integral action)
     assert off["late_max_m"] > 0.3
     assert on["late_max_m"] < HOLD_TOL_M
-    # converged within 5 s of the end of the climb (measured: 1-2 s; the climb itself
-    # takes ~6 s and the estimate learns from 0.1 m up)
-    assert on["settle_s"] - on["takeoff_end_s"] < 5.0
+    # converged by the end of the climb (measured: under 1 cm from the first tick of the
+    # hold on; the climb takes 6.4 s, the estimate calibrates at 0.1 m, ~3.5 s in); 1 s
+    # allowed
+    assert on["settle_s"] - on["takeoff_end_s"] < 1.0
     # it estimated the truth: -0.1 g is hover at 1.1 g through a thrust model of 1 g; 2 %
     # covers the firmware plant's PWM rounding and battery compensation
     assert on["dist_g"] == pytest.approx(-(HEAVY - 1.0), rel=0.02)
-    # no overshoot: the climb ends at the reference (1 m) and stays under it by far more
-    # than the workspace ceiling margin (2.5 m); 5 mm: the law's own transient
-    assert on["max_z_m"] < 1.0 + 0.005
+    # no overshoot to speak of, far under the workspace ceiling (2.5 m): the drone waits on
+    # the floor ~2.5 s until the law's thrust lifts it (the estimate cannot learn there) and
+    # is 45 cm behind the climb at 0.1 m, where the first sample calibrates the estimate;
+    # the law closing that gap overshoots 1 m by about 1 cm (measured 0.95 cm firmware,
+    # 0.65 cm first-order), 2 cm allowed
+    assert on["max_z_m"] < 1.0 + 0.02
     assert on["inside_U"] == 1.0
     fly_now = airborne(on_flight.mode[:, 0])
     assert np.all(on_flight.thrust_mps2[fly_now, 0] >= 0.6 * G_MPS2)  # Tmin, default 0.6 g
@@ -189,44 +193,80 @@ def test_an_estimate_at_its_bound_is_held_there_reported_and_stays_certified() -
 # --- the estimator alone ----------------------------------------------------------------------
 
 
-def test_the_estimate_converges_on_the_double_integrator_whatever_the_law_does() -> None:
-    obs = DisturbanceObserver((0.0, 0.0, -2.0), (0.0, 0.0, 2.0), time_constant_s=1.0)
+def test_the_estimate_calibrates_on_the_first_sample_whatever_the_law_does() -> None:
+    obs = HoverObserver(-0.15 * G_MPS2, 0.05 * G_MPS2, time_constant_s=1.0)
     rng = np.random.default_rng(1)
-    d_true = np.array([[0.0, 0.0, -0.9], [0.0, 0.0, 0.4]])
-    d_hat, vel, ts = np.zeros((2, 3)), np.zeros((2, 3)), 0.1
-    for k in range(1, 51):
-        v = rng.uniform(-2.0, 2.0, (2, 3))  # any input: the estimate does not depend on it
-        new_vel = vel + ts * (v + d_true)
-        d_hat, sat = obs.update(d_hat, vel, new_vel, v, ts, np.ones(2, bool))
-        vel = new_vel
-        # exact first-order decay of the error, exp(-t / tau), on the estimated axis
-        np.testing.assert_allclose(
-            d_hat[:, 2] - d_true[:, 2], -d_true[:, 2] * np.exp(-k * ts), rtol=1e-9, atol=1e-12
-        )  # fmt: skip  (float rounding only)
+    theta_true = np.array([1.0 / 1.1 - 1.0, 1.0 / 0.97 - 1.0])  # 10 % heavier, 3 % lighter
+    theta, vz, ts = np.zeros(2), np.zeros(2), 0.1
+    count = np.zeros(2, dtype=np.int64)
+    for _ in range(50):
+        v3 = rng.uniform(-3.0, 3.0, 2)  # any input: the estimate does not depend on it
+        new_vz = vz + ts * ((1.0 + theta_true) * (v3 + G_MPS2) - G_MPS2)
+        theta, sat, count = obs.update(theta, vz, new_vz, v3, ts, np.ones(2, bool), count)
+        vz = new_vz
+        # on the exact model every sample is theta itself: the first one calibrates, the
+        # others keep it (float rounding of the velocity difference only)
+        np.testing.assert_allclose(theta, theta_true, rtol=0, atol=1e-12)
         assert not sat.any()
-    assert np.all(d_hat[:, :2] == 0.0)  # x, y have no room set aside: never estimated
+    assert np.all(count == 50)
+    # the compensation: theta times the thrust sent, along z only; in hover the exact d
+    hover_v3 = G_MPS2 / (1.0 + theta_true) - G_MPS2
+    d = obs.compensation(theta, hover_v3)
+    np.testing.assert_allclose(d[:, 2], -hover_v3, atol=1e-12)
+    assert np.all(d[:, :2] == 0.0)
+
+
+def test_the_estimate_averages_noise_first_then_forgets_at_its_time_constant() -> None:
+    tau, ts = 1.0, 0.1
+    obs = HoverObserver(-2.0, 2.0, time_constant_s=tau)
+    n = 4000  # drones: a batch of independent noisy runs
+    rng = np.random.default_rng(2)
+    theta, count = np.zeros(n), np.zeros(n, dtype=np.int64)
+    raws = rng.normal(-0.05, 0.02, (30, n))  # theta -0.05, a noise of 0.02 per sample
+    zero, hover = np.zeros(n), np.zeros(n)  # the thrust sent: g (v3 = 0)
+    for k, raw in enumerate(raws, start=1):
+        theta, _, count = obs.update(theta, zero, raw * G_MPS2 * ts, hover, ts, np.ones(n, bool),
+                                     count)  # fmt: skip
+        if k <= 10:  # the running mean: exactly the mean of the samples so far
+            np.testing.assert_allclose(theta, raws[:k].mean(axis=0), atol=1e-12)
+    # then a first-order filter: a step of the samples decays as exp(-dt / tau) per sample
+    before = theta.copy()
+    after, _, _ = obs.update(theta, zero, 0.04 * G_MPS2 * ts + zero, hover, ts,
+                             np.ones(n, bool), count)  # fmt: skip
+    np.testing.assert_allclose(after - 0.04, (before - 0.04) * np.exp(-ts / tau), atol=1e-12)
 
 
 def test_the_estimate_is_clipped_held_when_not_observed_and_ignores_bad_samples() -> None:
-    obs = DisturbanceObserver((0.0, 0.0, -1.0), (0.0, 0.0, 0.5), time_constant_s=0.1)
-    d = np.zeros((3, 3))
-    vel0 = np.zeros((3, 3))
-    vel1 = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0], [0.0, 0.0, np.nan]])
-    sent = np.zeros((3, 3))
-    ok = np.array([True, False, True])
-    for _ in range(30):
-        d, sat = obs.update(d, vel0, vel1, sent, 0.1, ok)
-    assert d[0, 2] == -1.0 and sat[0]  # raw -10 m/s^2, clipped to the bound
-    assert d[1, 2] == 0.0 and not sat[1]  # not observed: held
-    assert d[2, 2] == 0.0 and not sat[2]  # a NaN velocity gives no sample
-    held, _ = obs.update(d, vel0, vel1, sent, 2.0, np.ones(3, bool))  # a gap: no sample
-    np.testing.assert_array_equal(held, d)
-    up = d
+    obs = HoverObserver(-0.15 * G_MPS2, 0.05 * G_MPS2, time_constant_s=0.1)
+    lo, hi = obs.theta_range
+    # the bounds: their hover compensation is the range of d (15 % heavier, 5 % lighter)
+    np.testing.assert_allclose([1 / (1 + lo), 1 / (1 + hi)], [1.15, 0.95], rtol=1e-12)
+    theta, count = np.zeros(4), np.zeros(4, dtype=np.int64)
+    vz0 = np.zeros(4)
+    vz1 = np.array([-1.0, -1.0, np.nan, -1.0])  # -10 m/s^2 over 0.1 s: a very heavy drone
+    sent = np.array([0.0, 0.0, 0.0, -0.9 * G_MPS2])  # the last: under the sampling thrust
+    ok = np.array([True, False, True, True])
+    theta, sat, count = obs.update(theta, vz0, vz1, sent, 0.1, ok, count)
+    # clipped to the bound at once, but not reported before settle_samples
+    assert theta[0] == lo and not sat[0]
+    for _ in range(obs.settle_samples):
+        theta, sat, count = obs.update(theta, vz0, vz1, sent, 0.1, ok, count)
+    assert theta[0] == lo and sat[0]
+    assert theta[1] == 0.0 and not sat[1] and count[1] == 0  # not observed: held
+    assert theta[2] == 0.0 and not sat[2] and count[2] == 0  # a NaN velocity is no sample
+    assert theta[3] == 0.0 and count[3] == 0  # 0.1 g of thrust sent: no sample
+    held, _, same = obs.update(theta, vz0, vz1, sent, 2.0, np.ones(4, bool), count)  # a gap
+    np.testing.assert_array_equal(held, theta)
+    np.testing.assert_array_equal(same, count)
+    up = theta
     for _ in range(30):  # a lighter drone: clipped to the other, smaller bound
-        up, sat = obs.update(up, vel0, -vel1, sent, 0.1, ok)
-    assert up[0, 2] == 0.5 and sat[0]
+        up, sat, count = obs.update(up, vz0, -vz1, sent, 0.1, ok, count)
+    assert up[0] == hi and sat[0]
+    # the compensation never leaves [lo, hi] m/s^2, whatever the thrust
+    d = obs.compensation(np.array([lo, hi]), np.array([0.4 * G_MPS2, 0.4 * G_MPS2]))
+    np.testing.assert_allclose(d[:, 2], [-0.15 * G_MPS2, 0.05 * G_MPS2], rtol=1e-12)
     with pytest.raises(ValueError, match="must hold 0"):
-        DisturbanceObserver((0.0, 0.0, 0.1), (0.0, 0.0, 1.0))
+        HoverObserver(0.1, 1.0)
 
 
 def test_the_box_sets_aside_room_for_the_estimate() -> None:

@@ -116,12 +116,14 @@ class _Strict(BaseModel):
 class HoverEstimate(_Strict):
     """Offset-free altitude: an online estimate of each drone's hover-thrust error.
 
-    The station estimates a constant vertical acceleration disturbance d per drone (in the
-    flat space: z'' = v3 + d; a drone heavier than ``hover_pwm`` says has d < 0) by a
-    first-order filter of the measured acceleration minus the flat input sent
-    (station/control/disturbance.py), and subtracts it from the reference input. The
-    tracking box is built with room for -``heavier_g`` g <= d <= ``lighter_g`` g, so the
-    inputs stay certified in U; an estimate that reaches a bound is held there and reported.
+    The station estimates each drone's thrust scale theta (its thrust is 1 + theta times what
+    ``hover_pwm`` / ``mass_kg`` say; a heavier drone has theta < 0) from the measured
+    acceleration against the flat input sent: the first sample above ``above_ground_m``
+    calibrates it, the next ones average, then a first-order filter of
+    ``time_constant_s`` follows it (station/control/disturbance.py). The vertical
+    disturbance d = theta (v3 + g) is subtracted from the reference input. The tracking box is
+    built with room for -``heavier_g`` g <= d <= ``lighter_g`` g, so the inputs stay certified
+    in U; an estimate that reaches a bound is held there and reported.
     The room is one-sided on purpose: room for a lighter drone (less thrust) narrows the
     x-y box (Vc~ is a cone pointing down), room for a heavier one hardly costs anything.
     """

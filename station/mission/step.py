@@ -19,8 +19,9 @@ state with the flat input actually sent, ``p += v dt + a dt^2 / 2``, ``v += a dt
 by the floor; the mode
 machine holds it (which brakes it on the prediction), then lands it. The commanded attitude
 is therefore the law's on the prediction: level and near hover thrust once the prediction is
-at rest, and a gentle descent during the landing. Errors of the model (wind, a wrong hover
-thrust) are not corrected, so the drift grows with time: the hold is short (``hold_s``, 1 s)
+at rest, and a gentle descent during the landing. The prediction includes the hover-thrust
+estimate (below); other errors of the model (wind, an estimate still wrong) are not corrected,
+so the drift grows with time: the hold is short (``hold_s``, 1 s)
 and a landing from 1 m lasts ~6 s. A drone whose worker is lost gets the same treatment
 (nothing reaches it anyway: its firmware levels after 0.5 s and cuts after 2 s).
 
@@ -33,6 +34,13 @@ whose clock moved on while the others flew would need a new transfer planned aga
 drones in flight; holding then landing is what every other fault does and is safe. A drone
 that keeps tracking keeps being watched: one that comes close to a held drone holds in turn.
 The result is in ``StepResult.separation``.
+
+Hover thrust. Per drone, the step estimates the thrust scale theta (its thrust is 1 + theta
+times what its thrust model says) from fresh measurements in free flight
+(``station.control.disturbance.HoverObserver``) and gives the controller the reference input
+minus d_hat = theta (v3 + g) along z: offset-free altitude with a wrong ``hover_pwm``. The
+controller's box has room for d_hat (``TrackingController.from_reference(dist_lo_mps2,
+dist_hi_mps2)``, set from the same fleet file), so the inputs stay in U.
 
 Motors-off modes (waiting, landed, stopped) get thrust 0, level attitude and
 v = (0, 0, -g), the flat input of zero thrust. A non-finite controller output (not expected:

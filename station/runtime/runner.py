@@ -551,7 +551,16 @@ class StationRunner:
             interrupted=interrupted,
             notes=notes,
             errors=errors,
+            hover_thrust=self._hover_thrust(),
         )
+
+    def _hover_thrust(self) -> list[float]:
+        """Per drone, the estimated hover thrust over its thrust model's (NaN: none yet);
+        empty when the fleet file turns the estimate off."""
+        if self.config.observer is None:
+            return []
+        *_, samples, theta = self.loop.dist()
+        return np.where(samples > 0, 1.0 / (1.0 + theta), np.nan).tolist()
 
     def close(self) -> None:
         """Undeclare the subscriptions and the station's token."""

@@ -30,6 +30,9 @@ class RunSummary:
     notes: list[str] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     """Failures of the station itself (a tick, the recording): the run is not ok."""
+    hover_thrust: list[float] = field(default_factory=list)
+    """Per drone, the hover thrust the estimate found, as a multiple of what its thrust model
+    (hover_pwm) gives: 1.1 for a drone 10 % heavier; NaN when never estimated (empty: off)."""
 
     @property
     def ok(self) -> bool:
@@ -47,27 +50,36 @@ class RunSummary:
             "mean_tick_ms": self.mean_tick_ms,
             "drones": {
                 d: {"rms_err_cm": None if not np.isfinite(e) else 100.0 * e,
-                    "inside_U": None if not np.isfinite(s) else s, "mode": m, "fault": f}
-                for d, e, s, m, f in zip(self.drone_ids, self.rms_err_m, self.inside_share,
-                                         self.final_modes, self.faults, strict=True)
+                    "inside_U": None if not np.isfinite(s) else s, "mode": m, "fault": f,
+                    "hover_thrust": None if not np.isfinite(h) else h}
+                for d, e, s, m, f, h in zip(self.drone_ids, self.rms_err_m, self.inside_share,
+                                            self.final_modes, self.faults, self._hover(),
+                                            strict=True)
             },
             "dropped": self.dropped, "log": self.log_path, "ok": self.ok,
             "notes": self.notes, "errors": self.errors,
         }  # fmt: skip
+
+    def _hover(self) -> list[float]:
+        return self.hover_thrust or [float("nan")] * len(self.drone_ids)
 
     def text(self) -> str:
         n = len(self.drone_ids)
         lines = [f"station up: fleet {self.fleet}, {n} drone{'s' if n != 1 else ''}, "
                  f"{self.duration_s:.1f} s, {self.ticks} ticks"]  # fmt: skip
         width = max(5, *(len(d) for d in self.drone_ids))
-        lines.append(f"  {'drone':<{width}}  {'mode':<8} {'rms error':>10} {'inside U':>9}  fault")
+        hover = self._hover()
+        col = f" {'hover':>6}" if self.hover_thrust else ""
+        lines.append(f"  {'drone':<{width}}  {'mode':<8} {'rms error':>10} {'inside U':>9}{col}"
+                     "  fault")  # fmt: skip
         shown = list(range(n)) if n <= 20 else list(range(10))
         for i in shown:
-            e, s = self.rms_err_m[i], self.inside_share[i]
+            e, s, h = self.rms_err_m[i], self.inside_share[i], hover[i]
             es = f"{100 * e:7.2f} cm" if np.isfinite(e) else "         -"
             ss = f"{100 * s:8.1f}%" if np.isfinite(s) else "        -"
+            hs = (f" x{h:5.3f}" if np.isfinite(h) else f" {'-':>6}") if self.hover_thrust else ""
             lines.append(f"  {self.drone_ids[i]:<{width}}  {self.final_modes[i]:<8} {es:>10} "
-                         f"{ss:>9}  {self.faults[i] or '-'}")  # fmt: skip
+                         f"{ss:>9}{hs}  {self.faults[i] or '-'}")  # fmt: skip
         if n > len(shown):
             lines.append(f"  ... {n - len(shown)} more drones")
         if n > 1:

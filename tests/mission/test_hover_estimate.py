@@ -287,3 +287,23 @@ def test_the_box_sets_aside_room_for_the_estimate() -> None:
     # the room is taken from the box: the maximum-volume box of a smaller set (its shape may
     # change: with room above hover only, z gives up more than x-y)
     assert off.box.volume > ctrl.box.volume
+
+
+def test_the_closing_summary_shows_each_drones_hover_thrust() -> None:
+    from station.runtime.summary import RunSummary
+
+    def summary(hover: list[float]) -> RunSummary:
+        return RunSummary(
+            fleet="f", drone_ids=("cf1", "cf2"), duration_s=1.0, ticks=10, overruns=0,
+            max_tick_ms=1.0, mean_tick_ms=1.0, rms_err_m=[0.01, 0.02], inside_share=[1.0, 1.0],
+            final_modes=["landed", "landed"], faults=["", ""], dropped={}, log_path=None,
+            hover_thrust=hover,
+        )  # fmt: skip
+
+    s = summary([1.1, float("nan")])
+    text = s.text()
+    assert "hover" in text.splitlines()[1]
+    assert "x1.100" in next(line for line in text.splitlines() if "cf1" in line)
+    assert s.to_dict()["drones"]["cf1"]["hover_thrust"] == 1.1
+    assert s.to_dict()["drones"]["cf2"]["hover_thrust"] is None
+    assert "hover" not in summary([]).text()  # the estimate off: no column

@@ -2,7 +2,9 @@
 
 Compares, in one run: batched grid point location of the three axes as one batch (LawSet),
 the paper's sequential search over all regions, and the online QP (daqp) per drone and axis.
-Usage: python bench/bench_law.py [--horizon 30] [--repeat 50]
+``--track``: the station's own tracking laws (the default box of ``station track``, as in
+bench_core.py: x, y +-0.622 m/s^2, z +-2.493 m/s^2) instead of the paper's laws.
+Usage: python bench/bench_law.py [--horizon 30] [--repeat 50] [--track]
 """
 
 import argparse
@@ -14,6 +16,9 @@ import numpy as np
 from station.control import AxisProblem, LawSet, synthesize
 from station.control.online import OnlineAxisMPC
 from station.control.verify import sample_feasible
+
+#: the default tracking box of ``station track`` (as bench_core.TRACK_X, TRACK_Z)
+TRACK_X, TRACK_Z = 0.6222, 2.4933
 
 
 def best_time(fn, repeat):
@@ -29,13 +34,25 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--horizon", type=int, default=30)
     ap.add_argument("--repeat", type=int, default=50)
+    ap.add_argument("--track", action="store_true", help="the station's tracking laws")
     args = ap.parse_args()
-    problems = [AxisProblem.paper(a, args.horizon) for a in "xyz"]
+    if args.track:
+        tx, tz = TRACK_X, TRACK_Z
+        problems = [AxisProblem("x", args.horizon, 1.5, 1.0, -tx, tx),
+                    AxisProblem("y", args.horizon, 1.5, 1.0, -tx, tx),
+                    AxisProblem("z", args.horizon, 1.5, 1.5, -tz, tz)]  # fmt: skip
+    else:
+        problems = [AxisProblem.paper(a, args.horizon) for a in "xyz"]
     laws = [synthesize(p) for p in problems]
     ls = LawSet(laws)
     online = [OnlineAxisMPC(p) for p in problems]
     rng = np.random.default_rng(0)
-    out = {"horizon": args.horizon, "regions": [law.n_regions for law in laws], "fleets": {}}
+    out = {
+        "laws": "track" if args.track else "paper",
+        "horizon": args.horizon,
+        "regions": [law.n_regions for law in laws],
+        "fleets": {},
+    }
     for n in (1, 10, 100, 1000):
         states = np.stack([sample_feasible(p, n, rng) for p in problems])  # (3, n, 2)
         t_grid = best_time(lambda s=states: ls.evaluate(s), args.repeat)

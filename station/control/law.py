@@ -207,7 +207,8 @@ class ExplicitLaw:
     amb_ptr: IntArray
     amb_idx: Index
     n_critical: int = 0
-    # runtime caches, built on first use: Python lists for evaluate_one, padded rows for batches
+    # runtime caches, built on first use: Python lists for evaluate_one, the rows that cut
+    # each grid cell for batches (``_cell_rows``)
     _py: list[Any] = field(default_factory=list, repr=False, compare=False)
     _pad: list[Any] = field(default_factory=list, repr=False, compare=False)
     _hs: list[Any] = field(default_factory=list, repr=False, compare=False)
@@ -321,10 +322,10 @@ class ExplicitLaw:
         """Region index of each state, -1 outside the feasible set. states: (n, 2) -> (n,)."""
         x = np.atleast_2d(np.asarray(states, dtype=float))
         if len(self._pad) == 0:
-            self._pad.append(_padded(self.hs, self.hs_ptr))
-        reg = _locate_multi(self.hs, self.hs_ptr, self._pad[0], self.grid_lo[None],
-                            self.grid_cell[None], self.grid_shape[None].astype(np.int64), 0,
-                            self.cell_code, self.amb_ptr, self.amb_idx, x)  # fmt: skip
+            self._pad.append(_cell_rows(self))
+        reg = _locate_multi(self.hs, self.hs_ptr, self._pad[0], self.grid_lo, self.grid_cell,
+                            self.grid_shape.astype(np.int64), 0, self.cell_code, self.amb_ptr,
+                            self.amb_idx, x)  # fmt: skip
         return np.asarray(reg, dtype=np.int32)
 
     def evaluate(self, states: npt.ArrayLike) -> tuple[Array, IntArray]:
@@ -493,7 +494,8 @@ class LawSet:
         self.code = np.concatenate(code_parts)
         self.amb_ptr = np.concatenate([*aptr_parts, [amb_row_off]])
         self.amb_idx = np.concatenate(aidx_parts)
-        self.pad = _padded(self.hs, self.hs_ptr)
+        # the rows that cut each cell, per candidate entry (``_cell_rows``)
+        self.cell_rows = np.concatenate([_cell_rows(law) for law in self.laws], axis=2)
         self.lo = np.array([law.grid_lo for law in self.laws])
         self.cell = np.array([law.grid_cell for law in self.laws])
         self.shape = np.array([law.grid_shape for law in self.laws], dtype=np.int64)
@@ -520,8 +522,8 @@ class LawSet:
             self._n = n
         lo, cell, shape, off, roff = self._rep
         flat = x.reshape(-1, 2)
-        reg = _locate_multi(self.hs, self.hs_ptr, self.pad, lo, cell, shape, off, self.code,
-                            self.amb_ptr, self.amb_idx, flat)  # fmt: skip
+        reg = _locate_multi(self.hs, self.hs_ptr, self.cell_rows, lo, cell, shape, off,
+                            self.code, self.amb_ptr, self.amb_idx, flat)  # fmt: skip
         g = self.gain[np.maximum(reg, 0)]
         with np.errstate(invalid="ignore"):  # a non-finite state: u is set to NaN below
             u = g[:, 0] * flat[:, 0] + g[:, 1] * flat[:, 1] + g[:, 2]
@@ -535,17 +537,24 @@ def _rows_of(edges: Array) -> Array:
     return np.column_stack([np.cos(edges[:, 0]), np.sin(edges[:, 0]), edges[:, 1]])
 
 
-def _cell_of(x: Array, lo: Array, cell: Array, shape: Index) -> tuple[Index, Index]:
-    f = (x - lo) / cell
-    # NaN and inf states are outside (and must not reach the integer cast)
-    f = np.where(np.isfinite(f), f, -1.0)
-    ij = np.floor(f).astype(np.int64)
-    # a state on the far edge of the box belongs to the last cell
-    on_edge = (ij == shape) & (x <= lo + cell * shape + LOCATE_TOL)
-    ij = np.where(on_edge, ij - 1, ij)
-    inside = np.all((ij >= 0) & (ij < shape), axis=1)
-    flat = np.where(inside, ij[:, 0] * shape[..., 1] + ij[:, 1], 0)
-    return flat, inside
+def _cell_of(x: Array, lo: Array, cell: Array, shape: Index) -> tuple[Index, npt.NDArray[np.bool_]]:
+    """The grid cell (flat index) of each state (n, 2) and whether it is in the grid.
+
+    ``lo, cell, shape``: (2,) or (n, 2) per state. Column by column: numpy reduces an (n, 2)
+    array over its short axis several times slower than these (n,) operations."""
+    lo2, cell2 = np.broadcast_to(lo, x.shape), np.broadcast_to(cell, x.shape)
+    shape2 = np.broadcast_to(shape, x.shape)
+    fx = (x[:, 0] - lo2[:, 0]) / cell2[:, 0]
+    fy = (x[:, 1] - lo2[:, 1]) / cell2[:, 1]
+    nx, ny = shape2[:, 0], shape2[:, 1]
+    # a state on the far edge of the box (within LOCATE_TOL) belongs to the last cell; NaN
+    # and inf states are outside (every comparison is False) and never reach the cast
+    inside = (fx >= 0.0) & (fy >= 0.0)
+    inside &= x[:, 0] <= lo2[:, 0] + cell2[:, 0] * nx + LOCATE_TOL
+    inside &= x[:, 1] <= lo2[:, 1] + cell2[:, 1] * ny + LOCATE_TOL
+    i = np.minimum(np.where(inside, fx, 0.0).astype(np.int64), nx - 1)
+    j = np.minimum(np.where(inside, fy, 0.0).astype(np.int64), ny - 1)
+    return np.where(inside, i * ny + j, 0), inside
 
 
 def _ranges(start: Index, count: Index) -> Index:
@@ -555,59 +564,98 @@ def _ranges(start: Index, count: Index) -> Index:
     return np.asarray(np.arange(total) - np.repeat(begins - start, count), dtype=np.int64)
 
 
-#: rows per region in the padded copy that batch location uses (regions with more rows,
-#: a few large or merged ones, are checked from the ragged rows)
-PAD_ROWS = 8
+#: rows per candidate entry in the batch location table (covers ~95 % of the entries of the
+#: benchmark's laws; 4: 0.6 ms for 1000 drones x 3 tracking axes, the largest K, 16: 1.0 ms)
+CELL_ROWS = 4
 
 
-def _padded(hs: Array, hs_ptr: Index) -> tuple[Array, npt.NDArray[np.bool_]]:
-    """A runtime copy of the rows padded to PAD_ROWS per region (L, PAD_ROWS, 3), padding rows
-    0 <= 1, and which regions have more rows than that (L,). Built once per law, not stored."""
-    n_reg = len(hs_ptr) - 1
-    counts = np.diff(hs_ptr).astype(np.int64)
-    big = counts > PAD_ROWS
-    pad = np.zeros((n_reg, PAD_ROWS, 3))
-    pad[:, :, 2] = 1.0
-    small = np.flatnonzero(~big)
-    reg = np.repeat(small, counts[small])
-    col = _ranges(np.zeros(len(small), dtype=np.int64), counts[small])
-    pad[reg, col] = hs[_ranges(hs_ptr[small].astype(np.int64), counts[small])]
-    return pad, big
+def _cell_rows(law: ExplicitLaw) -> Array:
+    """Per entry of the candidate lists (cell c, region r): the rows of r that cut c.
+
+    A row that holds at the four corners of the cell (grown by LOCATE_TOL) holds on all of
+    it, so testing it could never reject a state of that cell: leaving it out gives the same
+    answer with fewer products (about 2 rows per entry instead of the region's 4-8, and no
+    separate path for most regions with many rows). Returns (4, K, E): a0, a1 and b of up to K
+    rows per entry (K = CELL_ROWS), padded with 0 <= 1; a runtime table built
+    once per law, not stored. Entries that need more than CELL_ROWS rows (a few per cent:
+    a region with many short edges in one cell) are marked in the fourth plane and tested
+    on all their rows.
+    """
+    nx, ny = (int(v) for v in law.grid_shape)
+    amb_ptr = law.amb_ptr.astype(np.int64)
+    n_cells = len(amb_ptr) - 1
+    ent_cell_k = np.repeat(np.arange(n_cells), np.diff(amb_ptr))  # amb list of each entry
+    code = law.cell_code.astype(np.int64)
+    cell_of_list = np.full(n_cells, -1, dtype=np.int64)
+    amb = np.flatnonzero(code <= -2)
+    cell_of_list[-code[amb] - 2] = amb
+    cells = cell_of_list[ent_cell_k]
+    regs = law.amb_idx.astype(np.int64)
+    r0 = law.hs_ptr[regs].astype(np.int64)
+    nr = law.hs_ptr[regs + 1].astype(np.int64) - r0
+    pair_ent = np.repeat(np.arange(len(regs)), nr)
+    rows = law.hs[_ranges(r0, nr)]  # (P, 3)
+    ci, cj = np.divmod(cells[pair_ent], ny)
+    x0 = law.grid_lo[0] + ci * law.grid_cell[0] - LOCATE_TOL
+    y0 = law.grid_lo[1] + cj * law.grid_cell[1] - LOCATE_TOL
+    x1 = law.grid_lo[0] + (ci + 1) * law.grid_cell[0] + LOCATE_TOL
+    y1 = law.grid_lo[1] + (cj + 1) * law.grid_cell[1] + LOCATE_TOL
+    # the largest a . corner over the cell's corners
+    worst = np.maximum(rows[:, 0] * x0, rows[:, 0] * x1)
+    worst += np.maximum(rows[:, 1] * y0, rows[:, 1] * y1)
+    cuts = worst > rows[:, 2]
+    n_cut = np.bincount(pair_ent[cuts], minlength=len(regs))
+    out = np.zeros((3 + 1, CELL_ROWS, len(regs)))
+    out[2] = 1.0
+    ent = pair_ent[cuts]
+    # position of each cutting row within its entry; rows past CELL_ROWS are left to the
+    # full test of the region (out[3, 0] = 1 marks those entries)
+    pos = np.arange(len(ent)) - np.repeat(np.cumsum(n_cut) - n_cut, n_cut)
+    fits = pos < CELL_ROWS
+    for c in range(3):
+        out[c, pos[fits], ent[fits]] = rows[cuts, c][fits]
+    out[3, 0] = n_cut > CELL_ROWS
+    return out
 
 
 def _locate_multi(  # noqa: PLR0913 (the grid's arrays, passed flat for speed)
-    hs: Array, hs_ptr: Index, pad: Any, lo: Any, cell: Any, shape: Any, off: Any,
+    hs: Array, hs_ptr: Index, cell_rows: Array, lo: Any, cell: Any, shape: Any, off: Any,
     code: Index, amb_ptr: Index, amb_idx: Index, x: Array,
 ) -> Index:  # fmt: skip
     """Region (global index) of each state (n, 2), -1 for none. ``lo, cell, shape, off`` are
-    per state (or broadcast) grid parameters; ``code`` the concatenated cell codes; ``pad``
-    the padded rows of ``_padded``."""
+    per state (or broadcast) grid parameters; ``code`` the concatenated cell codes;
+    ``cell_rows`` the rows of ``_cell_rows`` for every entry of ``amb_idx``."""
     flat, inside = _cell_of(x, lo, cell, shape)
     c = np.where(inside, code[flat + off], -1).astype(np.int64)
     ambig = np.flatnonzero(c <= -2)
     if len(ambig):
-        pad_hs, big = pad
         cid = -c[ambig] - 2
         a0 = amb_ptr[cid].astype(np.int64)
         n_c = amb_ptr[cid + 1].astype(np.int64) - a0
+        ent = _ranges(a0, n_c)
         pair_state = np.repeat(np.arange(len(ambig)), n_c)
-        pair_reg = amb_idx[_ranges(a0, n_c)].astype(np.int64)
-        xp = x[ambig][pair_state]  # (pairs, 2)
-        h = pad_hs[pair_reg]  # (pairs, PAD_ROWS, 3)
-        worst = (h[:, :, 0] * xp[:, :1] + h[:, :, 1] * xp[:, 1:] - h[:, :, 2]).max(axis=1)
-        many = np.flatnonzero(big[pair_reg])
+        px = x[ambig, 0][pair_state]
+        py = x[ambig, 1][pair_state]
+        h = cell_rows[:, :, ent]  # (4, K, pairs)
+        # (K, pairs) reduced over axis 0 (fast in numpy, unlike a short trailing axis)
+        worst = (h[0] * px + h[1] * py - h[2]).max(axis=0)
+        many = np.flatnonzero(h[3, 0])
         if len(many):
-            r0 = hs_ptr[pair_reg[many]].astype(np.int64)
-            n_r = hs_ptr[pair_reg[many] + 1].astype(np.int64) - r0
+            # entries whose region cuts the cell with more than CELL_ROWS rows: every row
+            reg_m = amb_idx[ent[many]].astype(np.int64)
+            r0 = hs_ptr[reg_m].astype(np.int64)
+            n_r = hs_ptr[reg_m + 1].astype(np.int64) - r0
             rows = hs[_ranges(r0, n_r)]
-            xs = np.repeat(xp[many], n_r, axis=0)
-            viol = rows[:, 0] * xs[:, 0] + rows[:, 1] * xs[:, 1] - rows[:, 2]
+            xs = np.repeat(px[many], n_r)
+            ys = np.repeat(py[many], n_r)
+            viol = rows[:, 0] * xs + rows[:, 1] * ys - rows[:, 2]
             worst[many] = np.maximum.reduceat(viol, np.cumsum(n_r) - n_r)
-        hit = np.flatnonzero(worst <= LOCATE_TOL)
         # the first candidate of each state that holds it (pairs are grouped by state)
-        st, first = np.unique(pair_state[hit], return_index=True)
+        pos = np.where(worst <= LOCATE_TOL, np.arange(len(ent)), len(ent))
+        first = np.minimum.reduceat(pos, np.cumsum(n_c) - n_c)
+        hit = first < len(ent)
         found = np.full(len(ambig), -1, dtype=np.int64)
-        found[st] = pair_reg[hit[first]]
+        found[hit] = amb_idx[ent[first[hit]]]
         c[ambig] = found
     return c
 

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.optimize import nnls
 
 from station.control.mpc import AxisProblem, CondensedQP
@@ -48,7 +49,6 @@ from station.control.polygon import (
     edge_halfplanes,
     intersect_halfplanes,
     intersection_area,
-    normalize_rows,
     subtract,
 )
 from station.errors import SynthesisError
@@ -105,55 +105,74 @@ class _Data:
         self.online = ParametricQP(qp)
         self.lo = box_lo - 0.01 * (box_hi - box_lo)
         self.hi = box_hi + 0.01 * (box_hi - box_lo)
+        # [w, S + T] and [0, H^-1 F]: the constant and linear parts side by side, so that
+        # one product gives both for an active set
+        self.w_st = np.column_stack([qp.w, self.ST])
+        self.HinvF0 = np.column_stack([np.zeros(qp.H.shape[0]), self.HinvF])
+        (x0, y0), (x1, y1) = self.lo, self.hi
+        box = [[0.0, -1.0, -y0], [1.0, 0.0, x1], [0.0, 1.0, y1], [-1.0, 0.0, -x0]]
+        self.param_box_rows = np.vstack([np.column_stack([qp.D, qp.d]), box])
+        self.param_box_labels = np.concatenate(
+            [2 * self.m + np.arange(len(qp.d)), [-1, -2, -3, -4]]
+        ).astype(np.int64)
 
     def region(self, active: tuple[int, ...]) -> Region | None:
         """The critical region of an active set, or None (LICQ fails, empty or flat)."""
         qp, m = self.qp, self.m
-        w_idx = np.array(active, dtype=np.int64)
-        st = self.ST
-        if len(w_idx):
-            mww = self.M[np.ix_(w_idx, w_idx)]
-            # numpy's Cholesky and solve: scipy's wrappers cost more than these tiny systems
-            try:
-                chol = np.linalg.cholesky(mww)
-            except np.linalg.LinAlgError:
-                return None
-            d = np.abs(np.diag(chol))
-            if d.min() < LICQ_TOL * d.max():
-                return None
-            rhs = np.column_stack([qp.w[w_idx], st[w_idx]])
-            lam = -np.linalg.solve(mww, rhs)  # lambda(xi) = lam[:, 1:] xi + lam[:, 0]
-            mw = self.M[:, w_idx]
-            sl_lin = -st - mw @ lam[:, 1:]
-            sl_c = -qp.w - mw @ lam[:, 0]
-            zF = -(self.HinvF + self.HinvGt[:, w_idx] @ lam[:, 1:])
-            zf = -(self.HinvGt[:, w_idx] @ lam[:, 0])
-        else:
-            lam = np.empty((0, 3))
-            sl_lin, sl_c = -st, -qp.w.copy()
-            zF, zf = -self.HinvF, np.zeros(qp.H.shape[0])
+        w_idx = np.array(active, dtype=np.intp)
+        nw, nd = len(w_idx), len(qp.d)
         mask = np.ones(m, dtype=bool)
         mask[w_idx] = False
         inactive = np.flatnonzero(mask)
-        rows = np.vstack([sl_lin[inactive], -lam[:, 1:], qp.D])
-        rhs = np.concatenate([-sl_c[inactive], lam[:, 0], qp.d])
-        labels = np.concatenate([inactive, m + w_idx, 2 * m + np.arange(len(qp.d))])
-        a_u, b_u, keep, feasible = normalize_rows(rows, rhs)
-        if not feasible:
-            return None
-        lab_k = labels[keep]
-        verts, elab = intersect_halfplanes(a_u, b_u, self.lo, self.hi, lab_k)
+        ni = len(inactive)
+        # every row of the region as [a0, a1, b] (a xi <= b): primal rows of the inactive
+        # set, dual rows of the active set, parameter rows, then the 4 box edges
+        ab = np.empty((ni + nw + nd + 4, 3))
+        if nw:
+            mw = self.M.take(w_idx, axis=1)
+            # LAPACK's Cholesky directly: numpy's and scipy's wrappers cost 3-5 times more
+            # than the factorisation of these small (<= ~40) systems
+            chol, info = dpotrf(mw.take(w_idx, axis=0), lower=1, clean=0)
+            if info != 0:
+                return None
+            d = np.abs(chol.diagonal())
+            if d.min() < LICQ_TOL * d.max():
+                return None
+            lam, info = dpotrs(chol, self.w_st.take(w_idx, axis=0), lower=1)
+            if info != 0:
+                return None
+            # lambda(xi) = -(lam[:, 1:] xi + lam[:, 0]), slack(xi) = sl[:, 1:] xi + sl[:, 0]
+            sl = (mw @ lam - self.w_st).take(inactive, axis=0)
+            z = -self.HinvF0 + self.HinvGt.take(w_idx, axis=1) @ lam
+            ab[ni : ni + nw, :2] = lam[:, 1:]
+            ab[ni : ni + nw, 2] = -lam[:, 0]
+        else:
+            sl = (-self.w_st).take(inactive, axis=0)
+            z = -self.HinvF0
+        ab[:ni, :2] = sl[:, 1:]
+        ab[:ni, 2] = -sl[:, 0]
+        ab[ni + nw :] = self.param_box_rows
+        labels = np.concatenate([inactive, m + w_idx, self.param_box_labels])
+        norm = np.hypot(ab[:, 0], ab[:, 1])
+        if norm.min() <= 1e-12:
+            # rows with no normal: 0 <= b must hold (else the set is empty); they are dropped
+            zero = norm <= 1e-12
+            if not np.all(ab[zero, 2] >= -1e-9):
+                return None
+            keep = np.flatnonzero(~zero)
+            ab, labels, norm = ab[keep], labels[keep], norm[keep]
+        ab /= norm[:, None]
+        verts, at = intersect_halfplanes(ab[:-4, :2], ab[:-4, 2], self.lo, self.hi)
         ar = area(verts)
         if ar <= MIN_AREA:
             return None
         # Each edge's half-plane is the row that made it, not the line through its two
         # vertices: a row that cuts next to a vertex leaves an edge of ~1e-12 whose direction
-        # is rounding noise. (Labels are increasing, so a row is found by bisection.)
-        a_e, b_e = edge_halfplanes(verts)
-        row = np.flatnonzero(elab >= 0)
-        at = np.searchsorted(lab_k, elab[row])
-        a_e[row], b_e[row] = a_u[at], b_u[at]
-        return Region(active, verts, a_e, b_e, elab, zF, zf, ar)
+        # is rounding noise. Box edges (labels -1..-4) are the last four rows, in that order.
+        at = np.where(at >= 0, at, len(ab) - 5 - at)
+        e_ab = ab.take(at, axis=0)
+        return Region(active, verts, e_ab[:, :2], e_ab[:, 2], labels.take(at), z[:, 1:],
+                      z[:, 0].copy(), ar)  # fmt: skip
 
     def solve(self, theta: Array) -> tuple[Array, Array] | None:
         """Solve the QP at xi_0 = theta: (z, lambda), or None when infeasible."""
@@ -228,11 +247,17 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     regions: list[Region] = []
     known: set[tuple[int, ...]] = set()
     bbox = np.empty((1 << 16, 4))
+    bbox_t = np.empty((4, 1 << 16))  # the same, one row per coordinate
+    # every region's vertices and edges, appended (region j: v_ptr[j], v_cnt[j] rows)
+    all_v, all_a, all_b = np.empty((1 << 19, 2)), np.empty((1 << 19, 2)), np.empty(1 << 19)
+    v_ptr = np.zeros(1 << 16, dtype=np.int64)
+    v_cnt = np.zeros(1 << 16, dtype=np.int64)
+    v_used = [0]
     stats = {"qp": 0, "fast": 0, "overlaps": 0}
 
     # A spatial hash over the state box: each bucket lists the regions whose bounding box
     # meets it, so locating a point checks a few regions, not every region found so far.
-    n_hash = 64
+    n_hash = 128
     h_lo = data.lo
     h_cell = (data.hi - data.lo) / n_hash
     buckets: dict[tuple[int, int], list[int]] = {}
@@ -242,28 +267,39 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
         j = min(max(int((p1 - h_lo[1]) / h_cell[1]), 0), n_hash - 1)
         return i, j
 
-    def locate(p: Array) -> int:
-        p0, p1 = float(p[0]), float(p[1])
+    # per region, as Python floats (a point test is a handful of products, below the cost
+    # of one numpy call): the bounding box grown by INSIDE_TOL and the rows (a0, a1, b)
+    py_box: list[tuple[float, float, float, float]] = []
+    py_rows: list[list[tuple[float, float, float]]] = []
+
+    def locate_xy(p0: float, p1: float) -> int:
         for j in buckets.get(bucket(p0, p1), ()):
-            b = bbox[j]
-            if not (b[0] - INSIDE_TOL <= p0 <= b[2] + INSIDE_TOL):
+            x0, y0, x1, y1 = py_box[j]
+            if not (x0 <= p0 <= x1 and y0 <= p1 <= y1):
                 continue
-            if not (b[1] - INSIDE_TOL <= p1 <= b[3] + INSIDE_TOL):
-                continue
-            r = regions[j]
-            if (r.A @ p <= r.b + INSIDE_TOL).all():
+            for a0, a1, b in py_rows[j]:
+                if a0 * p0 + a1 * p1 > b + INSIDE_TOL:
+                    break
+            else:
                 return j
         return -1
+
+    def locate(p: Array) -> int:
+        return locate_xy(float(p[0]), float(p[1]))
 
     def add(reg: Region) -> int:
         """Add a region, minus any part already covered (several active sets, one law)."""
         known.add(reg.active)
         pieces = [reg]
         lo, hi = reg.verts.min(axis=0), reg.verts.max(axis=0)
-        bb = bbox[: len(regions)]
-        near = np.flatnonzero(np.all(bb[:, :2] < hi, axis=1) & np.all(bb[:, 2:] > lo, axis=1))
-        if len(near) and len(pieces) == 1:
-            near = near[~_separated_from(reg, [regions[k] for k in near], bb[near])]
+        n = len(regions)
+        # column by column: numpy reduces a (n, 2) array over its short axis 1 slowly
+        near = np.flatnonzero(
+            (bbox_t[0, :n] < hi[0]) & (bbox_t[1, :n] < hi[1])
+            & (bbox_t[2, :n] > lo[0]) & (bbox_t[3, :n] > lo[1])
+        )  # fmt: skip
+        if len(near):
+            near = near[~_separated_from(reg, near, bbox, all_v, all_a, all_b, v_ptr, v_cnt)]
         for k in near:
             oreg = regions[k]
             other = oreg.verts
@@ -289,21 +325,34 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             regions.append(pc)
             bbox[j, :2] = pc.verts.min(axis=0)
             bbox[j, 2:] = pc.verts.max(axis=0)
-            (i0, j0), (i1, j1) = (
-                bucket(*(bbox[j, :2] - INSIDE_TOL)),
-                bucket(*(bbox[j, 2:] + INSIDE_TOL)),
-            )
+            bbox_t[:, j] = bbox[j]
+            k0, kk = v_used[0], len(pc.verts)
+            if k0 + kk > len(all_b):
+                raise SynthesisError(f"axis {problem.axis}: more than {len(all_b)} region edges")
+            all_v[k0 : k0 + kk], all_a[k0 : k0 + kk], all_b[k0 : k0 + kk] = pc.verts, pc.A, pc.b
+            v_ptr[j], v_cnt[j] = k0, kk
+            v_used[0] += kk
+            bx0, by0, bx1, by1 = bbox[j].tolist()
+            py_box.append((bx0 - INSIDE_TOL, by0 - INSIDE_TOL, bx1 + INSIDE_TOL, by1 + INSIDE_TOL))
+            py_rows.append([(a0, a1, b) for (a0, a1), b in zip(pc.A.tolist(), pc.b.tolist(),
+                                                                 strict=True)])  # fmt: skip
+            (i0, j0), (i1, j1) = bucket(*py_box[j][:2]), bucket(*py_box[j][2:])
             for bi in range(i0, i1 + 1):
                 for bj in range(j0, j1 + 1):
                     buckets.setdefault((bi, bj), []).append(j)
-            for e in range(len(pc.b)):
-                queue.append((j, e))
+            # every facet to step across, with its midpoint and the point just beyond it,
+            # for all edges at once; facets on the box, known regions' facets (labels out
+            # of range) and facets whose far side leaves the feasible set are not queued
+            mids = 0.5 * (pc.verts + np.roll(pc.verts, -1, axis=0))
+            outs = mids + STEP * pc.A
+            inside = (fa @ outs.T <= fb[:, None] - 1e-12).all(axis=0)
+            labs = pc.labels.tolist()
+            for e in np.flatnonzero(inside).tolist():
+                if 0 <= labs[e] < 2 * m:
+                    queue.append((j, e, labs[e], mids[e], outs[e]))
         return first
 
-    def inside_feasible(p: Array) -> bool:
-        return bool((fa @ p <= fb - 1e-12).all())
-
-    queue: deque[tuple[int, int]] = deque()
+    queue: deque[tuple[int, int, int, Array, Array]] = deque()
 
     def explore_from(theta: Array) -> None:
         stats["qp"] += 1
@@ -318,16 +367,8 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
 
     def drain() -> None:
         while queue:
-            j, e = queue.popleft()
+            j, e, lab, mid, out = queue.popleft()
             src = regions[j]
-            lab = int(src.labels[e])
-            if lab < 0 or lab >= 2 * m:
-                continue  # the state box (boundary of the feasible set) or a known region
-            p0, p1 = src.verts[e], src.verts[(e + 1) % len(src.verts)]
-            mid = 0.5 * (p0 + p1)
-            out = mid + STEP * src.A[e]
-            if not inside_feasible(out):
-                continue
             k = locate(out)
             if k >= 0:
                 src.neighbours.add(k)
@@ -340,9 +381,9 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             )
             reg = None if cand in known else data.region(cand)
             if reg is not None:
-                on_facet = contains(reg.A, reg.b, mid[None], INSIDE_TOL)[0]
+                on_facet = bool((reg.A @ mid <= reg.b + INSIDE_TOL).all())
                 far_side = src.A[e] @ reg.verts.mean(axis=0) > src.b[e]
-                if on_facet and far_side and contains(reg.A, reg.b, out[None], 10 * STEP)[0]:
+                if on_facet and far_side and (reg.A @ out <= reg.b + 10 * STEP).all():
                     stats["fast"] += 1
                     add(reg)
                     continue
@@ -362,8 +403,13 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     explore_from(start)
     repairs = 0
     steps = [STEP, STEP / 10, STEP / 100]
+    pairs: dict[str, Any] | None = None
+    n_paired = -1
     for _ in range(20):
-        holes = uncovered_points(regions, fa, fb, m, steps[0])
+        if n_paired != len(regions):  # regions are only ever appended
+            pairs = _facet_pairs(regions)
+            n_paired = len(regions)
+        holes = uncovered_points(regions, fa, fb, m, steps[0], pairs)
         if not holes:
             break
         before = len(regions)
@@ -387,27 +433,32 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             steps.pop(0)
             if not steps:
                 break
-    link_neighbours(regions)
+    link_neighbours(regions, pairs if n_paired == len(regions) else None)
     return MPQPSolution(regions, stats["qp"], stats["fast"], repairs, stats["overlaps"])
 
 
-def _separated_from(p: Region, others: list[Region], boxes: Array) -> npt.NDArray[np.bool_]:
-    """Which of ``others`` an edge of p, or one of their own edges, separates from p up to a
-    strip too thin to hold an area of MIN_AREA (separating-axis test, all at once: a cheap
-    filter before ``intersection_area``). boxes: (n, 4) their bounding boxes."""
-    lo = np.minimum(boxes[:, :2], p.verts.min(axis=0))
-    hi = np.maximum(boxes[:, 2:], p.verts.max(axis=0))
-    tol = MIN_AREA / np.maximum(np.hypot(*(hi - lo).T), 1e-300)
-    nv = np.array([len(o.verts) for o in others])
-    starts = np.concatenate([[0], np.cumsum(nv)[:-1]])
-    verts = np.vstack([o.verts for o in others])
+def _separated_from(  # noqa: PLR0913 (the appended arrays of solve_mpqp, passed flat)
+    p: Region, near: IntArray, boxes: Array, all_v: Array, all_a: Array, all_b: Array,
+    v_ptr: IntArray, v_cnt: IntArray,
+) -> npt.NDArray[np.bool_]:  # fmt: skip
+    """Which regions ``near`` an edge of p, or one of their own edges, separates from p up
+    to a strip too thin to hold an area of MIN_AREA (separating-axis test, all at once: a
+    cheap filter before ``intersection_area``). boxes: (L, 4) bounding boxes; all_v, all_a,
+    all_b: every region's vertices and edges, region j at rows v_ptr[j]:v_ptr[j] + v_cnt[j]."""
+    bb = boxes[near]
+    pmin, pmax = p.verts.min(axis=0), p.verts.max(axis=0)
+    dx = np.maximum(bb[:, 2], pmax[0]) - np.minimum(bb[:, 0], pmin[0])
+    dy = np.maximum(bb[:, 3], pmax[1]) - np.minimum(bb[:, 1], pmin[1])
+    tol = MIN_AREA / np.maximum(np.hypot(dx, dy), 1e-300)
+    nv = v_cnt[near]
+    starts = np.cumsum(nv) - nv
+    idx = _ranges_i(v_ptr[near], nv)
     # an edge of p with every vertex of the other on its far side
-    s = np.minimum.reduceat(verts @ p.A.T - p.b, starts, axis=0)  # (n, k)
+    s = np.minimum.reduceat(all_v[idx] @ p.A.T - p.b, starts, axis=0)  # (n, k)
     sep = s.max(axis=1) >= -tol
-    # an edge of the other with every vertex of p on its far side
-    rows = np.vstack([o.A for o in others])
-    rhs = np.concatenate([o.b for o in others])
-    t = (rows @ p.verts.T - rhs[:, None]).min(axis=1)
+    # an edge of the other with every vertex of p on its far side (reduced over axis 0:
+    # see intersect_halfplanes)
+    t = (p.verts @ all_a[idx].T).min(axis=0) - all_b[idx]
     return np.asarray(sep | (np.maximum.reduceat(t, starts) >= -tol))
 
 
@@ -421,100 +472,107 @@ def _relabel(verts: Array, lab: IntArray, parent: Region) -> IntArray:
     return out
 
 
-def _edge_groups(regions: list[Region]) -> tuple[list[tuple[Any, ...]], list[list[int]]]:
-    """All edges, grouped by the line they lie on (collinear within 1e-7)."""
-    edges = []
-    for j, r in enumerate(regions):
-        k = len(r.verts)
-        for e in range(k):
-            edges.append((j, e, r.verts[e], r.verts[(e + 1) % k], r.A[e], r.b[e]))
-    normals = np.array([x[4] for x in edges])
-    offs = np.array([x[5] for x in edges])
-    ang = np.arctan2(normals[:, 1], normals[:, 0])
+def _facet_pairs(regions: list[Region]) -> dict[str, Any]:
+    """All edges and every pair of edges of different regions on one line (collinear within
+    1e-7), facing each other and overlapping: (edge a, edge b, the overlap as an interval
+    [s0, s1] of a's arc length). Vectorized over all edges: one sort groups them by line."""
+    k = np.array([len(r.verts) for r in regions])
+    owner = np.repeat(np.arange(len(regions)), k)
+    p0 = np.vstack([r.verts for r in regions])
+    p1 = np.vstack([np.roll(r.verts, -1, axis=0) for r in regions])
+    nrm = np.vstack([r.A for r in regions])
+    off = np.concatenate([r.b for r in regions])
+    ang = np.arctan2(nrm[:, 1], nrm[:, 0])
     canon_ang = np.mod(ang, np.pi)
     sign = np.where(np.abs(np.mod(ang, 2 * np.pi) - canon_ang) < 1e-9, 1.0, -1.0)
-    canon_off = offs * sign
+    canon_off = off * sign
     order = np.lexsort((canon_off, np.round(canon_ang, 7)))
-    groups: list[list[int]] = []
-    cur: list[int] = []
-    for idx in order:
-        if cur:
-            prev = cur[-1]
-            same = (
-                abs(canon_ang[idx] - canon_ang[prev]) < 1e-7
-                and abs(canon_off[idx] - canon_off[prev]) < 1e-7
-            )
-            if not same:
-                groups.append(cur)
-                cur = []
-        cur.append(int(idx))
-    if cur:
-        groups.append(cur)
-    return edges, groups
-
-
-def _overlaps(
-    edges: list[tuple[Any, ...]], a_i: int, grp: list[int]
-) -> list[tuple[int, float, float]]:
-    """Neighbours of edge a_i along its line: (region, start, end) in its own arc length."""
-    j, _, p0, p1, n, _ = edges[a_i]
+    # a new line where consecutive edges (in that order) differ by 1e-7 in angle or offset
+    brk = np.ones(len(order), dtype=bool)
+    brk[1:] = (np.abs(np.diff(canon_ang[order])) >= 1e-7) | (
+        np.abs(np.diff(canon_off[order])) >= 1e-7
+    )
+    gid = np.cumsum(brk) - 1
+    g_start = np.flatnonzero(brk)
+    g_size = np.diff(np.append(g_start, len(order)))
+    size = g_size[gid]  # per sorted position
+    # every ordered pair (a, b) within a line: position i with each of its line's positions
+    a_pos = np.repeat(np.arange(len(order)), size)
+    b_pos = _ranges_i(g_start[gid], size)
+    a, b = order[a_pos], order[b_pos]
+    ok = (owner[a] != owner[b]) & (np.einsum("ij,ij->i", nrm[a], nrm[b]) <= -0.999)
+    a, b = a[ok], b[ok]
     d = p1 - p0
-    length = float(np.hypot(*d))
-    u = d / max(length, 1e-300)
-    out = []
-    for b_i in grp:
-        jj, _, q0, q1, nn, _ = edges[b_i]
-        if jj == j or n @ nn > -0.999:
-            continue
-        s0, s1 = sorted(((q0 - p0) @ u, (q1 - p0) @ u))
-        if s1 > 1e-9 and s0 < length - 1e-9:
-            out.append((jj, max(s0, 0.0), min(s1, length)))
-    return out
+    length = np.hypot(d[:, 0], d[:, 1])
+    u = d / np.maximum(length, 1e-300)[:, None]
+    t0 = np.einsum("ij,ij->i", p0[b] - p0[a], u[a])
+    t1 = np.einsum("ij,ij->i", p1[b] - p0[a], u[a])
+    s0, s1 = np.minimum(t0, t1), np.maximum(t0, t1)
+    ok = (s1 > 1e-9) & (s0 < length[a] - 1e-9)
+    a, b, s0, s1 = a[ok], b[ok], np.maximum(s0[ok], 0.0), np.minimum(s1[ok], length[a[ok]])
+    return {"owner": owner, "p0": p0, "mid": 0.5 * (p0 + p1), "nrm": nrm, "length": length,
+            "u": u, "a": a, "b": b, "s0": s0, "s1": s1}  # fmt: skip
 
 
-def link_neighbours(regions: list[Region]) -> None:
+def _ranges_i(start: IntArray, count: IntArray) -> IntArray:
+    """The concatenation of arange(start[i], start[i] + count[i]) over i."""
+    begins = np.cumsum(count) - count
+    return np.asarray(np.arange(int(count.sum())) - np.repeat(begins - start, count))
+
+
+def link_neighbours(regions: list[Region], pairs: dict[str, Any] | None = None) -> None:
     """Set ``Region.neighbours`` from shared edges (collinear, opposite, overlapping)."""
     for r in regions:
         r.neighbours = set()
     if not regions:
         return
-    edges, groups = _edge_groups(regions)
-    for grp in groups:
-        for a_i in grp:
-            for jj, _, _ in _overlaps(edges, a_i, grp):
-                regions[edges[a_i][0]].neighbours.add(jj)
+    fp = _facet_pairs(regions) if pairs is None else pairs
+    owner = fp["owner"]
+    for i, j in zip(owner[fp["a"]].tolist(), owner[fp["b"]].tolist(), strict=True):
+        regions[i].neighbours.add(j)
 
 
 def uncovered_points(
-    regions: list[Region], fa: Array, fb: Array, m: int, step: float = STEP
-) -> list[Array]:
+    regions: list[Region], fa: Array, fb: Array, m: int, step: float = STEP,
+    pairs: dict[str, Any] | None = None,
+) -> list[Array]:  # fmt: skip
     """Points just across interior facets that no neighbour's facet covers.
 
     For every edge of every region that is not on the boundary of the feasible set, the union
     of the collinear, opposite edges of its neighbours must cover it; a gap means a region was
-    missed. Returns one point per gap, a small step across the facet.
+    missed. Returns one point per gap (the first along the edge), a small step across it.
+    ``pairs``: ``_facet_pairs(regions)`` when already computed.
     """
     if not regions:
         return []
-    edges, groups = _edge_groups(regions)
-    holes: list[Array] = []
-    for grp in groups:
-        for a_i in grp:
-            _, _, p0, p1, n, _ = edges[a_i]
-            mid = 0.5 * (p0 + p1)
-            if not np.all(fa @ (mid + step * n) <= fb - 1e-12):
-                continue
-            length = float(np.hypot(*(p1 - p0)))
-            if length < 1e-9:
-                continue
-            u = (p1 - p0) / length
-            cover = sorted((s0, s1) for _, s0, s1 in _overlaps(edges, a_i, grp))
-            t = 0.0
-            for s0, s1 in cover:
-                if s0 > t + 1e-8:
-                    break
-                t = max(t, s1)
-            if t < length - 1e-8:
-                gap_end = min([s0 for s0, _ in cover if s0 > t + 1e-8] + [length])
-                holes.append(p0 + 0.5 * (t + gap_end) * u + step * n)
-    return holes
+    fp = _facet_pairs(regions) if pairs is None else pairs
+    p0, nrm, length, u = fp["p0"], fp["nrm"], fp["length"], fp["u"]
+    mid = fp["mid"]
+    interior = (fa @ (mid + step * nrm).T <= fb[:, None] - 1e-12).all(axis=0)
+    interior &= length >= 1e-9
+    a, s0, s1 = fp["a"], fp["s0"], fp["s1"]
+    # the covering intervals of each edge sorted by start; the reach before each interval is
+    # the running maximum of the ends before it within the same edge (offset per edge so one
+    # accumulate does every edge)
+    o = np.lexsort((s0, a))
+    a, s0, s1 = a[o], s0[o], s1[o]
+    first = np.ones(len(a), dtype=bool)
+    first[1:] = a[1:] != a[:-1]
+    big = float(length.max()) + 1.0
+    reach = np.maximum.accumulate(s1 + a * big) - a * big
+    before = np.empty(len(a))
+    before[1:] = reach[:-1]
+    before[first] = 0.0
+    gap = s0 > before + 1e-8
+    holes_at: dict[int, tuple[float, float]] = {}
+    for i in np.flatnonzero(gap & interior[a]).tolist():
+        holes_at.setdefault(int(a[i]), (float(before[i]), float(s0[i])))
+    last = np.append(np.flatnonzero(first)[1:], len(a)) - 1
+    for e, t in zip(a[last].tolist(), reach[last].tolist(), strict=True):
+        if interior[e] and t < length[e] - 1e-8:
+            holes_at.setdefault(e, (t, float(length[e])))
+    covered = np.zeros(len(length), dtype=bool)
+    covered[a] = True
+    for e in np.flatnonzero(interior & ~covered).tolist():
+        holes_at[e] = (0.0, float(length[e]))
+    return [p0[e] + 0.5 * (t + g) * u[e] + step * nrm[e] for e, (t, g) in sorted(holes_at.items())]

@@ -51,14 +51,67 @@ def clip(verts: Array, labels: IntArray, a: Array, b: float, label: int) -> tupl
     Returns an empty (0, 2) polygon when nothing is left. Plain Python floats: polygons here
     have a handful of vertices, where numpy's per-call cost exceeds the arithmetic.
     """
-    a0, a1, bb = float(a[0]), float(a[1]), float(b)
-    vl = verts.tolist()
+    vl, ll = _clip_lists(verts.tolist(), labels.tolist(), float(a[0]), float(a[1]), float(b), label)
+    if not vl:
+        return np.empty((0, 2)), np.empty(0, dtype=np.int64)
+    return np.array(vl), np.array(ll, dtype=np.int64)
+
+
+def intersect_halfplanes(
+    a: Array, b: Array, box_lo: Array, box_hi: Array, labels: IntArray | None = None
+) -> tuple[Array, IntArray]:
+    """Intersection of half-planes inside a bounding box, redundant rows never touched.
+
+    Repeatedly clips by the most violated row, so the work is proportional to the number of
+    facets of the answer, not to the number of rows: one matrix product per cut.
+
+    Parameters
+    ----------
+    a : (m, 2) unit normals.  b : (m,) offsets.  box_lo, box_hi : (2,) bounding box.
+    labels : (m,) a label per row (default: the row index). Box edges get labels -1..-4.
+
+    Returns
+    -------
+    verts : (k, 2) counter-clockwise vertices, or (0, 2) when the set is empty or flat.
+    edge_labels : (k,) the label of the row that generated each edge.
+    """
+    (x0, y0), (x1, y1) = (
+        np.asarray(box_lo, dtype=float).tolist(),
+        np.asarray(box_hi, dtype=float).tolist(),
+    )
+    vl = [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
+    ll = [-1, -2, -3, -4]
+    m = len(b)
+    # The polygon is kept as Python lists between cuts (a handful of vertices): numpy only
+    # for the one product that finds the most violated row. A row that was cut by holds
+    # within rounding afterwards (~1e-16 << CLIP_TOL), so it is not picked again; the cap
+    # on cuts only guards against a loop on degenerate input.
+    # (k, m) products reduced over the vertices, axis 0: numpy reduces a short trailing
+    # axis (axis=1 of (m, k)) several times slower than this for m ~ 100
+    a_t = np.ascontiguousarray(a.T)
+    for _ in range(m + 4):
+        if m == 0:
+            break
+        viol = (np.array(vl) @ a_t).max(axis=0) - b
+        i = int(viol.argmax())
+        if viol[i] <= CLIP_TOL:
+            break
+        a0, a1 = float(a[i, 0]), float(a[i, 1])
+        vl, ll = _clip_lists(vl, ll, a0, a1, float(b[i]), i if labels is None else int(labels[i]))
+        if not vl:
+            return np.empty((0, 2)), np.empty(0, dtype=np.int64)
+    return np.array(vl), np.array(ll, dtype=np.int64)
+
+
+def _clip_lists(
+    vl: list[list[float]], ll: list[int], a0: float, a1: float, bb: float, label: int
+) -> tuple[list[list[float]], list[int]]:
+    """``clip`` on a polygon held as lists of [x, y] and labels; ([], []) when nothing is left."""
     s = [a0 * x + a1 * y - bb for x, y in vl]
     if max(s) <= CLIP_TOL:
-        return verts, labels
+        return vl, ll
     if min(s) > CLIP_TOL:
-        return np.empty((0, 2)), np.empty(0, dtype=np.int64)
-    ll = labels.tolist()
+        return [], []
     out_v: list[list[float]] = []
     out_l: list[int] = []
     k = len(vl)
@@ -83,51 +136,13 @@ def clip(verts: Array, labels: IntArray, a: Array, b: float, label: int) -> tupl
     keep_v: list[list[float]] = []
     keep_l: list[int] = []
     for i in range(n):
-        (x0, y0), (x1, y1) = out_v[i], out_v[i + 1 if i + 1 < n else 0]
-        if math.hypot(x1 - x0, y1 - y0) > 1e-13:
+        (xa, ya), (xb, yb) = out_v[i], out_v[i + 1 if i + 1 < n else 0]
+        if math.hypot(xb - xa, yb - ya) > 1e-13:
             keep_v.append(out_v[i])
             keep_l.append(out_l[i])
     if len(keep_v) < 3:
-        return np.empty((0, 2)), np.empty(0, dtype=np.int64)
-    return np.array(keep_v), np.array(keep_l, dtype=np.int64)
-
-
-def intersect_halfplanes(
-    a: Array, b: Array, box_lo: Array, box_hi: Array, labels: IntArray | None = None
-) -> tuple[Array, IntArray]:
-    """Intersection of half-planes inside a bounding box, redundant rows never touched.
-
-    Repeatedly clips by the most violated row, so the work is proportional to the number of
-    facets of the answer, not to the number of rows: one matrix product per cut.
-
-    Parameters
-    ----------
-    a : (m, 2) unit normals.  b : (m,) offsets.  box_lo, box_hi : (2,) bounding box.
-    labels : (m,) a label per row (default: the row index). Box edges get labels -1..-4.
-
-    Returns
-    -------
-    verts : (k, 2) counter-clockwise vertices, or (0, 2) when the set is empty or flat.
-    edge_labels : (k,) the label of the row that generated each edge.
-    """
-    lab = np.arange(len(b)) if labels is None else labels
-    (x0, y0), (x1, y1) = box_lo, box_hi
-    verts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
-    elab = np.array([-1, -2, -3, -4], dtype=np.int64)
-    used = np.zeros(len(b), dtype=bool)
-    while True:
-        viol = (a @ verts.T).max(axis=1) - b
-        viol[used] = -np.inf
-        if len(viol) == 0:
-            break
-        i = int(np.argmax(viol))
-        if viol[i] <= CLIP_TOL:
-            break
-        used[i] = True
-        verts, elab = clip(verts, elab, a[i], b[i], int(lab[i]))
-        if len(verts) == 0:
-            break
-    return verts, elab
+        return [], []
+    return keep_v, keep_l
 
 
 def convex_hull(points: Array) -> Array:

@@ -107,7 +107,8 @@ def test_distinct_laws_are_stored_once():
     assert len(law.gain) < law.n_regions
     # the saturated laws u = +-u_max are among them, once each
     sat = np.isclose(np.abs(law.gain[:, 2]), AxisProblem.paper("x", 30).u_max_mps2)
-    assert np.sum(sat & np.all(law.gain[:, :2] == 0.0, axis=1)) == 2
+    # F = 0 there in exact arithmetic; the KKT products leave rounding (~4e-16 seen)
+    assert np.sum(sat & np.all(np.abs(law.gain[:, :2]) < 1e-12, axis=1)) == 2
 
 
 def test_evaluate_one_equals_the_batch_path():

@@ -62,6 +62,11 @@ MIN_AREA = 1e-12
 STEP = 1e-6
 #: a point counts as inside a region within this distance of it
 INSIDE_TOL = 1e-9
+#: two regions' first inputs at a shared facet's midpoint differ by more than this (m/s^2):
+#: a region was stepped over between them. Laws that agree differ there by rounding only
+#: (|F| ~ 1e2 times the ~1e-11 error of clipped vertices, ~1e-9 at worst), and the certificate
+#: of ``verify`` flags jumps above 1e-7
+JUMP_TOL = 1e-8
 #: smallest pivot ratio of the Cholesky factor of G_W H^-1 G_W' accepted as independent rows
 LICQ_TOL = 1e-7
 
@@ -116,8 +121,9 @@ class _Data:
             [2 * self.m + np.arange(len(qp.d)), [-1, -2, -3, -4]]
         ).astype(np.int64)
 
-    def region(self, active: tuple[int, ...]) -> Region | None:
-        """The critical region of an active set, or None (LICQ fails, empty or flat)."""
+    def region(self, active: tuple[int, ...], min_area: float = MIN_AREA) -> Region | None:
+        """The critical region of an active set, or None (LICQ fails, empty, or an area of
+        at most ``min_area``)."""
         qp, m = self.qp, self.m
         w_idx = np.array(active, dtype=np.intp)
         nw, nd = len(w_idx), len(qp.d)
@@ -164,7 +170,7 @@ class _Data:
         ab /= norm[:, None]
         verts, at = intersect_halfplanes(ab[:-4, :2], ab[:-4, 2], self.lo, self.hi)
         ar = area(verts)
-        if ar <= MIN_AREA:
+        if ar <= min_area:
             return None
         # Each edge's half-plane is the row that made it, not the line through its two
         # vertices: a row that cuts next to a vertex leaves an edge of ~1e-12 whose direction
@@ -271,6 +277,7 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     # of one numpy call): the bounding box grown by INSIDE_TOL and the rows (a0, a1, b)
     py_box: list[tuple[float, float, float, float]] = []
     py_rows: list[list[tuple[float, float, float]]] = []
+    py_gain: list[tuple[float, float, float]] = []  # the first input's law (F0, F1, mu)
 
     def locate_xy(p0: float, p1: float) -> int:
         for j in buckets.get(bucket(p0, p1), ()):
@@ -336,6 +343,7 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             py_box.append((bx0 - INSIDE_TOL, by0 - INSIDE_TOL, bx1 + INSIDE_TOL, by1 + INSIDE_TOL))
             py_rows.append([(a0, a1, b) for (a0, a1), b in zip(pc.A.tolist(), pc.b.tolist(),
                                                                  strict=True)])  # fmt: skip
+            py_gain.append((float(pc.zF[0, 0]), float(pc.zF[0, 1]), float(pc.zf[0])))
             (i0, j0), (i1, j1) = bucket(*py_box[j][:2]), bucket(*py_box[j][2:])
             for bi in range(i0, i1 + 1):
                 for bj in range(j0, j1 + 1):
@@ -370,15 +378,32 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
             j, e, lab, mid, out = queue.popleft()
             src = regions[j]
             k = locate(out)
-            if k >= 0:
-                src.neighbours.add(k)
-                regions[k].neighbours.add(j)
-                continue
             cand = (
                 tuple(sorted(set(src.active) | {lab}))
                 if lab < m
                 else tuple(i for i in src.active if i != lab - m)
             )
+            if k >= 0:
+                src.neighbours.add(k)
+                regions[k].neighbours.add(j)
+                (f0, f1, mu), (g0, g1, nu) = py_gain[j], py_gain[k]
+                m0, m1 = float(mid[0]), float(mid[1])
+                if abs((f0 - g0) * m0 + (f1 - g1) * m1 + mu - nu) <= JUMP_TOL or cand in known:
+                    continue
+                # The laws on either side of the facet differ: a region thinner than the
+                # step lies between them (seen at ts 0.01 s: two near-parallel rows active
+                # at once, a 5e-9 m wide wedge whose law is steep, dv/dp = -4000 s^-2, so the
+                # law jumped by 2.7e-5 m/s^2 across it). The facet's neighbour active set
+                # gives it when it holds the facet from the far side. It is kept even below
+                # MIN_AREA: without it the law jumps (seen: 4.3e-13 m^2, 8e-10 m wide,
+                # |F| = 1e4 s^-2, a 7.8e-6 m/s^2 jump), and the law must be continuous.
+                reg = data.region(cand, min_area=0.0)
+                if reg is not None:
+                    on_facet = bool((reg.A @ mid <= reg.b + INSIDE_TOL).all())
+                    if on_facet and src.A[e] @ reg.verts.mean(axis=0) > src.b[e]:
+                        stats["fast"] += 1
+                        add(reg)
+                continue
             reg = None if cand in known else data.region(cand)
             if reg is not None:
                 on_facet = bool((reg.A @ mid <= reg.b + INSIDE_TOL).all())

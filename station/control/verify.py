@@ -19,7 +19,7 @@ import numpy as np
 from station.control.law import ExplicitLaw
 from station.control.mpc import AxisProblem
 from station.control.online import OnlineAxisMPC
-from station.control.polygon import area, intersection_area
+from station.control.polygon import CLIP_TOL, area, intersection_area
 
 #: tolerance of the law against the online QP: daqp's own primal tolerance is 1e-6 relative
 #: and the laws agree to ~1e-13 in practice, so 1e-6 flags only real disagreement
@@ -150,14 +150,22 @@ def _continuity_gap(law: ExplicitLaw, polys: list[np.ndarray]) -> float:
         out = np.maximum.reduceat(viol, starts, axis=1)
         holds = out <= 1e-8
         vals = v @ gain[:, :2].T + gain[:, 2]  # (V, L)
-        # A region that holds v only within the tolerance is compared at its nearest point:
-        # its law there differs from its value at v by at most |F| * distance. In an acute
-        # corner that distance is far more than the row's 1e-8 (seen: 8e-7 at ts 0.02 s,
-        # |F| = 25, a 2e-5 false jump), so it is the distance to the polygon.
+        # A region that holds v only within the tolerance is compared at its nearest point
+        # q, at a distance d from v (to the polygon: in an acute corner far more than the
+        # row's 1e-8; seen 8e-7 at ts 0.02 s). The law moves between q and v by at most d
+        # times the steepest law on the segment [q, v], and every region that segment
+        # crosses lies within d <= 1e-8 of v, so it is among those that hold v: the slack
+        # is d times the largest |F| of those. (A law's own |F| is not enough: at ts 0.01 s
+        # a 5e-9 m wide region with |F| = 4000 s^-2 lies between a vertex and a region
+        # 6.9e-9 m away with |F| = 33; across it the law rises by 2.7e-5 m/s^2, continuously.)
         dist = np.maximum(out, 0.0)
         for iv, il in zip(*np.nonzero(holds & (out > 1e-12)), strict=True):
             dist[iv, il] = _distance_to_polygon(v[iv], polys[il])
-        slack = np.hypot(gain[:, 0], gain[:, 1]) * dist
+        lip = np.where(holds, np.hypot(gain[:, 0], gain[:, 1]), 0.0).max(axis=1)
+        # plus the vertices' own rounding (clipping at CLIP_TOL = 1e-11): negligible for
+        # |F| ~ 30 (3e-10), not for the thin steep regions of fast sampling (|F| = 1e4 at
+        # ts 0.01 s: vertices 5e-12 apart give 5.5e-8 between laws that agree)
+        slack = lip[:, None] * (dist + CLIP_TOL)
         hi = np.where(holds, vals - slack, -np.inf).max(axis=1)
         lo = np.where(holds, vals + slack, np.inf).min(axis=1)
         gap = max(gap, float(np.max(hi - lo)))

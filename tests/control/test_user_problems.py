@@ -66,9 +66,24 @@ def test_thin_regions_along_the_velocity_bound_are_found():
     _matches_online_qp(p, law, n=800)
 
 
-# (verify() itself is left out at ts 0.02 s, Np 3-10: its continuity check sees a 2e-5
-# m/s^2 jump across a sliver ~1e-8 wide (below MIN_AREA, left to its neighbours), with or
-# without the changes of issue #13; see the notes)
+@pytest.mark.parametrize(("ts_s", "horizon"), [(0.02, 3), (0.01, 5)])
+def test_thin_steep_regions_keep_the_law_continuous(ts_s, horizon):
+    """Fast sampling makes wedges ~1e-9 m wide between regions along near-parallel rows,
+    with steep laws (|F| up to 1e4 s^-2): stepped over, the law jumped across them (2.7e-5
+    m/s^2 at ts 0.01 s, Np 10). The exploration now compares the laws on either side of
+    every facet and fills the wedge; the certificate then holds."""
+    p = AxisProblem("x", horizon, 1.5, 1.0, -0.8154, 0.8154, ts_s=ts_s)
+    law = synthesize(p)
+    res = verify(p, law, samples=500)
+    assert res.ok, res.failures
+    # the wedges are there (before: missing, and the certificate failed by 2e-5 m/s^2).
+    # (The online QP is no oracle inside them: 1-3e-9 m inside a wedge daqp returns the
+    # neighbour's active set, off by |F| x depth, ~3e-6.)
+    gain_norm = np.hypot(law.region_gain[:, 0], law.region_gain[:, 1])
+    assert gain_norm.max() > 1000.0
+    _matches_online_qp(p, law, n=500)
+
+
 @pytest.mark.parametrize(("ts_s", "horizon"), [(0.02, 30), (0.2, 8)])
 def test_slow_and_fast_sampling_at_longer_horizons(ts_s, horizon):
     p = AxisProblem("x", horizon, 1.5, 1.0, -0.8154, 0.8154, ts_s=ts_s)

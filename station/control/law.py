@@ -118,10 +118,16 @@ def merge_regions(
     only for the pairs that pass (and checked: its area must be the sum of the two).
     """
     polys = [np.asarray(p, dtype=float) for p in polygons]
-    planes = [edge_halfplanes(p) for p in polys]
+    if not polys:
+        return [], [], []
+    planes = _edge_halfplanes_all(polys)
     alive = [True] * len(polys)
     areas = [area(p) for p in polys]
     nb = [set(s) for s in neighbours]
+    # the convexity test of every adjacent pair of one law, on the polygons as given, all at
+    # once; pairs with a polygon changed by a merge are tested again one by one
+    first_test = _inside_but_one_pairs(polys, planes, nb, gain_index)
+    changed = [False] * len(polys)
     queue = list(range(len(polys)))
     while queue:
         i = queue.pop()
@@ -130,9 +136,12 @@ def merge_regions(
         for j in sorted(nb[i]):
             if j == i or not alive[j] or gain_index[j] != gain_index[i]:
                 continue
-            if not (
-                _inside_but_one(polys[j], *planes[i]) and _inside_but_one(polys[i], *planes[j])
-            ):
+            known = None if changed[i] or changed[j] else first_test.get((min(i, j), max(i, j)))
+            if known is None:
+                known = _inside_but_one(polys[j], *planes[i]) and _inside_but_one(
+                    polys[i], *planes[j]
+                )
+            if not known:
                 continue
             hull = convex_hull(np.vstack([polys[i], polys[j]]))
             if len(hull) < 3:
@@ -145,6 +154,7 @@ def merge_regions(
             if edge.min() < MIN_EDGE:
                 continue
             polys[i], areas[i], planes[i] = hull, a_hull, edge_halfplanes(hull)
+            changed[i] = True
             alive[j] = False
             nb[i] |= nb[j]
             nb[i].discard(i)
@@ -159,6 +169,63 @@ def merge_regions(
     new_index = {old: new for new, old in enumerate(keep)}
     adj = [{new_index[k] for k in nb[i]} for i in keep]
     return [polys[i] for i in keep], [int(gain_index[i]) for i in keep], adj
+
+
+def _edge_halfplanes_all(polys: Sequence[Array]) -> list[tuple[Array, Array]]:
+    """``edge_halfplanes`` of every polygon, computed on the stacked vertices at once."""
+    k = np.array([len(p) for p in polys])
+    start = np.cumsum(k) - k
+    v = np.vstack(polys)
+    nxt = np.arange(len(v)) + 1
+    nxt[start + k - 1] = start  # each polygon's last vertex joins its first
+    d = v[nxt] - v
+    n = np.column_stack([d[:, 1], -d[:, 0]])
+    n /= np.hypot(n[:, 0], n[:, 1])[:, None]
+    off = n[:, 0] * v[:, 0] + n[:, 1] * v[:, 1]
+    return [(n[s : s + c], off[s : s + c]) for s, c in zip(start.tolist(), k.tolist(), strict=True)]
+
+
+def _inside_but_one_pairs(
+    polys: Sequence[Array],
+    planes: Sequence[tuple[Array, Array]],
+    nb: Sequence[set[int]],
+    gain_index: Sequence[int],
+) -> dict[tuple[int, int], bool]:
+    """``_inside_but_one`` both ways for every adjacent pair (i < j) of one law, vectorized:
+    every (vertex of q, edge of p) product in one array, reduced per edge and per pair."""
+    gi = np.asarray(gain_index)
+    pairs = np.array(
+        [(i, j) for i in range(len(polys)) for j in nb[i] if i < j and gi[i] == gi[j]],
+        dtype=np.int64,
+    ).reshape(-1, 2)
+    if len(pairs) == 0:
+        return {}
+    k = np.array([len(p) for p in polys], dtype=np.int64)
+    start = np.cumsum(k) - k
+    verts = np.vstack(polys)
+    a_all = np.vstack([a for a, _ in planes])
+    b_all = np.concatenate([b for _, b in planes])
+    # tests t: polygon q = qs[t] against the edges of p = ps[t], both ways round
+    qs = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    ps = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    n_t = len(qs)
+    # groups: (test, edge of p); each holds the vertices of q
+    g_test = np.repeat(np.arange(n_t), k[ps])
+    g_edge = _ranges(start[ps], k[ps])
+    g_cnt = k[qs][g_test]
+    c_group = np.repeat(np.arange(len(g_test)), g_cnt)
+    c_vert = _ranges(start[qs][g_test], g_cnt)
+    e = g_edge[c_group]
+    sv = verts[c_vert, 0] * a_all[e, 0] + verts[c_vert, 1] * a_all[e, 1] - b_all[e]
+    g_start = np.cumsum(g_cnt) - g_cnt
+    out = np.maximum.reduceat(sv, g_start) > MIN_EDGE
+    beyond_ok = np.minimum.reduceat(sv, g_start) >= -MIN_EDGE
+    t_start = np.cumsum(k[ps]) - k[ps]
+    n_out = np.add.reduceat(out.astype(np.int64), t_start)
+    ok_out = np.minimum.reduceat((~out | beyond_ok).astype(np.int64), t_start) > 0
+    ok = (n_out == 0) | ((n_out == 1) & ok_out)
+    both = ok[: len(pairs)] & ok[len(pairs) :]
+    return {(int(i), int(j)): bool(v) for (i, j), v in zip(pairs.tolist(), both, strict=True)}
 
 
 def _inside_but_one(q: Array, a: Array, b: Array) -> bool:

@@ -26,7 +26,9 @@ kept and later candidates whose region is already covered are not added, so regi
 overlap. Slivers: a region is kept when its area exceeds ``MIN_AREA``; thinner pieces are
 left to their neighbours, whose laws agree with it on the shared facet (continuity), and
 point location treats regions as closed with a tolerance, so no state of the feasible set
-falls in a gap.
+falls in a gap. The exception is a sliver across which the law is steep: when the laws of
+two located neighbours differ at their facet (``JUMP_TOL``), the region between them is
+added however thin (fast sampling: wedges ~1e-9 m wide with |F| up to 1e4 s^-2).
 """
 
 from __future__ import annotations
@@ -120,21 +122,20 @@ class _Data:
         self.param_box_labels = np.concatenate(
             [2 * self.m + np.arange(len(qp.d)), [-1, -2, -3, -4]]
         ).astype(np.int64)
+        self.ab_template = np.vstack([np.zeros((self.m, 3)), self.param_box_rows])
+        self.label_template = np.concatenate([np.arange(self.m), self.param_box_labels])
 
     def region(self, active: tuple[int, ...], min_area: float = MIN_AREA) -> Region | None:
         """The critical region of an active set, or None (LICQ fails, empty, or an area of
         at most ``min_area``)."""
-        qp, m = self.qp, self.m
+        m = self.m
         w_idx = np.array(active, dtype=np.intp)
-        nw, nd = len(w_idx), len(qp.d)
-        mask = np.ones(m, dtype=bool)
-        mask[w_idx] = False
-        inactive = np.flatnonzero(mask)
-        ni = len(inactive)
-        # every row of the region as [a0, a1, b] (a xi <= b): primal rows of the inactive
-        # set, dual rows of the active set, parameter rows, then the 4 box edges
-        ab = np.empty((ni + nw + nd + 4, 3))
-        if nw:
+        # every row of the region as [a0, a1, b] (a xi <= b): row i < m is the primal row of
+        # i when i is inactive and its dual row when i is active (its slack is then zero);
+        # then the parameter rows and the 4 box edges (a template, copied)
+        ab = self.ab_template.copy()
+        labels = self.label_template.copy()
+        if len(w_idx):
             mw = self.M.take(w_idx, axis=1)
             # LAPACK's Cholesky directly: numpy's and scipy's wrappers cost 3-5 times more
             # than the factorisation of these small (<= ~40) systems
@@ -148,17 +149,16 @@ class _Data:
             if info != 0:
                 return None
             # lambda(xi) = -(lam[:, 1:] xi + lam[:, 0]), slack(xi) = sl[:, 1:] xi + sl[:, 0]
-            sl = (mw @ lam - self.w_st).take(inactive, axis=0)
+            sl = mw @ lam - self.w_st
             z = -self.HinvF0 + self.HinvGt.take(w_idx, axis=1) @ lam
-            ab[ni : ni + nw, :2] = lam[:, 1:]
-            ab[ni : ni + nw, 2] = -lam[:, 0]
+            sl[w_idx, 0] = lam[:, 0]
+            sl[w_idx, 1:] = lam[:, 1:]
+            labels[w_idx] += m
         else:
-            sl = (-self.w_st).take(inactive, axis=0)
+            sl = -self.w_st
             z = -self.HinvF0
-        ab[:ni, :2] = sl[:, 1:]
-        ab[:ni, 2] = -sl[:, 0]
-        ab[ni + nw :] = self.param_box_rows
-        labels = np.concatenate([inactive, m + w_idx, self.param_box_labels])
+        ab[:m, :2] = sl[:, 1:]
+        ab[:m, 2] = -sl[:, 0]
         norm = np.hypot(ab[:, 0], ab[:, 1])
         if norm.min() <= 1e-12:
             # rows with no normal: 0 <= b must hold (else the set is empty); they are dropped

@@ -38,7 +38,7 @@ from station.errors import InfeasibleError, SynthesisError
 Array = npt.NDArray[np.float64]
 
 #: bumped whenever the synthesis changes in a way that changes a law: part of the cache key
-ALGORITHM_VERSION = 3
+ALGORITHM_VERSION = 4
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 #: steps of the invariant-set iteration before giving up (a step is one polygon clip)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,9 @@ INSIDE_TOL = 1e-9
 #: (|F| ~ 1e2 times the ~1e-11 error of clipped vertices, ~1e-9 at worst), and the certificate
 #: of ``verify`` flags jumps above 1e-7
 JUMP_TOL = 1e-8
+#: a region whose bounding box spans more buckets of the exploration's spatial hash than
+#: this is checked for every point instead of being listed in each bucket
+WIDE_BUCKETS = 256
 #: smallest pivot ratio of the Cholesky factor of G_W H^-1 G_W' accepted as independent rows
 LICQ_TOL = 1e-7
 
@@ -267,6 +271,10 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     h_lo = data.lo
     h_cell = (data.hi - data.lo) / n_hash
     buckets: dict[tuple[int, int], list[int]] = {}
+    # regions whose bounding box spans more than WIDE_BUCKETS buckets are listed once here
+    # instead (a saturated region can span most of the box: filling thousands of buckets
+    # cost more than the rest of a 100-region synthesis)
+    wide: list[int] = []
 
     def bucket(p0: float, p1: float) -> tuple[int, int]:
         i = min(max(int((p0 - h_lo[0]) / h_cell[0]), 0), n_hash - 1)
@@ -280,7 +288,7 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
     py_gain: list[tuple[float, float, float]] = []  # the first input's law (F0, F1, mu)
 
     def locate_xy(p0: float, p1: float) -> int:
-        for j in buckets.get(bucket(p0, p1), ()):
+        for j in chain(buckets.get(bucket(p0, p1), ()), wide):
             x0, y0, x1, y1 = py_box[j]
             if not (x0 <= p0 <= x1 and y0 <= p1 <= y1):
                 continue
@@ -345,9 +353,12 @@ def solve_mpqp(problem: AxisProblem, qp: CondensedQP | None = None) -> MPQPSolut
                                                                  strict=True)])  # fmt: skip
             py_gain.append((float(pc.zF[0, 0]), float(pc.zF[0, 1]), float(pc.zf[0])))
             (i0, j0), (i1, j1) = bucket(*py_box[j][:2]), bucket(*py_box[j][2:])
-            for bi in range(i0, i1 + 1):
-                for bj in range(j0, j1 + 1):
-                    buckets.setdefault((bi, bj), []).append(j)
+            if (i1 - i0 + 1) * (j1 - j0 + 1) > WIDE_BUCKETS:
+                wide.append(j)  # checked for every point: few regions are that large
+            else:
+                for bi in range(i0, i1 + 1):
+                    for bj in range(j0, j1 + 1):
+                        buckets.setdefault((bi, bj), []).append(j)
             # every facet to step across, with its midpoint and the point just beyond it,
             # for all edges at once; facets on the box, known regions' facets (labels out
             # of range) and facets whose far side leaves the feasible set are not queued

@@ -5,7 +5,9 @@
   xi_0, the latter from backward reachability (``AxisProblem.feasible_set``), and the share
   of sampled feasible states that the law locates;
 * overlaps: the area shared by any two regions (pairwise polygon intersection);
-* continuity: at every vertex of every region, the laws of all regions that hold it agree;
+* continuity: at every vertex of every region, the laws of all regions that hold it agree
+  (up to the steepest law there times the vertex's distance to each region plus its
+  clipping error; ``continuity_gap`` is the largest excess over that);
 * input bounds: every sampled input lies within the axis bounds.
 """
 
@@ -138,7 +140,8 @@ def _overlap_area(polys: list[np.ndarray]) -> float:
 
 
 def _continuity_gap(law: ExplicitLaw, polys: list[np.ndarray]) -> float:
-    """Largest difference between the laws of regions that share a vertex."""
+    """Largest difference between the laws of regions that share a vertex, beyond what
+    rounding and the holding tolerance allow there (0 when every vertex is within it)."""
     verts = np.vstack(polys)
     gain = law.region_gain
     starts = law.hs_ptr[:-1].astype(np.int64)

@@ -492,10 +492,16 @@ def _separated_from(  # noqa: PLR0913 (the appended arrays of solve_mpqp, passed
     # an edge of p with every vertex of the other on its far side
     s = np.minimum.reduceat(all_v[idx] @ p.A.T - p.b, starts, axis=0)  # (n, k)
     sep = s.max(axis=1) >= -tol
+    rest = np.flatnonzero(~sep)  # usually none: the neighbours share an edge of p
+    if len(rest) == 0:
+        return np.asarray(sep)
     # an edge of the other with every vertex of p on its far side (reduced over axis 0:
     # see intersect_halfplanes)
+    nr = nv[rest]
+    idx = _ranges_i(v_ptr[near[rest]], nr)
     t = (p.verts @ all_a[idx].T).min(axis=0) - all_b[idx]
-    return np.asarray(sep | (np.maximum.reduceat(t, starts) >= -tol))
+    sep[rest] = np.maximum.reduceat(t, np.cumsum(nr) - nr) >= -tol[rest]
+    return np.asarray(sep)
 
 
 def _relabel(verts: Array, lab: IntArray, parent: Region) -> IntArray:

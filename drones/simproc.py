@@ -150,6 +150,7 @@ class SimWorker:
         state_rate_hz: float = 100.0,
         physics_substeps: int = 10,
         seed: int = 0,
+        stations_key: str | None = None,
     ) -> None:
         if not drones:
             raise ValueError("SimWorker needs at least one drone")
@@ -174,6 +175,8 @@ class SimWorker:
         self._seq = 0
         self.sender = new_sender_id()
         self.follower = StationFollower()
+        self.stations_key = stations_key or station_alive_key(fleet)
+        """The tokens of the stations this worker may follow: the fleet's, or its shard's."""
         self._seqs = SeqGuard()
         self.dropped = 0
         self.overruns = 0
@@ -335,7 +338,7 @@ class SimWorker:
         """Serve until ``stop`` is set; always withdraws the token and reports ``closed``."""
         token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
         latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
-        stations = self.bus.watch_liveliness(station_alive_key(self.fleet), self.follower.on_token)
+        stations = self.bus.watch_liveliness(self.stations_key, self.follower.on_token)
         deadlines = Deadlines(self.period_ns)
         t0 = deadlines.start_ns
         next_status = t0
@@ -392,18 +395,33 @@ def run(
     *,
     worker: str | None = None,
     credentials: str | None = None,
+    router: str | None = None,
 ) -> None:
     """Simulate ``drone_ids`` (None: every sim drone) of a loaded ``station.config.Fleet``.
 
     ``credentials``: this worker's credentials file (what ``station up`` hands it).
+    In a sharded fleet the drones must belong to one shard: the worker connects to that
+    shard's router (or to ``router``, a name of the fleet file's ``routers``: this machine's
+    router) and follows only a station holding that shard's token.
     """
+    from station.identity import shard_alive_key, worker_shard
     from station.io.bus import ZenohBus
     from station.io.security import worker_session_security
 
     drones = select_sim_drones(fleet, drone_ids)
-    name = worker or sim_worker_name([d.id for d in drones], single=drone_ids is None)
+    ids = [d.id for d in drones]
+    shard = worker_shard(fleet, ids)
+    name = worker or sim_worker_name(ids, single=drone_ids is None and shard is None)
     security = worker_session_security(fleet, name, credentials)
-    with ZenohBus(fleet.zenoh.client_of(), security) as bus:
+    if router is not None:
+        if router not in fleet.routers:
+            raise ConfigError(f"{fleet.source_path}: routers: no router {router!r} "
+                              f"(the file has {', '.join(fleet.routers) or 'none'})")  # fmt: skip
+        session = fleet.routers[router].client_of()
+    else:
+        session = (fleet.shard_zenoh(shard) if shard else fleet.zenoh).client_of()
+    stations = shard_alive_key(fleet.name, shard) if shard else None
+    with ZenohBus(session, security) as bus:
         SimWorker(
             fleet.name,
             name,
@@ -412,6 +430,7 @@ def run(
             state_rate_hz=fleet.sim.state_rate_hz,
             physics_substeps=fleet.sim.physics_substeps,
             seed=fleet.sim.seed,
+            stations_key=stations,
         ).run(stop_event)
 
 
@@ -426,6 +445,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--drones", help="comma-separated sim drone ids (default: all)")
     parser.add_argument("--worker", help="worker name (default: sim, or sim-<first id>)")
     parser.add_argument("--credentials", help="this worker's credentials file (user:password)")
+    parser.add_argument(
+        "--router",
+        help="connect to this router of the fleet file's routers "
+        "(this machine's); default: the station's, or the drones' shard's",
+    )
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
@@ -436,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fleet = load_fleet(args.fleet)
         ids = args.drones.split(",") if args.drones else None
         print(f"simproc: fleet {fleet.name}, drones {ids or 'all sim'}", flush=True)
-        run(fleet, ids, stop, worker=args.worker, credentials=args.credentials)
+        run(fleet, ids, stop, worker=args.worker, credentials=args.credentials, router=args.router)
     except StationError as exc:
         print(f"simproc: {exc}", file=sys.stderr)
         return 2

@@ -18,6 +18,10 @@ Structure (see ``configs/fleet.yaml`` for a commented example)::
     mocap       optional: the motion-capture bridge (system, host, rate; see ``MocapSettings``)
     security    optional: credentials file, TLS, remote access (see ``SecuritySettings``)
     drones      list of sim or crazyflie drones, discriminated by ``kind``
+    shards      optional: several station processes, each owning part of the fleet
+                (``ShardSettings``; every drone in exactly one shard)
+    routers     optional: Zenoh routers of the machines without a shard (simulator or radio
+                hosts), by name (``station router --name NAME``)
 
 Network exposure: ``zenoh.listen`` endpoints must be on the loopback interface unless the file
 has a ``security`` section with ``allow_remote: true`` and TLS; ``0.0.0.0`` or a LAN address
@@ -500,6 +504,46 @@ class SimSettings(_Strict):
     seed: int = Field(default=0, ge=0, le=2**63 - 1)
 
 
+# --- shards -----------------------------------------------------------------------------------
+
+
+class ShardSettings(_Strict):
+    """One station process of a sharded fleet (``station up --shard NAME``).
+
+    It owns ``drones`` (a list of ids) or the drones whose id matches ``match`` (a glob with
+    ``*`` for any characters, like a Zenoh chunk with ``$*``: ``"a*"``). ``zenoh``: its router
+    session; default: the fleet's ``zenoh`` with each listen port moved up by the shard's
+    index in the file, every shard after the first connecting to the first one's endpoints.
+    """
+
+    drones: list[Name] | None = Field(default=None, min_length=1, max_length=MAX_DRONES)
+    match: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_*-]{1,64}$")
+    zenoh: ZenohSettings | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Self:
+        if (self.drones is None) == (self.match is None):
+            raise ValueError("give exactly one of drones (a list of ids) or match (a glob)")
+        if self.zenoh is not None and self.zenoh.mode != "router":
+            raise ValueError("zenoh.mode: a shard's session is its machine's router: mode router")
+        return self
+
+    def owns(self, drone_id: str) -> bool:
+        if self.drones is not None:
+            return drone_id in self.drones
+        pattern = "".join(".*" if c == "*" else re.escape(c) for c in self.match or "")
+        return re.fullmatch(pattern, drone_id) is not None
+
+
+def _moved_port(endpoint: str, offset: int) -> str:
+    """``tcp/127.0.0.1:7447`` moved by ``offset`` -> ``tcp/127.0.0.1:7448``."""
+    m = re.fullmatch(r"(.*:)(\d+)([#?].*)?", endpoint)
+    if m is None:
+        return endpoint  # a unix socket: no port
+    port = int(m.group(2)) + offset
+    return f"{m.group(1)}{port}{m.group(3) or ''}"
+
+
 # --- fleet ------------------------------------------------------------------------------------
 
 
@@ -516,6 +560,8 @@ class Fleet(_Strict):
     mocap: MocapSettings | None = None
     separation: SeparationSettings = Field(default_factory=lambda: SeparationSettings())
     drones: list[Drone] = Field(min_length=1, max_length=MAX_DRONES)
+    shards: dict[Name, ShardSettings] | None = Field(default=None, min_length=1, max_length=64)
+    routers: dict[Name, ZenohSettings] = Field(default_factory=dict, max_length=64)
 
     _source_path: str | None = PrivateAttr(None)
     _source_text: str | None = PrivateAttr(None)
@@ -555,12 +601,41 @@ class Fleet(_Strict):
                 return d
         raise KeyError(drone_id)
 
+    def shard_of(self, drone_id: str) -> str | None:
+        """The shard owning ``drone_id`` (None for a fleet without shards)."""
+        for name, shard in (self.shards or {}).items():
+            if shard.owns(drone_id):
+                return name
+        return None
+
+    def shard_drones(self, shard: str) -> list[str]:
+        """The ids of the drones ``shard`` owns, in fleet order (KeyError: no such shard)."""
+        s = (self.shards or {})[shard]
+        return [d.id for d in self.drones if s.owns(d.id)]
+
+    def shard_zenoh(self, shard: str) -> ZenohSettings:
+        """The router session of ``shard`` (its own, or derived: see ``ShardSettings``)."""
+        names = list(self.shards or {})
+        own = (self.shards or {})[shard].zenoh
+        if own is not None:
+            return own
+        k = names.index(shard)
+        first = [_moved_port(e, 0) for e in self.zenoh.listen]
+        return self.zenoh.model_copy(
+            update={
+                "mode": "router",
+                "listen": [_moved_port(e, k) for e in self.zenoh.listen],
+                "connect": [*self.zenoh.connect, *(first if k > 0 else [])],
+            }
+        )
+
     @model_validator(mode="after")
     def _fleet_rules(self) -> Self:
         self._check_network()
         self._check_drones()
         self._check_mocap()
         self._check_mission()
+        self._check_shards()
         return self
 
     def _check_mocap(self) -> None:
@@ -588,6 +663,45 @@ class Fleet(_Strict):
 
     def _check_network(self) -> None:
         check_exposure(self.zenoh, self.security)
+        for name, router in self.routers.items():
+            check_exposure(router, self.security, prefix=f"routers.{name}.")
+
+    def _check_shards(self) -> None:
+        if self.shards is None:
+            return
+        ids = set(self.drone_ids)
+        for name, shard in self.shards.items():
+            if name in self.routers:
+                raise ValueError(f"shards.{name}: {name!r} is also the name of routers.{name}")
+            for i, listed in enumerate(shard.drones or []):
+                if listed not in ids:
+                    raise ValueError(f"shards.{name}.drones[{i}]: no drone with id {listed!r}")
+            if not self.shard_drones(name):
+                what = f"match {shard.match!r}" if shard.match is not None else "its list"
+                raise ValueError(f"shards.{name}: owns no drone ({what} names none)")
+            if shard.zenoh is not None:
+                check_exposure(shard.zenoh, self.security, prefix=f"shards.{name}.zenoh.")
+        radios: dict[int, str] = {}
+        for d in self.drones:
+            owners = [n for n, s in self.shards.items() if s.owns(d.id)]
+            if len(owners) > 1:
+                raise ValueError(
+                    f"shards: drone {d.id!r} is in shards {' and '.join(owners)} (every drone "
+                    "belongs to exactly one shard)"
+                )
+            if not owners:
+                raise ValueError(
+                    f"shards: drone {d.id!r} is in no shard (every drone belongs to exactly "
+                    "one shard: add it to a shard's drones or match)"
+                )
+            if isinstance(d, CrazyflieDrone):
+                m = re.match(r"radio://(\d+)/", d.radio_uri)
+                k = int(m.group(1)) if m else -1
+                if radios.setdefault(k, owners[0]) != owners[0]:
+                    raise ValueError(
+                        f"shards: drone {d.id!r} (shard {owners[0]}) is on Crazyradio {k} of "
+                        f"shard {radios[k]}: one radio is opened by one process"
+                    )
 
     def _check_drones(self) -> None:
         seen_id: dict[str, int] = {}

@@ -11,11 +11,23 @@ Every message carries ``sender`` (a random session id per process run, ``new_sen
 - ``StationFollower``: a worker obeys one station, the first whose setpoints arrive while its
   liveliness token is alive, until that token disappears; setpoints of any other sender are
   refused. A second station of the same fleet can therefore not steer or stop the drones.
+- Shards (``station.runtime.shards``): a sharded station also declares
+  ``swarm/<fleet>/@alive/shard/<shard>/<its id>`` (``shard_alive_key``); a worker of a sharded
+  fleet follows only a station that holds its shard's token, and a second copy of a shard
+  refuses to start while one holds it (two shards of one fleet are fine).
 """
 
 from __future__ import annotations
 
-from station.messages import Setpoint
+import re
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+from station.errors import ConfigError
+from station.messages import Setpoint, check_name, fleet_prefix
+
+if TYPE_CHECKING:
+    from station.config import Fleet
 
 FUTURE_TOL_S = 0.5
 """How far a stamp may lie ahead of the receiver's wall clock (s) before it is refused."""
@@ -62,6 +74,34 @@ def freshness(
     if -age_s > future_tol_s:
         return f"stamped {-age_s:.3g} s in the future (tolerance {future_tol_s:g} s)"
     return ""
+
+
+def shard_alive_key(fleet: str, shard: str = "*", station: str = "*") -> str:
+    """``swarm/<fleet>/@alive/shard/<shard>/<station id>`` (``"*"``: any shard, any station).
+
+    Declared by the station of a shard next to its ``station_alive_key`` token; the station
+    id is the last chunk in both, so ``StationFollower.on_token`` reads either.
+    """
+    if shard != "*":
+        check_name(shard, "shard name")
+    if station != "*" and not re.fullmatch(r"[0-9a-f]{1,32}", station):
+        raise ValueError(f"a station id is 1-32 lowercase hex characters, got {station!r}")
+    return f"{fleet_prefix(fleet)}/@alive/shard/{shard}/{station}"
+
+
+def worker_shard(fleet: Fleet, drone_ids: Sequence[str]) -> str | None:
+    """The shard owning every one of a worker's ``drone_ids`` (None: the fleet has no shards);
+    ConfigError naming the file when they belong to several (a worker follows one shard)."""
+    if not fleet.shards:
+        return None
+    owners = {d: fleet.shard_of(d) for d in drone_ids}
+    found = sorted({s for s in owners.values() if s is not None})
+    if len(found) != 1:
+        raise ConfigError(
+            f"{fleet.source_path or fleet.name}: shards: one worker's drones must belong to one "
+            f"shard; {', '.join(f'{d} is in {s}' for d, s in owners.items())}"
+        )
+    return found[0]
 
 
 class StationFollower:

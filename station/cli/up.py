@@ -1,6 +1,7 @@
 """``station up``: fly a fleet file's mission over Zenoh, with simulated or real drones.
 
     station up --fleet configs/fleet.yaml [--duration 30] [--log-dir DIR] [--no-spawn]
+               [--shard NAME]
                [--live [HOST:PORT] [--live-services] [--live-tls-cert PEM --live-tls-key PEM]]
 
 ``register(subparsers)`` adds the subcommand to ``station.cli.main``, which
@@ -78,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write this run's credentials into DIR (new, 0700; removed at the end) "
                         "instead of a fresh temporary directory: for workers and tools started "
                         "by hand")  # fmt: skip
+    p.add_argument("--shard", metavar="NAME",
+                   help="fly only this shard of a sharded fleet (its drones, its router): "
+                        "one per machine; it takes off on a fleet-wide start command. Without "
+                        "it a sharded fleet starts one child process per shard here")  # fmt: skip
+    # set by station up for its shard children: the run's log stem and credentials
+    p.add_argument("--run-stem", help=argparse.SUPPRESS)
+    p.add_argument("--run-credentials", type=Path, help=argparse.SUPPRESS)
     add_live_arguments(p, services=True)
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     p.set_defaults(func=cmd_up)
@@ -146,5 +154,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         stdin=sys.stdin,
         credentials_dir=args.credentials_dir,
         live=live_settings(args),
+        shard=args.shard,
+        run_stem=args.run_stem,
+        run_credentials=args.run_credentials,
     )
+    if args.shard is not None:
+        from station.runtime.shards import check_shard
+
+        check_shard(fleet, args.shard)
     return up(fleet, options)

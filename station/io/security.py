@@ -37,6 +37,8 @@ where ``workers`` maps each worker name to its drone ids (``plan_workers``).
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import os
 import secrets
@@ -100,6 +102,7 @@ def acl_rules(
     monitors: Sequence[str] = ("monitor",),
     station: str = STATION_USER,
     bridges: Mapping[str, Sequence[str]] | None = None,
+    peer_zids: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Zenoh's ``access_control`` block for a fleet: deny by default, allow per role.
 
@@ -129,6 +132,11 @@ def acl_rules(
     expression *includes* the declared one (``swarm/f/*/state`` as the station declares it,
     not just ``swarm/f/cf1/state``). Without this, a subscription declared after a publisher
     connected never hears from it (measured: nothing arrives, with no error).
+
+    ``peer_zids``: the Zenoh ids of the fleet's other routers (``router_zid``). A router that
+    *connects* to another learns no user name for it (user-password authentication runs one
+    way: the listener checks the connector), so the routers a router reaches are matched by
+    their id, which only holders of the station's password can compute.
 
     Raises ``ValueError`` for a bad name, a drone served by two workers, or one user name in
     two roles.
@@ -187,31 +195,26 @@ def acl_rules(
         policies.append({"rules": rule_ids, "subjects": [subject_id]})
 
     stations = f"{p}/@alive/station/*"  # one token per station session (its sender id)
-    alive_all = [f"{p}/@alive/*", stations]
+    shards = f"{p}/@alive/shard/*/*"  # a sharded station's: @alive/shard/<shard>/<its id>
+    alive_all = [f"{p}/@alive/*", stations, shards]
     command = f"{p}/@command"
-    echoes = [f"{p}/*/reference", f"{p}/*/input", f"{p}/@station/**"]  # for station monitor
     everything = [f"{p}/**", command, f"{p}/@station/**"]
     announce = allow("announce-subscribers", ["declare_subscriber"], "egress", everything)
 
-    # The station: setpoints and its own token out; states, status, commands, tokens in.
-    subject(
-        "station",
-        [station],
-        [
-            allow("station-put", ["put"], "ingress", [f"{p}/*/setpoint", *echoes]),
-            allow("station-token", ["liveliness_token"], "ingress", [stations]),
-            allow(
-                "station-subscribe",
-                ["declare_subscriber"],
-                "ingress",
-                [f"{p}/*/state", f"{p}/*/status", command],
-            ),
-            allow("station-receive", ["put"], "egress", [f"{p}/*/state", f"{p}/*/status", command]),
-            allow("station-watch", _READ_ONLY_LIVELINESS, "ingress", alive_all),
-            allow("station-tokens", ["liveliness_token"], "egress", alive_all),
-            announce,
-        ],
-    )
+    # The station, and every other router of the fleet (the routers of a sharded or
+    # multi-machine fleet authenticate to each other as the station): everything in the
+    # fleet's namespace, both ways. Each router applies the rules below to its own clients.
+    fleet_keys = [*everything, f"{p}/@alive/**"]
+    every_message = ["put", "declare_subscriber", "liveliness_token",
+                     "declare_liveliness_subscriber", "liveliness_query"]  # fmt: skip
+    station_rules = [
+        allow("station-in", every_message, "ingress", fleet_keys),
+        allow("station-out", every_message, "egress", fleet_keys),
+    ]
+    subject("station", [station], station_rules)
+    if peer_zids:
+        subjects.append({"id": "peer-routers", "zids": list(peer_zids)})
+        policies.append({"rules": list(station_rules), "subjects": ["peer-routers"]})
 
     # Each worker: its own drones only.
     for worker, drones in workers.items():
@@ -245,9 +248,9 @@ def acl_rules(
                 f"{sid}-watch",
                 ["declare_liveliness_subscriber"],
                 "ingress",
-                [stations],
+                [stations, shards],
             ),
-            allow(f"{sid}-station", ["liveliness_token"], "egress", [stations]),
+            allow(f"{sid}-station", ["liveliness_token"], "egress", [stations, shards]),
             announce,
         ]
         subject(sid, [worker], ids)
@@ -348,6 +351,8 @@ class SessionSecurity:
     dictionary_file: str | None = None
     access_control: dict[str, Any] | None = field(default=None, repr=False)
     tls: TlsSettings | None = None
+    zid: str | None = None
+    """The session's Zenoh id (a router of a sharded fleet: ``router_zid``); None: random."""
 
     def config_fragment(self) -> dict[str, Any]:
         """The fragment ``station.io.bus.zenoh_config_dict`` merges into a session's config."""
@@ -355,6 +360,8 @@ class SessionSecurity:
             out = router_auth_config(self.dictionary_file, self.user, self.password)
         else:
             out = client_auth_config(self.user, self.password)
+        if self.zid is not None:
+            out["id"] = self.zid
         if self.access_control is not None:
             out["access_control"] = self.access_control
         if self.tls is not None:
@@ -440,6 +447,24 @@ def create_run_credentials(
     return _write_run_credentials(passwords, names, _private_directory(directory, "station-creds-"))
 
 
+def open_run_credentials(directory: str | os.PathLike[str]) -> RunCredentials:
+    """The credentials another process of the same run wrote (``station up`` of a sharded
+    fleet hands its shards one directory). The directory must be private (no group or other
+    access); ``ConfigError`` naming it otherwise."""
+    path = Path(directory)
+    try:
+        mode = path.stat().st_mode
+    except OSError as exc:
+        raise ConfigError(f"{path}: run credentials: {exc.strerror}") from None
+    if mode & 0o077:
+        raise ConfigError(f"{path}: run credentials: the directory is open to others "
+                          f"(mode {mode & 0o777:o}); it must be 0700")  # fmt: skip
+    passwords = read_credentials_file(path / "dictionary.txt")
+    files = {u: path / f"{u}.credentials" for u in passwords
+             if (path / f"{u}.credentials").exists()}  # fmt: skip
+    return RunCredentials(path, path / "dictionary.txt", files, dict(passwords))
+
+
 def remove_run_credentials(creds: RunCredentials) -> None:
     """Delete a run's credential directory (at the end of the run)."""
     shutil.rmtree(creds.directory, ignore_errors=True)
@@ -484,26 +509,50 @@ def fleet_credentials(
 # --- sessions ---------------------------------------------------------------------------------
 
 
+def router_names(fleet: Fleet) -> list[str]:
+    """The fleet's routers: its shards' and its ``routers`` (none for a fleet of one station)."""
+    return [*(fleet.shards or {}), *fleet.routers]
+
+
+def router_zid(station_password: str, fleet_name: str, router: str) -> str:
+    """The Zenoh id of one router of a fleet (32 hex digits), derived from the station's
+    password: the other routers recognize it, a worker or operator cannot compute it."""
+    mac = hmac.new(station_password.encode(), f"zenoh-router/{fleet_name}/{router}".encode(),
+                   hashlib.sha256)  # fmt: skip
+    return mac.hexdigest()[:32]
+
+
 def station_security(
-    fleet: Fleet, workers: Mapping[str, Sequence[str]], creds: RunCredentials
+    fleet: Fleet,
+    workers: Mapping[str, Sequence[str]],
+    creds: RunCredentials,
+    router: str | None = None,
 ) -> SessionSecurity:
-    """The station's (router's) session: admits ``creds``' users, enforces ``acl_rules``."""
+    """The station's (router's) session: admits ``creds``' users, enforces ``acl_rules``.
+
+    ``router``: this session's name among the fleet's routers (a shard's or a ``routers``
+    entry's): it then takes its ``router_zid`` and trusts the fleet's other routers.
+    """
     operators, monitors = _roles(fleet)
     # the bridge is planned as a worker (topology.plan_workers) but serves no setpoints
     bridges = {k: v for k, v in workers.items() if k == MOCAP_WORKER}
     workers = {k: v for k, v in workers.items() if k != MOCAP_WORKER}
+    password = creds.password(STATION_USER)
+    peers = [router_zid(password, fleet.name, r) for r in router_names(fleet) if r != router]
     try:
         acl = acl_rules(
-            fleet.name, workers, operators=operators, monitors=monitors, bridges=bridges
-        )
+            fleet.name, workers, operators=operators, monitors=monitors, bridges=bridges,
+            peer_zids=peers if router is not None else (),
+        )  # fmt: skip
     except ValueError as exc:
         raise ConfigError(f"{fleet.source_path or fleet.name}: security: {exc}") from None
     return SessionSecurity(
         user=STATION_USER,
-        password=creds.password(STATION_USER),
+        password=password,
         dictionary_file=str(creds.dictionary_file),
         access_control=acl,
         tls=fleet.security.tls if fleet.security is not None else None,
+        zid=router_zid(password, fleet.name, router) if router is not None else None,
     )
 
 

@@ -379,13 +379,18 @@ class Intake:
         station_id: str,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         wall_ns: Callable[[], int] = time.time_ns,
+        others_key: str | None = None,
+        others_what: str = "one station per fleet",
     ) -> None:
-        others = bus.alive_tokens(station_alive_key(fleet))
+        # the tokens of another copy of this station: any station of the fleet, or for a
+        # shard (station.runtime.shards) another station of the same shard
+        others_key = others_key or station_alive_key(fleet)
+        others = bus.alive_tokens(others_key)
         if others:
             ids = ", ".join(k.rsplit("/", 1)[-1] for k in others)
             raise StationError(
-                f"another station of fleet {fleet!r} is running (station {ids}): one station "
-                "per fleet; stop it first"
+                f"another station of fleet {fleet!r} is running (station {ids}): "
+                f"{others_what}; stop it first"
             )
         self.station_id = station_id
         self.drops = Drops()
@@ -402,7 +407,7 @@ class Intake:
             bus.subscribe(status_key(fleet, "*"), self.status.put),
             bus.watch_liveliness(worker_alive_key(fleet, "*"), self.workers.put),
             bus.declare_token(station_alive_key(fleet, station_id)),
-            bus.watch_liveliness(station_alive_key(fleet), self._on_station),
+            bus.watch_liveliness(others_key, self._on_station),
         ]
 
     def _on_station(self, key: str, alive: bool) -> None:

@@ -56,6 +56,7 @@ from station.mission.step import (
 )
 from station.runtime.intake import Fresh, Intake
 from station.runtime.recording import RecordSink, TickRecorder, separation_status
+from station.runtime.shards import ShardRole
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children, tail
 from station.topology import MOTORS_CUT_AFTER_S, WorkerSpec
@@ -160,8 +161,12 @@ class StationRunner:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         wall_ns: Callable[[], int] = time.time_ns,
         sleep: Callable[[float], None] = time.sleep,
+        shard: ShardRole | None = None,
     ) -> None:
         self.fleet = fleet
+        self.shard = shard
+        """A shard of a sharded fleet (``runtime.shards``): its own copy check, the fleet-wide
+        start on the shared tick grid; None: the whole fleet."""
         self.name = fleet.name
         self.plan = plan
         self.controller = controller
@@ -176,9 +181,10 @@ class StationRunner:
         self.records = TickRecorder(recorder, self.ids) if recorder is not None else None
         self.station_id = new_sender_id()
         """This run's session id: carried by every setpoint and command it sends."""
+        copies = shard.intake_options() if shard is not None else {}
         self.intake = Intake(bus, self.name, self.ids, workers, self.console,
                              stale_s=self.config.stale_s, station_id=self.station_id,
-                             clock_ns=clock_ns, wall_ns=wall_ns)  # fmt: skip
+                             clock_ns=clock_ns, wall_ns=wall_ns, **copies)  # fmt: skip
         self.sender = SetpointSender(bus, self.name, self.ids, wall_ns, self.station_id)
         kind = {d: w.kind for w in workers for d in w.drone_ids}
         self.cut_after_s = np.array([MOTORS_CUT_AFTER_S.get(kind.get(d, ""), np.inf)
@@ -286,7 +292,11 @@ class StationRunner:
             if self.records is not None:
                 self.records.add("/station/command", payload, wall_ns, "Command", msg.stamp_ns)
             self.console.line(f"command {msg.command} {msg.drone or 'all'} ({source})")
+            if self.shard is not None and self.shard.hold(cmd, msg, self.console):
+                continue  # a fleet-wide start: applied on the tick all shards share
             commands.append(cmd)
+        if self.shard is not None:
+            commands.extend(self.shard.due(wall_ns))
         return fresh, commands
 
     def wait_for_states(self, timeout_s: float, children: Children | None = None) -> None:
@@ -432,7 +442,11 @@ class StationRunner:
     ) -> RunSummary:
         """Run until every drone is down (see the module docstring); returns the summary."""
         restore = self._install_signals() if handle_signals else {}
-        deadlines = Deadlines(self.period_ns, clock_ns=self.clock_ns, sleep=self.sleep)
+        deadlines = Deadlines(
+            self.period_ns, clock_ns=self.clock_ns, sleep=self.sleep,
+            start_ns=self.shard.grid_start_ns(self.period_ns, self.clock_ns, self.wall_ns)
+            if self.shard is not None else None,
+        )  # fmt: skip
         start_ns = deadlines.start_ns
         self.t0_s = start_ns / 1e9
         if wait_start:

@@ -45,8 +45,10 @@ from station.io.live import LiveSettings, LiveView, SceneSpec, scene_spec, topic
 from station.io.security import (
     RunCredentials,
     SessionSecurity,
+    client_security,
     fleet_credentials,
     join_instructions,
+    open_run_credentials,
     remove_run_credentials,
     station_security,
 )
@@ -55,6 +57,20 @@ from station.mission.step import StepConfig
 from station.runtime.echo import BusEcho
 from station.runtime.recording import FanOut, RecorderProcess
 from station.runtime.runner import StationRunner
+from station.runtime.shards import (
+    FleetCommands,
+    Launcher,
+    ShardBus,
+    ShardRole,
+    exit_status,
+    fleet_workers,
+    launcher_zenoh,
+    open_when_up,
+    shard_fleet,
+    shard_plan,
+    shard_workers,
+    wait_ready,
+)
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children
 from station.topology import WorkerSpec, plan_workers
@@ -77,6 +93,15 @@ class UpOptions:
     one). Removed at the end of the run."""
     live: LiveSettings | None = None
     """Serve the run to Foxglove (``station up --live``); None: no live view."""
+    shard: str | None = None
+    """Fly this shard of a sharded fleet only (``station up --shard``); None: the whole fleet
+    (for a sharded fleet: one child process per shard, ``station.runtime.shards``)."""
+    run_stem: str | None = None
+    """The run's log stem, given by the launcher of a sharded fleet (its shards add
+    ``-<shard>``); None: ``<fleet>-<UTC time>``."""
+    run_credentials: Path | None = None
+    """The run's credentials directory, made by the launcher (kept at the end); None: made
+    here and removed at the end."""
 
 
 def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
@@ -124,27 +149,47 @@ def run_station(
     plan = build_mission(fleet)
     console.line(separation_note(plan))
     controller = build_controller(fleet, plan, console.synthesizing)
-    workers = plan_workers(fleet, options.sim_procs)
+    whole = fleet
+    shard: ShardRole | None = None
+    if options.shard is not None:
+        fleet = shard_fleet(whole, options.shard)
+        plan = shard_plan(plan, fleet.drone_ids)
+        workers = shard_workers(whole, options.shard, options.sim_procs)
+        shard = ShardRole(fleet.name, options.shard, round(fleet.controller.ts_s * 1e9))
+    else:
+        if whole.shards:
+            raise StationError("a sharded fleet flies with station up (one process per shard) "
+                               "or station up --shard NAME")  # fmt: skip
+        workers = plan_workers(fleet, options.sim_procs)
     fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else None
     if options.spawn and fleet_path is None:
         raise StationError("spawning workers needs a fleet loaded from a file")
     log_dir = Path(options.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
-    stem = log_stem(fleet.name, log_dir)
+    if options.run_stem is not None:
+        stem = options.run_stem + (f"-{options.shard}" if options.shard else "")
+    else:
+        stem = log_stem(fleet.name + (f"-{options.shard}" if options.shard else ""), log_dir)
     laws = dict(zip("xyz", controller.law_keys, strict=True))
     # the problem hashes name the problems, the digests the laws themselves (replay --check)
     laws.update(
         {f"{a}_digest": law.digest() for a, law in zip("xyz", controller.laws, strict=True)}
     )
-    worker_map = {w.name: w.drone_ids for w in workers}
-    creds = fleet_credentials(fleet, worker_map, options.credentials_dir)
+    # every worker of the fleet: each router of a sharded fleet admits them all
+    worker_map = {w.name: w.drone_ids for w in fleet_workers(whole, options.sim_procs)}
+    if options.run_credentials is not None:
+        creds = open_run_credentials(options.run_credentials)
+    else:
+        creds = fleet_credentials(whole, worker_map, options.credentials_dir)
     try:
-        return _fly(fleet, options, console, plan, controller, workers, creds, laws, stem)
+        return _fly(fleet, options, console, plan, controller, workers, creds, laws, stem,
+                    shard, worker_map)  # fmt: skip
     finally:
-        remove_run_credentials(creds)
+        if options.run_credentials is None:
+            remove_run_credentials(creds)
 
 
-def open_router(fleet: Fleet, security: SessionSecurity) -> ZenohBus:
+def open_router(fleet: Fleet, security: SessionSecurity, shard: str | None = None) -> ZenohBus:
     """The station's router session; a listen address in use is most likely another station
     of the fleet (whose liveliness token this one cannot query without its credentials)."""
     try:
@@ -152,31 +197,35 @@ def open_router(fleet: Fleet, security: SessionSecurity) -> ZenohBus:
     except BusError as exc:
         if "Address already in use" not in str(exc):
             raise
+        who = (f"another copy of shard {shard!r} of fleet {fleet.name!r} (one station per "
+               "shard" if shard else f"another station of fleet {fleet.name!r} (one station "
+               "per fleet")  # fmt: skip
         raise BusError(
             f"cannot listen on {', '.join(fleet.zenoh.listen)}: the address is in use, most "
-            f"likely by another station of fleet {fleet.name!r} (one station per fleet: stop "
-            f"it first), else by another program; Zenoh said: {exc}"
+            f"likely by {who}: stop it first), else by another program; Zenoh said: {exc}"
         ) from None
 
 
 def _fly(
     fleet: Fleet, options: UpOptions, console: Console, plan: MissionPlan,
     controller: TrackingController, workers: list[WorkerSpec], creds: RunCredentials,
-    laws: dict[str, str], stem: str,
+    laws: dict[str, str], stem: str, shard: ShardRole | None,
+    worker_map: dict[str, tuple[str, ...]],
 ) -> tuple[RunSummary, StationRunner]:  # fmt: skip
     """The run itself, on an authenticated router session (see ``run_station``)."""
     log_dir = Path(options.log_dir)
     fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else ""
-    security = station_security(fleet, {w.name: w.drone_ids for w in workers}, creds)
-    with open_router(fleet, security) as bus, Children(log_dir, stem) as children:
-        recorder = (
-            RecorderProcess(
-                log_dir / f"{stem}.mcap",
-                rec.run_metadata(fleet.source_text or "", laws, fleet.source_path),
-            )
-            if options.record
-            else None
-        )
+    security = station_security(fleet, worker_map, creds, shard.name if shard else None)
+    metadata = rec.run_metadata(fleet.source_text or "", laws, fleet.source_path)
+    if shard is not None:
+        metadata["shard"] = {"name": shard.name, "drones": ",".join(plan.drone_ids),
+                             "run": options.run_stem or ""}  # fmt: skip
+    wait_start = options.wait_start or shard is not None  # a shard waits for the fleet's start
+    with (
+        open_router(fleet, security, shard.name if shard else None) as bus,
+        Children(log_dir, stem) as children,
+    ):
+        recorder = RecorderProcess(log_dir / f"{stem}.mcap", metadata) if options.record else None
         live: LiveView | None = None
         echo: BusEcho | None = None
         commands: list[StationRunner] = []  # the runner, once it exists (the live services)
@@ -189,12 +238,17 @@ def _fly(
                 )  # fmt: skip
             echo = BusEcho(bus, fleet.name, plan.drone_ids)  # for station monitor
             runner = StationRunner(
-                fleet, plan, controller, bus,
+                fleet, plan, controller, ShardBus(bus, fleet.name, plan.drone_ids) if shard
+                else bus,
                 recorder=FanOut([s for s in (recorder, live, echo) if s is not None],
                                 path=recorder.path if recorder is not None else ""),
-                workers=workers, console=console,
+                workers=workers, console=console, shard=shard,
             )  # fmt: skip
             commands.append(runner)
+            if shard is not None:  # after the copy check of the runner's intake
+                shard_token = bus.declare_token(shard.token_key(runner.station_id))
+                console.line(f"shard {shard.name} of fleet {fleet.name}: waits for a "
+                             "fleet-wide start on swarm/<fleet>/@command")  # fmt: skip
             console.line(
                 f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
                 f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
@@ -219,11 +273,13 @@ def _fly(
             runner.wait_for_states(options.state_timeout_s, children if options.spawn else None)
             console.line(
                 f"all {plan.n} drones reported; "
-                + ("waiting for start" if options.wait_start else "taking off")
+                + ("waiting for start" if wait_start else "taking off")
             )
             if stdin_usable(options.stdin):
                 runner.read_commands(options.stdin)  # type: ignore[arg-type]
-            summary = runner.run(duration_s=options.duration_s, wait_start=options.wait_start)
+            summary = runner.run(duration_s=options.duration_s, wait_start=wait_start)
+            if shard is not None:
+                shard_token.undeclare()
             runner.close()
         finally:
             if echo is not None:
@@ -242,6 +298,110 @@ def up(fleet: Fleet, options: UpOptions, console: Console | None = None) -> int:
     ConfigError for a bad fleet file or mission and StationError for a failed start.
     """
     console = console or Console()
+    if fleet.shards and options.shard is None:
+        return launch_shards(fleet, options, console)
     summary, _ = run_station(fleet, options, console)
     console.line(summary.text())
     return 0 if summary.ok else 1
+
+
+LAUNCH_READY_EXTRA_S = 60.0
+"""On top of ``state_timeout_s``: a shard may load (or synthesize) its laws first."""
+
+
+def launch_shards(fleet: Fleet, options: UpOptions, console: Console) -> int:
+    """``station up`` of a sharded fleet: one ``station up --shard`` child per shard.
+
+    Plans the whole mission and builds its laws first (a bad file fails here, once, and the
+    children find the laws cached), makes the run's credentials for every shard, starts the
+    children, then as an operator sends the fleet-wide start once every drone's setpoints
+    flow (not with ``wait_start``), forwards stdin commands, ``--duration`` (a fleet-wide
+    land) and Ctrl-C / SIGTERM (first: land, second: stop, as one station would), and
+    returns the combined exit status (0 only when every shard exited 0).
+    """
+    import signal
+    import threading
+    import time
+
+    plan = build_mission(fleet)
+    console.line(separation_note(plan))
+    build_controller(fleet, plan, console.synthesizing)
+    log_dir = Path(options.log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stem = log_stem(fleet.name, log_dir)
+    workers = {w.name: w.drone_ids for w in fleet_workers(fleet, options.sim_procs)}
+    creds = fleet_credentials(fleet, workers, options.credentials_dir)
+    extra = ["--state-timeout", f"{options.state_timeout_s:g}"]
+    if options.sim_procs is not None:
+        extra += ["--sim-procs", str(options.sim_procs)]
+    if not options.spawn:
+        extra.append("--no-spawn")
+    if fleet.security is not None:
+        operator = fleet.security.operators[0]
+        security = client_security(fleet.security.credentials_file, operator,
+                                   fleet.security.tls)  # fmt: skip
+    else:
+        security = client_security(creds.files["operator"], "operator")
+    signals: list[int] = []
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda s, _f: signals.append(s))
+    try:
+        with Launcher(fleet, log_dir, stem, creds.directory, extra) as launcher:
+            launcher.start(console)
+            ready_s = options.state_timeout_s + LAUNCH_READY_EXTRA_S
+            with open_when_up(launcher, launcher_zenoh(fleet), security, ready_s) as bus:
+                cmds = FleetCommands(bus, fleet)
+                wait_ready(cmds, launcher, ready_s)
+                console.line(f"every shard flies its drones' loop ({len(fleet.drone_ids)} drones)")
+                if not options.wait_start:
+                    cmds.send("start")
+                    console.line("fleet-wide start sent")
+                t0 = time.monotonic()
+                if stdin_usable(options.stdin):
+                    _forward_stdin(options.stdin, cmds, console)  # type: ignore[arg-type]
+                landed_at_duration = False
+                handled = 0
+                while launcher.running():
+                    while handled < len(signals):
+                        handled += 1
+                        what = "land" if handled == 1 else "stop"
+                        console.line(f"signal: fleet-wide {what}")
+                        cmds.send(what)
+                        if handled > 1:
+                            launcher.signal_all(signal.SIGTERM)
+                    if (options.duration_s is not None and not landed_at_duration
+                            and time.monotonic() - t0 >= options.duration_s):  # fmt: skip
+                        landed_at_duration = True
+                        console.line(f"--duration {options.duration_s:g} s: fleet-wide land")
+                        cmds.send("land")
+                    launcher.wait(0.1)
+                cmds.close()
+            codes = launcher.exited()
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        remove_run_credentials(creds)
+    for shard, code in codes.items():
+        console.line(f"shard {shard}: exit {code}, log {log_dir / f'{stem}-{shard}.log'}, "
+                     f"recording {log_dir / f'{stem}-{shard}.mcap'}")  # fmt: skip
+    console.line(f"replay the run: station replay {log_dir / stem}-*.mcap")
+    return exit_status(codes)
+
+
+def _forward_stdin(stream: IO[str], cmds: FleetCommands, console: Console) -> None:
+    """``start | land | stop [drone]`` lines from ``stream`` as fleet commands (a thread)."""
+    import threading
+
+    def run() -> None:
+        for line in stream:
+            words = line.split()
+            if not words:
+                continue
+            if words[0] not in ("start", "land", "stop") or len(words) > 2:
+                console.line(f"unknown command {line.strip()!r}: start | land | stop [drone]")
+                continue
+            cmds.send(words[0], words[1] if len(words) > 1 else None)
+
+    threading.Thread(target=run, name="launcher-stdin", daemon=True).start()

@@ -1,12 +1,14 @@
 """``station replay`` and ``station regions``: look at a recorded run, draw explicit laws.
 
-    station replay LOG.mcap [--json] [--check] [--plot OUT.png]
+    station replay LOG.mcap [LOG2.mcap ...] [--json] [--check] [--plot OUT.png]
                    [--publish [--rate R] [--fleet NAME] [--connect EP | --listen EP]]
                    [--live [HOST:PORT] [--rate R]]
     station regions [--horizon N] [--plot OUT.png] [--json]
 
 A plugin of :mod:`station.cli.main` (``register(subparsers)``); ``main(argv)`` runs it alone.
 Exit status: 0 success, 1 ``--check`` found a difference (or a run-time failure), 2 bad input.
+Several logs are the shards of one run (``station.analysis.runs``): summarized, checked and
+replayed as one; logs of different runs are refused (exit 2).
 """
 
 from __future__ import annotations
@@ -30,12 +32,13 @@ AXES = ("x", "y", "z")
 def cmd_replay(args: argparse.Namespace) -> int:
     from station.analysis.check import check, default_controller
     from station.analysis.logs import load_log
-    from station.analysis.summary import summarize
+    from station.analysis.runs import merge_runs, summarize_run
 
     if args.rate is not None and not args.rate >= 0:
         raise ConfigError(f"--rate must be >= 0 (0: as fast as possible), got {args.rate}")
-    log = load_log(args.log)
-    out: dict[str, Any] = summarize(log)
+    logs = [load_log(path) for path in args.log]
+    log = merge_runs(logs)
+    out: dict[str, Any] = summarize_run(logs)
     status = 0
     if args.check:
         from station.io.console import Console
@@ -234,6 +237,10 @@ def _print_summary(s: dict[str, Any]) -> None:
             print(f"          {k}: {v}")
     else:
         print("ticks     none recorded")
+    for shard in s.get("shards", []):
+        st = shard["ticks"]
+        print(f"shard     {shard['name']}: {shard['path']} ({' '.join(shard['drones'])}; "
+              f"{st['count']} ticks, overruns {st.get('overruns', 0)})")  # fmt: skip
     workers = [
         f"{name} {' '.join(f'{k}={v}' for k, v in d['worker']['counters'].items()) or '-'}"
         for name, d in s["per_drone"].items()
@@ -351,7 +358,9 @@ def cmd_regions(args: argparse.Namespace) -> int:
 def register(subparsers: Any) -> None:
     """Add ``replay`` and ``regions`` to the ``station`` command line."""
     p = subparsers.add_parser("replay", help="summarize, check, plot or republish a run's log")
-    p.add_argument("log", help="an MCAP file written by the station (complete or cut short)")
+    p.add_argument("log", nargs="+",
+                   help="an MCAP file written by the station (complete or cut short); several: "
+                        "the shards' logs of one run, replayed as one")  # fmt: skip
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument(
         "--check",

@@ -127,13 +127,42 @@ def live_settings(args: argparse.Namespace) -> LiveSettings | None:
     return settings
 
 
+ROUTER_HELP = "run this machine's Zenoh router of a fleet (its routers section), until Ctrl-C"
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add ``up`` to the ``station`` command line."""
+    """Add ``up`` and ``router`` to the ``station`` command line."""
     p = subparsers.add_parser(
         "up", help=HELP, description=HELP, epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     add_arguments(p)
+    r = subparsers.add_parser("router", help=ROUTER_HELP, description=ROUTER_HELP)
+    r.add_argument("--fleet", required=True, help="fleet YAML file with a routers section")
+    r.add_argument("--name", required=True, help="which router of the file this machine runs")
+    r.add_argument("--run-credentials", type=Path, metavar="DIR",
+                   help="a run's credentials directory (same machine); default: the fleet "
+                        "file's security.credentials_file")  # fmt: skip
+    r.add_argument("--log-level", default="WARNING", help="Python logging level")
+    r.set_defaults(func=cmd_router)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """``station router``: serve until SIGINT/SIGTERM; exit 0 (2: bad fleet file)."""
+    import signal
+    import threading
+
+    from station.config import load_fleet
+    from station.io.console import Console
+    from station.runtime.shards import run_router
+
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
+    fleet = load_fleet(args.fleet)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run_router(fleet, args.name, args.run_credentials, stop, Console(live=False))
+    return 0
 
 
 def cmd_up(args: argparse.Namespace) -> int:

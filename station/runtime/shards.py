@@ -452,3 +452,51 @@ def exit_status(codes: dict[str, int]) -> int:
     if all(c == 0 for c in codes.values()):
         return 0
     return 2 if any(c == 2 for c in codes.values()) else 1
+
+
+# --- a machine's router without a shard (station router) --------------------------------------
+
+
+def run_router(fleet: Fleet, name: str, credentials_dir: Path | None, stop: threading.Event,
+               console: Console) -> None:  # fmt: skip
+    """Serve ``fleet.routers[name]`` until ``stop``: a router session for the workers of a
+    machine without a shard, connected to the other routers as the fleet file says.
+
+    Its credentials: the fleet file's ``security.credentials_file`` (several machines), or a
+    run's credentials directory (``credentials_dir``: the one ``station up --credentials-dir``
+    made, on the same machine). Raises ConfigError naming the file for an unknown router.
+    """
+    from station.io.bus import ZenohBus
+    from station.io.security import (
+        fleet_credentials,
+        open_run_credentials,
+        remove_run_credentials,
+        station_security,
+    )
+
+    source = fleet.source_path or fleet.name
+    if name not in fleet.routers:
+        raise ConfigError(f"{source}: routers: no router {name!r} "
+                          f"(the file has {', '.join(fleet.routers) or 'none'})")  # fmt: skip
+    settings = fleet.routers[name]
+    if settings.mode != "router":
+        raise ConfigError(f"{source}: routers.{name}.mode: a machine's router is mode router")
+    workers = {w.name: w.drone_ids for w in fleet_workers(fleet)}
+    if credentials_dir is not None:
+        creds, made = open_run_credentials(credentials_dir), False
+    elif fleet.security is not None:
+        creds, made = fleet_credentials(fleet, workers), True
+    else:
+        raise ConfigError(f"{source}: security: a router of its own needs the fleet's "
+                          "credentials file (security.credentials_file) or a run's "
+                          "credentials directory (--run-credentials)")  # fmt: skip
+    try:
+        security = station_security(fleet, workers, creds, router=name)
+        with ZenohBus(settings, security):
+            console.line(f"router {name} of fleet {fleet.name}: listening on "
+                         f"{', '.join(settings.listen) or '-'}, connecting to "
+                         f"{', '.join(settings.connect) or '-'}")  # fmt: skip
+            stop.wait()
+    finally:
+        if made:
+            remove_run_credentials(creds)

@@ -401,10 +401,11 @@ def run(
 
     ``credentials``: this worker's credentials file (what ``station up`` hands it).
     In a sharded fleet the drones must belong to one shard: the worker connects to that
-    shard's router (or to ``router``, a name of the fleet file's ``routers``: this machine's
-    router) and follows only a station holding that shard's token.
+    shard's router (the other shards' loopback routers as fallbacks: a worker whose shard
+    died still lands in the fleet's sight), or to ``router``, a name of the fleet file's
+    ``routers`` (this machine's router), and follows only a station holding its shard's token.
     """
-    from station.identity import shard_alive_key, worker_shard
+    from station.identity import shard_alive_key, shard_client, worker_shard
     from station.io.bus import ZenohBus
     from station.io.security import worker_session_security
 
@@ -418,8 +419,10 @@ def run(
             raise ConfigError(f"{fleet.source_path}: routers: no router {router!r} "
                               f"(the file has {', '.join(fleet.routers) or 'none'})")  # fmt: skip
         session = fleet.routers[router].client_of()
+    elif shard is not None:
+        session = shard_client(fleet, shard)
     else:
-        session = (fleet.shard_zenoh(shard) if shard else fleet.zenoh).client_of()
+        session = fleet.zenoh.client_of()
     stations = shard_alive_key(fleet.name, shard) if shard else None
     with ZenohBus(session, security) as bus:
         SimWorker(

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 from station.errors import ConfigError
 from station.messages import Setpoint, check_name, fleet_prefix
+from station.netconfig import ZenohSettings, is_loopback_endpoint
 
 if TYPE_CHECKING:
     from station.config import Fleet
@@ -102,6 +103,16 @@ def worker_shard(fleet: Fleet, drone_ids: Sequence[str]) -> str | None:
             f"shard; {', '.join(f'{d} is in {s}' for d, s in owners.items())}"
         )
     return found[0]
+
+
+def shard_client(fleet: Fleet, shard: str) -> ZenohSettings:
+    """A worker's client session in a sharded fleet: its shard's router first, then the other
+    shards' routers that listen on loopback (a worker outlives a killed shard in sight of the
+    rest of the fleet; it still follows only its own shard's station)."""
+    own = fleet.shard_zenoh(shard).client_of()
+    others = [e for s in fleet.shards or {} if s != shard
+              for e in fleet.shard_zenoh(s).listen if is_loopback_endpoint(e)]  # fmt: skip
+    return own.model_copy(update={"connect": [*own.connect, *others]})
 
 
 class StationFollower:

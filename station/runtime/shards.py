@@ -199,6 +199,29 @@ class ShardRole:
         return out
 
 
+ROUTERS_TIMEOUT_S = 5.0
+"""How long a shard's router waits for one of its ``connect`` routers before the copy check."""
+
+
+def wait_for_routers(bus: Any, timeout_s: float = ROUTERS_TIMEOUT_S,
+                     sleep: Callable[[float], None] = time.sleep) -> bool:  # fmt: skip
+    """Whether the router session ``bus`` is linked to another router within ``timeout_s``.
+
+    A router session connects in the background: the copy check (a liveliness query) asked
+    before the first link would hear only this machine. Polls Zenoh's session info.
+    """
+    session = getattr(bus, "_session", None)
+    if session is None:
+        return True  # a MemoryBus: nothing to wait for
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if list(session.info.routers_zid()):
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        sleep(READY_POLL_S)
+
+
 class ShardBus:
     """One shard's view of the bus: subscriptions to every drone's state or status are
     declared on its own drones' keys only, so the other shards' states never cross the

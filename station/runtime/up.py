@@ -58,6 +58,7 @@ from station.runtime.echo import BusEcho
 from station.runtime.recording import FanOut, RecorderProcess
 from station.runtime.runner import StationRunner
 from station.runtime.shards import (
+    ROUTERS_TIMEOUT_S,
     FleetCommands,
     Launcher,
     ShardBus,
@@ -69,6 +70,7 @@ from station.runtime.shards import (
     shard_fleet,
     shard_plan,
     shard_workers,
+    wait_for_routers,
     wait_ready,
 )
 from station.runtime.summary import RunSummary
@@ -225,6 +227,18 @@ def _fly(
         open_router(fleet, security, shard.name if shard else None) as bus,
         Children(log_dir, stem) as children,
     ):
+        wait_s = (
+            fleet.zenoh.connect_timeout_ms / 1e3
+            if fleet.zenoh.connect_timeout_ms >= 0
+            else ROUTERS_TIMEOUT_S
+        )
+        if shard is not None and fleet.zenoh.connect and not wait_for_routers(bus, wait_s):
+            raise StationError(
+                f"shard {shard.name}: no router of the fleet accepted this one within "
+                f"{wait_s:g} s (connect {', '.join(fleet.zenoh.connect)}): is another copy of "
+                f"shard {shard.name} running (it holds the same router id: one station per "
+                "shard), or is no router up there yet (start those first)?"
+            )
         recorder = RecorderProcess(log_dir / f"{stem}.mcap", metadata) if options.record else None
         live: LiveView | None = None
         echo: BusEcho | None = None

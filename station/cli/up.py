@@ -143,6 +143,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     r.add_argument("--run-credentials", type=Path, metavar="DIR",
                    help="a run's credentials directory (same machine); default: the fleet "
                         "file's security.credentials_file")  # fmt: skip
+    r.add_argument("--sim-procs", type=_count, metavar="N",
+                   help="as given to the shards' station up: the simulator workers it admits "
+                        "are named by the same rule")  # fmt: skip
     r.add_argument("--log-level", default="WARNING", help="Python logging level")
     r.set_defaults(func=cmd_router)
 
@@ -161,7 +164,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    run_router(fleet, args.name, args.run_credentials, stop, Console(live=False))
+    run_router(fleet, args.name, args.run_credentials, stop, Console(live=False), args.sim_procs)
     return 0
 
 

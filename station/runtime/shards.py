@@ -481,13 +481,15 @@ def exit_status(codes: dict[str, int]) -> int:
 
 
 def run_router(fleet: Fleet, name: str, credentials_dir: Path | None, stop: threading.Event,
-               console: Console) -> None:  # fmt: skip
+               console: Console, sim_procs: int | None = None) -> None:  # fmt: skip
     """Serve ``fleet.routers[name]`` until ``stop``: a router session for the workers of a
     machine without a shard, connected to the other routers as the fleet file says.
 
     Its credentials: the fleet file's ``security.credentials_file`` (several machines), or a
     run's credentials directory (``credentials_dir``: the one ``station up --credentials-dir``
-    made, on the same machine). Raises ConfigError naming the file for an unknown router.
+    made, on the same machine). ``sim_procs``: as given to the shards' ``station up`` (the
+    workers it admits are named by the same rule). Raises ConfigError naming the file for an
+    unknown router.
     """
     from station.io.bus import ZenohBus
     from station.io.security import (
@@ -504,7 +506,7 @@ def run_router(fleet: Fleet, name: str, credentials_dir: Path | None, stop: thre
     settings = fleet.routers[name]
     if settings.mode != "router":
         raise ConfigError(f"{source}: routers.{name}.mode: a machine's router is mode router")
-    workers = {w.name: w.drone_ids for w in fleet_workers(fleet)}
+    workers = {w.name: w.drone_ids for w in fleet_workers(fleet, sim_procs)}
     if credentials_dir is not None:
         creds, made = open_run_credentials(credentials_dir), False
     elif fleet.security is not None:

@@ -37,7 +37,7 @@ from typing import IO
 
 from station.config import Fleet
 from station.control.tracking import TrackingController
-from station.errors import StationError
+from station.errors import ConfigError, StationError
 from station.io import recorder as rec
 from station.io.bus import BusError, ZenohBus
 from station.io.console import Console, names
@@ -337,6 +337,9 @@ def launch_shards(fleet: Fleet, options: UpOptions, console: Console) -> int:
     import threading
     import time
 
+    if options.live is not None:
+        raise ConfigError(f"{fleet.source_path}: shards: --live serves one station: start each "
+                          "shard with station up --shard NAME --live HOST:PORT")  # fmt: skip
     plan = build_mission(fleet)
     console.line(separation_note(plan))
     build_controller(fleet, plan, console.synthesizing)

@@ -170,7 +170,7 @@ def test_acl_rules_shape() -> None:
         assert all(k.startswith("swarm/t/") for k in rule["key_exprs"])
     for policy in acl["policies"]:
         assert set(policy["rules"]) <= set(ids)
-    users = {u for s in acl["subjects"] for u in s["usernames"]}
+    users = {u for s in acl["subjects"] for u in s.get("usernames", [])}
     assert users == {"station", "sim-cf1", "sim-cf3", "operator", "monitor"}
 
     def allowed(user: str, message: str, flow: str) -> set[str]:
@@ -189,12 +189,18 @@ def test_acl_rules_shape() -> None:
     assert allowed("operator", "put", "ingress") == {"swarm/t/@command"}
     assert allowed("monitor", "put", "ingress") == set()
     assert allowed("monitor", "liveliness_token", "ingress") == set()
-    assert allowed("station", "put", "ingress") == {  # setpoints, and echoes for the monitor
-        "swarm/t/*/setpoint",
-        "swarm/t/*/reference",
-        "swarm/t/*/input",
-        "swarm/t/@station/**",
-    }
+    # the station, and the fleet's other routers (which authenticate as the station): the
+    # whole namespace both ways, so that routers forward for each other (sharded fleets)
+    fleet_keys = {"swarm/t/**", "swarm/t/@command", "swarm/t/@station/**", "swarm/t/@alive/**"}
+    for flow in ("ingress", "egress"):
+        for message in ("put", "declare_subscriber", "liveliness_token"):
+            assert allowed("station", message, flow) == fleet_keys
+    # a router that connected to another knows it by its id only (no user name that way)
+    peers = acl_rules(FLEET, WORKERS, peer_zids=["ab" * 16])
+    (subject,) = [s for s in peers["subjects"] if s["id"] == "peer-routers"]
+    assert subject == {"id": "peer-routers", "zids": ["ab" * 16]}
+    (policy,) = [p for p in peers["policies"] if p["subjects"] == ["peer-routers"]]
+    assert policy["rules"] == ["station-in", "station-out"]
 
 
 @pytest.mark.parametrize(

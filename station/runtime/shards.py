@@ -180,7 +180,8 @@ class ShardRole:
         return -(-(stamp_ns + round(self.lead_s * 1e9)) // p) * p
 
     def hold(self, cmd: ModeCommand, msg: Command, console: Console) -> bool:
-        """True when ``cmd`` is a fleet-wide start from the bus: kept for its tick."""
+        """True when ``cmd`` is a start for every drone (from the bus, or this shard's stdin):
+        kept for its grid tick."""
         if cmd.command != "start" or cmd.drone is not None or not msg.sender:
             return False
         at = self.start_tick_ns(msg.stamp_ns)
@@ -298,8 +299,9 @@ def shard_argv(
 class Launcher:
     """The shards of a fleet as child processes of ``station up`` (one machine).
 
-    Started and stopped by PID; SIGTERM to a child lands its drones (the station's own
-    signal handling). Each child writes ``<stem>-<shard>.log`` (its console) and
+    Started and stopped by PID, each in its own session (a Ctrl-C in the terminal reaches the
+    launcher, which turns it into one fleet-wide command); SIGTERM to a child lands its drones
+    (the station's own signal handling). Each child writes ``<stem>-<shard>.log`` (its console) and
     ``<stem>-<shard>.mcap``.
     """
 
@@ -330,6 +332,7 @@ class Launcher:
                                self.extra),  # fmt: skip
                     stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                     env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                    start_new_session=True,  # a terminal's Ctrl-C reaches the launcher only
                 )  # fmt: skip
             except BaseException:
                 log.close()

@@ -258,7 +258,10 @@ def test_a_second_copy_of_a_shard_refuses_to_start(sharded):
                             timeout=120)  # fmt: skip
     assert second.returncode == 1, second.stdout + second.stderr
     assert "is another copy of shard b running" in second.stderr, second.stderr
-    # the fleet is undisturbed: a land ends the run cleanly
-    with run.client("a") as bus:
-        bus.publish(command_key("itest"), command("land", 1))
+    # the fleet is undisturbed; SIGTERM to station up (as Ctrl-C) is one fleet-wide land
+    st.proc.send_signal(signal.SIGTERM)
     assert st.wait(30.0) == 0, st.text
+    assert "signal: fleet-wide land" in st.text
+    for shard in SHARDS:
+        text = run.shard_log(shard).read_text()
+        assert "waiting -> landed (land command (zenoh" in text and "dropped: none" in text, text

@@ -200,8 +200,9 @@ class ShardRole:
         return out
 
 
-ROUTERS_TIMEOUT_S = 5.0
-"""How long a shard's router waits for one of its ``connect`` routers before the copy check."""
+ROUTERS_TIMEOUT_S = 15.0
+"""How long a shard's router waits at least (or ``connect_timeout_ms`` if longer) for one of
+its ``connect`` routers before the copy check (a loaded machine's TLS handshake can be slow)."""
 
 
 def wait_for_routers(bus: Any, timeout_s: float = ROUTERS_TIMEOUT_S,
@@ -375,9 +376,10 @@ class Launcher:
 
 
 class FleetCommands:
-    """The launcher's operator session: fleet-wide commands, and whether the shards fly."""
+    """Fleet-wide commands on ``swarm/<fleet>/@command`` (the launcher's operator session, a
+    shard's stdin) and, with ``watch``, whether every drone's setpoints flow."""
 
-    def __init__(self, bus: Any, fleet: Fleet) -> None:
+    def __init__(self, bus: Any, fleet: Fleet, watch: bool = True) -> None:
         self.bus = bus
         self.fleet = fleet.name
         self.ids = fleet.drone_ids
@@ -385,7 +387,9 @@ class FleetCommands:
         self._seq = 0
         self._seen: set[str] = set()
         self._lock = threading.Lock()
-        self._sub = bus.subscribe(setpoint_key(fleet.name, "*"), self._on_setpoint)
+        self._sub = (
+            bus.subscribe(setpoint_key(fleet.name, "*"), self._on_setpoint) if watch else None
+        )
 
     def _on_setpoint(self, key: str, payload: bytes) -> None:
         with self._lock:
@@ -403,7 +407,8 @@ class FleetCommands:
         self.bus.publish(command_key(self.fleet), encode(msg))
 
     def close(self) -> None:
-        self._sub.undeclare()
+        if self._sub is not None:
+            self._sub.undeclare()
 
 
 def launcher_zenoh(fleet: Fleet) -> Any:
@@ -528,3 +533,25 @@ def run_router(fleet: Fleet, name: str, credentials_dir: Path | None, stop: thre
     finally:
         if made:
             remove_run_credentials(creds)
+
+
+def forward_stdin(stream: IO[str], cmds: FleetCommands, console: Console) -> threading.Thread:
+    """``start | land | stop [drone]`` lines from ``stream`` sent as fleet commands (a daemon
+    thread): typed into the launcher or into any shard, they reach every shard."""
+
+    def run() -> None:
+        for line in stream:
+            words = line.split()
+            if not words:
+                continue
+            if words[0] not in ("start", "land", "stop") or len(words) > 2:
+                console.line(f"unknown command {line.strip()!r}: start | land | stop [drone]")
+                continue
+            try:
+                cmds.send(words[0], words[1] if len(words) > 1 else None)
+            except (StationError, ValueError) as exc:  # a bad drone id, a closed session
+                console.line(f"command {line.strip()!r} not sent: {exc}")
+
+    t = threading.Thread(target=run, name="fleet-commands-stdin", daemon=True)
+    t.start()
+    return t

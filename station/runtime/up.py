@@ -65,6 +65,7 @@ from station.runtime.shards import (
     ShardRole,
     exit_status,
     fleet_workers,
+    forward_stdin,
     launcher_zenoh,
     open_when_up,
     shard_fleet,
@@ -227,11 +228,7 @@ def _fly(
         open_router(fleet, security, shard.name if shard else None) as bus,
         Children(log_dir, stem) as children,
     ):
-        wait_s = (
-            fleet.zenoh.connect_timeout_ms / 1e3
-            if fleet.zenoh.connect_timeout_ms >= 0
-            else ROUTERS_TIMEOUT_S
-        )
+        wait_s = max(fleet.zenoh.connect_timeout_ms / 1e3, ROUTERS_TIMEOUT_S)
         if shard is not None and fleet.zenoh.connect and not wait_for_routers(bus, wait_s):
             raise StationError(
                 f"shard {shard.name}: no router of the fleet accepted this one within "
@@ -289,7 +286,10 @@ def _fly(
                 f"all {plan.n} drones reported; "
                 + ("waiting for start" if wait_start else "taking off")
             )
-            if stdin_usable(options.stdin):
+            if stdin_usable(options.stdin) and shard is not None:
+                # a shard's terminal speaks for the fleet: its commands go to every shard
+                forward_stdin(options.stdin, FleetCommands(bus, fleet, watch=False), console)  # type: ignore[arg-type]
+            elif stdin_usable(options.stdin):
                 runner.read_commands(options.stdin)  # type: ignore[arg-type]
             summary = runner.run(duration_s=options.duration_s, wait_start=wait_start)
             if shard is not None:
@@ -377,7 +377,7 @@ def launch_shards(fleet: Fleet, options: UpOptions, console: Console) -> int:
                     console.line("fleet-wide start sent")
                 t0 = time.monotonic()
                 if stdin_usable(options.stdin):
-                    _forward_stdin(options.stdin, cmds, console)  # type: ignore[arg-type]
+                    forward_stdin(options.stdin, cmds, console)  # type: ignore[arg-type]
                 landed_at_duration = False
                 handled = 0
                 while launcher.running():
@@ -405,20 +405,3 @@ def launch_shards(fleet: Fleet, options: UpOptions, console: Console) -> int:
                      f"recording {log_dir / f'{stem}-{shard}.mcap'}")  # fmt: skip
     console.line(f"replay the run: station replay {log_dir / stem}-*.mcap")
     return exit_status(codes)
-
-
-def _forward_stdin(stream: IO[str], cmds: FleetCommands, console: Console) -> None:
-    """``start | land | stop [drone]`` lines from ``stream`` as fleet commands (a thread)."""
-    import threading
-
-    def run() -> None:
-        for line in stream:
-            words = line.split()
-            if not words:
-                continue
-            if words[0] not in ("start", "land", "stop") or len(words) > 2:
-                console.line(f"unknown command {line.strip()!r}: start | land | stop [drone]")
-                continue
-            cmds.send(words[0], words[1] if len(words) > 1 else None)
-
-    threading.Thread(target=run, name="launcher-stdin", daemon=True).start()

@@ -10,9 +10,9 @@ private 10.x subnet; the bridge lives in a fifth namespace, so no traffic leaves
 
 Between hosts every link is TLS with client certificates (the netconfig rules: nothing
 beyond loopback without ``allow_remote`` and TLS), on top of the credentials file. The
-mission flies across the hosts; killing shard a's station lands cf1 and cf2 only (their
-simulator on h1 stops hearing setpoints) while cf3 and cf4 fly on; a fleet-wide land sent on
-h1 reaches shard b; the two shards' logs replay as one run.
+mission flies across the hosts (started from shard a's terminal); killing shard a's station
+lands cf1 and cf2 only (their simulator on h1 stops hearing setpoints) while cf3 and cf4 fly
+on; a fleet-wide land sent on h1 reaches shard b; the two shards' logs replay as one run.
 
 Needs root and ``ip netns`` (skipped with the reason otherwise). The namespaces are made and
 deleted here, also on failure; every process is stopped by PID.
@@ -178,7 +178,7 @@ def test_two_shard_hosts_and_two_simulator_hosts_fly_and_a_killed_shard_lands_al
     def station(shard: str) -> Proc:
         return start(shard, f"s{shard}", "-m", "station.cli.main", "up", "--fleet", str(fleet),
                      "--shard", shard, "--no-spawn", "--sim-procs", "1", "--state-timeout", "60",
-                     "--log-dir", str(tmp_path / f"logs-{shard}"))  # fmt: skip
+                     "--log-dir", str(tmp_path / f"logs-{shard}"), stdin=True)  # fmt: skip
 
     try:
         for h in ("h1", "h2"):
@@ -204,7 +204,7 @@ def test_two_shard_hosts_and_two_simulator_hosts_fly_and_a_killed_shard_lands_al
         op.wait_line(r"^READY", 30.0)
         for d in ("cf1", "cf2", "cf3", "cf4"):  # both shards' setpoints reach host h1
             op.wait_line(rf"^MODE {d} waiting", 30.0)
-        op.send("start")
+        a.send("start")  # typed into shard a's terminal on host sa: fleet-wide
         for d in ("cf1", "cf2", "cf3", "cf4"):
             op.wait_line(rf"^MODE {d} tracking", 30.0)
         a.proc.send_signal(signal.SIGKILL)  # shard a's station dies mid-flight

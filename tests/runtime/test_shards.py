@@ -10,19 +10,30 @@ import pytest
 from test_loop import PD, fleet_doc
 
 from station.config import parse_fleet
-from station.errors import StationError
+from station.errors import ConfigError, StationError
 from station.identity import shard_alive_key
 from station.io.bus import MemoryBus
 from station.io.console import Console
-from station.messages import Command, State, encode, state_key, station_alive_key
+from station.messages import (
+    Command,
+    State,
+    command_key,
+    decode,
+    encode,
+    state_key,
+    station_alive_key,
+)
 from station.mission.modes import ModeCommand
 from station.mission.planning import build_mission
 from station.runtime.runner import StationRunner
 from station.runtime.shards import (
     START_LEAD_S,
+    FleetCommands,
     ShardBus,
     ShardRole,
+    forward_stdin,
     grid_start_ns,
+    run_router,
     shard_fleet,
     shard_plan,
     shard_workers,
@@ -147,3 +158,30 @@ def test_two_shards_of_a_fleet_run_but_a_second_copy_of_one_refuses() -> None:
     assert bus.alive_tokens(shard_alive_key("looptest", "sb")) == [
         shard_alive_key("looptest", "sb", b.station_id)
     ]
+
+
+def test_a_shards_stdin_commands_go_to_the_whole_fleet() -> None:
+    bus = MemoryBus()
+    got: list[Command] = []
+    bus.subscribe(command_key("looptest"), lambda k, p: got.append(decode(Command, p)))
+    out = io.StringIO()
+    cmds = FleetCommands(bus, sharded(), watch=False)
+    lines = io.StringIO("start\n\nfly away\nstop b\nland no/such\n")
+    forward_stdin(lines, cmds, Console(out, live=False)).join(5.0)
+    assert [(c.command, c.drone) for c in got] == [("start", None), ("stop", "b")]
+    assert len({c.sender for c in got}) == 1 and [c.seq for c in got] == [1, 2]
+    text = out.getvalue()
+    assert "unknown command 'fly away'" in text and "command 'land no/such' not sent" in text
+
+
+def test_station_router_names_what_is_missing() -> None:
+    import threading
+
+    stop = threading.Event()
+    out = Console(io.StringIO(), live=False)
+    with pytest.raises(ConfigError, match=r"^looptest: routers: no router 'h1' \(the file has "
+                                          r"none\)"):  # fmt: skip
+        run_router(sharded(), "h1", None, stop, out)
+    with pytest.raises(ConfigError, match=r"security: a router of its own needs the fleet's "
+                                          r"credentials file"):  # fmt: skip
+        run_router(sharded(routers={"h1": {}}), "h1", None, stop, out)

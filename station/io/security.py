@@ -516,10 +516,13 @@ def router_names(fleet: Fleet) -> list[str]:
 
 def router_zid(station_password: str, fleet_name: str, router: str) -> str:
     """The Zenoh id of one router of a fleet (32 hex digits), derived from the station's
-    password: the other routers recognize it, a worker or operator cannot compute it."""
+    password: the other routers recognize it, a worker or operator cannot compute it.
+
+    It starts with ``1``: Zenoh refuses an id with a leading 0 ("Leading 0s are not valid").
+    """
     mac = hmac.new(station_password.encode(), f"zenoh-router/{fleet_name}/{router}".encode(),
                    hashlib.sha256)  # fmt: skip
-    return mac.hexdigest()[:32]
+    return "1" + mac.hexdigest()[:31]
 
 
 def station_security(

@@ -638,3 +638,16 @@ def test_settings_without_security_are_unchanged() -> None:
     assert set(d) == {"mode", "scouting", "listen", "connect", "transport"}
     assert set(d["transport"]) == {"link"}  # no auth, no TLS
     assert "access_control" not in d
+
+
+def test_router_ids_are_valid_zenoh_ids_distinct_per_router_and_secret() -> None:
+    import zenoh
+
+    from station.io.security import router_zid
+
+    ids = {router_zid(f"password-{k}", "t", r) for k in range(200) for r in ("a", "b")}
+    assert len(ids) == 400  # per password and router name
+    for zid in ids:  # 1 in 16 digests starts with a 0, which Zenoh would refuse
+        zenoh.Config.from_json5(json.dumps({"id": zid}))
+    assert router_zid("p", "t", "a") == router_zid("p", "t", "a")  # every router derives it
+    assert router_zid("p", "t", "a") != router_zid("q", "t", "a")  # needs the password

@@ -200,7 +200,7 @@ class ShardRole:
         return out
 
 
-ROUTERS_TIMEOUT_S = 15.0
+ROUTERS_TIMEOUT_S = 10.0
 """How long a shard's router waits at least (or ``connect_timeout_ms`` if longer) for one of
 its ``connect`` routers before the copy check (a loaded machine's TLS handshake can be slow)."""
 

@@ -31,6 +31,7 @@ the fleet-wide start once every drone's setpoints are flowing, stdin commands an
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -230,10 +231,13 @@ class ShardBus:
     routers to it (nor count as foreign messages). Everything else passes through.
     """
 
-    def __init__(self, bus: Any, fleet: str, drone_ids: Sequence[str]) -> None:
+    def __init__(self, bus: Any, fleet: str, drone_ids: Sequence[str],
+                 others: Sequence[str] = ()) -> None:  # fmt: skip
         self.bus = bus
         self.fleet = fleet
         self.ids = tuple(drone_ids)
+        self.others = frozenset(others)
+        """The other shards' drones: a command for one of them is theirs, not a foreign one."""
         self._narrowed = {
             state_key(fleet, "*"): lambda d: state_key(fleet, d),
             status_key(fleet, "*"): lambda d: status_key(fleet, d),
@@ -253,10 +257,28 @@ class ShardBus:
         return latest
 
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Any:
+        if key_expr == command_key(self.fleet) and self.others:
+            return self.bus.subscribe(key_expr, self._own_commands(callback))
         key_of = self._narrowed.get(key_expr)
         if key_of is None:
             return self.bus.subscribe(key_expr, callback)
         return _Handles([self.bus.subscribe(key_of(d), callback) for d in self.ids])
+
+    def _own_commands(self, callback: Callable[[str, bytes], None]) -> Callable[[str, bytes], None]:
+        """Commands minus those for another shard's drone (that shard takes them); anything
+        else, malformed or for an unknown drone, goes on to be checked and counted."""
+        others = self.others
+
+        def on_command(key: str, payload: bytes) -> None:
+            try:
+                drone = json.loads(payload).get("drone")
+            except (ValueError, AttributeError):
+                drone = None
+            if isinstance(drone, str) and drone in others:
+                return
+            callback(key, payload)
+
+        return on_command
 
 
 class _Handles:

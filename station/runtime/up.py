@@ -249,8 +249,10 @@ def _fly(
                 )  # fmt: skip
             echo = BusEcho(bus, fleet.name, plan.drone_ids)  # for station monitor
             runner = StationRunner(
-                fleet, plan, controller, ShardBus(bus, fleet.name, plan.drone_ids) if shard
-                else bus,
+                fleet, plan, controller,
+                ShardBus(bus, fleet.name, plan.drone_ids, others=sorted(
+                    {d for ids in worker_map.values() for d in ids} - set(plan.drone_ids)))
+                if shard else bus,
                 recorder=FanOut([s for s in (recorder, live, echo) if s is not None],
                                 path=recorder.path if recorder is not None else ""),
                 workers=workers, console=console, shard=shard,

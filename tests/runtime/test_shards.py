@@ -138,7 +138,8 @@ def runner(fleet, shard: str, bus: MemoryBus) -> StationRunner:
     sub = shard_fleet(fleet, shard)
     plan = shard_plan(build_mission(fleet), sub.drone_ids)
     role = ShardRole(fleet.name, shard, PERIOD_NS)
-    r = StationRunner(sub, plan, PD(), ShardBus(bus, fleet.name, plan.drone_ids),
+    others = [d for d in fleet.drone_ids if d not in plan.drone_ids]
+    r = StationRunner(sub, plan, PD(), ShardBus(bus, fleet.name, plan.drone_ids, others),
                       console=Console(io.StringIO(), live=False), shard=role)  # fmt: skip
     bus.declare_token(role.token_key(r.station_id))  # as station up does
     return r
@@ -185,3 +186,26 @@ def test_station_router_names_what_is_missing() -> None:
     with pytest.raises(ConfigError, match=r"security: a router of its own needs the fleet's "
                                           r"credentials file"):  # fmt: skip
         run_router(sharded(routers={"h1": {}}), "h1", None, stop, out)
+
+
+def test_a_command_for_another_shards_drone_is_that_shards_not_a_drop() -> None:
+    bus = MemoryBus()
+    seen: list[bytes] = []
+    ShardBus(bus, "looptest", ["a"], others=["b"]).subscribe(
+        command_key("looptest"), lambda k, p: seen.append(p)
+    )
+
+    def cmd(drone: str | None) -> bytes:
+        return encode(Command(seq=1, stamp_ns=1, sender="0a", command="stop", drone=drone))
+
+    payloads = [cmd("b"), cmd("a"), cmd(None), cmd("zz"), b"{not json"]
+    for p in payloads:
+        bus.publish(command_key("looptest"), p)
+    assert seen == payloads[1:]  # own, fleet-wide, unknown and malformed go on to be checked
+    # end to end: shard sa's station counts no drop for a command to shard sb's drone
+    fleet = sharded()
+    a = runner(fleet, "sa", bus)
+    stop_b = Command(seq=2, stamp_ns=a.wall_ns(), sender="0a", command="stop", drone="b")
+    bus.publish(command_key("looptest"), encode(stop_b))
+    a._take_inputs(a.clock_ns(), a.wall_ns())
+    assert a.dropped == {}

@@ -669,6 +669,11 @@ class Fleet(_Strict):
     def _check_shards(self) -> None:
         if self.shards is None:
             return
+        if self.mocap_drones:
+            raise ValueError(
+                "shards: a fleet with a motion-capture bridge (mocap section) cannot be sharded "
+                "yet: one bridge serves the whole fleet"
+            )
         ids = set(self.drone_ids)
         for name, shard in self.shards.items():
             if name in self.routers:

@@ -126,3 +126,14 @@ def test_the_shipped_sharded_fleet_splits_the_default_fleet_in_two() -> None:
     halves = [sharded.shard_drones(s) for s in sharded.shards or {}]
     assert sorted(sum(halves, [])) == sorted(whole.drone_ids)
     assert [len(h) for h in halves] == [2, 2]
+
+
+def test_a_fleet_with_a_motion_capture_bridge_is_not_sharded_yet() -> None:
+    doc = copy.deepcopy(FLEET)
+    doc["drones"].append({"kind": "crazyflie", "id": "r1", "radio_uri": "radio://0/80/2M/E7E7E7E701",
+                          "initial_pos_m": [1.0, 1.0, 0.0]})  # fmt: skip
+    doc["mocap"] = {"system": "mock"}
+    doc["shards"] = {"a": {"match": "a*"}, "b": {"drones": ["b1", "b2", "r1"]}}
+    msg = r"f.yaml: shards: a fleet with a motion-capture bridge \(mocap section\) cannot be"
+    with pytest.raises(ConfigError, match=msg):
+        parse_fleet(doc, "f.yaml")

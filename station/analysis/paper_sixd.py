@@ -33,7 +33,7 @@ from station.errors import InfeasibleError, SynthesisError
 Array = npt.NDArray[np.float64]
 
 #: bumped whenever the n-D synthesis changes a law: part of the cache key
-ALGORITHM_VERSION = 1
+ALGORITHM_VERSION = 2
 #: number of inputs of the 6-D MPC (v in m/s^2)
 NU = 3
 
@@ -53,6 +53,26 @@ def checkpoint_path(mpc: ImplicitMPC6D) -> Path:
     return cache_dir() / f"law6d-Np{mpc.horizon}-{law_key(mpc)}.ckpt"
 
 
+def sixd_symmetries(mpc: ImplicitMPC6D) -> list[tuple[Array, Array]]:
+    """Generators of the 6-D MPC's symmetries (theta -> T theta, z -> P z): the x flip,
+    the y flip and the x-y swap.
+
+    The state is [p_x, dp_x, p_y, dp_y, p_z, dp_z] and each input step [v_x, v_y, v_z]:
+    the state box, Vc~ (its facets are symmetric about the v_x and v_y axes and the
+    diagonal) and the cost are invariant under them (not under a z flip: thrust and
+    gravity make Vc~ asymmetric in v_z). ``ProblemData`` verifies each element of the
+    group they generate (order 8), so a Vc~ without these symmetries is refused.
+    """
+    steps = mpc.qp.H.shape[0] // NU
+    flip_x = np.diag([-1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
+    flip_y = np.diag([1.0, 1.0, -1.0, -1.0, 1.0, 1.0])
+    swap = np.eye(6)[[2, 3, 0, 1, 4, 5]]
+    inputs = (np.diag([-1.0, 1.0, 1.0]), np.diag([1.0, -1.0, 1.0]), np.eye(3)[[1, 0, 2]])
+    return [
+        (t, np.kron(np.eye(steps), u)) for t, u in zip((flip_x, flip_y, swap), inputs, strict=True)
+    ]
+
+
 def synthesize_sixd(
     mpc: ImplicitMPC6D,
     progress: Callable[[Progress], None] | None = None,
@@ -63,9 +83,11 @@ def synthesize_sixd(
 
     Raises KeyboardInterrupt after saving ``checkpoint`` when interrupted.
     """
+    cpu0 = time.process_time()
     sol = solve_mpqp_nd(
-        mpc.qp, nu=NU, progress=progress, report_every=50, checkpoint=checkpoint, resume=resume
-    )
+        mpc.qp, nu=NU, progress=progress, report_every=50, checkpoint=checkpoint, resume=resume,
+        symmetries=sixd_symmetries(mpc),
+    )  # fmt: skip
     if not sol.regions:
         raise SynthesisError("6-D MPC: no critical region")
     t0 = time.perf_counter()
@@ -75,6 +97,9 @@ def synthesize_sixd(
         "horizon": mpc.horizon, "l1": mpc.l1, "l2": mpc.l2, "qp": sol.fingerprint,
         "synthesis_s": sol.elapsed_s, "qp_solves": sol.qp_solves, "fast_steps": sol.fast_steps,
         "unresolved_facets": sol.unresolved_facets, "repairs": sol.repairs,
+        "image_regions": sol.mirrors,
+        # this process's CPU time (a resumed run: the last segment only)
+        "synthesis_cpu_s": time.process_time() - cpu0,
     }  # fmt: skip
     law = ExplicitLawND.from_regions(
         law_key(mpc),
@@ -193,14 +218,15 @@ def run_sixd_explicit(
         "cached": hit,
         "synthesis_s": float(law.meta.get("synthesis_s", float("nan"))),
         "tree_s": float(law.meta.get("tree_s", float("nan"))),
+        "synthesis_cpu_s": float(law.meta.get("synthesis_cpu_s", float("nan"))),
+        "image_regions": int(law.meta.get("image_regions", 0)),
         "qp_solves": int(law.meta.get("qp_solves", 0)),
         "unresolved_facets": int(law.meta.get("unresolved_facets", 0)),
         "repairs": int(law.meta.get("repairs", 0)),
         "storage_bytes": law.nbytes,
         "size_mb": law.nbytes / 1e6,
-        "tree_nodes": len(law.node_dim),
-        "leaf_candidates_mean": float(np.mean(np.diff(law.leaf_ptr))),
-        "leaf_candidates_max": int(np.max(np.diff(law.leaf_ptr))),
+        "tree_nodes": law.n_nodes,
+        "tree_levels": len(law.level_ptr) - 1,
         "mean_step_ms": float(np.mean(dt) * 1e3),
         "max_step_ms": float(np.max(dt) * 1e3),
         "rms_cm": rms,

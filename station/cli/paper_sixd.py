@@ -56,11 +56,12 @@ def cmd_paper_sixd(args: Any) -> int:
           "60 s from the paper's initial states")  # fmt: skip
     print(f"  regions                 {res['regions']}"
           f"{'  (from the cache)' if res['cached'] else ''}")  # fmt: skip
-    print(f"  synthesis               {res['synthesis_s']:.1f} s  ({res['qp_solves']} QP solves, "
+    print(f"  synthesis               {res['synthesis_s']:.1f} s wall, "
+          f"{res['synthesis_cpu_s']:.1f} s CPU  ({res['qp_solves']} QP solves, "
+          f"{res['image_regions']} regions as symmetric images, "
           f"{res['unresolved_facets']} unresolved facets, {res['repairs']} repairs)")  # fmt: skip
     print(f"  storage                 {res['storage_bytes']} bytes ({res['size_mb']:.1f} MB), "
-          f"k-d tree {res['tree_nodes']} nodes, {res['leaf_candidates_mean']:.1f} candidates "
-          f"per leaf (max {res['leaf_candidates_max']})")  # fmt: skip
+          f"box tree {res['tree_nodes']} nodes in {res['tree_levels']} levels")  # fmt: skip
     print(f"  explicit step           {res['mean_step_ms']:.3f} ms mean, "
           f"{res['max_step_ms']:.3f} ms max")  # fmt: skip
     print(f"  RMS error               {res['rms_cm']:.3f} cm")

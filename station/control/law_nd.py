@@ -1,15 +1,22 @@
-"""An explicit law in an n-D parameter space: H-polytope regions, affine laws, a k-d tree.
+"""An explicit law in an n-D parameter space: H-polytope regions, affine laws, a box tree.
 
 Pure numpy. The law is u(theta) = F_l theta + f_l on R_l = { theta : A_l theta <= b_l },
 l = 1..L (theta: (p,), u: (nu,); for the 6-D MPC p = 6 and u = v_0 in m/s^2).
 
-Point location (spec section 9): a k-d tree over the regions' bounding boxes. Each internal
-node splits one coordinate at a threshold; a region whose box straddles the threshold is
-listed on both sides, so a leaf lists every region that may hold a point of its cell. A
-query walks one root-to-leaf path and checks the leaf's few candidates as one vectorized
-batch; the state belongs to the candidate it violates least, when that violation is below
-``LOCATE_TOL`` (regions are closed, and neighbours agree on shared facets, so ties are
-harmless). No candidate within tolerance: the state is outside the feasible set (-1).
+Point location (spec section 9): a bounding-box tree (a packed R-tree). The regions are
+sorted along a Morton (Z-order) curve of their bounding boxes (the 2p numbers lo, hi, so
+regions close in position and in shape are neighbours), then grouped ``FANOUT`` at a time
+into nodes whose box is the union of their members' boxes, level by level up to one root.
+Each region is stored once (no duplication across leaves). A query descends every node
+whose box holds the state, one level at a time as one vectorized test per level, and checks
+the rows of the regions whose box holds it; the state belongs to the candidate it violates
+least, when that violation is below ``LOCATE_TOL`` (regions are closed, and neighbours agree
+on shared facets, so ties are harmless). No candidate within tolerance: the state is outside
+the feasible set (-1). Exact by construction: a region holding the state has its box, and
+all its ancestors' boxes, holding it.
+
+(Format 2 used a k-d tree whose cells listed every region whose box met them: in 6-D the
+boxes overlap so much that its leaves held ~4,400 regions where the sampled states lie.)
 """
 
 from __future__ import annotations
@@ -30,21 +37,21 @@ from station.errors import SynthesisError
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int32]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: a state within this distance of a region (unit-normal rows; m, m/s) belongs to it
 LOCATE_TOL = 1e-8
-#: the tree stops splitting at this many candidates per leaf ...
-LEAF_SIZE = 8
-#: ... or at this depth, or when a split leaves more than this fraction on one side
-MAX_DEPTH = 32
-MAX_SHARE = 0.9
-#: split thresholds tried per coordinate: these quantiles of the regions' box centres
-QUANTILES = (0.3, 0.5, 0.7)
+#: children per node of the box tree
+FANOUT = 16
+#: bits per coordinate of the Morton key (2 p coordinates; 2 p * bits <= 63)
+MORTON_BITS = 63
 
 
 @dataclass(frozen=True)
 class ExplicitLawND:
-    """A piecewise-affine law on H-polytope regions with a k-d tree for point location.
+    """A piecewise-affine law on H-polytope regions with a box tree for point location.
+
+    The regions are kept in the tree's leaf order; ``region_id`` gives each one's index in
+    the list it was built from (what ``locate`` and ``evaluate`` return).
 
     Attributes
     ----------
@@ -52,13 +59,14 @@ class ExplicitLawND:
     rows : (sum k_l, p + 1) the rows [a, b] (a theta <= b, unit a) of all regions, region l
         holding rows[row_ptr[l]:row_ptr[l + 1]]; row_ptr : (L + 1,).
     gain : (L, nu, p + 1) law [F, f]: u = F theta + f.
-    node_dim : (K,) split coordinate; node_thr : (K,) threshold; node_child : (K, 2) the
-        children for theta[dim] < thr and >= thr: >= 0 a node, < 0 the leaf -c - 1.
-    leaf_ptr : (nleaves + 1,), leaf_idx : the candidate regions of each leaf (CSR).
-    box_lo, box_hi : (p,) the box the tree covers (the state box).
-    reg_lo, reg_hi : (L, p) the regions' bounding boxes: a leaf's candidates are first
-        narrowed to those whose box holds the state (12 comparisons each in 6-D) before
-        their rows are checked.
+    reg_lo, reg_hi : (L, p) the regions' bounding boxes (the tree's leaves).
+    region_id : (L,) the index of each region in the input list.
+    node_lo, node_hi : (N, p) the boxes of the tree's nodes, level by level from the root;
+        level k holds nodes level_ptr[k]:level_ptr[k + 1], and node j of a level has the
+        children FANOUT j .. FANOUT j + FANOUT - 1 of the next level (the last level's
+        children are the regions).
+    level_ptr : (levels + 1,).  fanout : () FANOUT at construction.
+    box_lo, box_hi : (p,) the state box.
     """
 
     key: str
@@ -66,15 +74,15 @@ class ExplicitLawND:
     rows: Array
     row_ptr: IntArray
     gain: Array
-    node_dim: IntArray
-    node_thr: Array
-    node_child: IntArray
-    leaf_ptr: IntArray
-    leaf_idx: IntArray
-    box_lo: Array
-    box_hi: Array
     reg_lo: Array
     reg_hi: Array
+    region_id: IntArray
+    node_lo: Array
+    node_hi: Array
+    level_ptr: IntArray
+    fanout: IntArray
+    box_lo: Array
+    box_hi: Array
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -89,7 +97,7 @@ class ExplicitLawND:
         box_lo: Array,
         box_hi: Array,
     ) -> ExplicitLawND:
-        """Pack regions into arrays and build the k-d tree.
+        """Pack regions into arrays and build the box tree.
 
         Parameters
         ----------
@@ -101,24 +109,19 @@ class ExplicitLawND:
         n_reg = len(halfspaces)
         if n_reg == 0:
             raise SynthesisError("an explicit law needs at least one region")
-        rows = np.vstack([np.column_stack([a, b]) for a, b in halfspaces])
-        row_ptr = np.zeros(n_reg + 1, dtype=np.int32)
-        row_ptr[1:] = np.cumsum([len(b) for _, b in halfspaces])
-        gain = np.concatenate([np.asarray(gains, float), np.asarray(offsets, float)[:, :, None]],
-                              axis=2)  # fmt: skip
         lo, hi = (np.asarray(x, dtype=float) for x in bounds)
-        dims, thrs, child, leaves = _build_tree(lo, hi, np.asarray(box_lo, float),
-                                                np.asarray(box_hi, float))  # fmt: skip
-        leaf_ptr = np.zeros(len(leaves) + 1, dtype=np.int32)
-        leaf_ptr[1:] = np.cumsum([len(v) for v in leaves])
-        leaf_idx = (
-            np.concatenate(leaves).astype(np.int32) if leaves else np.zeros(0, dtype=np.int32)
-        )
+        order = np.argsort(_morton(np.hstack([lo, hi])), kind="stable")
+        rows = np.vstack([np.column_stack(halfspaces[j]) for j in order])
+        row_ptr = np.zeros(n_reg + 1, dtype=np.int32)
+        row_ptr[1:] = np.cumsum([len(halfspaces[j][1]) for j in order])
+        gain = np.concatenate([np.asarray(gains, float), np.asarray(offsets, float)[:, :, None]],
+                              axis=2)[order]  # fmt: skip
+        lo, hi = lo[order], hi[order]
+        node_lo, node_hi, level_ptr = _build_tree(lo, hi, FANOUT)
         return cls(
-            key, meta, rows, row_ptr, gain, np.asarray(dims, dtype=np.int32),
-            np.asarray(thrs, float),
-            np.asarray(child, dtype=np.int32).reshape(-1, 2), leaf_ptr, leaf_idx,
-            np.asarray(box_lo, float), np.asarray(box_hi, float), lo, hi,
+            key, meta, rows, row_ptr, gain, lo, hi, order.astype(np.int32), node_lo, node_hi,
+            level_ptr, np.array(FANOUT, dtype=np.int32), np.asarray(box_lo, float),
+            np.asarray(box_hi, float),
         )  # fmt: skip
 
     # ---- facts ----------------------------------------------------------------------------
@@ -132,66 +135,68 @@ class ExplicitLawND:
         return int(self.rows.shape[1] - 1)
 
     @property
+    def n_nodes(self) -> int:
+        """Nodes of the box tree (the regions, its leaves, not counted)."""
+        return int(len(self.node_lo))
+
+    @property
     def nbytes(self) -> int:
         """Bytes of the arrays that evaluation needs (regions, laws and the tree)."""
-        arrays = (self.rows, self.row_ptr, self.gain, self.node_dim, self.node_thr, self.node_child,
-                  self.leaf_ptr, self.leaf_idx, self.reg_lo, self.reg_hi)  # fmt: skip
+        arrays = (self.rows, self.row_ptr, self.gain, self.reg_lo, self.reg_hi, self.region_id,
+                  self.node_lo, self.node_hi, self.level_ptr)  # fmt: skip
         return int(sum(a.nbytes for a in arrays))
 
     # ---- evaluation -----------------------------------------------------------------------
-    def leaf_of(self, states: Array) -> npt.NDArray[np.int64]:
-        """The tree leaf of each state: states (n, p) -> (n,) (every level one numpy step)."""
-        x = np.atleast_2d(np.asarray(states, dtype=float))
-        node = np.zeros(len(x), dtype=np.int64)
-        if len(self.node_dim) == 0:
-            return node  # a single leaf (index 0)
-        rows = np.arange(len(x))
-        active = np.ones(len(x), dtype=bool)
-        while np.any(active):
-            idx = rows[active]
-            nd = node[idx]
-            right = x[idx, self.node_dim[nd]] >= self.node_thr[nd]
-            node[idx] = self.node_child[nd, right.astype(np.int64)]
-            active[idx] = node[idx] >= 0
-        return -node - 1
-
-    def locate(self, states: npt.ArrayLike) -> npt.NDArray[np.int64]:
-        """Region index of each state, -1 outside the feasible set. states: (n, p) -> (n,)."""
-        x = np.atleast_2d(np.asarray(states, dtype=float))
-        out = np.full(len(x), -1, dtype=np.int64)
-        leaves = self.leaf_of(x)
-        order = np.argsort(leaves, kind="stable")
-        uniq, start = np.unique(leaves[order], return_index=True)
-        stops = np.append(start[1:], len(order))
-        for leaf, s0, s1 in zip(uniq, start, stops, strict=True):
-            cand = self.leaf_idx[self.leaf_ptr[leaf] : self.leaf_ptr[leaf + 1]]
-            if len(cand) == 0:
-                continue
-            pts = order[s0:s1]
-            best, worst = self._best(cand, x[pts])
-            ok = worst <= LOCATE_TOL
-            out[pts[ok]] = best[ok]
+    def _levels(self) -> list[tuple[Array, Array]]:
+        """The node boxes of each level below the root, then the regions' boxes."""
+        lp = self.level_ptr
+        out = [(self.node_lo[lp[k] : lp[k + 1]], self.node_hi[lp[k] : lp[k + 1]])
+               for k in range(1, len(lp) - 1)]  # fmt: skip
+        out.append((self.reg_lo, self.reg_hi))
         return out
 
-    def _best(self, cand: IntArray, x: Array) -> tuple[npt.NDArray[np.int64], Array]:
-        """The least-violated candidate region of each point x (n, p): (region, violation)."""
-        inbox = np.all(
-            (self.reg_lo[cand][None] <= x[:, None] + LOCATE_TOL)
-            & (self.reg_hi[cand][None] >= x[:, None] - LOCATE_TOL),
-            axis=2,
-        ).any(axis=0)
-        cand = cand[inbox]
+    def candidates(self, state: Array) -> npt.NDArray[np.int64]:
+        """The regions (leaf order) whose bounding box holds one state (p,)."""
+        fan = int(self.fanout)
+        front = np.zeros(1, dtype=np.int64)
+        lo0, hi0 = self.node_lo[0], self.node_hi[0]
+        if np.any(lo0 > state + LOCATE_TOL) or np.any(hi0 < state - LOCATE_TOL):
+            return front[:0]
+        span = np.arange(fan)
+        for lo, hi in self._levels():
+            kids = (front[:, None] * fan + span).ravel()
+            kids = kids[kids < len(lo)]
+            ok = np.all((lo[kids] <= state + LOCATE_TOL) & (hi[kids] >= state - LOCATE_TOL),
+                        axis=1)  # fmt: skip
+            front = kids[ok]
+            if len(front) == 0:
+                break
+        return front
+
+    def _best(self, cand: npt.NDArray[np.int64], x: Array) -> tuple[int, float]:
+        """The least-violated of the candidate regions (leaf order) at x (p,)."""
         if len(cand) == 0:
-            return np.full(len(x), -1, dtype=np.int64), np.full(len(x), np.inf)
+            return -1, np.inf
         counts = self.row_ptr[cand + 1] - self.row_ptr[cand]
         seg = np.zeros(len(cand), dtype=np.int64)
         seg[1:] = np.cumsum(counts)[:-1]
         idx = np.repeat(self.row_ptr[cand] - seg, counts) + np.arange(int(counts.sum()))
         h = self.rows[idx]
-        viol = x @ h[:, :-1].T - h[:, -1]  # (n, rows)
-        per = np.maximum.reduceat(viol, seg, axis=1)  # (n, c)
-        k = np.argmin(per, axis=1)
-        return cand[k].astype(np.int64), per[np.arange(len(x)), k]
+        viol = h[:, :-1] @ x - h[:, -1]
+        per = np.maximum.reduceat(viol, seg)
+        k = int(np.argmin(per))
+        return int(cand[k]), float(per[k])
+
+    def _locate_leaf(self, x: Array) -> int:
+        """Leaf-order index of the region holding x (p,), -1 outside."""
+        best, worst = self._best(self.candidates(x), x)
+        return best if worst <= LOCATE_TOL else -1
+
+    def locate(self, states: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """Region index of each state, -1 outside the feasible set. states: (n, p) -> (n,)."""
+        x = np.atleast_2d(np.asarray(states, dtype=float))
+        leaf = np.array([self._locate_leaf(z) for z in x], dtype=np.int64)
+        return np.where(leaf >= 0, self.region_id[np.maximum(leaf, 0)], -1)
 
     def evaluate(self, states: npt.ArrayLike) -> tuple[Array, npt.NDArray[np.int64]]:
         """The law at a batch of states.
@@ -203,43 +208,31 @@ class ExplicitLawND:
         Returns
         -------
         u : (n, nu) the input (m/s^2 for the 6-D MPC); NaN where outside the feasible set.
-        region : (n,) region index, -1 outside.
+        region : (n,) region index (in the list the law was built from), -1 outside.
         """
         x = np.atleast_2d(np.asarray(states, dtype=float))
-        reg = self.locate(x)
-        g = self.gain[np.maximum(reg, 0)]
+        leaf = np.array([self._locate_leaf(z) for z in x], dtype=np.int64)
+        g = self.gain[np.maximum(leaf, 0)]
         u = np.einsum("nij,nj->ni", g[:, :, :-1], x) + g[:, :, -1]
-        u[reg < 0] = np.nan
-        return u, reg
+        u[leaf < 0] = np.nan
+        return u, np.where(leaf >= 0, self.region_id[np.maximum(leaf, 0)], -1)
 
     def evaluate_one(self, state: npt.ArrayLike) -> tuple[Array, int]:
         """The law at one state (p,): u (nu,) and the region (-1 outside; u is then NaN).
 
-        The per-step path of a controller: a scalar tree walk, then one batch check.
+        The per-step path of a controller: one vectorized box test per tree level, then
+        one batch check of the candidates' rows.
         """
         x = np.asarray(state, dtype=float).reshape(-1)
-        node = 0
-        dims, thrs, child = self.node_dim, self.node_thr, self.node_child
-        if len(dims):
-            while node >= 0:
-                node = int(child[node, 1 if x[dims[node]] >= thrs[node] else 0])
-            leaf = -node - 1
-        else:
-            leaf = 0
-        cand = self.leaf_idx[self.leaf_ptr[leaf] : self.leaf_ptr[leaf + 1]]
-        nu = self.gain.shape[1]
-        if len(cand) == 0:
-            return np.full(nu, np.nan), -1
-        best, worst = self._best(cand, x[None])
-        if worst[0] > LOCATE_TOL:
-            return np.full(nu, np.nan), -1
-        r = int(best[0])
-        g = self.gain[r]
-        return g[:, :-1] @ x + g[:, -1], r
+        leaf = self._locate_leaf(x)
+        if leaf < 0:
+            return np.full(self.gain.shape[1], np.nan), -1
+        g = self.gain[leaf]
+        return g[:, :-1] @ x + g[:, -1], int(self.region_id[leaf])
 
     # ---- storage --------------------------------------------------------------------------
-    _ARRAYS = ("rows", "row_ptr", "gain", "node_dim", "node_thr", "node_child", "leaf_ptr",
-               "leaf_idx", "box_lo", "box_hi", "reg_lo", "reg_hi")  # fmt: skip
+    _ARRAYS = ("rows", "row_ptr", "gain", "reg_lo", "reg_hi", "region_id", "node_lo",
+               "node_hi", "level_ptr", "fanout", "box_lo", "box_hi")  # fmt: skip
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the law to an ``.npz`` file (atomically: a partial file never has the name)."""
@@ -266,52 +259,40 @@ class ExplicitLawND:
         return cls(key=meta["key"], meta=meta["meta"], **arrays)
 
 
-def _build_tree(
-    lo: Array, hi: Array, box_lo: Array, box_hi: Array
-) -> tuple[list[int], list[float], list[int], list[npt.NDArray[np.int64]]]:
-    """A k-d tree over boxes lo, hi (L, p) inside the box [box_lo, box_hi].
+def _morton(keys: Array) -> npt.NDArray[np.int64]:
+    """Morton (Z-order) codes of points keys (L, q): the bits of the q coordinates, scaled
+    to [0, 2^bits) each, interleaved (most significant first)."""
+    q = keys.shape[1]
+    bits = max(1, MORTON_BITS // q)
+    span = np.ptp(keys, axis=0)
+    scaled = (keys - keys.min(axis=0)) / np.where(span > 0, span, 1.0)
+    grid = np.minimum((scaled * 2**bits).astype(np.int64), 2**bits - 1)
+    code = np.zeros(len(keys), dtype=np.int64)
+    for b in range(bits):
+        for d in range(q):
+            code |= ((grid[:, d] >> b) & 1) << (b * q + d)
+    return code
 
-    Returns the node split dimensions, thresholds, children (flattened pairs, leaf -c - 1)
-    and the candidate list of each leaf. With a single leaf there are no nodes.
+
+def _build_tree(lo: Array, hi: Array, fanout: int) -> tuple[Array, Array, IntArray]:
+    """The node boxes of a packed box tree over the leaf boxes lo, hi (L, p) in that order.
+
+    Returns node_lo, node_hi (N, p), root first, level by level, and level_ptr.
     """
-    dims: list[int] = []
-    thrs: list[float] = []
-    child: list[int] = []
-    leaves: list[npt.NDArray[np.int64]] = []
-    centers = 0.5 * (lo + hi)
-
-    def leaf(idx: npt.NDArray[np.int64]) -> int:
-        leaves.append(idx)
-        return -len(leaves)
-
-    def split(idx: npt.NDArray[np.int64], nlo: Array, nhi: Array, depth: int) -> int:
-        if len(idx) <= LEAF_SIZE or depth >= MAX_DEPTH:
-            return leaf(idx)
-        # candidate thresholds: quantiles of the box centres, per coordinate (3, p)
-        thr = np.quantile(centers[idx], QUANTILES, axis=0)
-        mid = 0.5 * (nlo + nhi)
-        thr = np.where((thr > nlo) & (thr < nhi), thr, mid)
-        n_left = np.sum(lo[idx][:, None, :] < thr[None], axis=0)
-        n_right = np.sum(hi[idx][:, None, :] >= thr[None], axis=0)
-        score = np.maximum(n_left, n_right)
-        flat = int(np.argmin(score))
-        qi, d = divmod(flat, score.shape[1])
-        if score[qi, d] > MAX_SHARE * len(idx):
-            return leaf(idx)
-        thr_d = float(thr[qi, d])
-        left = idx[lo[idx, d] < thr_d]
-        right = idx[hi[idx, d] >= thr_d]
-        node = len(dims)
-        dims.append(d)
-        thrs.append(thr_d)
-        child.extend([0, 0])
-        lhi, rlo = nhi.copy(), nlo.copy()
-        lhi[d], rlo[d] = thr_d, thr_d
-        child[2 * node] = split(left, nlo, lhi, depth + 1)
-        child[2 * node + 1] = split(right, rlo, nhi, depth + 1)
-        return node
-
-    root = split(np.arange(len(lo)), box_lo.copy(), box_hi.copy(), 0)
-    if root < 0:  # one leaf: no nodes; leaf_of returns leaf 0
-        return [], [], [], leaves
-    return dims, thrs, child, leaves
+    p = lo.shape[1]
+    levels: list[tuple[Array, Array]] = []
+    cur_lo, cur_hi = lo, hi
+    while True:
+        n = len(cur_lo)
+        groups = -(-n // fanout)
+        pad = groups * fanout - n
+        glo = np.vstack([cur_lo, np.full((pad, p), np.inf)]).reshape(groups, fanout, p).min(1)
+        ghi = np.vstack([cur_hi, np.full((pad, p), -np.inf)]).reshape(groups, fanout, p).max(1)
+        levels.append((glo, ghi))
+        cur_lo, cur_hi = glo, ghi
+        if groups == 1:
+            break
+    levels.reverse()
+    level_ptr = np.zeros(len(levels) + 1, dtype=np.int32)
+    level_ptr[1:] = np.cumsum([len(v[0]) for v in levels])
+    return (np.vstack([v[0] for v in levels]), np.vstack([v[1] for v in levels]), level_ptr)

@@ -39,7 +39,7 @@ import hashlib
 import pickle
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,7 +71,7 @@ LICQ_TOL = 1e-7
 #: multipliers above this (relative to the largest) count as strictly active
 ACTIVE_TOL = 1e-9
 #: checkpoint file format
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 _EMPTY = np.zeros((0, 0))
@@ -162,7 +162,11 @@ def bounding_box_lp(a: Array, b: Array) -> tuple[Array, Array]:
 
 
 def irredundant_facets(
-    a: Array, b: Array, r_max: float = 1.0, known: npt.NDArray[np.bool_] | None = None
+    a: Array,
+    b: Array,
+    r_max: float = 1.0,
+    known: npt.NDArray[np.bool_] | None = None,
+    hint: tuple[Array, Array] | None = None,
 ) -> tuple[npt.NDArray[np.bool_], Array, Array]:
     """The irredundant rows of a full-dimensional bounded { x : a x <= b } and their facets.
 
@@ -175,6 +179,10 @@ def irredundant_facets(
     ----------
     a : (k, n) unit rows, b : (k,).
     known : (k,) rows already known to be irredundant: their first LP is skipped.
+    hint : (points (k, n), radius (k,)) a point of a known row's facet and a lower bound of
+        the radius of a ball around it inside the facet (``ray_facets``): where that radius
+        is at least ``2 STEP`` (the step across the facet is then the full ``STEP``), the
+        point stands in for the facet's Chebyshev centre and the second LP is skipped.
 
     Returns
     -------
@@ -217,6 +225,9 @@ def irredundant_facets(
             bu[i] = 1e30  # drop it from later LPs
             fbu[i] = 1e30
             continue
+        if hint is not None and known is not None and known[i] and hint[1][i] >= 2.0 * STEP:
+            pts[i], rad[i] = hint[0][i], min(float(hint[1][i]), r_max)
+            continue
         fa[:k, n] = np.sqrt(1.0 - gram[i] ** 2)
         fa[i, n] = 0.0
         fsense[i], fbl[i] = 5, b[i]
@@ -231,6 +242,62 @@ def irredundant_facets(
             xf = sol[0]
         pts[i], rad[i] = xf[:n], max(float(xf[n]), 0.0)
     return keep, pts, rad
+
+
+#: rays shot from a region's Chebyshev centre to certify facets without an LP
+N_RAYS = 256
+_RAYS: dict[int, Array] = {}
+
+
+def _rays(n: int) -> Array:
+    """N_RAYS fixed unit directions in R^n (the coordinate axes both ways, then random)."""
+    if n not in _RAYS:
+        rng = np.random.default_rng(20261216)
+        d = np.vstack([np.eye(n), -np.eye(n), rng.standard_normal((N_RAYS - 2 * n, n))])
+        _RAYS[n] = d / np.linalg.norm(d, axis=1)[:, None]
+    return _RAYS[n]
+
+
+def ray_facets(a: Array, b: Array, center: Array) -> tuple[npt.NDArray[np.bool_], Array, Array]:
+    """Facets of the bounded { x : a x <= b } certified by rays from an interior ``center``.
+
+    A ray leaves the set through the row it reaches first; when every other row holds with
+    a slack s > ``FACET_RADIUS`` at the exit point y, that row is irredundant (y lies in
+    the relative interior of its facet) and the ball of radius s around y inside the
+    hyperplane lies in the facet (unit rows: the distance inside the hyperplane to another
+    row's hyperplane is at least that row's slack). No LP: one (k, N_RAYS) product.
+
+    Returns
+    -------
+    hit : (k,) rows certified.  points : (k, n) the exit point with the largest slack per
+    hit row.  slack : (k,) that slack (0 where not hit).
+    """
+    k, n = a.shape
+    dirs = _rays(n)
+    s0 = b - a @ center
+    ad = a @ dirs.T  # (k, R)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(ad > 1e-12, s0[:, None] / ad, np.inf)
+    first = np.argmin(t, axis=0)
+    cols = np.arange(len(dirs))
+    tmin = t[first, cols]
+    ok = np.isfinite(tmin)
+    first, cols, tmin = first[ok], cols[ok], tmin[ok]
+    y = center + tmin[:, None] * dirs[cols]  # (r, n)
+    sl = b[:, None] - a @ y.T  # (k, r)
+    sl[first, np.arange(len(cols))] = np.inf
+    ms = sl.min(axis=0) if k > 1 else np.full(len(cols), np.inf)
+    good = ms > FACET_RADIUS
+    first, y, ms = first[good], y[good], ms[good]
+    hit = np.zeros(k, dtype=bool)
+    pts = np.zeros((k, n))
+    slack = np.zeros(k)
+    if len(first):
+        order = np.lexsort((-ms, first))  # by row, the largest slack first
+        rows_u, at = np.unique(first[order], return_index=True)
+        pick = order[at]
+        hit[rows_u], pts[rows_u], slack[rows_u] = True, y[pick], np.minimum(ms[pick], 1.0)
+    return hit, pts, slack
 
 
 # ---- regions --------------------------------------------------------------------------------
@@ -278,6 +345,43 @@ class _Affine:
     zf: Array
 
 
+def _mirror_perm(rows: Array, mirrored: Array) -> IntArray | None:
+    """sigma with rows[sigma[i]] == mirrored[i] for every i (a permutation), or None.
+
+    Rows are compared rounded to 1e-9 relative to the largest entry; identical rows are
+    matched in order.
+    """
+    scale = max(1.0, float(np.abs(rows).max()))
+    keys = [tuple(r) for r in np.round(rows / scale, 9) + 0.0]  # + 0.0: -0.0 -> 0.0
+    where: dict[tuple[float, ...], list[int]] = {}
+    for j, key in enumerate(keys):
+        where.setdefault(key, []).append(j)
+    used: dict[tuple[float, ...], int] = {}
+    perm = np.empty(len(rows), dtype=np.int64)
+    for i, r in enumerate(np.round(mirrored / scale, 9) + 0.0):
+        key = tuple(r)
+        js, u = where.get(key), used.get(key, 0)
+        if js is None or u >= len(js):
+            return None
+        perm[i], used[key] = js[u], u + 1
+    return perm
+
+
+@dataclass
+class _Symmetry:
+    """theta -> T theta, z -> P z mapping the mpQP onto itself (verified).
+
+    row_of[i]: the constraint of the image active set that constraint i becomes;
+    box_of[k]: likewise for the state-box rows; Pu: the block of P of the kept inputs.
+    """
+
+    T: Array
+    Pu: Array
+    row_of: IntArray
+    box_of: IntArray
+    signed_perm: bool
+
+
 class ProblemData:
     """Precomputed products of a condensed QP (the KKT system in reduced form).
 
@@ -285,9 +389,22 @@ class ProblemData:
     ----------
     qp : the condensed QP: H (nz, nz), F (nz, p), G (m, nz), w (m,), S (m, p), D (k, p), d (k,).
     nu : how many leading entries of z the regions keep the law of (default all).
+    symmetries : generators (T (p, p), P (nz, nz)), orthogonal, of symmetries of the mpQP:
+        theta -> T theta, z -> P z leaves the cost invariant (P'HP = H, P'FT = F) and maps
+        the constraints G z <= w + S theta and D theta <= d onto themselves up to a row
+        permutation; P must not mix the first ``nu`` entries of z with the others. Then
+        z(T theta) = P z(theta) and the critical region of the image active set is T R:
+        each region found brings its images under the whole generated group, without LPs.
+        Each element is verified (SynthesisError otherwise). For the 6-D MPC: the x and y
+        flips and the x-y swap (the dihedral group of order 8).
     """
 
-    def __init__(self, qp: CondensedQP, nu: int | None = None) -> None:
+    def __init__(
+        self,
+        qp: CondensedQP,
+        nu: int | None = None,
+        symmetries: Sequence[tuple[Array, Array]] = (),
+    ) -> None:
         self.qp = qp
         self.nu = qp.H.shape[0] if nu is None else nu
         h_chol = cho_factor(qp.H)
@@ -305,6 +422,80 @@ class ProblemData:
         # The state box of the parameter rows (D is a box in the station's problems; the
         # bounding box is computed in general).
         self.box_lo, self.box_hi = bounding_box_lp(self.D, self.d)
+        self.symmetries = self._group(symmetries)
+
+    def _group(self, generators: Sequence[tuple[Array, Array]]) -> list[_Symmetry]:
+        """The verified non-identity elements of the group the given symmetries generate."""
+        p, nz = self.p, self.qp.H.shape[0]
+        elems: list[tuple[Array, Array]] = [(np.eye(p), np.eye(nz))]
+        gens = [(np.asarray(t, float), np.asarray(q, float)) for t, q in generators]
+        for t, q in gens:
+            if t.shape != (p, p) or q.shape != (nz, nz):
+                raise SynthesisError(f"a symmetry needs T ({p}, {p}) and P ({nz}, {nz})")
+            self._verify(t, q)  # a false generator is refused before the closure
+        k = 0
+        while k < len(elems):  # closure under products with the generators
+            for t, q in gens:
+                t2, q2 = t @ elems[k][0], q @ elems[k][1]
+                if not any(np.allclose(t2, e[0]) and np.allclose(q2, e[1]) for e in elems):
+                    elems.append((t2, q2))
+                    if len(elems) > 4096:
+                        raise SynthesisError("the symmetries generate a group above 4096")
+            k += 1
+        out = []
+        for t, q in elems[1:]:
+            sig, tau = self._verify(t, q)
+            inv = np.empty_like(sig)
+            inv[sig] = np.arange(len(sig))
+            signed_perm = bool(np.all(np.sum(np.abs(t) > 0.5, axis=1) == 1))
+            out.append(_Symmetry(t, q[: self.nu, : self.nu], inv, tau, signed_perm))
+        return out
+
+    def _verify(self, t: Array, q: Array) -> tuple[IntArray, IntArray]:
+        """The row permutations of a symmetry (T, P); SynthesisError when it is not one."""
+        qp = self.qp
+        ok = (
+            np.allclose(t @ t.T, np.eye(self.p)) and np.allclose(q @ q.T, np.eye(len(q)))
+            and np.allclose(q.T @ qp.H @ q, qp.H) and np.allclose(q.T @ qp.F @ t, qp.F)
+            and np.allclose(q[: self.nu, self.nu :], 0.0)
+        )  # fmt: skip
+        gsw = np.column_stack([qp.G, qp.S, qp.w])
+        sig = _mirror_perm(gsw, np.column_stack([qp.G @ q, qp.S @ t, qp.w])) if ok else None
+        dd = np.column_stack([self.D, self.d])
+        tau = _mirror_perm(dd, np.column_stack([self.D @ t.T, self.d])) if ok else None
+        if sig is None or tau is None:
+            raise SynthesisError("a given symmetry does not map the QP onto itself")
+        return sig, tau
+
+    def image(self, g: _Symmetry, active: tuple[int, ...]) -> tuple[int, ...]:
+        """The active set of the image region g(R_W): sigma^-1(W)."""
+        return tuple(sorted(int(g.row_of[i]) for i in active))
+
+    def image_region(self, g: _Symmetry, reg: RegionND) -> RegionND:
+        """The region T R of the active set sigma^-1(W), with its law, without an LP.
+
+        On T R, z(theta) = P z(T' theta) = (P zF T') theta + P zf. Facet centres are not
+        carried over: an image region is never explored (its neighbours are the images of
+        its source's, which are added when those are found).
+        """
+        m, lab = self.m, reg.labels
+        row_of, box_of = g.row_of, g.box_of
+        labels = np.where(
+            lab < m, row_of[np.minimum(lab, m - 1)],
+            np.where(lab < 2 * m, m + row_of[np.clip(lab - m, 0, m - 1)],
+                     2 * m + box_of[np.clip(lab - 2 * m, 0, len(box_of) - 1)]),
+        )  # fmt: skip
+        a = reg.A @ g.T.T
+        if g.signed_perm:
+            c1, c2 = g.T @ reg.lo, g.T @ reg.hi
+            lo, hi = np.minimum(c1, c2), np.maximum(c1, c2)
+        else:
+            lo, hi = bounding_box_lp(a, reg.b)
+        return RegionND(
+            self.image(g, reg.active), a, reg.b.copy(), labels.astype(np.int64),
+            g.Pu @ reg.zF @ g.T.T, g.Pu @ reg.zf, g.T @ reg.center, reg.radius, _EMPTY,
+            _EMPTY.reshape(0), lo, hi,
+        )  # fmt: skip
 
     def fingerprint(self) -> str:
         """A hash of the QP data: a checkpoint or law belongs to exactly one problem."""
@@ -376,9 +567,19 @@ class ProblemData:
         if ball is None or ball[1] < MIN_RADIUS:
             return None
         center, radius = ball
-        keep, pts, rad = irredundant_facets(rows, rhs)
+        # The region's bounding box (2 p LPs, needed by the law anyway): a row that holds
+        # strictly on the whole box never touches the region (exact, see below), so it is
+        # dropped without its own LP. Dropping all such rows at once is safe: leaving the
+        # region along a segment from its centre, the rows that become tight first are at
+        # a point of the region, hence of the box, where the dropped rows are slack.
+        lo, hi = bounding_box_lp(rows, rhs)
+        mid_r, half_r = 0.5 * (hi + lo), 0.5 * (hi - lo)
+        near = rows @ mid_r + np.abs(rows) @ half_r > rhs - INSIDE_TOL
+        rows, rhs, labels = rows[near], rhs[near], labels[near]
+        # Facets that rays from the centre exit through need neither LP.
+        hit, hpts, hrad = ray_facets(rows, rhs, center)
+        keep, pts, rad = irredundant_facets(rows, rhs, known=hit, hint=(hpts, hrad))
         a_k, b_k = rows[keep], rhs[keep]
-        lo, hi = bounding_box_lp(a_k, b_k)
         return RegionND(
             aff.active, a_k, b_k, labels[keep], aff.zF[: self.nu], aff.zf[: self.nu], center,
             radius, pts[keep],
@@ -437,6 +638,8 @@ class MPQPSolutionND:
     repairs: int
     elapsed_s: float
     fingerprint: str
+    #: regions obtained as the mirror image of another (no LP, not explored)
+    mirrors: int = 0
 
 
 @dataclass
@@ -453,6 +656,7 @@ class _State:
     unresolved: int = 0
     repairs: int = 0
     repair_round: int = 0
+    mirrors: int = 0
     elapsed_s: float = 0.0
 
 
@@ -490,6 +694,7 @@ def solve_mpqp_nd(
     repair_samples: int = 4000,
     repair_rounds: int = 3,
     seed: int = 0,
+    symmetries: Sequence[tuple[Array, Array]] = (),
 ) -> MPQPSolutionND:
     """Compute every full-dimensional critical region of a condensed mpQP.
 
@@ -505,6 +710,8 @@ def solve_mpqp_nd(
     resume : continue from ``checkpoint`` when it exists.
     repair_samples, repair_rounds, seed : coverage repair: sampled states in the state box
         where the QP is feasible but no region holds them seed more exploration.
+    symmetries : generators of symmetries of the problem (see ``ProblemData``): every
+        region found brings its images without LPs, and only the former are explored.
 
     Returns
     -------
@@ -514,12 +721,17 @@ def solve_mpqp_nd(
     ------
     SynthesisError when the origin-side seed gives no region; KeyboardInterrupt after saving.
     """
-    data = ProblemData(qp, nu)
+    data = ProblemData(qp, nu, symmetries)
     fp = data.fingerprint()
+    # a checkpoint also depends on the symmetries used (image regions are not explored)
+    hs = hashlib.sha256(fp.encode())
+    for g in data.symmetries:
+        hs.update(np.round(np.concatenate([g.T.ravel(), g.Pu.ravel()]), 9).tobytes())
+    ckpt_fp = fp if not data.symmetries else f"{fp}-{hs.hexdigest()[:8]}"
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        st = load_checkpoint(checkpoint, fp)
+        st = load_checkpoint(checkpoint, ckpt_fp)
     else:
-        st = _State(fp)
+        st = _State(ckpt_fp)
     t_start = time.perf_counter() - st.elapsed_s
 
     def report(phase: str) -> None:
@@ -539,15 +751,25 @@ def solve_mpqp_nd(
             last_save[0] = time.perf_counter()
 
     def add(aff: _Affine) -> int:
-        """Build, record and queue the region of an active set; its index or -1."""
+        """Build, record and queue the region of an active set (and record its images
+        under the symmetries, which are not queued); the region's index or -1."""
         reg = data.region(aff)
         if reg is None:
             st.visited[aff.active] = -1
+            for g in data.symmetries:
+                st.visited.setdefault(data.image(g, aff.active), -1)
             return -1
-        st.visited[aff.active] = len(st.regions)
+        j = len(st.regions)
+        st.visited[aff.active] = j
         st.regions.append(reg)
-        st.queue.append(len(st.regions) - 1)
-        return len(st.regions) - 1
+        st.queue.append(j)
+        for g in data.symmetries:
+            twin = data.image(g, aff.active)
+            if twin not in st.visited:
+                st.visited[twin] = len(st.regions)
+                st.regions.append(data.image_region(g, reg))
+                st.mirrors += 1
+        return j
 
     def resolve(theta: Array) -> bool:
         """Find (and add when new) the region holding theta from a QP solve there."""
@@ -611,7 +833,7 @@ def solve_mpqp_nd(
         while st.queue:
             j = st.queue[0]
             n_reg = len(st.regions)
-            snap = (st.qp_solves, st.fast_steps, st.unresolved)
+            snap = (st.qp_solves, st.fast_steps, st.unresolved, st.mirrors)
             try:
                 process(j)
             except KeyboardInterrupt:
@@ -622,7 +844,7 @@ def solve_mpqp_nd(
                 while st.queue and st.queue[-1] >= n_reg:
                     st.queue.pop()
                 st.visited = {k: v for k, v in st.visited.items() if v < n_reg}
-                st.qp_solves, st.fast_steps, st.unresolved = snap
+                st.qp_solves, st.fast_steps, st.unresolved, st.mirrors = snap
                 raise
             st.queue.popleft()
             st.processed += 1
@@ -660,8 +882,9 @@ def solve_mpqp_nd(
     if checkpoint is not None:
         save()
     return MPQPSolutionND(
-        st.regions, st.qp_solves, st.fast_steps, st.unresolved, st.repairs, st.elapsed_s, fp
-    )
+        st.regions, st.qp_solves, st.fast_steps, st.unresolved, st.repairs, st.elapsed_s, fp,
+        st.mirrors,
+    )  # fmt: skip
 
 
 def inside(reg: RegionND, theta: Array, tol: float = INSIDE_TOL) -> bool:

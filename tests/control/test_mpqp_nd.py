@@ -169,6 +169,59 @@ def test_law_regions_hold_their_chebyshev_centres_and_laws_are_continuous() -> N
     np.testing.assert_allclose(u, np.einsum("lij,lj->li", gains, centers) + offs, atol=1e-12)
 
 
+# ---- symmetries: image regions without LPs ------------------------------------------------
+def four_d_symmetries() -> list[tuple[np.ndarray, np.ndarray]]:
+    """The x flip, the y flip and the x-y swap: the octagon and the box are invariant."""
+    flip_x = np.diag([-1.0, -1.0, 1.0, 1.0])
+    swap = np.eye(4)[[2, 3, 0, 1]]
+    return [(flip_x, np.diag([-1.0, 1.0])), (swap, np.eye(2)[[1, 0]])]
+
+
+@cache
+def four_d_symmetric_solution() -> MPQPSolutionND:
+    return solve_mpqp_nd(four_d_qp(), nu=2, symmetries=four_d_symmetries())
+
+
+def test_symmetric_run_is_exact_covers_and_explores_a_fraction() -> None:
+    qp = four_d_qp()
+    sym, full = four_d_symmetric_solution(), four_d_solution()
+    assert ProblemData(qp, 2, four_d_symmetries()).symmetries.__len__() == 7  # order 8 group
+    # most regions are images (a region and its 7 images are found from one exploration)
+    assert sym.mirrors > 0.7 * len(sym.regions)
+    assert sym.qp_solves < 0.5 * full.qp_solves
+    # the same partition: every active set of the full run and no other
+    assert {r.active for r in sym.regions} == {r.active for r in full.regions}
+    law = law_of(sym, qp, 2)
+    x = samples_in_box(qp, 10000, seed=7)
+    u_qp, ok = qp_first_inputs(qp, x, 2)
+    u, reg = law.evaluate(x)
+    assert np.all(reg[ok] >= 0), f"{np.sum(reg[ok] < 0)} feasible states in no region"
+    assert np.all(reg[~ok] < 0), "an infeasible state inside a region"
+    np.testing.assert_allclose(u[ok], u_qp[ok], atol=EXACT_TOL)
+    # the image of a region's centre lies in the image region, where the law is the image
+    # of the law: u(T c) = Pu u(c)
+    data = ProblemData(qp, 2, four_d_symmetries())
+    by_active = {r.active: r for r in sym.regions}
+    for r in sym.regions[:100]:
+        for g in data.symmetries:
+            img = by_active[data.image(g, r.active)]
+            tc = g.T @ r.center
+            assert np.all(img.A @ tc <= img.b - 0.5 * r.radius)
+            assert np.all((img.lo <= tc) & (tc <= img.hi))
+            np.testing.assert_allclose(
+                img.zF @ tc + img.zf, g.Pu @ (r.zF @ r.center + r.zf), atol=1e-12
+            )
+
+
+def test_a_false_symmetry_is_refused() -> None:
+    rot = np.eye(4)
+    c, s = np.cos(0.3), np.sin(0.3)
+    rot[np.ix_([0, 2], [0, 2])] = [[c, -s], [s, c]]
+    rot[np.ix_([1, 3], [1, 3])] = [[c, -s], [s, c]]
+    with pytest.raises(SynthesisError, match="does not map the QP onto itself"):
+        ProblemData(four_d_qp(), 2, [(rot, np.array([[c, -s], [s, c]]))])
+
+
 # ---- storage and long runs --------------------------------------------------------------------
 def test_save_load_round_trip(tmp_path: Path) -> None:
     law = four_d_law()

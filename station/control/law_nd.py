@@ -21,6 +21,7 @@ boxes overlap so much that its leaves held ~4,400 regions where the sampled stat
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -37,7 +38,7 @@ from station.errors import SynthesisError
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int32]
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 #: a state within this distance of a region (unit-normal rows; m, m/s) belongs to it
 LOCATE_TOL = 1e-8
 #: children per node of the box tree
@@ -59,9 +60,10 @@ class ExplicitLawND:
     rows : (sum k_l, p + 1) the rows [a, b] (a theta <= b, unit a) of all regions, region l
         holding rows[row_ptr[l]:row_ptr[l + 1]]; row_ptr : (L + 1,).
     gain : (L, nu, p + 1) law [F, f]: u = F theta + f.
-    reg_lo, reg_hi : (L, p) the regions' bounding boxes (the tree's leaves).
+    reg_box : (L, 2 p) the regions' bounding boxes (the tree's leaves) as [lo, -hi], so
+        that "the box holds theta" is the single test reg_box <= [theta, -theta] (+ tol).
     region_id : (L,) the index of each region in the input list.
-    node_lo, node_hi : (N, p) the boxes of the tree's nodes, level by level from the root;
+    node_box : (N, 2 p) the boxes [lo, -hi] of the tree's nodes, level by level from the root;
         level k holds nodes level_ptr[k]:level_ptr[k + 1], and node j of a level has the
         children FANOUT j .. FANOUT j + FANOUT - 1 of the next level (the last level's
         children are the regions).
@@ -74,11 +76,9 @@ class ExplicitLawND:
     rows: Array
     row_ptr: IntArray
     gain: Array
-    reg_lo: Array
-    reg_hi: Array
+    reg_box: Array
     region_id: IntArray
-    node_lo: Array
-    node_hi: Array
+    node_box: Array
     level_ptr: IntArray
     fanout: IntArray
     box_lo: Array
@@ -119,8 +119,8 @@ class ExplicitLawND:
         lo, hi = lo[order], hi[order]
         node_lo, node_hi, level_ptr = _build_tree(lo, hi, FANOUT)
         return cls(
-            key, meta, rows, row_ptr, gain, lo, hi, order.astype(np.int32), node_lo, node_hi,
-            level_ptr, np.array(FANOUT, dtype=np.int32), np.asarray(box_lo, float),
+            key, meta, rows, row_ptr, gain, np.hstack([lo, -hi]), order.astype(np.int32),
+            np.hstack([node_lo, -node_hi]), level_ptr, np.array(FANOUT, dtype=np.int32), np.asarray(box_lo, float),
             np.asarray(box_hi, float),
         )  # fmt: skip
 
@@ -137,38 +137,47 @@ class ExplicitLawND:
     @property
     def n_nodes(self) -> int:
         """Nodes of the box tree (the regions, its leaves, not counted)."""
-        return int(len(self.node_lo))
+        return int(len(self.node_box))
+
+    @property
+    def reg_lo(self) -> Array:
+        """(L, p) lower corners of the regions' boxes (leaf order)."""
+        return self.reg_box[:, : self.dim]
+
+    @property
+    def reg_hi(self) -> Array:
+        """(L, p) upper corners of the regions' boxes (leaf order)."""
+        return -self.reg_box[:, self.dim :]
 
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays that evaluation needs (regions, laws and the tree)."""
-        arrays = (self.rows, self.row_ptr, self.gain, self.reg_lo, self.reg_hi, self.region_id,
-                  self.node_lo, self.node_hi, self.level_ptr)  # fmt: skip
+        arrays = (self.rows, self.row_ptr, self.gain, self.reg_box, self.region_id,
+                  self.node_box, self.level_ptr)  # fmt: skip
         return int(sum(a.nbytes for a in arrays))
 
     # ---- evaluation -----------------------------------------------------------------------
-    def _levels(self) -> list[tuple[Array, Array]]:
-        """The node boxes of each level below the root, then the regions' boxes."""
+    @functools.cached_property
+    def _levels(self) -> list[Array]:
+        """The node boxes of each level below the root, then the regions' boxes (views)."""
         lp = self.level_ptr
-        out = [(self.node_lo[lp[k] : lp[k + 1]], self.node_hi[lp[k] : lp[k + 1]])
-               for k in range(1, len(lp) - 1)]  # fmt: skip
-        out.append((self.reg_lo, self.reg_hi))
+        out = [self.node_box[lp[k] : lp[k + 1]] for k in range(1, len(lp) - 1)]
+        out.append(self.reg_box)
         return out
 
     def candidates(self, state: Array) -> npt.NDArray[np.int64]:
         """The regions (leaf order) whose bounding box holds one state (p,)."""
         fan = int(self.fanout)
+        key = np.concatenate([state, -state]) + LOCATE_TOL
         front = np.zeros(1, dtype=np.int64)
-        lo0, hi0 = self.node_lo[0], self.node_hi[0]
-        if np.any(lo0 > state + LOCATE_TOL) or np.any(hi0 < state - LOCATE_TOL):
+        if not np.all(self.node_box[0] <= key):
             return front[:0]
         span = np.arange(fan)
-        for lo, hi in self._levels():
+        for boxes in self._levels:
             kids = (front[:, None] * fan + span).ravel()
-            kids = kids[kids < len(lo)]
-            ok = np.all((lo[kids] <= state + LOCATE_TOL) & (hi[kids] >= state - LOCATE_TOL),
-                        axis=1)  # fmt: skip
-            front = kids[ok]
+            if kids[-1] >= len(boxes):
+                kids = kids[kids < len(boxes)]
+            front = kids[(boxes[kids] <= key).all(axis=1)]
             if len(front) == 0:
                 break
         return front
@@ -231,8 +240,8 @@ class ExplicitLawND:
         return g[:, :-1] @ x + g[:, -1], int(self.region_id[leaf])
 
     # ---- storage --------------------------------------------------------------------------
-    _ARRAYS = ("rows", "row_ptr", "gain", "reg_lo", "reg_hi", "region_id", "node_lo",
-               "node_hi", "level_ptr", "fanout", "box_lo", "box_hi")  # fmt: skip
+    _ARRAYS = ("rows", "row_ptr", "gain", "reg_box", "region_id", "node_box", "level_ptr",
+               "fanout", "box_lo", "box_hi")  # fmt: skip
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the law to an ``.npz`` file (atomically: a partial file never has the name)."""

@@ -120,8 +120,8 @@ class ExplicitLawND:
         node_lo, node_hi, level_ptr = _build_tree(lo, hi, FANOUT)
         return cls(
             key, meta, rows, row_ptr, gain, np.hstack([lo, -hi]), order.astype(np.int32),
-            np.hstack([node_lo, -node_hi]), level_ptr, np.array(FANOUT, dtype=np.int32), np.asarray(box_lo, float),
-            np.asarray(box_hi, float),
+            np.hstack([node_lo, -node_hi]), level_ptr, np.array(FANOUT, dtype=np.int32),
+            np.asarray(box_lo, float), np.asarray(box_hi, float),
         )  # fmt: skip
 
     # ---- facts ----------------------------------------------------------------------------

@@ -213,6 +213,30 @@ def test_symmetric_run_is_exact_covers_and_explores_a_fraction() -> None:
             )
 
 
+def test_the_six_d_mpc_has_the_dihedral_symmetries() -> None:
+    from station.analysis.paper_sixd import sixd_symmetries
+    from station.control.impc import ImplicitMPC6D
+
+    for horizon in (1, 2):
+        mpc = ImplicitMPC6D(horizon)
+        data = ProblemData(mpc.qp, 3, sixd_symmetries(mpc))
+        assert len(data.symmetries) == 7  # x flip, y flip, x-y swap generate an order-8 group
+        # and the z flip is not one (thrust and gravity: Vc~ is not symmetric in v_z)
+        flip_z = np.diag([1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+        p_z = np.kron(np.eye(horizon), np.diag([1.0, 1.0, -1.0]))
+        with pytest.raises(SynthesisError, match="does not map"):
+            ProblemData(mpc.qp, 3, [(flip_z, p_z)])
+
+
+def test_box_tree_candidates_are_exactly_the_boxes_holding_the_state() -> None:
+    law = four_d_law()
+    x = samples_in_box(four_d_qp(), 500, seed=8)
+    for z in x:
+        brute = np.flatnonzero(np.all((law.reg_lo <= z + 1e-8) & (law.reg_hi >= z - 1e-8), axis=1))
+        np.testing.assert_array_equal(np.sort(law.candidates(z)), brute)
+    assert law.n_nodes < law.n_regions / 8  # each region stored once, FANOUT 16 per node
+
+
 def test_a_false_symmetry_is_refused() -> None:
     rot = np.eye(4)
     c, s = np.cos(0.3), np.sin(0.3)

@@ -284,6 +284,29 @@ def test_interrupted_run_resumes_to_the_same_law(tmp_path: Path) -> None:
         np.testing.assert_array_equal(r0.zF, r1.zF)
 
 
+def test_interrupted_symmetric_run_resumes_to_the_same_law(tmp_path: Path) -> None:
+    ckpt = tmp_path / "run.ckpt"
+
+    def stop_early(p: Progress) -> None:
+        if p.processed >= 20:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        solve_mpqp_nd(four_d_qp(), nu=2, progress=stop_early, report_every=10, checkpoint=ckpt,
+                      checkpoint_every_s=1e9, symmetries=four_d_symmetries())  # fmt: skip
+    # a checkpoint of the symmetric run is not one of the plain run (images are not explored)
+    with pytest.raises(SynthesisError, match="another problem"):
+        solve_mpqp_nd(four_d_qp(), nu=2, checkpoint=ckpt, resume=True)
+    resumed = solve_mpqp_nd(four_d_qp(), nu=2, checkpoint=ckpt, resume=True,
+                            symmetries=four_d_symmetries())  # fmt: skip
+    full = four_d_symmetric_solution()
+    assert resumed.mirrors == full.mirrors > 0
+    assert [r.active for r in resumed.regions] == [r.active for r in full.regions]
+    for r0, r1 in zip(full.regions, resumed.regions, strict=True):
+        np.testing.assert_array_equal(r0.A, r1.A)
+        np.testing.assert_array_equal(r0.zF, r1.zF)
+
+
 def test_checkpoint_of_another_problem_is_refused(tmp_path: Path) -> None:
     ckpt = tmp_path / "run.ckpt"
 

@@ -44,7 +44,8 @@ def main() -> None:
         law = synthesize_sixd(mpc, progress=progress)
         out["synthesis_wall_s"] = time.perf_counter() - t0
     out.update(
-        regions=law.n_regions,
+        regions=law.meta.get("regions_total", law.n_regions),
+        regions_stored=law.n_regions,
         storage_bytes=law.nbytes,
         synthesis_s=law.meta.get("synthesis_s"),
         tree_s=law.meta.get("tree_s"),
@@ -60,7 +61,7 @@ def main() -> None:
     out["feasible_fraction_of_box"] = len(states) / draws
     out["coverage"] = float(ok.mean())
     out["max_abs_u_diff_vs_qp"] = float(np.max(np.abs(u[ok] - u_qp[ok])))
-    n_box = np.array([len(law.candidates(z)) for z in states[:2000]])
+    n_box = np.array([len(law.candidates(law.canonical(z)[0])) for z in states[:2000]])
     out["candidates_mean"] = float(n_box.mean())  # regions whose box holds the state
     out["candidates_max"] = int(n_box.max())
     dt = np.empty(len(states))

@@ -84,20 +84,21 @@ def synthesize_sixd(
     Raises KeyboardInterrupt after saving ``checkpoint`` when interrupted.
     """
     cpu0 = time.process_time()
+    symmetries = sixd_symmetries(mpc)
     sol = solve_mpqp_nd(
         mpc.qp, nu=NU, progress=progress, report_every=50, checkpoint=checkpoint, resume=resume,
-        symmetries=sixd_symmetries(mpc),
+        symmetries=symmetries,
     )  # fmt: skip
     if not sol.regions:
         raise SynthesisError("6-D MPC: no critical region")
     t0 = time.perf_counter()
     gains, offs = first_input(sol, NU)
-    data = ProblemData(mpc.qp)
+    data = ProblemData(mpc.qp, NU, symmetries)
     meta: dict[str, Any] = {
         "horizon": mpc.horizon, "l1": mpc.l1, "l2": mpc.l2, "qp": sol.fingerprint,
         "synthesis_s": sol.elapsed_s, "qp_solves": sol.qp_solves, "fast_steps": sol.fast_steps,
         "unresolved_facets": sol.unresolved_facets, "repairs": sol.repairs,
-        "image_regions": sol.mirrors,
+        "image_regions": sol.mirrors, "regions_total": len(sol.regions),
         # this process's CPU time (a resumed run: the last segment only)
         "synthesis_cpu_s": time.process_time() - cpu0,
     }  # fmt: skip
@@ -110,6 +111,8 @@ def synthesize_sixd(
         (np.array([r.lo for r in sol.regions]), np.array([r.hi for r in sol.regions])),
         data.box_lo,
         data.box_hi,
+        # the law stores the regions meeting one fundamental domain of the symmetry group
+        [(g.T, g.Pu) for g in data.symmetries],
     )
     law.meta["tree_s"] = time.perf_counter() - t0
     return law
@@ -214,7 +217,8 @@ def run_sixd_explicit(
         "horizon": horizon,
         "l1": mpc.l1,
         "l2": mpc.l2,
-        "regions": law.n_regions,
+        "regions": int(law.meta.get("regions_total", law.n_regions)),
+        "regions_stored": law.n_regions,
         "cached": hit,
         "synthesis_s": float(law.meta.get("synthesis_s", float("nan"))),
         "tree_s": float(law.meta.get("tree_s", float("nan"))),

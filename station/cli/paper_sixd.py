@@ -54,7 +54,8 @@ def cmd_paper_sixd(args: Any) -> int:
         return 0
     print(f"6-D explicit MPC, Np = {res['horizon']} (Vc~ l1 = {res['l1']}, l2 = {res['l2']}), "
           "60 s from the paper's initial states")  # fmt: skip
-    print(f"  regions                 {res['regions']}"
+    print(f"  regions                 {res['regions']} ({res['regions_stored']} stored: those "
+          "meeting one fundamental domain of the symmetries)"
           f"{'  (from the cache)' if res['cached'] else ''}")  # fmt: skip
     print(f"  synthesis               {res['synthesis_s']:.1f} s wall, "
           f"{res['synthesis_cpu_s']:.1f} s CPU  ({res['qp_solves']} QP solves, "

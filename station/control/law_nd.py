@@ -15,6 +15,14 @@ on shared facets, so ties are harmless). No candidate within tolerance: the stat
 the feasible set (-1). Exact by construction: a region holding the state has its box, and
 all its ancestors' boxes, holding it.
 
+Symmetries (optional): when the problem is invariant under theta -> T_g theta with the
+input mapped by u -> P_g u (a finite group, e.g. the 6-D MPC's x and y flips and x-y swap),
+only the regions meeting the fundamental domain F = { theta : c'theta >= c'T_g theta for
+every g } (c a fixed generic vector) are stored. A query maps theta to T_g theta in F (the g
+that maximizes c'T_g theta), locates it there, and returns P_g' u: exact, because the law
+itself satisfies u(T theta) = P u(theta). Which regions meet F is decided on their bounding
+boxes (a superset: never too few).
+
 (Format 2 used a k-d tree whose cells listed every region whose box met them: in 6-D the
 boxes overlap so much that its leaves held ~4,400 regions where the sampled states lie.)
 """
@@ -33,12 +41,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from station.control.mpqp_nd import lp_max
 from station.errors import SynthesisError
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int32]
 
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 #: a state within this distance of a region (unit-normal rows; m, m/s) belongs to it
 LOCATE_TOL = 1e-8
 #: children per node of the box tree
@@ -69,6 +78,8 @@ class ExplicitLawND:
         children are the regions).
     level_ptr : (levels + 1,).  fanout : () FANOUT at construction.
     box_lo, box_hi : (p,) the state box.
+    sym_T : (G, p, p), sym_P : (G, nu, nu) the symmetry group (the identity first; G = 1
+        without symmetries).  sym_c : (p,) the vector that picks the fundamental domain.
     """
 
     key: str
@@ -83,6 +94,9 @@ class ExplicitLawND:
     fanout: IntArray
     box_lo: Array
     box_hi: Array
+    sym_T: Array
+    sym_P: Array
+    sym_c: Array
 
     # ---- construction ---------------------------------------------------------------------
     @classmethod
@@ -96,6 +110,7 @@ class ExplicitLawND:
         bounds: tuple[Array, Array],
         box_lo: Array,
         box_hi: Array,
+        symmetries: Sequence[tuple[Array, Array]] = (),
     ) -> ExplicitLawND:
         """Pack regions into arrays and build the box tree.
 
@@ -105,23 +120,59 @@ class ExplicitLawND:
         gains : (L, nu, p), offsets : (L, nu): u = gains[l] theta + offsets[l].
         bounds : (lo (L, p), hi (L, p)) bounding boxes of the regions.
         box_lo, box_hi : (p,) the state box.
+        symmetries : the non-identity elements (T (p, p), P (nu, nu)) of a group of
+            symmetries of the law, u(T theta) = P u(theta) (orthogonal T and P), e.g.
+            ``(g.T, g.Pu) for g in ProblemData.symmetries``: only the regions meeting the
+            fundamental domain are kept (see the module docstring).
         """
         n_reg = len(halfspaces)
         if n_reg == 0:
             raise SynthesisError("an explicit law needs at least one region")
         lo, hi = (np.asarray(x, dtype=float) for x in bounds)
-        order = np.argsort(_morton(np.hstack([lo, hi])), kind="stable")
+        p, nu = lo.shape[1], np.asarray(gains).shape[1]
+        sym_t = np.array([np.eye(p)] + [np.asarray(t, float) for t, _ in symmetries])
+        sym_p = np.array([np.eye(nu)] + [np.asarray(q, float) for _, q in symmetries])
+        sym_c = np.sqrt(2.0 + np.arange(p))  # generic: no symmetry of ours fixes it
+        w = sym_c[None] - np.einsum("gij,i->gj", sym_t, sym_c)  # F: w_g theta >= 0
+        if np.any(np.linalg.norm(w[1:], axis=1) < 1e-9):
+            raise SynthesisError("a symmetry fixes the key vector: not a proper group element")
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        meets = np.all(mid @ w.T + half @ np.abs(w).T >= -LOCATE_TOL, axis=1)
+        if len(sym_t) > 1:
+            # The box test is loose against F's oblique faces; an LP settles it: the least
+            # violation s of F's rows over the region (always feasible and bounded, so
+            # daqp answers it), and the region is kept when s <= LOCATE_TOL (a region
+            # touching F in a face only is kept too).
+            wn = w[1:] / np.linalg.norm(w[1:], axis=1)[:, None]
+            c = np.zeros(p + 1)
+            c[p] = -1.0
+            f_rows = np.column_stack([-wn, -np.ones(len(wn))])
+            s_row = np.eye(1, p + 1, p) * -1.0
+            for j in np.flatnonzero(meets):
+                a_j, b_j = halfspaces[j]
+                a = np.vstack([np.column_stack([a_j, np.zeros(len(b_j))]), f_rows, s_row])
+                b = np.concatenate([b_j, np.zeros(len(wn)), [0.0]])
+                try:
+                    sol = lp_max(c, a, b)
+                except SynthesisError:
+                    continue  # neither solver decided: kept (a superset is exact)
+                meets[j] = sol is None or -sol[1] <= LOCATE_TOL
+        kept = np.flatnonzero(meets)
+        lo, hi = lo[kept], hi[kept]
+        order_k = np.argsort(_morton(np.hstack([lo, hi])), kind="stable")
+        order = kept[order_k]
+        n_reg = len(order)
         rows = np.vstack([np.column_stack(halfspaces[j]) for j in order])
         row_ptr = np.zeros(n_reg + 1, dtype=np.int32)
         row_ptr[1:] = np.cumsum([len(halfspaces[j][1]) for j in order])
         gain = np.concatenate([np.asarray(gains, float), np.asarray(offsets, float)[:, :, None]],
                               axis=2)[order]  # fmt: skip
-        lo, hi = lo[order], hi[order]
+        lo, hi = lo[order_k], hi[order_k]
         node_lo, node_hi, level_ptr = _build_tree(lo, hi, FANOUT)
         return cls(
             key, meta, rows, row_ptr, gain, np.hstack([lo, -hi]), order.astype(np.int32),
             np.hstack([node_lo, -node_hi]), level_ptr, np.array(FANOUT, dtype=np.int32),
-            np.asarray(box_lo, float), np.asarray(box_hi, float),
+            np.asarray(box_lo, float), np.asarray(box_hi, float), sym_t, sym_p, sym_c,
         )  # fmt: skip
 
     # ---- facts ----------------------------------------------------------------------------
@@ -153,7 +204,7 @@ class ExplicitLawND:
     def nbytes(self) -> int:
         """Bytes of the arrays that evaluation needs (regions, laws and the tree)."""
         arrays = (self.rows, self.row_ptr, self.gain, self.reg_box, self.region_id,
-                  self.node_box, self.level_ptr)  # fmt: skip
+                  self.node_box, self.level_ptr, self.sym_T, self.sym_P)  # fmt: skip
         return int(sum(a.nbytes for a in arrays))
 
     # ---- evaluation -----------------------------------------------------------------------
@@ -196,15 +247,37 @@ class ExplicitLawND:
         k = int(np.argmin(per))
         return int(cand[k]), float(per[k])
 
+    def canonical(self, x: Array) -> tuple[Array, int]:
+        """x (p,) mapped into the fundamental domain: (T_g x, g)."""
+        if len(self.sym_T) == 1:
+            return x, 0
+        v = self.sym_T @ x
+        g = int(np.argmax(v @ self.sym_c))
+        return v[g], g
+
     def _locate_leaf(self, x: Array) -> int:
-        """Leaf-order index of the region holding x (p,), -1 outside."""
+        """Leaf-order index of the region holding x (p, in the fundamental domain), or -1."""
         best, worst = self._best(self.candidates(x), x)
         return best if worst <= LOCATE_TOL else -1
 
+    def _one(self, state: Array) -> tuple[Array, int]:
+        """u (nu,) at one state and the leaf-order region (-1 outside; u is then NaN)."""
+        y, g = self.canonical(state)
+        leaf = self._locate_leaf(y)
+        if leaf < 0:
+            return np.full(self.gain.shape[1], np.nan), -1
+        k = self.gain[leaf]
+        u = k[:, :-1] @ y + k[:, -1]
+        return (u if g == 0 else self.sym_P[g].T @ u), leaf
+
     def locate(self, states: npt.ArrayLike) -> npt.NDArray[np.int64]:
-        """Region index of each state, -1 outside the feasible set. states: (n, p) -> (n,)."""
+        """Region index of each state, -1 outside the feasible set. states: (n, p) -> (n,).
+
+        With symmetries: the stored region holding the state's image in the fundamental
+        domain.
+        """
         x = np.atleast_2d(np.asarray(states, dtype=float))
-        leaf = np.array([self._locate_leaf(z) for z in x], dtype=np.int64)
+        leaf = np.array([self._locate_leaf(self.canonical(z)[0]) for z in x], dtype=np.int64)
         return np.where(leaf >= 0, self.region_id[np.maximum(leaf, 0)], -1)
 
     def evaluate(self, states: npt.ArrayLike) -> tuple[Array, npt.NDArray[np.int64]]:
@@ -220,10 +293,10 @@ class ExplicitLawND:
         region : (n,) region index (in the list the law was built from), -1 outside.
         """
         x = np.atleast_2d(np.asarray(states, dtype=float))
-        leaf = np.array([self._locate_leaf(z) for z in x], dtype=np.int64)
-        g = self.gain[np.maximum(leaf, 0)]
-        u = np.einsum("nij,nj->ni", g[:, :, :-1], x) + g[:, :, -1]
-        u[leaf < 0] = np.nan
+        u = np.empty((len(x), self.gain.shape[1]))
+        leaf = np.empty(len(x), dtype=np.int64)
+        for k, z in enumerate(x):
+            u[k], leaf[k] = self._one(z)
         return u, np.where(leaf >= 0, self.region_id[np.maximum(leaf, 0)], -1)
 
     def evaluate_one(self, state: npt.ArrayLike) -> tuple[Array, int]:
@@ -232,16 +305,12 @@ class ExplicitLawND:
         The per-step path of a controller: one vectorized box test per tree level, then
         one batch check of the candidates' rows.
         """
-        x = np.asarray(state, dtype=float).reshape(-1)
-        leaf = self._locate_leaf(x)
-        if leaf < 0:
-            return np.full(self.gain.shape[1], np.nan), -1
-        g = self.gain[leaf]
-        return g[:, :-1] @ x + g[:, -1], int(self.region_id[leaf])
+        u, leaf = self._one(np.asarray(state, dtype=float).reshape(-1))
+        return u, (int(self.region_id[leaf]) if leaf >= 0 else -1)
 
     # ---- storage --------------------------------------------------------------------------
     _ARRAYS = ("rows", "row_ptr", "gain", "reg_box", "region_id", "node_box", "level_ptr",
-               "fanout", "box_lo", "box_hi")  # fmt: skip
+               "fanout", "box_lo", "box_hi", "sym_T", "sym_P", "sym_c")  # fmt: skip
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the law to an ``.npz`` file (atomically: a partial file never has the name)."""

@@ -213,6 +213,29 @@ def test_symmetric_run_is_exact_covers_and_explores_a_fraction() -> None:
             )
 
 
+def test_a_law_storing_one_fundamental_domain_is_exact_and_covers(tmp_path: Path) -> None:
+    qp, sol = four_d_qp(), four_d_symmetric_solution()
+    data = ProblemData(qp, 2, four_d_symmetries())
+    gains, offs = first_input(sol, 2)
+    bounds = (np.array([r.lo for r in sol.regions]), np.array([r.hi for r in sol.regions]))
+    law = ExplicitLawND.from_regions(
+        "test", {}, [(r.A, r.b) for r in sol.regions], gains, offs, bounds, data.box_lo,
+        data.box_hi, [(g.T, g.Pu) for g in data.symmetries],
+    )  # fmt: skip
+    assert law.n_regions < 0.4 * len(sol.regions)  # ~1/8 plus those straddling the domain
+    x = samples_in_box(qp, 10000, seed=9)
+    u_qp, ok = qp_first_inputs(qp, x, 2)
+    u, reg = law.evaluate(x)
+    assert np.all(reg[ok] >= 0), f"{np.sum(reg[ok] < 0)} feasible states in no region"
+    assert np.all(reg[~ok] < 0), "an infeasible state inside a region"
+    np.testing.assert_allclose(u[ok], u_qp[ok], atol=EXACT_TOL)
+    for k in np.flatnonzero(ok)[:300]:
+        u1, r1 = law.evaluate_one(x[k])
+        np.testing.assert_allclose(u1, u_qp[k], atol=EXACT_TOL)
+    back = ExplicitLawND.load(law.save(tmp_path / "law.npz"))
+    np.testing.assert_array_equal(back.evaluate(x[:300])[0], u[:300])
+
+
 def test_the_six_d_mpc_has_the_dihedral_symmetries() -> None:
     from station.analysis.paper_sixd import sixd_symmetries
     from station.control.impc import ImplicitMPC6D

@@ -149,7 +149,7 @@ class ExplicitLawND:
             f_rows = np.column_stack([-wn, -np.ones(len(wn))])
             s_row = np.eye(1, p + 1, p) * -1.0
             for j in np.flatnonzero(meets):
-                a_j, b_j = halfspaces[j]
+                a_j, b_j = halfspaces[int(j)]
                 a = np.vstack([np.column_stack([a_j, np.zeros(len(b_j))]), f_rows, s_row])
                 b = np.concatenate([b_j, np.zeros(len(wn)), [0.0]])
                 try:

@@ -21,6 +21,14 @@ of ``station.control.mpqp`` without polygon geometry (spec section 9):
   from its optimal active set: the strictly active rows, all active rows, all active rows but
   one, or the linearly independent support of a non-negative least-squares multiplier (the
   degenerate cases where LICQ fails; Tondel, Johansen and Bemporad 2003).
+* Fewer LPs: the region's bounding box comes first (2p LPs); rows that hold strictly on
+  the whole box are dropped without an LP, and rows that rays from the Chebyshev centre
+  leave through (``ray_facets``) are facets without an LP, their exit point standing in for
+  the facet's centre.
+* Symmetries (``symmetries=``, verified by ``ProblemData``): theta -> T theta, z -> P z
+  mapping the QP onto itself maps the critical region of W onto that of the permuted active
+  set, so every region found is recorded with its images (no LP) and only it is explored.
+  The 6-D MPC has 8 (the x and y flips and the x-y swap): 1 region in 8 is explored.
 * Visited active sets are remembered (with their region or "not a region"), so each active
   set is built once. After the queue drains, sampled QP-feasible states that no region holds
   seed more exploration (coverage repair).

@@ -309,3 +309,87 @@ def drone_of_key(key: str) -> str:
     if len(parts) != 4 or parts[0] != "swarm" or not _NAME_RE.fullmatch(parts[2]):
         raise MessageError(f"not a per-drone key: {key!r}")
     return parts[2]
+
+
+# --- scripting the fleet (``station up --interactive``, ``station.client``) ---------------------
+#
+#     swarm/<fleet>/@request                 Zenoh queryable of the station: a get with a
+#                                            Request payload, the reply is an Answer
+#     swarm/<fleet>/@operator/<sender>       liveliness token of the connected operator script
+#     swarm/<fleet>/@station/event           Event messages: every mode change, with the reason
+
+MAX_SPLINE_COEFS = 2000
+"""Most B-spline coefficients per drone in one follow request (64 KiB bounds the payload)."""
+
+RequestKind = Literal["connect", "takeoff", "go_to", "follow", "land", "stop"]
+
+
+class SplineWire(BaseModel):
+    """One drone's trajectory on the wire: one quintic-or-higher B-spline segment.
+
+    ``knots_s`` from 0 to its duration, ``coefs_m`` one (x, y, z) per coefficient, ``degree``.
+    """
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+    degree: int = Field(ge=3, le=7)
+    knots_s: tuple[float, ...] = Field(max_length=MAX_SPLINE_COEFS + 8)
+    coefs_m: tuple[Vec3, ...] = Field(min_length=1, max_length=MAX_SPLINE_COEFS)
+
+
+class Request(_Message):
+    """An operator's request to an interactive station (the payload of a Zenoh get).
+
+    ``drones``: which drones (empty: every drone). ``targets_m``: one per drone of ``drones``
+    for ``go_to``. ``trajectory``: one spline per drone of ``drones`` for ``follow``.
+    ``height_m`` for ``takeoff``; ``duration_s`` for ``takeoff``, ``go_to`` and ``land``.
+    ``sender`` is the operator script's session id (its liveliness token's last chunk).
+    """
+
+    request: RequestKind
+    drones: tuple[Name, ...] = Field(default=(), max_length=1000)
+    height_m: float | None = None
+    duration_s: float | None = Field(default=None, gt=0.0, le=3600.0)
+    targets_m: tuple[Vec3, ...] = Field(default=(), max_length=1000)
+    trajectory: tuple[SplineWire, ...] = Field(default=(), max_length=1000)
+
+
+class Answer(_Message):
+    """The station's answer to a Request (the reply of the get, and ``/station/request`` in
+    the log): accepted or refused with the reason; for an accepted motion its planned
+    ``duration_s``, the ``time_scale`` applied (1: as asked) and the wall time it ends."""
+
+    request: Request
+    accepted: bool
+    reason: str = Field(default="", max_length=MAX_DETAIL_CHARS)
+    operator: SenderId = ""
+    drones: tuple[Name, ...] = ()
+    duration_s: float = 0.0
+    time_scale: float = 1.0
+    done_ns: WireInt = 0
+
+
+class Event(_Message):
+    """A mode change of one drone, with the reason (``swarm/<fleet>/@station/event``)."""
+
+    drone: Name
+    old: Mode
+    new: Mode
+    reason: str = Field(default="", max_length=MAX_DETAIL_CHARS)
+
+
+def request_key(fleet: str) -> str:
+    """``swarm/<fleet>/@request``: the interactive station's queryable."""
+    return f"{fleet_prefix(fleet)}/@request"
+
+
+def operator_alive_key(fleet: str, sender: str = "*") -> str:
+    """``swarm/<fleet>/@operator/<sender>``: liveliness token of a connected operator script."""
+    if sender != "*":
+        check_name(sender, "operator session id")
+    return f"{fleet_prefix(fleet)}/@operator/{sender}"
+
+
+def event_key(fleet: str) -> str:
+    """``swarm/<fleet>/@station/event``: the station's mode-change events."""
+    return station_record_key(fleet, "event")

@@ -30,6 +30,7 @@ ALLOWED: dict[str, set[str]] = {
     "runtime": {"base", "trajectories", "control", "mission", "io", "runtime"},
     "analysis": {"base", "trajectories", "control", "mission", "io", "analysis"},
     "drones": {"base", "control", "io", "drones"},
+    "client": {"base", "trajectories", "io", "client"},
     "cli": {
         "base",
         "trajectories",

@@ -2,6 +2,7 @@
 
     station up --fleet configs/fleet.yaml [--duration 30] [--log-dir DIR] [--no-spawn]
                [--shard NAME]
+               [--interactive [--operator-timeout S]]
                [--live [HOST:PORT] [--live-services] [--live-tls-cert PEM --live-tls-key PEM]]
 
 ``register(subparsers)`` adds the subcommand to ``station.cli.main``, which
@@ -86,6 +87,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # set by station up for its shard children: the run's log stem and credentials
     p.add_argument("--run-stem", help=argparse.SUPPRESS)
     p.add_argument("--run-credentials", type=Path, help=argparse.SUPPRESS)
+    p.add_argument("--interactive", action="store_true",
+                   help="fly no mission: drones wait until an operator script asks "
+                        "(station.client.Fleet; the mission sizes the controller)")  # fmt: skip
+    p.add_argument("--operator-timeout", type=_positive, default=5.0, metavar="S",
+                   help="--interactive: after the operator script is lost the fleet holds, "
+                        "then lands S seconds later (default 5)")  # fmt: skip
     add_live_arguments(p, services=True)
     p.add_argument("--log-level", default="WARNING", help="Python logging level")
     p.set_defaults(func=cmd_up)
@@ -189,6 +196,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         shard=args.shard,
         run_stem=args.run_stem,
         run_credentials=args.run_credentials,
+        interactive=args.interactive,
+        operator_timeout_s=args.operator_timeout,
     )
     if args.shard is not None:
         from station.runtime.shards import check_shard

@@ -361,6 +361,27 @@ class ZenohBus(_BusBase):
                 keys.add(str(reply.ok.key_expr))
         return sorted(keys)
 
+    def declare_queryable(self, key: str) -> QueryInbox:
+        """Answer Zenoh gets on ``key`` (``QueryInbox.take`` them, e.g. once per tick)."""
+        inbox = QueryInbox(key)
+        inbox._queryable = self._declare(lambda s: s.declare_queryable(_check_key(key)))
+        return inbox
+
+    def query(self, key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """A Zenoh get on ``key`` with ``payload``: the payloads of the replies (none when no
+        queryable answered within ``timeout_s``, or the router's rules refused the get)."""
+        try:
+            replies = self._alive().get(_check_key(key), payload=payload, timeout=timeout_s)
+            out = []
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append(reply.ok.payload.to_bytes())
+                elif reply.err is not None:
+                    out.append(reply.err.payload.to_bytes())
+            return out
+        except zenoh.ZError as exc:
+            raise BusError(f"get on {key!r} failed: {exc}") from None
+
     def _declare(self, declare: Callable[[zenoh.Session], Any]) -> Any:
         with self._lock:
             session = self._alive()
@@ -380,6 +401,46 @@ class ZenohBus(_BusBase):
             self._publishers.clear()
             self._declared.clear()
         self._session.close()
+
+
+class QueryInbox:
+    """The gets received on one key, waiting for an answer (``ZenohBus.declare_queryable``).
+
+    ``take()`` never blocks; each item is (payload, reply): ``reply(bytes)`` answers the get
+    and finalizes it (a get not answered ends at the querier's timeout).
+    """
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        self._queryable: Any = None
+
+    def take(self, limit: int = 16) -> list[tuple[bytes, Callable[[bytes], None]]]:
+        out: list[tuple[bytes, Callable[[bytes], None]]] = []
+        while len(out) < limit and self._queryable is not None:
+            q = self._queryable.try_recv()
+            if q is None:
+                break
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            out.append((payload, self._replier(q)))
+        return out
+
+    def _replier(self, q: Any) -> Callable[[bytes], None]:
+        key = self.key
+
+        def reply(answer: bytes) -> None:
+            try:
+                q.reply(key, answer)
+            except zenoh.ZError as exc:
+                logger.warning("reply on %s failed: %s", key, exc)
+            finally:
+                q.drop()
+
+        return reply
+
+    def undeclare(self) -> None:
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
 
 
 # --- in-process -------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ Topics the station writes (schema in brackets)::
     /<drone>/pose       [foxglove.PoseInFrame]  for Foxglove's 3D panel (frame "world")
     /station/tick       [Tick]        one per control period: compute time, overruns
     /station/separation [Separation]  one per control period: closest pair, conflicts
+    /station/request    [Answer]      interactive runs: each operator request and its answer
 
 Metadata records: ``fleet`` (the fleet file text) and ``laws`` (hashes of the explicit laws),
 written first, so they survive a crash.
@@ -215,6 +216,7 @@ def _schemas() -> dict[str, dict[str, Any]]:
     out["Input"] = InputRecord.model_json_schema()
     out["Separation"] = SeparationRecord.model_json_schema()
     out["foxglove.PoseInFrame"] = POSE_IN_FRAME_SCHEMA
+    out["Answer"] = messages.Answer.model_json_schema(mode="serialization")  # /station/request
     return out
 
 
@@ -225,6 +227,7 @@ Separation, foxglove.PoseInFrame."""
 
 TICK_TOPIC = "/station/tick"
 SEPARATION_TOPIC = "/station/separation"
+REQUEST_TOPIC = "/station/request"
 
 DRONE_TOPIC_SCHEMAS: dict[str, str] = {
     "state": "State",

@@ -21,7 +21,8 @@ Roles (user names; see ``station.config.SecuritySettings``)::
                  liveliness token swarm/<f>/@alive/<worker>, watches swarm/<f>/@alive/station/*
     mocap        the motion-capture bridge: puts swarm/<f>/<its drone>/state only (no status,
                  no setpoint), liveliness token swarm/<f>/@alive/mocap
-    operator(s)  puts swarm/<f>/@command; reads everything
+    operator(s)  puts swarm/<f>/@command; reads everything; queries swarm/<f>/@request and
+                 holds a token swarm/<f>/@operator/<id> (station up --interactive)
     monitor(s)   reads everything (states, setpoints, status, commands, liveliness); puts nothing
 
 Seams for the runtime (``station up``) and the workers::
@@ -204,12 +205,16 @@ def acl_rules(
     # The station, and every other router of the fleet (the routers of a sharded or
     # multi-machine fleet authenticate to each other as the station): everything in the
     # fleet's namespace, both ways. Each router applies the rules below to its own clients.
-    fleet_keys = [*everything, f"{p}/@alive/**"]
+    # (station up --interactive: operator scripts' tokens and the request queryable too)
+    fleet_keys = [*everything, f"{p}/@alive/**", f"{p}/@operator/*"]
     every_message = ["put", "declare_subscriber", "liveliness_token",
                      "declare_liveliness_subscriber", "liveliness_query"]  # fmt: skip
+    requests = ["query", "reply", "declare_queryable"]
     station_rules = [
         allow("station-in", every_message, "ingress", fleet_keys),
         allow("station-out", every_message, "egress", fleet_keys),
+        allow("station-requests-in", requests, "ingress", [f"{p}/@request"]),
+        allow("station-requests-out", requests, "egress", [f"{p}/@request"]),
     ]
     subject("station", [station], station_rules)
     if peer_zids:
@@ -271,7 +276,15 @@ def acl_rules(
         allow("read-tokens", ["liveliness_token"], "egress", alive_all),
     ]
     send = allow("operator-command", ["put"], "ingress", [command])
-    subject("operators", list(operators), [send, announce, *read])
+    # Scripting the fleet (station up --interactive): only operators may query the station's
+    # request queryable and hold an operator token; the station watches those tokens.
+    request, operator_tokens = f"{p}/@request", f"{p}/@operator/*"
+    scripting = [
+        allow("operator-request", ["query"], "ingress", [request]),
+        allow("operator-answer", ["reply", "declare_queryable"], "egress", [request]),
+        allow("operator-token", ["liveliness_token"], "ingress", [operator_tokens]),
+    ]
+    subject("operators", list(operators), [send, announce, *read, *scripting])
     subject("monitors", list(monitors), list(read))
 
     return {

@@ -34,7 +34,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import numpy as np
 
@@ -50,6 +50,7 @@ from station.mission.step import (
     Controller,
     LoopState,
     RunStats,
+    StateBatch,
     StepConfig,
     StepResult,
     control_step,
@@ -116,6 +117,16 @@ class SetpointSender:
             self.bus.publish(self.keys[i], payload)
             payloads.append(payload)
         return Sent(payloads, stamp, self.wall_ns())
+
+
+class TickHook(Protocol):
+    """Something that acts around every step (on the loop's thread, must not block)."""
+
+    def before_step(
+        self, runner: StationRunner, t_s: float, states: StateBatch, wall_ns: int
+    ) -> list[ModeCommand]: ...
+
+    def after_step(self, runner: StationRunner, r: StepResult, wall_ns: int) -> None: ...
 
 
 class TickTimes:
@@ -207,6 +218,8 @@ class StationRunner:
         """Monotonic time the loop started (s); None before ``run``."""
         self._interrupts = 0
         self._handled_interrupts = 0
+        self.hooks: list[TickHook] = []
+        """Called around every step (``station.runtime.interactive``: operator requests)."""
 
     # -- figures other code reads ------------------------------------------------------------
 
@@ -341,6 +354,8 @@ class StationRunner:
         received = [*self._after_pause(now_ns), *received]
         states = self.intake.states.batch(now_ns, fresh)
         t_s = now_ns / 1e9
+        for hook in self.hooks:  # may replace self.plan; its commands go with this step
+            received.extend(hook.before_step(self, t_s, states, wall))
         c1 = time.perf_counter()
         lost = self.intake.workers
         r = control_step(
@@ -349,6 +364,8 @@ class StationRunner:
         )  # fmt: skip
         c2 = time.perf_counter()
         self.loop = r.state
+        for hook in self.hooks:
+            hook.after_step(self, r, wall)
         self.ticks += 1
         self.stats.add(r)
         sent = self.sender.send(r, seq=self.ticks)

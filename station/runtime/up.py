@@ -53,8 +53,10 @@ from station.io.security import (
     station_security,
 )
 from station.mission.planning import MissionPlan, build_controller, build_mission, separation_note
+from station.mission.requests import interactive_plan, limits_of
 from station.mission.step import StepConfig
 from station.runtime.echo import BusEcho
+from station.runtime.interactive import RequestServer
 from station.runtime.recording import FanOut, RecorderProcess
 from station.runtime.runner import StationRunner
 from station.runtime.shards import (
@@ -105,6 +107,11 @@ class UpOptions:
     run_credentials: Path | None = None
     """The run's credentials directory, made by the launcher (kept at the end); None: made
     here and removed at the end."""
+    interactive: bool = False
+    """Fly what an operator script asks (``station up --interactive``, see
+    ``station.runtime.interactive``) instead of the fleet file's mission."""
+    operator_timeout_s: float = 5.0
+    """Interactive: how long the fleet holds after its operator is lost before it lands (s)."""
 
 
 def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
@@ -164,6 +171,10 @@ def run_station(
             raise StationError("a sharded fleet flies with station up (one process per shard) "
                                "or station up --shard NAME")  # fmt: skip
         workers = plan_workers(fleet, options.sim_procs)
+    if options.interactive:  # the mission sizes the controller (its Vref box), nothing more
+        if whole.shards:
+            raise StationError("--interactive flies one station: a sharded fleet is not supported")
+        plan = interactive_plan(plan, fleet.mission.takeoff_height_m)
     fleet_path = os.path.abspath(fleet.source_path) if fleet.source_path else None
     if options.spawn and fleet_path is None:
         raise StationError("spawning workers needs a fleet loaded from a file")
@@ -223,7 +234,8 @@ def _fly(
     if shard is not None:
         metadata["shard"] = {"name": shard.name, "drones": ",".join(plan.drone_ids),
                              "run": options.run_stem or ""}  # fmt: skip
-    wait_start = options.wait_start or shard is not None  # a shard waits for the fleet's start
+    # a shard waits for the fleet's start; an interactive station for its operator script
+    wait_start = options.wait_start or shard is not None or options.interactive
     with (
         open_router(fleet, security, shard.name if shard else None) as bus,
         Children(log_dir, stem) as children,
@@ -240,6 +252,7 @@ def _fly(
         live: LiveView | None = None
         echo: BusEcho | None = None
         commands: list[StationRunner] = []  # the runner, once it exists (the live services)
+        servers: list[RequestServer] = []
         try:
             if options.live is not None:
                 live = LiveView(
@@ -262,10 +275,23 @@ def _fly(
                 shard_token = bus.declare_token(shard.token_key(runner.station_id))
                 console.line(f"shard {shard.name} of fleet {fleet.name}: waits for a "
                              "fleet-wide start on swarm/<fleet>/@command")  # fmt: skip
+            if options.interactive:
+                server = RequestServer(
+                    bus, fleet.name, plan.drone_ids,
+                    limits_of(fleet, controller.vref_lo, controller.vref_hi, plan.pairs),
+                    console, options.operator_timeout_s,
+                )  # fmt: skip
+                runner.hooks.append(server)
+                servers.append(server)
             console.line(
                 f"station: fleet {fleet.name}, {plan.n} drones, Zenoh {fleet.zenoh.mode} "
                 f"on {', '.join(fleet.zenoh.listen) or '-'}; mission "
-                f"{plan.reference.duration_s:.1f} s; laws "
+                + (
+                    f"{plan.reference.duration_s:.1f} s"
+                    if not options.interactive
+                    else "none (interactive: scripts fly it, see station.client)"
+                )  # fmt: skip
+                + "; laws "
                 + " ".join(f"{a}:{k}" for a, k in laws.items())
             )
             if isinstance(recorder, RecorderProcess):
@@ -286,7 +312,13 @@ def _fly(
             runner.wait_for_states(options.state_timeout_s, children if options.spawn else None)
             console.line(
                 f"all {plan.n} drones reported; "
-                + ("waiting for start" if wait_start else "taking off")
+                + (
+                    "waiting for an operator script (station.client.Fleet.connect)"
+                    if options.interactive
+                    else "waiting for start"
+                    if wait_start
+                    else "taking off"
+                )  # fmt: skip
             )
             if stdin_usable(options.stdin) and shard is not None:
                 # a shard's terminal speaks for the fleet: its commands go to every shard
@@ -298,6 +330,8 @@ def _fly(
                 shard_token.undeclare()
             runner.close()
         finally:
+            for server in servers:
+                server.close()
             if echo is not None:
                 echo.close()
             if live is not None:
@@ -314,6 +348,8 @@ def up(fleet: Fleet, options: UpOptions, console: Console | None = None) -> int:
     ConfigError for a bad fleet file or mission and StationError for a failed start.
     """
     console = console or Console()
+    if fleet.shards and options.interactive:
+        raise StationError("--interactive flies one station: a sharded fleet is not supported")
     if fleet.shards and options.shard is None:
         return launch_shards(fleet, options, console)
     summary, _ = run_station(fleet, options, console)

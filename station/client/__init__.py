@@ -382,12 +382,20 @@ class Fleet:
         self,
         trajectory: Reference | str | os.PathLike[str] | Mapping[str, Any],
         drones: Iterable[str] | None = None,
+        *,
+        relative: bool = False,
     ) -> Answer:
         """Fly a trajectory: a ``trajectories.Reference`` of one B-spline segment (one row per
         drone of ``drones``, default every drone), a CSV file (``t,x,y,z``: every drone flies
         it; ``drone,t,x,y,z``: one path per drone named), or ``{drone: (k, 4) points}``. The
-        station flies a transfer to its start first and time-scales it when too fast."""
+        station flies a transfer to its start first and time-scales it when too fast.
+
+        ``relative``: the points (CSV or mapping) are offsets from where each drone is now
+        (its newest state): a whole formation flies one shape, keeping its spacing.
+        """
         names = self._names(drones) or self.drone_ids
+        if relative and isinstance(trajectory, Reference):
+            raise ClientError("follow: relative applies to points (a CSV or a mapping)")
         if isinstance(trajectory, Reference):
             ref = trajectory
         else:
@@ -401,6 +409,13 @@ class Fleet:
                 points = {d: points[""] for d in names}
             else:
                 names = self._names(points)
+            if relative:
+                now = self.states()
+                for d in names:
+                    here = now[d].pos_m
+                    if here is None:
+                        raise ClientError(f"follow: no state from {d} yet (relative)")
+                    points[d] = points[d] + np.array([0.0, *here])
             refs = [spline_of_points(points[d], f"{source}: drone {d}") for d in names]
             ref = _stack(refs, names)
         return self._request("follow", drones=tuple(names), trajectory=_wire(ref, names))

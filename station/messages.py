@@ -321,7 +321,8 @@ def drone_of_key(key: str) -> str:
 MAX_SPLINE_COEFS = 2000
 """Most B-spline coefficients per drone in one follow request (64 KiB bounds the payload)."""
 
-RequestKind = Literal["connect", "takeoff", "go_to", "follow", "land", "stop"]
+RequestKind = Literal["connect", "takeoff", "go_to", "follow", "land", "stop", "hold"]
+"""``hold`` is the station's own (in the log: what it did when its operator was lost)."""
 
 
 class SplineWire(BaseModel):

@@ -224,7 +224,35 @@ def summarize(log: RunLog) -> dict[str, Any]:
         "separation": separation_summary(log, t0),
         "faults": faults,
         "ticks": _tick_summary(log.ticks, t0),
+        "requests": requests_of(log, t0),
     }
+
+
+def requests_of(log: RunLog, t0: int) -> list[dict[str, Any]]:
+    """The operator requests of an interactive run with their answers (``/station/request``):
+    time, request, drones, accepted, reason, planned duration and time scaling."""
+    import json
+
+    out = []
+    for log_ns, topic, payload in log.raw:
+        if topic != "/station/request":
+            continue
+        try:
+            a = json.loads(payload)
+            out.append(
+                {
+                    "t_s": seconds(log_ns, t0),
+                    "request": str(a["request"]["request"]),
+                    "drones": list(a.get("drones") or a["request"].get("drones") or []),
+                    "accepted": bool(a["accepted"]),
+                    "reason": str(a.get("reason", "")),
+                    "duration_s": float(a.get("duration_s", 0.0)),
+                    "time_scale": float(a.get("time_scale", 1.0)),
+                }
+            )
+        except (ValueError, KeyError, TypeError):
+            continue  # counted with the topic; a malformed record is not a request
+    return out
 
 
 @dataclass(frozen=True, eq=False)

@@ -261,6 +261,14 @@ def _print_summary(s: dict[str, Any]) -> None:
     print(f"faults    {len(faults) or 'none'}")
     for f in faults:
         print(f"  {f['t_s']:+9.3f} s  {f['drone']:<8} {f['mode']:<9} {f['reason']}")
+    requests = s.get("requests") or []
+    if requests:  # an interactive run (station up --interactive)
+        refused = sum(not r["accepted"] for r in requests)
+        print(f"requests  {len(requests)} ({refused} refused)")
+        for r in requests:
+            verdict = "accepted" if r["accepted"] else "REFUSED"
+            who = ",".join(r["drones"]) or "-"
+            print(f"  {r['t_s']:+9.3f} s  {r['request']:<8} {who:<12} {verdict} {r['reason']}")
     if "check" in s:
         c = s["check"]
         verdict = "OK" if c["ok"] else "FAILED"

@@ -521,14 +521,17 @@ def plan_go_to(
     except RequestRefused as exc:
         if not (rest and len(idx) > 1 and limits.pairs is not None):
             raise RequestRefused(f"{name} refused: {exc}") from None
-        new, T = _waves(plan, now, idx, tgt, T, limits, name, exc)
+        new, T, waves = _waves(plan, now, idx, tgt, T, limits, name, exc)
+        note = _scaled_note(factor, duration_s, T / waves)
+        note = (note + "; " if note else "") + f"in {waves} waves (separation), {T:.2f} s"
+        return Planned(new, (), T, factor, note, drones=tuple(idx))
     return Planned(new, (), T, factor, _scaled_note(factor, duration_s, T), drones=tuple(idx))
 
 
 def _waves(
     plan: MissionPlan, now: Now, idx: list[int], tgt: Array, wave_s: float,
     limits: RequestLimits, name: str, first: RequestRefused,
-) -> tuple[MissionPlan, float]:  # fmt: skip
+) -> tuple[MissionPlan, float, int]:  # fmt: skip
     """A go-to from rest that conflicts, staggered into waves (``stagger_transfer``) over the
     whole fleet: the other drones keep their positions (they must be at rest for this)."""
     assert limits.pairs is not None
@@ -569,7 +572,7 @@ def _waves(
                          _future_horizon(new, now.modes, now.t_s))  # fmt: skip
     except RequestRefused as exc:
         raise RequestRefused(f"{name} refused: {exc} (even in {len(stages)} waves)") from None
-    return new, ref.duration_s
+    return new, ref.duration_s, len(stages)
 
 
 def plan_follow(
@@ -625,8 +628,14 @@ def plan_land(
     plan: MissionPlan, now: Now, drones: Sequence[int], duration_s: float, limits: RequestLimits
 ) -> Planned:
     """Descend to the floor in ``duration_s`` (braking horizontally on the way), then the
-    mode machine's landing (the drone is landed once its state is down)."""
-    idx = list(drones)
+    mode machine's landing (the drone is landed once its state is down). A waiting drone is
+    landed at once (it will not fly in this run: the run ends when every drone is down)."""
+    waiting = [i for i in drones if int(now.modes.mode[i]) == WAITING]
+    down = [i for i in drones if MODE_NAMES[int(now.modes.mode[i])] in ("landed", "stopped")]
+    idx = [i for i in drones if i not in waiting and i not in down]  # down ones: nothing to do
+    done = tuple(ModeCommand("land", i, "operator land") for i in waiting)
+    if not idx:
+        return Planned(plan, done, drones=tuple(waiting))
     _need_flying(plan, now, idx, "land")
     p0, v0 = now.ref_pos_m[idx], now.ref_vel_mps[idx]
     to = p0 + 0.5 * v0 * duration_s
@@ -634,7 +643,8 @@ def plan_land(
     to[:, 2] = limits.ws_lo_m[2]
     planned = plan_go_to(plan, now, idx, to, duration_s, limits, name="land")
     end = now.t_s + planned.duration_s
-    return replace(planned, lands=tuple(idx), land_at_s=tuple(end for _ in idx))
+    return replace(planned, commands=done, lands=tuple(idx), land_at_s=tuple(end for _ in idx),
+                   drones=tuple(drones))  # fmt: skip
 
 
 def plan_hold(plan: MissionPlan, now: Now, params_hold_s: float = 1.0) -> Planned:

@@ -313,7 +313,7 @@ class RequestServer:
             f"{self.operator_timeout_s:g} s unless an operator connects"
         )
         self.console.line(text)
-        self._record_internal(runner, "connect", text, held, wall_ns)
+        self._record_internal(runner, "hold", text, held, wall_ns)
         return []
 
     def _record_internal(

@@ -75,6 +75,10 @@ ANSWER_TIMEOUT_S = 5.0
 """How long a request waits for the station's answer (s); the station answers within a tick."""
 
 
+CONNECT_RETRY_S = 2.0
+"""How long ``connect`` retries while the station has not yet seen the script's token (s)."""
+
+
 class ClientError(StationError):
     """The script could not talk to the station (no answer, not an operator, bad input)."""
 
@@ -261,7 +265,15 @@ class Fleet:
         self.bus.subscribe(setpoint_key(self.name, "*"), self._on_setpoint)
         self.bus.subscribe(event_key(self.name), self._on_event)
         self._token = self.bus.declare_token(operator_alive_key(self.name, self.sender))
-        self._request("connect")
+        deadline = time.monotonic() + CONNECT_RETRY_S
+        while True:  # the station may not have seen the token yet (a few ms)
+            try:
+                self._request("connect")
+                return
+            except Refused as exc:
+                if "no liveliness token" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
 
     def close(self) -> None:
         """Leave: the station holds the fleet, then lands it (land before leaving)."""

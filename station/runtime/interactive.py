@@ -11,9 +11,10 @@ Mechanism (Zenoh's own, see ``station.messages``):
   (``station.mission.requests``), answered, and the new plan flies from the same tick. The
   router's rules (``station.io.security.acl_rules``) let only operators query it.
 - one operator at a time: a script declares a liveliness token
-  ``swarm/<fleet>/@operator/<session id>``, then sends ``connect``. The first becomes the
-  operator; while its token lives any other session is refused (its ``connect`` and every
-  request), naming who is connected.
+  ``swarm/<fleet>/@operator/<session id>``, then sends ``connect`` (refused until the station
+  has seen that token: a script whose loss could not be noticed never becomes the operator).
+  The first becomes the operator; while its token lives any other session is refused (its
+  ``connect`` and every request), naming who is connected.
 - a lost script (its token gone: the process ended, crashed, or its link froze for the lease,
   1 s by default): documented behaviour, every drone in the air holds where it is at once
   (brakes to rest), then lands ``operator_timeout_s`` later (5 s by default) unless an
@@ -29,6 +30,7 @@ an internal request with an empty ``operator``.
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -66,6 +68,8 @@ from station.mission.requests import (
 )
 from station.mission.step import StateBatch, StepResult, references
 from trajectories import Reference, Segment
+
+logger = logging.getLogger(__name__)
 
 OPERATOR_TIMEOUT_S = 5.0
 """After the operator is lost, how long the fleet holds before it lands (s)."""
@@ -231,6 +235,11 @@ class RequestServer:
         except RequestRefused as exc:
             self.console.line(f"request {req.request} refused: {exc}")
             return self._answer(req, False, str(exc), wall_ns), None
+        except Exception as exc:  # a planning bug refuses the request, never fails the tick
+            logger.exception("request %s could not be planned", req.request)
+            text = f"{req.request} refused: could not be planned ({type(exc).__name__}: {exc})"
+            self.console.line(f"request {text}")
+            return self._answer(req, False, text, wall_ns), None
         note = f"; {planned.note}" if planned.note else ""
         self.console.line(
             f"request {req.request} {', '.join(self.ids[i] for i in drones)}: accepted, "
@@ -294,8 +303,13 @@ class RequestServer:
                 req, False,
                 f"operator {self.operator} is connected: one operator at a time", wall_ns,
             )  # fmt: skip
+        if who not in self._alive:  # without a token its loss could never be noticed
+            return self._answer(
+                req, False,
+                f"no liveliness token {operator_alive_key(self.fleet, who)} seen yet: declare "
+                "it before connecting", wall_ns,
+            )  # fmt: skip
         self.operator = who
-        self._alive.add(who)
         self.lost_at_s = None  # a new operator takes over a holding fleet
         self.console.line(f"operator {who} connected")
         return self._answer(req, True, "", wall_ns)

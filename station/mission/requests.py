@@ -547,23 +547,24 @@ def _waves(
         stages = stagger_transfer(here, end, limits.pairs, ceiling_m=limits.ws_hi_m[2] - 0.3)
     except (ConfigError, InfeasibleError) as exc:
         raise RequestRefused(f"{name} refused: {first}; no waves either: {exc}") from None
-    pieces: list[Reference] = []
-    at = here[idx]
-    for k, there in enumerate(stages):
-        to = there[idx]
-        pieces.append(
-            quintic(
-                at,
-                np.zeros_like(at),
-                np.zeros_like(at),
-                to,
-                wave_s,
-                name=f"{name} wave {k + 1}/{len(stages)}",
-            )  # fmt: skip
-        )
-        at = to
     ids = tuple(plan.drone_ids[i] for i in idx)
-    ref = concatenate([p.with_drone_ids(ids) for p in pieces])
+
+    def build(T: float) -> Reference:
+        pieces: list[Reference] = []
+        at = here[idx]
+        for k, there in enumerate(stages):
+            to = there[idx]
+            rest = np.zeros_like(at)
+            label = f"{name} wave {k + 1}/{len(stages)}"
+            pieces.append(quintic(at, rest, rest, to, T, name=label))
+            at = to
+        return concatenate([p.with_drone_ids(ids) for p in pieces])
+
+    # a detour in altitude may need more input than the direct move: every wave rest to rest
+    try:
+        ref, _, _ = fit_box(build, wave_s, limits, rest_start=True)
+    except RequestRefused as exc:
+        raise RequestRefused(f"{name} refused: {first}; in {len(stages)} waves: {exc}") from None
     _workspace(ref, limits)
     offsets = {i: now.t_s - now.modes.mission_t0_s[i] for i in idx}
     new = _with_parts(plan, dict(zip(idx, _split(ref, len(idx)), strict=True)), offsets)

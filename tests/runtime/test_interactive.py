@@ -243,8 +243,13 @@ def test_refused_and_time_scaled_requests_and_one_operator_at_a_time(station):
             assert bus.query(request_key("itest"), encode(req), 1.0) == []
         with pytest.raises(Refused, match="go_to refused: drone cf1 is waiting"):
             fleet["cf1"].go_to((0.4, 0.0, 0.5), 2.0)
+        events = []
+        fleet.on_event(events.append)
         fleet.takeoff(0.6, 3.0)
         fleet.wait(30.0)
+        first = fleet.next_event(timeout_s=5.0)  # mode changes as they happen
+        assert first is not None and (first.old, first.new) == ("waiting", "takeoff")
+        assert "operator takeoff" in first.reason
         with pytest.raises(Refused) as err:  # outside the workspace (x up to 2 m)
             fleet["cf1"].go_to((2.5, 0.0, 0.6), 3.0)
         assert re.search(r"drone cf1 target x = 2\.500 m is 0\.500 m above the upper "
@@ -261,6 +266,8 @@ def test_refused_and_time_scaled_requests_and_one_operator_at_a_time(station):
         fleet.land(2.0)
         fleet.wait(30.0)
         assert {s.mode for s in fleet.states().values()} == {"landed"}
+    seen = {(e.drone, e.new) for e in events}
+    assert {(d, m) for d in DRONES for m in ("takeoff", "tracking", "landing", "landed")} <= seen
     assert st.proc.wait(60.0) == 0, st.proc.text
     answers = [Answer.model_validate_json(json.dumps(a)) for a in requests_of(st.log())]
     refused = [a for a in answers if not a.accepted]
@@ -307,7 +314,7 @@ def test_a_script_without_credentials_or_station_says_so(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="no credentials: pass credentials="):
         Fleet.connect(path)
     creds = tmp_path / "operator.credentials"
-    creds.write_text("operator:secret\n")
+    creds.write_text("operator:a-long-enough-secret\n")
     creds.chmod(0o600)
     with pytest.raises(BusError, match="cannot open Zenoh client session as user 'operator'"):
         Fleet.connect(path, creds)  # nobody listens on that port

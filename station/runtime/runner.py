@@ -24,6 +24,10 @@ first). Without ``duration_s`` that is after the whole mission; with it, everyon
 flying is landed ``duration_s`` after the loop started (the run then lasts until they are
 down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still up are stopped).
 ``wait_start`` waits for a start command instead of taking off at once.
+
+Hooks (``TickHook``, in ``hooks``) run on the loop's thread just before the step (they may
+replace the plan and add mode commands to the step: ``station.runtime.interactive``) and
+just after it.
 """
 
 from __future__ import annotations

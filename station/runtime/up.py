@@ -25,6 +25,10 @@ Recorded per drone: ``/<drone>/state`` (as received), ``/<drone>/pose``,
 ``/<drone>/mode`` (on change, with the reason), ``/<drone>/status`` (as received); and
 ``/station/tick``, ``/station/command``; metadata ``fleet`` (the file's text) and ``laws``
 (the law hashes and digests per axis).
+
+With ``interactive`` (``station up --interactive``) no mission is flown: the mission still
+sizes the controller (its Vref box), and ``station.runtime.interactive.RequestServer`` flies
+what the operator script asks; ``/station/request`` records each request with its answer.
 """
 
 from __future__ import annotations

@@ -48,7 +48,10 @@ def write_fleet(path: Path, port: int) -> Path:
     doc = {
         "name": "itest",
         "zenoh": {"mode": "router", "listen": [f"tcp/127.0.0.1:{port}"], "lease_ms": 1000},
-        "controller": {"horizon": 5},
+        # stale_state_s 0.8 (default 0.3): on a shared two-core machine a sim worker stalled
+        # for 0.3 s holds the fleet (seen at load 8); these tests are about scripting, and the
+        # stale-state hold has its own tests (tests/runtime/test_faults.py)
+        "controller": {"horizon": 5, "stale_state_s": 0.8},
         "mission": {  # not flown with --interactive: it sizes the controller (its Vref box)
             "takeoff_height_m": 0.5,
             "trajectory": {

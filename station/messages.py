@@ -322,7 +322,7 @@ MAX_SPLINE_COEFS = 2000
 """Most B-spline coefficients per drone in one follow request (64 KiB bounds the payload)."""
 
 RequestKind = Literal["connect", "takeoff", "go_to", "follow", "land", "stop", "hold"]
-"""``hold`` is the station's own (in the log: what it did when its operator was lost)."""
+"""``hold``: brake to rest and stay (also what the station does when its operator is lost)."""
 
 
 class SplineWire(BaseModel):

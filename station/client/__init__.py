@@ -13,7 +13,7 @@
         fleet.land(duration_s=3.0)
         fleet.wait()
 
-Every motion call blocks until the station accepted or refused it and returns the
+Also ``hold()`` (brake to rest and stay) and ``stop()`` (motors off at once). Every motion call blocks until the station accepted or refused it and returns the
 :class:`Answer` (planned ``duration_s``, the ``time_scale`` the station applied when the
 request was too fast for the certified controller); a refusal raises :class:`Refused` with the
 station's reason (it names the drone, the bound and by how much). ``wait()`` blocks until the
@@ -439,6 +439,10 @@ class Fleet:
         with self._cond:
             self._landing |= set(answer.drones)
         return answer
+
+    def hold(self, drones: Iterable[str] | None = None) -> Answer:
+        """Brake to rest where each drone is, and stay there (cancels the current motion)."""
+        return self._request("hold", drones=self._names(drones))
 
     def stop(self, drones: Iterable[str] | None = None) -> Answer:
         """Motors off at once (an emergency stop: a flying drone falls)."""

@@ -648,11 +648,15 @@ def plan_land(
                    drones=tuple(drones))  # fmt: skip
 
 
-def plan_hold(plan: MissionPlan, now: Now, params_hold_s: float = 1.0) -> Planned:
-    """Every drone taking off or tracking brakes to rest where it is (no checks: braking is
-    what a fault does too; the point is clipped into the workspace by the caller's box)."""
+def plan_hold(
+    plan: MissionPlan, now: Now, drones: Sequence[int] | None = None, params_hold_s: float = 1.0
+) -> Planned:
+    """Every drone (of ``drones``, default all) taking off or tracking brakes to rest where it
+    is, then stays there (no checks: braking is what a fault does too, at the mode machine's
+    rates, 0.5 m/s^2; the others are left as they are)."""
+    pick = range(plan.n) if drones is None else drones
     idx = [
-        i for i in range(plan.n)
+        i for i in pick
         if int(now.modes.mode[i]) in (TAKEOFF, TRACKING) and not now.modes.own[i]
     ]  # fmt: skip
     if not idx:

@@ -7,7 +7,7 @@ Mechanism (Zenoh's own, see ``station.messages``):
 
 - requests: a queryable on ``swarm/<fleet>/@request``; a client ``get`` carries a ``Request``
   (validated, versioned), the reply is the ``Answer``. Queries are taken once per tick on the
-  loop's thread, planned against that tick's modes and references
+  loop's thread (at most one planned per tick), planned against that tick's modes and references
   (``station.mission.requests``), answered, and the new plan flies from the same tick. The
   router's rules (``station.io.security.acl_rules``) let only operators query it.
 - one operator at a time: a script declares a liveliness token
@@ -71,6 +71,11 @@ from trajectories import Reference, Segment
 
 logger = logging.getLogger(__name__)
 
+MAX_QUERIES_PER_TICK = 8
+"""Queries taken per tick; of those at most one is planned (a plan costs 1-60 ms, see
+bench/bench_requests.py), so a script sending requests in a loop cannot stretch a tick: the
+others wait in Zenoh's queue for the next ticks (a script has one request in flight anyway)."""
+
 OPERATOR_TIMEOUT_S = 5.0
 """After the operator is lost, how long the fleet holds before it lands (s)."""
 
@@ -129,6 +134,7 @@ class RequestServer:
         self._alive: set[str] = set()
         self._land_at: dict[int, float] = {}
         self._seq = 0
+        self._planning = False
         self.answers: list[Answer] = []
         """Every answer given (for tests and the summary)."""
         self.inbox = bus.declare_queryable(request_key(fleet_name))
@@ -171,7 +177,12 @@ class RequestServer:
             if t_s >= at:
                 del self._land_at[i]
                 commands.append(ModeCommand("land", i, "operator land"))
-        for payload, reply in self.inbox.take():
+        self._planning = False
+        for _ in range(MAX_QUERIES_PER_TICK):
+            taken = self.inbox.take(1)
+            if not taken:
+                break
+            ((payload, reply),) = taken
             answer, planned = self._handle(payload, runner, now, wall_ns)
             if planned is not None:
                 runner.plan = planned.plan
@@ -187,6 +198,8 @@ class RequestServer:
                 runner.records.add(REQUEST_TOPIC, full, wall_ns, "Answer", answer.stamp_ns)
             reply(encode(answer.model_copy(update={"request": _light(answer.request)})))
             self.answers.append(answer)
+            if self._planning:  # one planned request per tick: the next waits for the next
+                break
         return commands
 
     def after_step(self, runner: Any, r: StepResult, wall_ns: int) -> None:
@@ -229,6 +242,7 @@ class RequestServer:
             current = self.operator or "nobody"
             return self._answer(req, False, f"not the connected operator ({current} is): "
                                 "connect first", wall_ns), None  # fmt: skip
+        self._planning = True
         try:
             drones = self._drones(req)
             planned = self._plan(req, drones, runner, now)
@@ -289,6 +303,8 @@ class RequestServer:
             return plan_go_to(plan, now, drones, np.array(req.targets_m), req.duration_s, lim)
         if req.request == "land":
             return plan_land(plan, now, drones, req.duration_s or 2.0, lim)
+        if req.request == "hold":
+            return plan_hold(plan, now, drones)
         if req.request == "follow":
             traj = spline_reference(req, [self.ids[i] for i in drones])
             return plan_follow(plan, now, drones, traj, lim)

@@ -246,3 +246,16 @@ def test_land_lands_waiting_drones_at_once_and_skips_landed_ones(plan0, limits):
                         limits)  # fmt: skip
     assert [(c.command, c.drone) for c in planned.commands] == [("land", 0)]
     assert planned.lands == ()
+
+
+def test_hold_of_some_drones_leaves_the_others_on_their_course(plan0, limits):
+    plan, modes, now = flying(plan0, limits)
+    going = plan_go_to(plan, now, [0, 1], now.ref_pos_m + [0.0, 0.0, 0.3], 4.0, limits).plan
+    later = now_of(going, modes, now.t_s + 1.0, now.pos_m)
+    held = plan_hold(going, later, [1])
+    assert held.drones == (1,)
+    assert held.plan.reference.parts[0] is going.reference.parts[0]
+    t = np.array([now.t_s + 4.0 + held.duration_s])
+    end = held.plan.reference.evaluate(t).pos_m[:, 0]
+    assert end[0, 2] == pytest.approx(0.8, abs=1e-9)  # cf1 still arrives
+    assert end[1, 2] < 0.8 - 0.05  # cf2 stopped on the way up

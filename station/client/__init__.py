@@ -13,9 +13,10 @@
         fleet.land(duration_s=3.0)
         fleet.wait()
 
-Also ``hold()`` (brake to rest and stay) and ``stop()`` (motors off at once). Every motion call blocks until the station accepted or refused it and returns the
-:class:`Answer` (planned ``duration_s``, the ``time_scale`` the station applied when the
-request was too fast for the certified controller); a refusal raises :class:`Refused` with the
+Also ``hold()`` (brake to rest and stay) and ``stop()`` (motors off at once). Every motion
+call blocks until the station accepted or refused it and returns the :class:`Answer`
+(planned ``duration_s``, the ``time_scale`` the station applied when the request was too fast
+for the certified controller); a refusal raises :class:`Refused` with the
 station's reason (it names the drone, the bound and by how much). ``wait()`` blocks until the
 accepted motions are over (and, after ``land``, until the drones are down), raising
 :class:`FleetFault` when a drone holds or stops meanwhile. ``states()`` gives every drone's

@@ -32,7 +32,7 @@ from __future__ import annotations
 import collections
 import logging
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -153,7 +153,13 @@ class RequestServer:
     ) -> list[ModeCommand]:
         """Tokens, due landings, then the requests that arrived; returns the mode commands."""
         commands: list[ModeCommand] = []
-        now = self._now(runner, t_s, states)
+        cache: list[Now] = []  # the loop's present, computed only when a request needs it
+
+        def now() -> Now:
+            if not cache:
+                cache.append(self._now(runner, t_s, states))
+            return cache[0]
+
         with self._lock:
             tokens = list(self._tokens)
             self._tokens.clear()
@@ -163,12 +169,12 @@ class RequestServer:
             else:
                 self._alive.discard(sender)
                 if sender == self.operator:
-                    commands.extend(self._operator_lost(runner, now, wall_ns))
-                    now = self._now(runner, t_s, states)
+                    commands.extend(self._operator_lost(runner, now(), wall_ns))
+                    cache.clear()
         if self.operator is None and self.lost_at_s is not None:
             if t_s >= self.lost_at_s + self.operator_timeout_s:
                 self.lost_at_s = None
-                fly = [i for i in range(len(self.ids)) if airborne(now.modes.mode[i : i + 1])[0]]
+                fly = np.flatnonzero(airborne(runner.loop.modes.mode)).tolist()
                 if fly:
                     self.console.line(f"no operator for {self.operator_timeout_s:g} s: landing")
                     self._record_internal(runner, "land", "no operator: landing", fly, wall_ns)
@@ -192,7 +198,7 @@ class RequestServer:
                 for i in planned.drones:  # a new motion replaces a pending landing
                     if i not in planned.lands:
                         self._land_at.pop(i, None)
-                now = self._now(runner, t_s, states, commands)
+                cache.clear()
             full = encode(answer)
             if runner.records is not None:
                 runner.records.add(REQUEST_TOPIC, full, wall_ns, "Answer", answer.stamp_ns)
@@ -217,9 +223,7 @@ class RequestServer:
 
     # -- requests ----------------------------------------------------------------------------
 
-    def _now(
-        self, runner: Any, t_s: float, states: StateBatch, started: Sequence[ModeCommand] = ()
-    ) -> Now:
+    def _now(self, runner: Any, t_s: float, states: StateBatch) -> Now:
         loop = runner.loop
         seen = np.all(np.isfinite(states.pos_m), axis=1)
         pos = np.where(seen[:, None], states.pos_m, loop.pos_m)
@@ -227,7 +231,7 @@ class RequestServer:
         return Now(t_s, loop.modes, p, v, a, pos)
 
     def _handle(
-        self, payload: bytes, runner: Any, now: Now, wall_ns: int
+        self, payload: bytes, runner: Any, now: Callable[[], Now], wall_ns: int
     ) -> tuple[Answer, Planned | None]:
         self._seq += 1
         try:
@@ -245,7 +249,7 @@ class RequestServer:
         self._planning = True
         try:
             drones = self._drones(req)
-            planned = self._plan(req, drones, runner, now)
+            planned = self._plan(req, drones, runner, now())
         except RequestRefused as exc:
             self.console.line(f"request {req.request} refused: {exc}")
             return self._answer(req, False, str(exc), wall_ns), None

@@ -18,7 +18,8 @@ Mechanism (Zenoh's own, see ``station.messages``):
 - a lost script (its token gone: the process ended, crashed, or its link froze for the lease,
   1 s by default): documented behaviour, every drone in the air holds where it is at once
   (brakes to rest), then lands ``operator_timeout_s`` later (5 s by default) unless an
-  operator connects meanwhile; drones on the ground stay there. A script that leaves its
+  operator connects meanwhile; drones on the ground stay there, drones already descending
+  on the script's ``land`` go on landing. A script that leaves its
   ``with`` block is a lost script too: land before leaving.
 - events: every mode change, with its reason, as an ``Event`` on ``swarm/<fleet>/@station/event``.
 
@@ -338,14 +339,17 @@ class RequestServer:
         lost = self.operator
         self.operator = None
         self.lost_at_s = now.t_s
-        self._land_at.clear()  # pending landings are replaced by the hold and the timeout
-        planned = plan_hold(runner.plan, now)
+        # drones already descending to land keep landing; the others hold
+        keep = [i for i in range(len(self.ids)) if i not in self._land_at]
+        planned = plan_hold(runner.plan, now, keep)
         runner.plan = planned.plan
         held = list(planned.drones)
         text = (
             f"operator {lost} lost: {len(held)} drone(s) hold, then land after "
             f"{self.operator_timeout_s:g} s unless an operator connects"
         )
+        if self._land_at:
+            text += f"; {len(self._land_at)} landing as asked"
         self.console.line(text)
         self._record_internal(runner, "hold", text, held, wall_ns)
         return []

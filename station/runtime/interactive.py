@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from station.errors import ConfigError, InfeasibleError, MessageError
-from station.io.bus import ZenohBus
+from station.io.bus import BusError, ZenohBus
 from station.io.console import Console
 from station.io.recorder import REQUEST_TOPIC
 from station.messages import (
@@ -186,7 +186,11 @@ class RequestServer:
                 commands.append(ModeCommand("land", i, "operator land"))
         self._planning = False
         for _ in range(MAX_QUERIES_PER_TICK):
-            taken = self.inbox.take(1)
+            try:
+                taken = self.inbox.take(1)
+            except Exception:  # the queryable failing must not fail the tick: no new requests
+                logger.exception("taking requests failed")
+                break
             if not taken:
                 break
             ((payload, reply),) = taken
@@ -216,7 +220,10 @@ class RequestServer:
             ev = Event(seq=self._seq, stamp_ns=wall_ns, sender=self.sender,
                        drone=self.ids[e.drone], old=e.old_name, new=e.new_name,
                        reason=e.reason[:1000])  # fmt: skip
-            self.bus.publish(event_key(self.fleet), encode(ev))
+            try:
+                self.bus.publish(event_key(self.fleet), encode(ev))
+            except BusError as exc:  # an event lost never fails the tick (the log has the mode)
+                logger.warning("event not published: %s", exc)
 
     def close(self) -> None:
         self.inbox.undeclare()

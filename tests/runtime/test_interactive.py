@@ -321,3 +321,29 @@ def test_a_script_without_credentials_or_station_says_so(tmp_path, monkeypatch):
     creds.chmod(0o600)
     with pytest.raises(BusError, match="cannot open Zenoh client session as user 'operator'"):
         Fleet.connect(path, creds)  # nobody listens on that port
+
+
+def test_a_new_script_takes_over_a_holding_fleet(station):
+    st = station("--operator-timeout", "3")
+    code = (
+        "import sys\n"
+        "from station.client import Fleet\n"
+        "f = Fleet.connect(sys.argv[1], sys.argv[2])\n"
+        "f.wait_for_states(); f.takeoff(0.6, 3.0); f.wait(30)\n"
+        "print('up', flush=True)\n"
+        "f.sleep(600)\n"
+    )
+    script = st.script("-c", code, str(st.fleet_path), str(st.creds))
+    script.wait_line("^up$", 60.0)
+    script.proc.kill()
+    st.proc.wait_line(r"operator \S+ lost: 2 drone\(s\) hold", 10.0)
+    with Fleet.connect(st.fleet_path, st.creds) as fleet:  # within the 3 s: takes over
+        fleet.wait_for_states()
+        fleet.go_to({"cf1": (0.4, 0.3, 0.7)}, 2.0)
+        fleet.wait(30.0)
+        fleet.land(2.0)  # the go-to and the landing outlast the 3 s timeout
+        fleet.wait(30.0)
+        assert {s.mode for s in fleet.states().values()} == {"landed"}
+    assert st.proc.wait(60.0) == 0, st.proc.text
+    assert "no operator for" not in st.proc.text  # the timeout was cancelled by the takeover
+    assert len(re.findall(r"operator \S+ connected", st.proc.text)) == 2

@@ -60,7 +60,7 @@ from station.mission.modes import (
     own_reference,
 )
 from station.mission.planning import MissionPlan
-from station.mission.separation import Pairs, normalized_distance, stagger_transfer
+from station.mission.separation import Pairs, stagger_transfer
 from trajectories import Reference, RefSample, Segment, concatenate, takeoff, vref_box
 from trajectories.feasibility import check_workspace
 
@@ -331,8 +331,18 @@ def check_separation(
         return
     finite = np.all(np.isfinite(p), axis=(1, 2))
     watched &= finite[pairs.i] & finite[pairs.j]
-    d = normalized_distance(p, pairs)  # (P, k)
-    short = (d < pairs.plan_threshold[:, None]) & watched[:, None]
+    # pairs whose sampled paths' bounding boxes are already far enough apart cannot conflict
+    # at the samples (the normalized gap of the boxes bounds d_ij from below): skip them
+    lo, hi = np.min(p, axis=1), np.max(p, axis=1)  # (n, 3)
+    gap = np.maximum(0.0, np.maximum(lo[pairs.j] - hi[pairs.i], lo[pairs.i] - hi[pairs.j]))
+    near = watched & (np.linalg.norm(gap / pairs.radii_m, axis=1) < pairs.plan_threshold)
+    if not np.any(near):
+        return
+    rows = np.flatnonzero(near)
+    d = np.full((pairs.n_pairs, times.size), np.inf)
+    r = pairs.radii_m[rows][:, None, :]
+    d[rows] = np.linalg.norm((p[pairs.i[rows]] - p[pairs.j[rows]]) / r, axis=-1)  # (P', k)
+    short = d < pairs.plan_threshold[:, None]
     if not np.any(short):
         return
     # the earliest conflict, and the pair's closest approach

@@ -18,6 +18,8 @@ from station.mission.requests import (
     Now,
     RequestLimits,
     RequestRefused,
+    _split,
+    _with_parts,
     check_separation,
     future_positions,
     interactive_plan,
@@ -28,6 +30,7 @@ from station.mission.requests import (
     plan_takeoff,
     quintic,
 )
+from station.mission.separation import normalized_distance
 from station.mission.step import references
 from trajectories import circle, vref_box
 
@@ -259,3 +262,25 @@ def test_hold_of_some_drones_leaves_the_others_on_their_course(plan0, limits):
     end = held.plan.reference.evaluate(t).pos_m[:, 0]
     assert end[0, 2] == pytest.approx(0.8, abs=1e-9)  # cf1 still arrives
     assert end[1, 2] < 0.8 - 0.05  # cf2 stopped on the way up
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(0.3, 1.2)),
+                min_size=2, max_size=2))  # fmt: skip
+def test_the_separation_check_agrees_with_every_sample_of_every_pair(plan0, limits, targets):
+    plan, modes, now = flying(plan0, limits)
+    # the plan as a go-to builds it, before any check: both drones to their targets in 3 s
+    ref = quintic(now.ref_pos_m, 0 * now.ref_pos_m, 0 * now.ref_pos_m, np.array(targets), 3.0)
+    new = _with_parts(plan, dict(enumerate(_split(ref, 2))), {0: now.t_s, 1: now.t_s})
+    times = now.t_s + np.arange(0.0, 3.0 + 0.03, 0.02)
+    p = future_positions(new, modes, now.t_s, times, now.pos_m)
+
+    brute = bool(
+        np.any(normalized_distance(p, limits.pairs) < limits.pairs.plan_threshold[:, None])
+    )
+    try:
+        check_separation(new, modes, now.t_s, now.pos_m, limits, 3.0 + 0.02)
+        refused = False
+    except RequestRefused:
+        refused = True
+    assert refused == brute

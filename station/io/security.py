@@ -205,16 +205,14 @@ def acl_rules(
     # The station, and every other router of the fleet (the routers of a sharded or
     # multi-machine fleet authenticate to each other as the station): everything in the
     # fleet's namespace, both ways. Each router applies the rules below to its own clients.
-    # (station up --interactive: operator scripts' tokens and the request queryable too)
-    fleet_keys = [*everything, f"{p}/@alive/**", f"{p}/@operator/*"]
+    # (station up --interactive runs only where the station's session is the router, which no
+    # rule applies to: the request queryable and the operators' tokens need no station rule)
+    fleet_keys = [*everything, f"{p}/@alive/**"]
     every_message = ["put", "declare_subscriber", "liveliness_token",
                      "declare_liveliness_subscriber", "liveliness_query"]  # fmt: skip
-    requests = ["query", "reply", "declare_queryable"]
     station_rules = [
         allow("station-in", every_message, "ingress", fleet_keys),
         allow("station-out", every_message, "egress", fleet_keys),
-        allow("station-requests-in", requests, "ingress", [f"{p}/@request"]),
-        allow("station-requests-out", requests, "egress", [f"{p}/@request"]),
     ]
     subject("station", [station], station_rules)
     if peer_zids:

@@ -3,15 +3,20 @@
     python -m drones.simproc --fleet FLEET.yaml [--drones id1,id2] [--worker NAME]
 
 It connects to the station's Zenoh router as a client (``fleet.zenoh.client_of()``), declares
-the liveliness token ``swarm/<fleet>/@alive/<worker>``, subscribes to
-``swarm/<fleet>/*/setpoint`` (keeping its own drones' newest setpoints), and on absolute
-deadlines (``time.monotonic_ns``, period 1 / ``sim.state_rate_hz``):
+the liveliness token ``swarm/<fleet>/@alive/<worker>``, subscribes to its setpoint batches
+``swarm/<fleet>/@worker/<worker>/setpoints`` (``SetpointBatch``: the station's setpoints of
+all its drones, one message per tick) and to ``swarm/<fleet>/*/setpoint`` (per-drone
+setpoints, keeping its own drones' newest), and on absolute deadlines (``time.monotonic_ns``,
+period 1 / ``sim.state_rate_hz``):
 
 1. delivers the setpoints that arrived (after the drone's ``latency_s``: the fleet file's
    latency delays setpoints as well as states) to the :class:`drones.sim.SimFleet`;
 2. advances the physics to the wall clock, ``sim.physics_substeps`` substeps per period;
-3. publishes one ``State`` per drone (position noise and ``latency_s`` applied by the
-   SimFleet) and, at ~2 Hz, a ``Status`` (link ``up``; ``detail`` names the watchdog state).
+3. publishes the states of all its drones as one ``StateFrame`` on
+   ``swarm/<fleet>/@worker/<worker>/states`` (one frame per ``MAX_FRAME_DRONES`` drones;
+   position noise and ``latency_s`` applied by the SimFleet; ``frames=False``: one ``State``
+   per drone on its own key instead) and, at ~2 Hz, a ``Status`` per drone (link ``up``;
+   ``detail`` names the watchdog state).
 
 What a simulated drone receives is what the radio worker would send: the thrust goes through
 the drone's PWM model (clipped to 10001..60000, so floored at ~0.24 g and capped at
@@ -30,11 +35,11 @@ the per-drone Python loop, so normal flight costs nothing extra.
 Each sim drone's ``model`` picks the plant (:func:`plant_from_config`): ``first_order``
 (:class:`drones.sim.SimFleet`) or ``firmware`` (:class:`drones.firmware.FirmwareFleet`).
 
-Message rate: every drone publishes ``state_rate_hz`` States; encoding and publishing costs
-Python some 10-20 us per message, so 1000 drones at 100 Hz (100k msg/s) do not keep up. For
-large fleets lower ``sim.state_rate_hz`` (the station samples at 10 Hz; 20-25 Hz suffices)
-or split the fleet over several processes with ``--drones``. Overruns are counted and shown
-in the Status detail; the physics always catches up with the wall clock.
+Message rate: one frame per period whatever the number of drones (``state_rate_hz``
+frames per second); with per-drone States (``frames=False``) encoding and publishing costs
+Python some 10-20 us per message, so 1000 drones at 100 Hz (100k msg/s) do not keep up.
+Overruns are counted and shown in the Status detail; the physics always catches up with the
+wall clock.
 
 Malformed setpoints are dropped and counted (Status detail), never fatal. SIGINT and SIGTERM
 close the session cleanly (token withdrawn, final Status ``closed``).
@@ -49,6 +54,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -61,19 +67,26 @@ from station.errors import ConfigError, MessageError, StationError
 from station.identity import SeqGuard, StationFollower
 from station.io.clock import Deadlines
 from station.messages import (
+    MAX_FRAME_DRONES,
+    MODES,
     MOTORS_OFF_MODES,
     Setpoint,
+    SetpointBatch,
     State,
+    StateFrame,
     Status,
     decode,
     drone_of_key,
     encode,
     new_sender_id,
+    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
     status_key,
     worker_alive_key,
+    worker_setpoints_key,
+    worker_states_key,
 )
 from station.topology import sim_worker_name
 
@@ -138,6 +151,8 @@ class SimWorker:
     state_rate_hz : States per second per drone; also the loop rate.
     physics_substeps : integration substeps per loop period.
     seed : measurement-noise seed.
+    frames : publish the states as ``StateFrame`` messages on the worker's key (default), or
+        one ``State`` per drone on its own key.
     """
 
     def __init__(
@@ -151,6 +166,7 @@ class SimWorker:
         physics_substeps: int = 10,
         seed: int = 0,
         stations_key: str | None = None,
+        frames: bool = True,
     ) -> None:
         if not drones:
             raise ValueError("SimWorker needs at least one drone")
@@ -171,6 +187,16 @@ class SimWorker:
         self._pending: list[tuple[int, int, int, tuple[float, float, float, float]]] = []
         self._pending_n = 0  # tie-breaker: equal due times keep arrival order
         self._keys = [state_key(fleet, i) for i in self.ids]
+        self.frames = frames
+        self.frame_key = worker_states_key(fleet, worker)
+        self.batch_key = worker_setpoints_key(fleet, worker)
+        self._chunks = [
+            (start, tuple(self.ids[start : start + MAX_FRAME_DRONES]))
+            for start in range(0, len(self.ids), MAX_FRAME_DRONES)
+        ]
+        self._frame_seq = 0
+        self._batches: deque[bytes] = deque(maxlen=4 * len(self._chunks) + 4)
+        self._off_modes = np.array([m in MOTORS_OFF_MODES for m in MODES])
         self._status_keys = [status_key(fleet, i) for i in self.ids]
         self._seq = 0
         self.sender = new_sender_id()
@@ -218,6 +244,38 @@ class SimWorker:
             cmd = (thrust, sp.roll_rad, sp.pitch_rad, sp.yawrate_rad_s)
         self._pending_n += 1
         heapq.heappush(self._pending, (now_ns + int(self.latency_ns[i]), self._pending_n, i, cmd))
+        return True
+
+    def accept_batch(self, payload: bytes, now_ns: int) -> bool:
+        """Queue the setpoints of one ``SetpointBatch`` payload; a malformed one, one for
+        another worker, from a station not followed or replayed is dropped (counted)."""
+        try:
+            b = decode(SetpointBatch, payload)
+        except MessageError as exc:
+            return self._drop(f"malformed setpoint batch: {exc}")
+        if b.worker != self.worker:
+            return self._drop(f"setpoint batch for worker {b.worker!r} on {self.batch_key}")
+        # one count per chunk: chunks of one tick share its seq
+        why = self.follower.accept(b) or self._seqs.check(f"@{b.drones[0]}", b.sender, b.seq)
+        if why:
+            return self._drop(f"batch {b.drones[0]}..: {why}")
+        idx = [self.index.get(d, -1) for d in b.drones]
+        if min(idx) < 0:
+            foreign = [d for d, i in zip(b.drones, idx, strict=True) if i < 0]
+            return self._drop(f"setpoint batch for drones not simulated here: {foreign[:5]}")
+        rows = b.rows()
+        modes = np.frombuffer(b.modes.encode("ascii"), dtype=np.uint8) - ord("0")
+        off = self._off_modes[modes]
+        full = np.zeros(self.sim.n)
+        full[idx] = rows[:, 0]
+        thrust = self.thrust.thrust_from_pwm(self.thrust.pwm_from_thrust(full))[idx]
+        thrust[off] = 0.0
+        cmds = np.column_stack([thrust, rows[:, 1], rows[:, 2], rows[:, 3]])
+        cmds[off] = 0.0
+        due = now_ns + self.latency_ns[idx]
+        for i, t, cmd in zip(idx, due.tolist(), cmds.tolist(), strict=True):
+            self._pending_n += 1
+            heapq.heappush(self._pending, (t, self._pending_n, i, tuple(cmd)))  # type: ignore[arg-type]
         return True
 
     def _drop(self, why: str) -> bool:
@@ -288,9 +346,19 @@ class SimWorker:
     # -- outputs -------------------------------------------------------------------------
 
     def publish_states(self) -> None:
-        """One State per drone from the SimFleet's measurement."""
+        """The SimFleet's measurement: frames on the worker's key, or one State per drone."""
         m = self.sim.measure()
         stamp = time.time_ns()
+        if self.frames:
+            rows = np.column_stack([m.pos_m, m.vel_mps, m.yaw_rad])
+            for start, ids in self._chunks:
+                self._frame_seq += 1
+                frame = StateFrame(
+                    seq=self._frame_seq, stamp_ns=stamp, sender=self.sender, worker=self.worker,
+                    drones=ids, data=pack_rows(rows[start : start + len(ids)]),
+                )  # fmt: skip
+                self.bus.publish(self.frame_key, encode(frame))
+            return
         pos, vel, yaw = m.pos_m.tolist(), m.vel_mps.tolist(), m.yaw_rad.tolist()
         for i, drone in enumerate(self.ids):
             self._seq += 1
@@ -338,6 +406,7 @@ class SimWorker:
         """Serve until ``stop`` is set; always withdraws the token and reports ``closed``."""
         token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
         latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
+        batches = self.bus.subscribe(self.batch_key, lambda _k, p: self._batches.append(p))
         stations = self.bus.watch_liveliness(self.stations_key, self.follower.on_token)
         deadlines = Deadlines(self.period_ns)
         t0 = deadlines.start_ns
@@ -348,6 +417,8 @@ class SimWorker:
                 now = time.monotonic_ns()
                 for key, payload in latest.take().items():
                     self.accept(key, payload, now)
+                while self._batches:
+                    self.accept_batch(self._batches.popleft(), now)
                 for c in self.due_commands(now):
                     self.sim.deliver(c)
                 # simulated time follows the deadline grid, i.e. the wall clock
@@ -364,6 +435,7 @@ class SimWorker:
                 deadlines.sleep(stop)
         finally:
             latest.undeclare()
+            batches.undeclare()
             stations.undeclare()
             try:
                 self.publish_status("closed")

@@ -544,6 +544,15 @@ def _moved_port(endpoint: str, offset: int) -> str:
     return f"{m.group(1)}{port}{m.group(3) or ''}"
 
 
+class RecordingSettings(_Strict):
+    """What the log keeps (``station.io.recorder``)."""
+
+    state_decimation: int = Field(
+        default=1, ge=1, le=1000,
+        description="record one state in N received, per drone (frames: per worker)",
+    )  # fmt: skip
+
+
 # --- fleet ------------------------------------------------------------------------------------
 
 
@@ -559,6 +568,7 @@ class Fleet(_Strict):
     security: SecuritySettings | None = None
     mocap: MocapSettings | None = None
     separation: SeparationSettings = Field(default_factory=lambda: SeparationSettings())
+    recording: RecordingSettings = Field(default_factory=lambda: RecordingSettings())
     drones: list[Drone] = Field(min_length=1, max_length=MAX_DRONES)
     shards: dict[Name, ShardSettings] | None = Field(default=None, min_length=1, max_length=64)
     routers: dict[Name, ZenohSettings] = Field(default_factory=dict, max_length=64)

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from station.errors import ConfigError
-from station.messages import Setpoint, check_name, fleet_prefix
+from station.messages import Setpoint, SetpointBatch, check_name, fleet_prefix
 from station.netconfig import ZenohSettings, is_loopback_endpoint
 
 if TYPE_CHECKING:
@@ -134,7 +134,7 @@ class StationFollower:
         if station == self.station:
             self.station = None  # gone: the next station to speak may be followed
 
-    def accept(self, sp: Setpoint) -> str:
+    def accept(self, sp: Setpoint | SetpointBatch) -> str:
         """ "" when ``sp`` comes from the station followed (adopting one if none); else why not."""
         if self.station is None:
             if sp.sender not in self.alive:

@@ -16,6 +16,8 @@ nothing else for any input.
     Setpoint  station -> worker    attitude/thrust input (and the flat input v) + the mode
     Status    worker  -> station   link state, battery, free text
     Command   anyone  -> station   start / land / stop, for one drone or the whole fleet
+    StateFrame     worker -> station   the States of many drones of one worker, one instant
+    SetpointBatch  station -> worker   the Setpoints of many drones of one worker, one tick
 
 Wire format::
 
@@ -29,6 +31,15 @@ never matches ``swarm/f/@alive/...``)::
     swarm/<fleet>/@alive/<worker>          liveliness token of a worker process
     swarm/<fleet>/@alive/station/<id>      liveliness token of the station (its sender id)
     swarm/<fleet>/@command                 Command messages
+    swarm/<fleet>/@worker/<worker>/states     StateFrame messages of a multi-drone worker
+    swarm/<fleet>/@worker/<worker>/setpoints  SetpointBatch messages to it
+
+A process that serves many drones (the simulator process) publishes their states as frames
+and receives their setpoints as batches: one message per period instead of one per drone
+(at most ``MAX_FRAME_DRONES`` drones per message; more drones: several messages per period on
+the same key). Single-drone workers keep the per-drone keys. A frame's numbers are packed
+(``pack_rows``: base64 of little-endian float64 rows), which costs a fraction of a JSON
+number list to encode and decode (``bench/bench_messages.py``).
 
 What the station echoes for watchers (``station monitor``), the same JSON as its log records
 (``station.io.recorder``), on the keys ``station replay --publish`` uses::
@@ -39,13 +50,17 @@ What the station echoes for watchers (``station monitor``), the same JSON as its
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import re
 import secrets
-from typing import Annotated, Any, Literal, TypeVar, get_args
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_args
 
+import numpy as np
+import numpy.typing as npt
 import pydantic
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from station.errors import MessageError
 
@@ -149,7 +164,98 @@ class Command(_Message):
     drone: Name | None = None
 
 
-MESSAGE_TYPES: tuple[type[_Message], ...] = (State, Setpoint, Status, Command)
+MAX_FRAME_DRONES = 400
+"""Most drones in one StateFrame or SetpointBatch: with 64-character names ~57 KB, under
+``MAX_PAYLOAD_BYTES`` (short names: ~33 KB)."""
+
+FRAME_COLUMNS = ("x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", "yaw_rad")
+"""The columns of a StateFrame's rows (one row per drone)."""
+BATCH_COLUMNS = ("thrust_mps2", "roll_rad", "pitch_rad", "yawrate_rad_s", "vx_mps2", "vy_mps2",
+                 "vz_mps2")  # fmt: skip
+"""The columns of a SetpointBatch's rows (one row per drone); the modes are apart."""
+
+FloatRows = npt.NDArray[np.float64]
+
+
+def pack_rows(rows: npt.ArrayLike) -> str:
+    """(n, k) floats as the text a frame carries: base64 of little-endian float64, row-major."""
+    a = np.ascontiguousarray(rows, dtype="<f8")
+    return base64.b64encode(a.tobytes()).decode("ascii")
+
+
+def unpack_rows(data: str, n: int, k: int) -> FloatRows:
+    """The (n, k) float64 rows of ``pack_rows`` text; ValueError if it is not that (finite)."""
+    size = 8 * n * k
+    if len(data) != 4 * ((size + 2) // 3):
+        raise ValueError(f"data has {len(data)} characters, {n} rows of {k} float64 need "
+                         f"{4 * ((size + 2) // 3)}")  # fmt: skip
+    try:
+        # not validate=True (5x slower): at the exact length, any character out of the
+        # alphabet (which b64decode skips) leaves too few bytes and is refused below
+        raw = base64.b64decode(data)
+    except (binascii.Error, ValueError, UnicodeEncodeError):
+        raise ValueError("data is not base64") from None
+    if len(raw) != size:
+        raise ValueError(f"data is not base64 of {n} rows of {k} float64")
+    a = np.frombuffer(raw, dtype="<f8").reshape(n, k).astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError("data holds a NaN or an infinity")
+    return a
+
+
+class _Frame(_Message):
+    worker: Name
+    drones: tuple[Name, ...] = Field(min_length=1, max_length=MAX_FRAME_DRONES)
+    data: str = Field(max_length=MAX_PAYLOAD_BYTES)
+
+    COLUMNS: ClassVar[tuple[str, ...]] = ()
+
+    @model_validator(mode="after")
+    def _check_rows(self) -> _Frame:
+        if len(set(self.drones)) != len(self.drones):
+            raise ValueError("a drone appears twice in drones")
+        unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
+        return self
+
+    def rows(self) -> FloatRows:
+        """(n, k) the numbers, one row per drone of ``drones`` (columns: ``*_COLUMNS``)."""
+        return unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
+
+
+class StateFrame(_Frame):
+    """The states of several drones of one worker at one instant (``stamp_ns``).
+
+    ``data``: ``pack_rows`` of (n, 7) rows ``FRAME_COLUMNS`` (world frame ENU: m, m/s, rad),
+    row ``k`` the drone ``drones[k]``. ``seq`` counts the worker's frames.
+    """
+
+    COLUMNS = FRAME_COLUMNS
+
+
+class SetpointBatch(_Frame):
+    """The setpoints of one tick for several drones of one worker.
+
+    ``data``: ``pack_rows`` of (n, 7) rows ``BATCH_COLUMNS`` (as the fields of ``Setpoint``),
+    ``modes``: one digit per drone, its mode's index in ``MODES``. ``seq`` is the tick.
+    """
+
+    modes: str = Field(pattern=r"^[0-6]*$", max_length=MAX_FRAME_DRONES)
+
+    COLUMNS = BATCH_COLUMNS
+
+    @model_validator(mode="after")
+    def _check_modes(self) -> SetpointBatch:
+        if len(self.modes) != len(self.drones):
+            raise ValueError(f"{len(self.modes)} modes for {len(self.drones)} drones")
+        return self
+
+    def mode_names(self) -> list[Mode]:
+        return [MODES[int(c)] for c in self.modes]
+
+
+MESSAGE_TYPES: tuple[type[_Message], ...] = (
+    State, Setpoint, Status, Command, StateFrame, SetpointBatch,
+)  # fmt: skip
 
 M = TypeVar("M", bound=_Message)
 
@@ -271,7 +377,36 @@ def command_key(fleet: str) -> str:
     return f"{fleet_prefix(fleet)}/@command"
 
 
+def worker_states_key(fleet: str, worker: str) -> str:
+    """``swarm/<fleet>/@worker/<worker>/states`` (``worker="*"``: every worker's frames)."""
+    if worker != "*":
+        check_name(worker, "worker name")
+    return f"{fleet_prefix(fleet)}/@worker/{worker}/states"
+
+
+def worker_setpoints_key(fleet: str, worker: str) -> str:
+    """``swarm/<fleet>/@worker/<worker>/setpoints``: the SetpointBatch messages to a worker."""
+    if worker != "*":
+        check_name(worker, "worker name")
+    return f"{fleet_prefix(fleet)}/@worker/{worker}/setpoints"
+
+
+def worker_of_key(key: str) -> str:
+    """The worker segment of a ``swarm/<fleet>/@worker/<worker>/<leaf>`` key (MessageError
+    for any other key)."""
+    parts = key.split("/") if isinstance(key, str) else []
+    if (
+        len(parts) != 5
+        or parts[0] != "swarm"
+        or parts[2] != "@worker"
+        or not _NAME_RE.fullmatch(parts[3])
+    ):
+        raise MessageError(f"not a worker key: {key!r}")
+    return parts[3]
+
+
 _LEAF_TYPES: dict[str, type[_Message]] = {"state": State, "setpoint": Setpoint, "status": Status}
+_WORKER_LEAF_TYPES: dict[str, type[_Message]] = {"states": StateFrame, "setpoints": SetpointBatch}
 
 
 def message_type_of_key(key: str) -> type[_Message]:
@@ -287,6 +422,9 @@ def message_type_of_key(key: str) -> type[_Message]:
             return Command
         if len(parts) == 4 and _NAME_RE.fullmatch(parts[2]) and parts[3] in _LEAF_TYPES:
             return _LEAF_TYPES[parts[3]]
+        if (len(parts) == 5 and parts[2] == "@worker" and _NAME_RE.fullmatch(parts[3])
+                and parts[4] in _WORKER_LEAF_TYPES):  # fmt: skip
+            return _WORKER_LEAF_TYPES[parts[4]]
     raise MessageError(f"no message type is carried on {key!r}")
 
 

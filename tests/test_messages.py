@@ -222,7 +222,7 @@ def test_worker_cannot_take_the_station_token() -> None:
 
 def test_json_schemas() -> None:
     schemas = m.json_schemas()
-    assert set(schemas) == {"State", "Setpoint", "Status", "Command"}
+    assert set(schemas) == {"State", "Setpoint", "Status", "Command", "StateFrame", "SetpointBatch"}
     state = schemas["State"]
     assert state["additionalProperties"] is False
     assert {"seq", "stamp_ns", "drone", "pos_m", "vel_mps", "yaw_rad"} <= set(state["required"])
@@ -243,6 +243,10 @@ _VALID: dict[type[m._Message], dict[str, object]] = {
     },
     m.Status: {"v": 1, "seq": 0, "stamp_ns": 0, "drone": "cf1", "link": "up", "battery_v": 3.7},
     m.Command: {"v": 1, "seq": 0, "stamp_ns": 0, "command": "stop", "drone": None},
+    m.StateFrame: {"v": 1, "seq": 0, "stamp_ns": 0, "worker": "sim", "drones": ["cf1", "cf2"],
+                   "data": m.pack_rows(np.arange(14.0).reshape(2, 7))},
+    m.SetpointBatch: {"v": 1, "seq": 0, "stamp_ns": 0, "worker": "sim", "drones": ["cf1"],
+                      "data": m.pack_rows(np.ones((1, 7))), "modes": "2"},
 }  # fmt: skip
 
 message_type = st.sampled_from(m.MESSAGE_TYPES)
@@ -411,3 +415,104 @@ def test_every_key_with_arbitrary_payloads_only_message_errors(
         n_over = sum(len(p) > m.MAX_PAYLOAD_BYTES for _, p in sends)
         assert len(outcomes) == len(sends) - n_over  # oversized ones never reach a callback
         assert sum(bus.oversized.values()) == n_over
+
+
+# --- frames and batches -----------------------------------------------------------------------
+
+
+def _frame(n: int = 3, **kw: object) -> m.StateFrame:
+    rows = np.random.default_rng(n).normal(size=(n, 7))
+    doc = {"seq": 1, "stamp_ns": 5, "worker": "sim", "drones": tuple(f"cf{i}" for i in range(n)),
+           "data": m.pack_rows(rows), **kw}  # fmt: skip
+    return m.StateFrame.model_validate(doc)
+
+
+def test_frame_round_trip_is_exact() -> None:
+    rows = np.random.default_rng(0).normal(size=(4, 7)) * 1e3
+    f = m.StateFrame(seq=3, stamp_ns=7, worker="sim-a", drones=("a", "b", "c", "d"),
+                     data=m.pack_rows(rows), sender="ab12")  # fmt: skip
+    g = m.decode(m.StateFrame, m.encode(f))
+    assert g == f
+    np.testing.assert_array_equal(g.rows(), rows)  # float64 bytes: bit-exact, no tolerance
+    b = m.SetpointBatch(seq=3, stamp_ns=7, worker="sim-a", drones=("a", "b"),
+                        data=m.pack_rows(rows[:2]), modes="26")  # fmt: skip
+    c = m.decode(m.SetpointBatch, m.encode(b))
+    assert c.mode_names() == ["tracking", "stopped"]
+    np.testing.assert_array_equal(c.rows(), rows[:2])
+
+
+def test_largest_frame_fits_the_payload_limit() -> None:
+    n = m.MAX_FRAME_DRONES
+    ids = tuple(f"drone-{i:058d}" for i in range(n))  # 64-character names: the worst case
+    rows = np.full((n, 7), -1.2345678901234567e-300)
+    f = m.StateFrame(seq=m.MAX_INT, stamp_ns=m.MAX_INT, worker="w" * 64, drones=ids,
+                     data=m.pack_rows(rows), sender="f" * 32)  # fmt: skip
+    sp = m.SetpointBatch(seq=m.MAX_INT, stamp_ns=m.MAX_INT, worker="w" * 64, drones=ids,
+                         data=m.pack_rows(rows), modes="6" * n, sender="f" * 32)  # fmt: skip
+    for msg in (f, sp):
+        payload = m.encode(msg)
+        assert len(payload) <= m.MAX_PAYLOAD_BYTES
+        assert m.decode(type(msg), payload) == msg
+    with pytest.raises(MessageError, match="drones"):
+        m.decode(m.StateFrame, json.dumps(
+            dict(json.loads(m.encode(f)), drones=[*ids, "one-more"])).encode())  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"data": m.pack_rows(np.ones((2, 7)))}, "rows of 7"),  # 2 rows for 3 drones
+        ({"data": m.pack_rows(np.ones((3, 6)))}, "rows of 7"),
+        ({"data": m.pack_rows(np.full((3, 7), np.nan))}, "NaN or an infinity"),
+        ({"data": m.pack_rows(np.full((3, 7), np.inf))}, "NaN or an infinity"),
+        ({"data": "!" * len(m.pack_rows(np.ones((3, 7))))}, "not base64"),
+        ({"data": 12}, "data"),
+        ({"drones": ["cf0", "cf0", "cf1"]}, "twice"),
+        ({"drones": []}, "drones"),
+        ({"drones": ["cf0", "cf/1", "cf2"]}, "drones"),
+        ({"worker": "a/b"}, "worker"),
+        ({"modes": "222"}, "modes"),  # a State frame has no modes
+    ],
+)
+def test_malformed_frames_are_refused(change: dict[str, object], match: str) -> None:
+    doc = dict(json.loads(m.encode(_frame())), **change)
+    with pytest.raises(MessageError, match=match):
+        m.decode(m.StateFrame, json.dumps(doc).encode())
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"modes": "2"}, "modes"),
+        ({"modes": "27"}, "modes"),
+        ({"modes": "x"}, "modes"),
+        ({}, "modes"),
+    ],  # fmt: skip
+)
+def test_malformed_batches_are_refused(change: dict[str, object], match: str) -> None:
+    doc = {"v": 1, "seq": 0, "stamp_ns": 0, "worker": "sim", "drones": ["a", "b"],
+           "data": m.pack_rows(np.zeros((2, 7))), **change}  # fmt: skip
+    with pytest.raises(MessageError, match=match):
+        m.decode(m.SetpointBatch, json.dumps(doc).encode())
+
+
+def test_worker_keys() -> None:
+    assert m.worker_states_key("f", "sim") == "swarm/f/@worker/sim/states"
+    assert m.worker_setpoints_key("f", "sim-a") == "swarm/f/@worker/sim-a/setpoints"
+    assert m.worker_of_key("swarm/f/@worker/sim-a/states") == "sim-a"
+    assert m.message_type_of_key("swarm/f/@worker/sim/states") is m.StateFrame
+    assert m.message_type_of_key("swarm/f/@worker/sim/setpoints") is m.SetpointBatch
+    for bad in ("swarm/f/sim/states", "swarm/f/@worker/a/b/states", "swarm/f/@worker/sim/x"):
+        with pytest.raises(MessageError):
+            m.message_type_of_key(bad)
+    with pytest.raises(MessageError):
+        m.worker_of_key("swarm/f/cf1/state")
+    with pytest.raises(ValueError):
+        m.worker_states_key("f", "a/b")
+    # a frame key never matches the per-drone subscriptions, nor a worker's liveliness
+    bus = MemoryBus()
+    got: list[str] = []
+    bus.subscribe(m.state_key("f", "*"), lambda k, p: got.append(k))
+    bus.subscribe("swarm/f/**", lambda k, p: got.append(k))
+    bus.publish(m.worker_states_key("f", "sim"), m.encode(_frame()))
+    assert got == []

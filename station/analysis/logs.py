@@ -292,6 +292,9 @@ def _dispatch(
         rec.TickRecord.model_validate(obj)  # known fields valid; extra ones kept
         ticks.append(obj)
         return
+    if topic.startswith(rec.FRAME_TOPIC_PREFIX):
+        _frame(topic, log_ns, payload, collect)
+        return
     split = split_topic(topic)
     if split is None:
         return
@@ -327,6 +330,18 @@ def _dispatch(
         c = collect.setdefault(drone, _Collect())
         c.inputs.append((i.stamp_ns, i.pos_m, i.vel_mps, i.yaw_rad, i.dead_reckoned))
         c.input_dist[i.stamp_ns] = i.dist_mps2
+
+
+def _frame(topic: str, log_ns: int, payload: bytes, collect: dict[str, _Collect]) -> None:
+    """A ``/@frames/<worker>`` record: one state per drone of the frame (its stamp, its seq)."""
+    f = messages.decode(messages.StateFrame, payload)
+    worker = topic[len(rec.FRAME_TOPIC_PREFIX) :]
+    if f.worker != worker:
+        raise MessageError(f"frame of worker {f.worker!r} on the topic of {worker!r}")
+    rows = f.rows().tolist()
+    for drone, row in zip(f.drones, rows, strict=True):
+        c = collect.setdefault(drone, _Collect())
+        c.states.append((f.stamp_ns, log_ns, f.seq, tuple(row[:3]), tuple(row[3:6]), row[6]))
 
 
 def _check_drone(inside: str, topic_drone: str) -> None:

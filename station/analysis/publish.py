@@ -22,7 +22,8 @@ def wire_key(fleet: str, topic: str) -> str:
 
     ``/<drone>/state`` and ``/<drone>/setpoint`` go to their wire keys
     (``swarm/<fleet>/<drone>/state``...); the other per-drone topics to
-    ``swarm/<fleet>/<drone>/<leaf>``; station topics (``/station/tick``) to
+    ``swarm/<fleet>/<drone>/<leaf>``; frames (``/@frames/<worker>``) to
+    ``swarm/<fleet>/@worker/<worker>/states``; station topics (``/station/tick``) to
     ``swarm/<fleet>/@station/<leaf>``; anything else under ``swarm/<fleet>/@replay/...``.
     """
     split = split_topic(topic)
@@ -30,6 +31,8 @@ def wire_key(fleet: str, topic: str) -> str:
     if split is not None:
         return f"{prefix}/{split[0]}/{split[1]}"
     parts = [p for p in topic.split("/") if p]
+    if len(parts) == 2 and parts[0] == "@frames" and NAME_RE.fullmatch(parts[1]):
+        return messages.worker_states_key(fleet, parts[1])
     if len(parts) == 2 and parts[0] == "station":
         return f"{prefix}/@station/{parts[1]}"
     safe = "/".join(p if NAME_RE.fullmatch(p) else "_" for p in parts) or "_"

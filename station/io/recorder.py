@@ -2,7 +2,11 @@
 
 Topics the station writes (schema in brackets)::
 
-    /<drone>/state      [State]       as received from the drone worker (wire JSON, verbatim)
+    /<drone>/state      [State]       every State received from the drone's worker (wire JSON,
+                                      verbatim, log time = arrival), one in N with the fleet
+                                      file's ``recording: {state_decimation: N}``
+    /@frames/<worker>   [StateFrame]  every frame received from a multi-drone worker
+                                      (verbatim; decimated likewise, per worker)
     /<drone>/reference  [Reference]   the reference the controller tracked
     /<drone>/setpoint   [Setpoint]    as sent to the drone worker (wire JSON, verbatim)
     /<drone>/mode       [Mode]        on every mode change, with the reason
@@ -239,6 +243,14 @@ DRONE_TOPIC_SCHEMAS: dict[str, str] = {
     "status": "Status",
 }
 """Schema name of each per-drone topic leaf (``/<drone>/<leaf>``)."""
+
+
+FRAME_TOPIC_PREFIX = "/@frames/"
+
+
+def frame_topic(worker: str) -> str:
+    """``/@frames/<worker>``: the StateFrame messages of one worker (``@``: never a drone)."""
+    return FRAME_TOPIC_PREFIX + messages.check_name(worker, "worker name")
 
 
 def drone_topic(drone: str, leaf: str) -> str:

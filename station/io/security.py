@@ -121,6 +121,9 @@ def acl_rules(
 
     Key expressions: ``**`` never matches a verbatim ``@`` chunk, so ``swarm/f/**`` covers the
     drones' keys but neither ``@command`` nor ``@alive``: those are listed on their own.
+    A multi-drone worker publishes its frames on ``swarm/f/@worker/<worker>/states`` and reads
+    its batches on ``swarm/f/@worker/<worker>/setpoints``, its own two keys only; the station
+    reads every worker's frames and writes every worker's batches; readers read both.
 
     A worker may *declare* a subscriber on ``swarm/<f>/*/setpoint`` (``drones.simproc`` does),
     but the router forwards it only its own drones' setpoints: the egress rule is what keeps
@@ -199,7 +202,8 @@ def acl_rules(
     shards = f"{p}/@alive/shard/*/*"  # a sharded station's: @alive/shard/<shard>/<its id>
     alive_all = [f"{p}/@alive/*", stations, shards]
     command = f"{p}/@command"
-    everything = [f"{p}/**", command, f"{p}/@station/**"]
+    # multi-drone workers' frames and batches: @worker/<worker>/states | setpoints
+    everything = [f"{p}/**", command, f"{p}/@station/**", f"{p}/@worker/**"]
     announce = allow("announce-subscribers", ["declare_subscriber"], "egress", everything)
 
     # The station, and every other router of the fleet (the routers of a sharded or
@@ -230,15 +234,22 @@ def acl_rules(
                     f"{sid}-put",
                     ["put"],
                     "ingress",
-                    [f"{p}/{d}/{leaf}" for d in own for leaf in ("state", "status")],
+                    [f"{p}/{d}/{leaf}" for d in own for leaf in ("state", "status")]
+                    + [f"{p}/@worker/{worker}/states"],
                 ),
                 allow(
                     f"{sid}-subscribe",
                     ["declare_subscriber"],
                     "ingress",
-                    [f"{p}/{d}/setpoint" for d in own] + [f"{p}/*/setpoint"],
+                    [f"{p}/{d}/setpoint" for d in own]
+                    + [f"{p}/*/setpoint", f"{p}/@worker/{worker}/setpoints"],
                 ),
-                allow(f"{sid}-receive", ["put"], "egress", [f"{p}/{d}/setpoint" for d in own]),
+                allow(
+                    f"{sid}-receive",
+                    ["put"],
+                    "egress",
+                    [f"{p}/{d}/setpoint" for d in own] + [f"{p}/@worker/{worker}/setpoints"],
+                ),
             ]
         states = [f"{p}/{d}/state" for d in own if d in bridged]  # from the bridge, to forward
         if states:

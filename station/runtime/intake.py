@@ -25,6 +25,7 @@ from station.io.console import Console, names
 from station.messages import (
     Command,
     State,
+    StateFrame,
     Status,
     command_key,
     decode,
@@ -33,6 +34,8 @@ from station.messages import (
     station_alive_key,
     status_key,
     worker_alive_key,
+    worker_of_key,
+    worker_states_key,
 )
 from station.mission.modes import ModeCommand
 from station.mission.step import StateBatch
@@ -44,6 +47,13 @@ Array = npt.NDArray[np.float64]
 
 Fresh = tuple[int, bytes, State]
 """A state that arrived since the last take: (drone index, payload as received, message)."""
+
+Received = tuple[str, bytes, int, int]
+"""A message to record as received: (key, payload, wall time received, sender's stamp)."""
+
+MAX_RECORD_BACKLOG = 200_000
+"""States and frames held for the log between two ticks at most (the oldest are dropped,
+counted as ``record`` drops): 20 ticks of 1000 drones at 100 Hz."""
 
 
 class Drops:
@@ -97,16 +107,26 @@ class Inbox:
 
 
 class StateIntake:
-    """The newest state of every drone, from ``swarm/<fleet>/*/state``.
+    """The newest state of every drone, from ``swarm/<fleet>/*/state`` (one State per drone)
+    and ``swarm/<fleet>/@worker/*/states`` (StateFrame: many drones of one worker).
 
     Arrays (batch order of ``drone_ids``): ``pos_m``, ``vel_mps`` (n, 3) and ``yaw_rad`` (n,)
     of the newest valid state, NaN before the first; ``recv_ns`` (n,) station clock when it
     was taken, -1 before the first; ``stamp_ns`` (n,) the sender's stamp.
+
+    Frames are validated on the subscriber thread (kind, worker of the key, the worker's own
+    drones when ``workers`` is given, freshness, ``seq`` per worker key) and their rows
+    written into staging arrays, newest per drone; ``take`` copies those in O(n): the tick's
+    cost does not depend on how many frames arrived. Every valid state and frame received is
+    kept for the log (``take_received``; with ``decimation`` N, one in N per drone or per
+    worker key), bounded by ``MAX_RECORD_BACKLOG``.
     """
 
     def __init__(
         self, bus: Bus, fleet: str, drone_ids: Sequence[str], drops: Drops, *, stale_s: float,
         wall_ns: Callable[[], int] = time.time_ns,
+        workers: Mapping[str, Sequence[str]] | None = None, decimation: int = 1,
+        record: bool = False,
     ) -> None:  # fmt: skip
         self.ids = tuple(drone_ids)
         self.drops = drops
@@ -120,7 +140,32 @@ class StateIntake:
         self.yaw_rad = np.full(n, np.nan)
         self.recv_ns = np.full(n, -1, dtype=np.int64)
         self.stamp_ns = np.zeros(n, dtype=np.int64)
+        self.decimation = decimation
+        self.record = record
+        self.workers = None if workers is None else {w: frozenset(ds) for w, ds in workers.items()}
+        self._drone_index = {d: i for i, d in enumerate(self.ids)}
+        self._kept = np.zeros(n, dtype=np.int64)  # per drone: valid states seen (decimation)
+        self._frames_kept: Counter[str] = Counter()
+        self._to_record: deque[Received] = deque()
+        self._record_lock = threading.Lock()
+        # frames: validated on the subscriber thread into staging arrays (newest per drone),
+        # copied by the tick in O(n) whatever the number of frames that arrived
+        self.frame_seqs = SeqGuard()
+        self._frame_index: dict[tuple[str, tuple[str, ...]], npt.NDArray[np.intp]] = {}
+        self._stage_lock = threading.Lock()
+        self._st_rows = np.zeros((n, 7))
+        self._st_stamp = np.zeros(n, dtype=np.int64)
+        self._st_new = np.zeros(n, dtype=bool)
+        self.frames_received = 0
+        self.frame_fresh: npt.NDArray[np.intp] = np.zeros(0, dtype=np.intp)
+        """Drones whose state came in a frame in the last ``take``."""
+        self.routes: dict[str, dict[str, int]] = {}
+        """Worker -> {drone: index} of the drones whose valid frames it sent: the station
+        sends those drones' setpoints to it as ``SetpointBatch`` (a worker that speaks frames
+        reads batches), the others on the per-drone keys."""
+        self.routes_version = 0
         self.latest: Latest = bus.subscribe_latest(state_key(fleet, "*"), self._valid)
+        self.frames: Handle = bus.subscribe(worker_states_key(fleet, "*"), self._on_frame)
 
     def _valid(self, key: str, payload: bytes) -> bool:
         """Subscriber-thread filter: a state the tick would drop never hides a good one."""
@@ -131,11 +176,95 @@ class StateIntake:
             msg = decode(State, payload)
         except MessageError:
             return False
-        return (
+        wall = self.wall_ns()
+        ok = (
             msg.drone == self.ids[i]
-            and not freshness(msg.stamp_ns, self.wall_ns(), self.stale_s)
+            and not freshness(msg.stamp_ns, wall, self.stale_s)
             and not self.seqs.is_old(key, msg.sender, msg.seq)  # a replay hides nothing either
         )
+        if ok and self.record:
+            self._kept[i] += 1
+            if (self._kept[i] - 1) % self.decimation == 0:
+                self._keep((key, payload, wall, msg.stamp_ns))
+        return ok
+
+    def _keep(self, item: Received) -> None:
+        with self._record_lock:
+            self._to_record.append(item)
+            full = len(self._to_record) > MAX_RECORD_BACKLOG
+            if full:
+                self._to_record.popleft()
+        if full:
+            self.drops.add("record", f"more than {MAX_RECORD_BACKLOG} states between two ticks")
+
+    def take_received(self) -> list[Received]:
+        """Every valid state and frame received since the last call (decimated), in order of
+        arrival: what the log keeps (``/<drone>/state`` and ``/@frames/<worker>``)."""
+        with self._record_lock:
+            out = list(self._to_record)
+            self._to_record.clear()
+        return out
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        """Subscriber thread: validate one StateFrame, stage its rows (see the class doc)."""
+        try:
+            why = self._stage_frame(key, payload)
+        except Exception as exc:  # one frame costs itself, never the subscriber
+            logger.exception("frame on %s not taken", key)
+            why = f"{type(exc).__name__}: {exc}"
+        if why:
+            self.drops.add("frame", f"{key}: {why}")
+
+    def _stage_frame(self, key: str, payload: bytes) -> str:
+        worker = worker_of_key(key)
+        try:
+            msg = decode(StateFrame, payload)
+        except MessageError as exc:
+            return str(exc)
+        if msg.worker != worker:
+            return f"frame of worker {msg.worker!r} on the key of {worker!r}"
+        wall = self.wall_ns()
+        why = freshness(msg.stamp_ns, wall, self.stale_s) or self.frame_seqs.check(
+            key, msg.sender, msg.seq
+        )
+        if why:
+            return why
+        idx = self._frame_index.get((worker, msg.drones))
+        if idx is None:
+            allowed = None if self.workers is None else self.workers.get(worker)
+            if self.workers is not None and allowed is None:
+                return f"frame of worker {worker!r}, not one of this station's workers"
+            foreign = [d for d in msg.drones if d not in self._drone_index
+                       or (allowed is not None and d not in allowed)]  # fmt: skip
+            if foreign:
+                return f"frame with drones not served by worker {worker!r}: {foreign[:5]}"
+            idx = np.array([self._drone_index[d] for d in msg.drones], dtype=np.intp)
+            if len(self._frame_index) < 1024:  # a bounded cache: the chunks of a few workers
+                self._frame_index[(worker, msg.drones)] = idx
+            self._route(worker, msg.drones)
+        rows = msg.rows()
+        with self._stage_lock:
+            self._st_rows[idx] = rows
+            self._st_stamp[idx] = msg.stamp_ns
+            self._st_new[idx] = True
+            self.frames_received += 1
+        if self.record:
+            self._frames_kept[key] += 1
+            if (self._frames_kept[key] - 1) % self.decimation == 0:
+                self._keep((key, payload, wall, msg.stamp_ns))
+        return ""
+
+    def _route(self, worker: str, drones: Sequence[str]) -> None:
+        """Subscriber thread: ``drones`` are served by ``worker`` from now on."""
+        mine = self.routes.get(worker, {})
+        if all(d in mine for d in drones):
+            return
+        routes = {
+            w: {d: i for d, i in r.items() if d not in drones} for w, r in self.routes.items()
+        }
+        routes[worker] = {**routes.get(worker, {}), **{d: self._drone_index[d] for d in drones}}
+        self.routes = {w: r for w, r in routes.items() if r}  # one assignment: the tick reads it
+        self.routes_version += 1
 
     def take(self, now_ns: int) -> list[Fresh]:
         """Every state that arrived since the last take, validated; the arrays updated."""
@@ -152,6 +281,15 @@ class StateIntake:
                 continue
             if taken is not None:
                 new.append(taken)
+        with self._stage_lock:
+            idx = np.flatnonzero(self._st_new)
+            rows, stamps = self._st_rows[idx], self._st_stamp[idx]
+            self._st_new[idx] = False
+        self.pos_m[idx], self.vel_mps[idx] = rows[:, :3], rows[:, 3:6]
+        self.yaw_rad[idx] = rows[:, 6]
+        self.stamp_ns[idx] = stamps
+        self.recv_ns[idx] = now_ns
+        self.frame_fresh = idx
         return new
 
     def _take_one(self, key: str, payload: bytes, now_ns: int, wall_ns: int) -> Fresh | None:
@@ -186,6 +324,7 @@ class StateIntake:
         age_s = np.where(self.recv_ns >= 0, (now_ns - self.recv_ns) / 1e9, np.inf)
         new = np.zeros(len(self.ids), dtype=bool)
         new[[i for i, _, _ in fresh]] = True
+        new[self.frame_fresh] = True
         return StateBatch(self.pos_m.copy(), self.vel_mps.copy(), self.yaw_rad.copy(), age_s, new)
 
     def missing(self) -> list[str]:
@@ -381,6 +520,8 @@ class Intake:
         wall_ns: Callable[[], int] = time.time_ns,
         others_key: str | None = None,
         others_what: str = "one station per fleet",
+        state_decimation: int = 1,
+        record_states: bool = False,
     ) -> None:
         # the tokens of another copy of this station: any station of the fleet, or for a
         # shard (station.runtime.shards) another station of the same shard
@@ -394,8 +535,11 @@ class Intake:
             )
         self.station_id = station_id
         self.drops = Drops()
-        self.states = StateIntake(bus, fleet, drone_ids, self.drops, stale_s=stale_s,
-                                  wall_ns=wall_ns)  # fmt: skip
+        self.states = StateIntake(
+            bus, fleet, drone_ids, self.drops, stale_s=stale_s, wall_ns=wall_ns,
+            workers={w.name: w.drone_ids for w in workers} if workers else None,
+            decimation=state_decimation, record=record_states,
+        )  # fmt: skip
         self.commands = CommandInbox(drone_ids, self.drops, wall_ns, sender=station_id)
         self.status = StatusInbox(fleet, drone_ids, self.drops, wall_ns)
         self.other_stations: deque[tuple[str, bool]] = deque(maxlen=64)
@@ -403,6 +547,7 @@ class Intake:
         self.workers = WorkerWatch({w.name: w for w in workers}, index, console, clock_ns)
         self._handles: list[Handle] = [
             self.states.latest,
+            self.states.frames,
             bus.subscribe(command_key(fleet), self.commands.put),
             bus.subscribe(status_key(fleet, "*"), self.status.put),
             bus.watch_liveliness(worker_alive_key(fleet, "*"), self.workers.put),

@@ -1,8 +1,9 @@
 """Recording a run: the recorder child process and the per-tick record batches.
 
-The tick never writes a file: ``TickRecorder`` collects the records of one tick (states as
-received, poses, references, setpoints as sent, the controller's inputs, mode changes,
-commands, status, the tick's timing) and hands them to a ``RecordSink`` as one batch;
+The tick never writes a file: ``TickRecorder`` collects the records of one tick (every state
+and frame received since the last, poses, references, setpoints as sent, the controller's
+inputs, mode changes, commands, status, the tick's timing) and hands them to a ``RecordSink``
+as one batch;
 ``RecorderProcess`` is the sink of a real run (a ``station.io.recorder.Recorder`` in a child
 process), tests may pass a ``Recorder`` itself.
 """
@@ -21,6 +22,7 @@ from typing import Any, Protocol
 
 from station.errors import StationError
 from station.io import recorder as rec
+from station.messages import drone_of_key, worker_of_key
 from station.mission.step import StepResult
 
 logger = logging.getLogger(__name__)
@@ -324,12 +326,44 @@ class TickRecorder:
             leaf: [rec.drone_topic(d, leaf) for d in drone_ids] for leaf in rec.DRONE_TOPIC_SCHEMAS
         }
         self._batch: list[Record] = []
+        self._received_topics: dict[str, tuple[str, str]] = {}
 
     def add(
         self, topic: str, payload: Any, log_ns: int, schema: str, pub_ns: int | None = None
     ) -> None:
         """Queue one record for the current batch."""
         self._batch.append((topic, payload, log_ns, schema, pub_ns))
+
+    def received(self, items: Sequence[tuple[str, bytes, int, int]]) -> None:
+        """States and frames as received ``(key, payload, wall ns received, stamp ns)``, in
+        order: ``/<drone>/state`` and ``/@frames/<worker>``, log time their arrival."""
+        b = self._batch.append
+        topics = self._received_topics
+        for key, payload, wall, stamp in items:
+            topic = topics.get(key)
+            if topic is None:
+                topic = self._received_topic(key)
+            b((topic[0], payload, wall, topic[1], stamp))
+
+    def _received_topic(self, key: str) -> tuple[str, str]:
+        if key.endswith("/states"):
+            topic = (rec.frame_topic(worker_of_key(key)), "StateFrame")
+        else:
+            topic = (rec.drone_topic(drone_of_key(key), "state"), "State")
+        if len(self._received_topics) < 100_000:  # keys of the fleet's drones and workers
+            self._received_topics[key] = topic
+        return topic
+
+    def poses(self, idx: Sequence[int], stamp_ns: Any, pos_m: Any, yaw_rad: Any,
+              wall_ns: int) -> None:  # fmt: skip
+        """The poses of drones ``idx`` (those with a new state this tick), from the arrays
+        ``stamp_ns`` (n,), ``pos_m`` (n, 3), ``yaw_rad`` (n,)."""
+        b = self._batch.append
+        topics_p = self.topics["pose"]
+        for i in idx:
+            st = int(stamp_ns[i])
+            b((topics_p[i], pose_json(st, pos_m[i], yaw_rad[i]), wall_ns, "foxglove.PoseInFrame",
+               st))  # fmt: skip
 
     def states(self, fresh: Sequence[tuple[int, bytes, Any]], wall_ns: int) -> None:
         """States as received (verbatim payloads) and their poses, ``(index, payload, State)``."""

@@ -47,7 +47,17 @@ from station.errors import StationError
 from station.io.bus import Bus
 from station.io.clock import Deadlines
 from station.io.console import Console, names
-from station.messages import MODES, Setpoint, encode, new_sender_id, setpoint_key
+from station.messages import (
+    MAX_FRAME_DRONES,
+    MODES,
+    Setpoint,
+    SetpointBatch,
+    encode,
+    new_sender_id,
+    pack_rows,
+    setpoint_key,
+    worker_setpoints_key,
+)
 from station.mission.modes import ModeCommand, airborne, mode_counts, terminal
 from station.mission.planning import MissionPlan
 from station.mission.step import (
@@ -82,7 +92,9 @@ WAIT_POLL_S = 0.05
 
 @dataclass(frozen=True)
 class Sent:
-    """The setpoints of one tick as published: payloads in batch order, their stamp (ns)."""
+    """The setpoints of one tick as published: per drone in batch order its ``Setpoint``
+    payload (for a drone served by a batch: the Setpoint the batch carried, same seq, stamp,
+    sender and values), their stamp (ns), when the last was published (wall ns)."""
 
     payloads: list[bytes]
     stamp_ns: int
@@ -90,37 +102,78 @@ class Sent:
 
 
 class SetpointSender:
-    """One ``Setpoint`` per drone per tick on ``swarm/<fleet>/<drone>/setpoint``.
+    """The setpoints of one tick: one ``SetpointBatch`` per worker that sends frames (on
+    ``swarm/<fleet>/@worker/<worker>/setpoints``, at most ``MAX_FRAME_DRONES`` drones each),
+    one ``Setpoint`` on ``swarm/<fleet>/<drone>/setpoint`` for every other drone.
 
-    The tick number is each key's ``seq`` (one setpoint per drone per tick).
+    ``routes`` (``StateIntake.routes``) says which worker sent frames for which drones. The
+    tick number is the ``seq`` of every setpoint and batch (one per drone or chunk per tick).
     """
 
     def __init__(self, bus: Bus, fleet: str, drone_ids: Sequence[str],
                  wall_ns: Callable[[], int], sender: str) -> None:  # fmt: skip
         self.bus = bus
+        self.fleet = fleet
         self.sender_id = sender
         self.ids = tuple(drone_ids)
         self.keys = [setpoint_key(fleet, d) for d in self.ids]
         self.wall_ns = wall_ns
+        self._routes: dict[str, dict[str, int]] = {}
+        self._batches: list[tuple[str, str, tuple[str, ...], np.ndarray]] = []
+        self._single = list(range(len(self.ids)))
+
+    def route(self, routes: dict[str, dict[str, int]]) -> None:
+        """Use ``routes`` (worker -> {drone: index}) from now on."""
+        if routes is self._routes:
+            return
+        self._routes = routes
+        batches, routed = [], set()
+        for worker in sorted(routes):
+            ids = sorted(routes[worker], key=routes[worker].__getitem__)
+            for k in range(0, len(ids), MAX_FRAME_DRONES):
+                chunk = tuple(ids[k : k + MAX_FRAME_DRONES])
+                idx = np.array([routes[worker][d] for d in chunk], dtype=np.intp)
+                batches.append((worker_setpoints_key(self.fleet, worker), worker, chunk, idx))
+                routed.update(idx.tolist())
+        self._batches = batches
+        self._single = [i for i in range(len(self.ids)) if i not in routed]
 
     def send(self, r: StepResult, seq: int) -> Sent:
         stamp = self.wall_ns()
         thrust, roll, pitch = r.thrust_mps2.tolist(), r.roll_rad.tolist(), r.pitch_rad.tolist()
         yawrate, v = r.yawrate_rad_s.tolist(), r.v_mps2.tolist()
         modes = [MODES[m] for m in r.mode.tolist()]
-        payloads = []
-        for i, d in enumerate(self.ids):
-            payload = encode(
+        payloads: list[bytes] = [b""] * len(self.ids)
+        if self._batches:
+            rows = np.column_stack(
+                [r.thrust_mps2, r.roll_rad, r.pitch_rad, r.yawrate_rad_s, r.v_mps2]
+            )
+            codes = (np.asarray(r.mode, dtype=np.uint8) + ord("0")).tobytes().decode("ascii")
+            for key, worker, chunk, idx in self._batches:
+                batch = SetpointBatch(
+                    seq=seq, stamp_ns=stamp, sender=self.sender_id, worker=worker, drones=chunk,
+                    data=pack_rows(rows[idx]), modes="".join(codes[i] for i in idx.tolist()),
+                )  # fmt: skip
+                self.bus.publish(key, encode(batch))
+
+        def one(i: int) -> bytes:
+            return encode(
                 Setpoint(
-                    seq=seq, stamp_ns=stamp, sender=self.sender_id, drone=d,
+                    seq=seq, stamp_ns=stamp, sender=self.sender_id, drone=self.ids[i],
                     thrust_mps2=thrust[i], roll_rad=roll[i],
                     pitch_rad=pitch[i], yawrate_rad_s=yawrate[i], v_mps2=tuple(v[i]),
                     mode=modes[i],
                 )
             )  # fmt: skip
-            self.bus.publish(self.keys[i], payload)
-            payloads.append(payload)
-        return Sent(payloads, stamp, self.wall_ns())
+
+        for i in self._single:
+            payloads[i] = one(i)
+            self.bus.publish(self.keys[i], payloads[i])
+        done = self.wall_ns()
+        for _key, _worker, _chunk, idx in self._batches:  # for the log, after the publish
+            for i in idx.tolist():
+                payloads[i] = one(i)
+        return Sent(payloads, stamp, done)
 
 
 class TickHook(Protocol):
@@ -199,7 +252,9 @@ class StationRunner:
         copies = shard.intake_options() if shard is not None else {}
         self.intake = Intake(bus, self.name, self.ids, workers, self.console,
                              stale_s=self.config.stale_s, station_id=self.station_id,
-                             clock_ns=clock_ns, wall_ns=wall_ns, **copies)  # fmt: skip
+                             clock_ns=clock_ns, wall_ns=wall_ns, record_states=recorder is not None,
+                             state_decimation=fleet.recording.state_decimation,
+                             **copies)  # fmt: skip
         self.sender = SetpointSender(bus, self.name, self.ids, wall_ns, self.station_id)
         kind = {d: w.kind for w in workers for d in w.drone_ids}
         self.cut_after_s = np.array([MOTORS_CUT_AFTER_S.get(kind.get(d, ""), np.inf)
@@ -327,7 +382,7 @@ class StationRunner:
             now, wall = self.clock_ns(), self.wall_ns()
             fresh, _ = self._take_inputs(now, wall)
             if self.records is not None:
-                self.records.states(fresh, wall)
+                self._record_states(fresh, wall)
             missing = self.intake.states.missing()
             if not missing:
                 return
@@ -372,11 +427,12 @@ class StationRunner:
             hook.after_step(self, r, wall)
         self.ticks += 1
         self.stats.add(r)
+        self.sender.route(self.intake.states.routes)
         sent = self.sender.send(r, seq=self.ticks)
         c3 = time.perf_counter()
         self._measure_latency(r, sent, wall)
         if self.records is not None:
-            self.records.states(fresh, wall)
+            self._record_states(fresh, wall)
             st = self.intake.states.stamp_ns.tolist()
             self.records.step(r, sent.payloads, sent.stamp_ns, st, wall)
         self._stamp_ns = sent.stamp_ns
@@ -385,6 +441,15 @@ class StationRunner:
         for name, s in zip(TickTimes.SECTIONS, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
             self.times.section_ms[name].append(s * 1e3)
         return r
+
+    def _record_states(self, fresh: Sequence[Fresh], wall_ns: int) -> None:
+        """Every state and frame received since the last tick; poses of the new states."""
+        if self.records is None:
+            return
+        st = self.intake.states
+        self.records.received(st.take_received())
+        idx = sorted({i for i, _, _ in fresh}.union(st.frame_fresh.tolist()))
+        self.records.poses(idx, st.stamp_ns, st.pos_m, st.yaw_rad, wall_ns)
 
     def _after_pause(self, now_ns: int) -> list[ModeCommand]:
         """Stop commands for the flying drones whose worker took over during a pause.

@@ -670,6 +670,18 @@ def raw_messages(path: Path) -> list[tuple[str, int, dict]]:
         ]
 
 
+def frame_states(msgs: list[tuple[str, int, dict]], drone: str) -> list[tuple[int, list]]:
+    """``(stamp_ns, pos_m)`` of ``drone`` in the recorded frames (``/@frames/<worker>``)."""
+    from station.messages import StateFrame
+
+    out = []
+    for t, _, o in msgs:
+        if t.startswith("/@frames/") and drone in o["drones"]:
+            f = StateFrame.model_validate_json(json.dumps(o))
+            out.append((f.stamp_ns, f.rows()[f.drones.index(drone), :3].tolist()))
+    return out
+
+
 @pytest.mark.integration
 def test_real_run_summary_and_check(sim_log):
     msgs = raw_messages(sim_log)
@@ -680,7 +692,10 @@ def test_real_run_summary_and_check(sim_log):
     assert s["messages"] == len(msgs)
     airborne = {"takeoff", "tracking", "hold", "landing"}
     for d in ("cf1", "cf2"):
-        states = sorted((o["stamp_ns"], o["pos_m"]) for t, _, o in msgs if t == f"/{d}/state")
+        states = sorted(
+            [(o["stamp_ns"], o["pos_m"]) for t, _, o in msgs if t == f"/{d}/state"]
+            + frame_states(msgs, d)
+        )
         modes = {o["stamp_ns"]: o["mode"] for t, _, o in msgs if t == f"/{d}/setpoint"}
         refs = [(o["stamp_ns"], o["pos_m"]) for t, _, o in msgs if t == f"/{d}/reference"]
         flying = [(t, p) for t, p in refs if modes[t] in airborne]

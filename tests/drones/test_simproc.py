@@ -22,6 +22,7 @@ from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
     Setpoint,
     State,
+    StateFrame,
     Status,
     decode,
     encode,
@@ -30,6 +31,7 @@ from station.messages import (
     station_alive_key,
     status_key,
     worker_alive_key,
+    worker_states_key,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -149,6 +151,7 @@ class Watch:
         self.failsafe_seen: dict[str, list[str]] = {"a": [], "b": []}
         self.alive: dict[str, bool] = {}
         bus.subscribe(state_key("simtest", "*"), self._on_state)
+        bus.subscribe(worker_states_key("simtest", "*"), self._on_frame)
         bus.subscribe(status_key("simtest", "*"), self._on_status)
         bus.watch_liveliness(worker_alive_key("simtest", "*"), self._on_alive)
 
@@ -156,6 +159,15 @@ class Watch:
         msg = decode(State, payload)
         with self.cond:
             self.states[msg.drone] = msg
+            self.cond.notify_all()
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        f = decode(StateFrame, payload)
+        with self.cond:
+            for d, row in zip(f.drones, f.rows().tolist(), strict=True):
+                self.states[d] = State(seq=f.seq, stamp_ns=f.stamp_ns, drone=d,
+                                       pos_m=tuple(row[:3]), vel_mps=tuple(row[3:6]),
+                                       yaw_rad=row[6])  # fmt: skip
             self.cond.notify_all()
 
     def _on_status(self, key: str, payload: bytes) -> None:

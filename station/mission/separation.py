@@ -467,6 +467,8 @@ class MonitorResult:
 PRUNE_ABOVE_PAIRS = 20_000
 """Fleets with more pairs than this are pruned with a k-d tree before the monitor's exact
 computation (about 200 drones)."""
+MAX_SLICES = 16
+"""Most time slices of the horizon the pruning searches (one k-d tree query each)."""
 
 
 def _candidates(
@@ -475,25 +477,40 @@ def _candidates(
     """Pair indices that can conflict within the horizon (a superset), by a k-d tree.
 
     In the space scaled by the largest radii of the fleet, r_max, every pair's normalized
-    distance is at least the scaled one, and a conflict needs
-    ``d_now < thr + H ||dv / r_pair|| <= thr_max + 2 H max_k ||(v_k - c) / r_min||`` for any
-    common velocity c (the mean is used: a formation flying together has a small reach).
+    distance is at least the scaled one, ``||q_i(t) - q_j(t)||`` with ``q_i(t) = (p_i + t v_i)
+    / r_max``. The horizon is cut into K slices of length h; in the slice centred on c, a
+    drone stays within ``h/2 s_i`` (``s_i = ||v_i / r_max||``) of ``q_i(c)``, so a conflict
+    there needs ``||q_i(c) - q_j(c)|| < thr_max + h/2 (s_i + s_j)``: each slice is one
+    ``query_pairs`` at ``thr_max + h s_max``, its pairs then filtered by their own reach.
+    K is chosen so that ``h s_max`` is about ``thr_max``: drones flying in all directions are
+    searched within a few ellipsoids of each other, not within a whole horizon's flight.
     """
     from scipy.spatial import cKDTree
 
     r_max = pairs.drone_radii_m.max(axis=0)
-    r_min = pairs.drone_radii_m.min(axis=0)
     idx = np.flatnonzero(known)
     if idx.size < 2:
         return np.zeros(0, dtype=np.intp)
-    v = vel[idx]
-    spread = float(np.max(np.linalg.norm((v - v.mean(axis=0)) / r_min, axis=1)))
-    reach = float(pairs.monitor_threshold.max()) + 2.0 * horizon_s * spread
-    found = cKDTree(pos[idx] / r_max).query_pairs(reach, output_type="ndarray")
-    if found.size == 0:
+    q, w = pos[idx] / r_max, vel[idx] / r_max
+    speed = np.linalg.norm(w, axis=1)
+    thr = float(pairs.monitor_threshold.max())
+    reach_all = horizon_s * float(speed.max())
+    k = int(min(MAX_SLICES, max(1, np.ceil(reach_all / thr))))
+    h = horizon_s / k
+    found = []
+    for c in (np.arange(k) + 0.5) * h:
+        ab = cKDTree(q + c * w).query_pairs(thr + h * float(speed.max()), output_type="ndarray")
+        if ab.size == 0:
+            continue
+        a, b = ab[:, 0], ab[:, 1]
+        gap = np.linalg.norm((q[a] - q[b]) + c * (w[a] - w[b]), axis=1)
+        keep = gap < thr + 0.5 * h * (speed[a] + speed[b])
+        found.append(ab[keep])
+    if not found:
         return np.zeros(0, dtype=np.intp)
-    a, b = idx[found[:, 0]], idx[found[:, 1]]
-    return pairs.index(np.minimum(a, b), np.maximum(a, b))
+    ab = np.concatenate(found)
+    a, b = idx[ab[:, 0]], idx[ab[:, 1]]
+    return np.unique(pairs.index(np.minimum(a, b), np.maximum(a, b)))
 
 
 def monitor(

@@ -198,3 +198,36 @@ def test_the_plan_says_what_separation_did():
 def test_bad_separation_settings_name_the_field(separation, match):
     with pytest.raises(ConfigError, match=match):
         parse_fleet(fleet_doc(SQUARE, CROSSED, separation=separation))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_sliced_k_d_tree_gives_the_brute_force_answers_on_random_fleets(seed, monkeypatch):
+    """Random fleets, fast and slow, some drones unknown (NaN) or on the ground: the pruned
+    monitor flags exactly the pairs the full computation flags, with the same numbers."""
+    import station.mission.separation as sep
+
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(210, 400))  # above PRUNE_ABOVE_PAIRS pairs: pruned
+    radii = np.where(rng.random((n, 1)) < 0.2, [0.2, 0.2, 0.5], R)
+    pairs = Pairs.of(radii, 0.05)
+    side = rng.uniform(2.0, 8.0)
+    pos = rng.uniform([-side, -side, 0.0], [side, side, 3.0], (n, 3))
+    speed_mps = [0.1, 1.0, 3.0][seed % 3]
+    d = rng.normal(size=(n, 3))
+    vel = speed_mps * d / np.linalg.norm(d, axis=1, keepdims=True)  # all directions
+    vel[rng.random(n) < 0.05] *= 5.0  # a few much faster ones
+    pos[rng.random(n) < 0.03] = np.nan
+    watched = rng.random(n) < 0.9
+    horizon_s = float(rng.uniform(0.5, 2.0))
+    pruned = monitor(pos, vel, watched, pairs, horizon_s)
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 10**9)
+    full = monitor(pos, vel, watched, pairs, horizon_s)
+    assert full.conflict.sum() >= 3  # conflicts to find: the comparison means something
+    np.testing.assert_array_equal(pruned.conflict, full.conflict)
+    assert pruned.conflicts() == full.conflicts()
+    kept = np.isfinite(pruned.now)
+    assert kept.sum() < 0.2 * np.isfinite(full.now).sum()  # the index did prune
+    # same operations on the same pairs: bit-identical, no tolerance
+    np.testing.assert_array_equal(pruned.now[kept], full.now[kept])
+    np.testing.assert_array_equal(pruned.predicted[kept], full.predicted[kept])
+    np.testing.assert_array_equal(pruned.in_s[kept], full.in_s[kept])

@@ -3,12 +3,12 @@
     with FleetMonitor(bus, "sim4", ["cf1", "cf2"]) as mon:   # a client session of the fleet
         print("\\n".join(mon.table()))
 
-The monitor only subscribes: states, setpoints (mode, thrust), statuses (link, battery), the
-station's echo (references, the controller's inputs and ticks, ``station.runtime.echo``) and
-the liveliness tokens of the station and the workers. It never declares a publisher, a token
-or a queryable: watching cannot disturb the flight. When the station goes away (its token
-vanishes, or its ticks stop for ``SILENT_S``), the table says so and keeps waiting; a station
-that comes back is shown again.
+The monitor only subscribes: states and frames, setpoints and batches (mode, thrust), statuses
+(link, battery), the station's echo (references, the controller's inputs and ticks,
+``station.runtime.echo``) and the liveliness tokens of the station and the workers. It never
+declares a publisher, a token or a queryable: watching cannot disturb the flight. When the
+station goes away (its token vanishes, or its ticks stop for ``SILENT_S``), the table says so
+and keeps waiting; a station that comes back is shown again.
 
 Per drone: mode and thrust from its newest setpoint; tracking error = |input position -
 reference position| of the newest tick that has both (what the station's controller saw);
@@ -113,6 +113,8 @@ class FleetMonitor:
             bus.subscribe(messages.state_key(fleet, "*"), self._on_state),
             bus.subscribe(messages.setpoint_key(fleet, "*"), self._on_setpoint),
             bus.subscribe(messages.status_key(fleet, "*"), self._on_status),
+            bus.subscribe(messages.worker_states_key(fleet, "*"), self._on_frame),
+            bus.subscribe(messages.worker_setpoints_key(fleet, "*"), self._on_batch),
             bus.subscribe(f"{p}/*/reference", self._on_reference),
             bus.subscribe(f"{p}/*/input", self._on_input),
             bus.subscribe(messages.station_record_key(fleet, "tick"), self._on_tick),
@@ -158,6 +160,29 @@ class FleetMonitor:
         if row is not None and msg is not None:
             with self._lock:
                 row.mode, row.thrust_mps2 = msg.mode, msg.thrust_mps2
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        """A multi-drone worker's StateFrame: the states of all its drones."""
+        msg = self._decode(messages.StateFrame, payload)
+        if msg is not None:
+            pos = msg.rows()[:, :3].tolist()
+            with self._lock:
+                now = self.clock()
+                for d, p in zip(msg.drones, pos, strict=True):
+                    row = self.rows.get(d)
+                    if row is not None:
+                        row.state_at, row.pos_m = now, tuple(p)
+
+    def _on_batch(self, key: str, payload: bytes) -> None:
+        """The station's SetpointBatch to a multi-drone worker."""
+        msg = self._decode(messages.SetpointBatch, payload)
+        if msg is not None:
+            thrust = msg.rows()[:, 0].tolist()
+            with self._lock:
+                for d, mode, t in zip(msg.drones, msg.mode_names(), thrust, strict=True):
+                    row = self.rows.get(d)
+                    if row is not None:
+                        row.mode, row.thrust_mps2 = mode, t
 
     def _on_status(self, key: str, payload: bytes) -> None:
         row, msg = self._row(key), self._decode(messages.Status, payload)

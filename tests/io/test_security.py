@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -183,15 +184,18 @@ def test_acl_rules_shape() -> None:
             for k in r["key_exprs"]
         }
 
-    assert allowed("sim-cf3", "put", "ingress") == {"swarm/t/cf3/state", "swarm/t/cf3/status"}
-    assert allowed("sim-cf3", "put", "egress") == {"swarm/t/cf3/setpoint"}
+    assert allowed("sim-cf3", "put", "ingress") == {
+        "swarm/t/cf3/state", "swarm/t/cf3/status", "swarm/t/@worker/sim-cf3/states"}  # fmt: skip
+    assert allowed("sim-cf3", "put", "egress") == {
+        "swarm/t/cf3/setpoint", "swarm/t/@worker/sim-cf3/setpoints"}  # fmt: skip
     assert allowed("sim-cf3", "liveliness_token", "ingress") == {"swarm/t/@alive/sim-cf3"}
     assert allowed("operator", "put", "ingress") == {"swarm/t/@command"}
     assert allowed("monitor", "put", "ingress") == set()
     assert allowed("monitor", "liveliness_token", "ingress") == set()
     # the station, and the fleet's other routers (which authenticate as the station): the
     # whole namespace both ways, so that routers forward for each other (sharded fleets)
-    fleet_keys = {"swarm/t/**", "swarm/t/@command", "swarm/t/@station/**", "swarm/t/@alive/**"}
+    fleet_keys = {"swarm/t/**", "swarm/t/@command", "swarm/t/@station/**", "swarm/t/@alive/**",
+                  "swarm/t/@worker/**"}  # fmt: skip
     for flow in ("ingress", "egress"):
         for message in ("put", "declare_subscriber", "liveliness_token"):
             assert allowed("station", message, flow) == fleet_keys
@@ -396,6 +400,71 @@ def test_worker_puts_its_own_state_only(net: Net) -> None:
             assert key not in station.keys() and key not in monitor_inbox.keys(), key
 
 
+def frame(worker: str, drones: tuple[str, ...], seq: int) -> bytes:
+    rows = np.zeros((len(drones), 7))
+    return m.encode(m.StateFrame(seq=seq, stamp_ns=time.time_ns(), worker=worker, drones=drones,
+                                 data=m.pack_rows(rows)))  # fmt: skip
+
+
+def batch(worker: str, drones: tuple[str, ...], seq: int) -> bytes:
+    rows = np.zeros((len(drones), 7))
+    return m.encode(m.SetpointBatch(seq=seq, stamp_ns=time.time_ns(), worker=worker,
+                                    drones=drones, data=m.pack_rows(rows),
+                                    modes="0" * len(drones)))  # fmt: skip
+
+
+@pytest.mark.integration
+def test_worker_puts_its_own_frames_only(net: Net) -> None:
+    station, monitor_inbox = Inbox(), Inbox()
+    net.station.subscribe(m.worker_states_key(FLEET, "*"), station)
+    net.station.subscribe(m.worker_setpoints_key(FLEET, "*"), station)
+    with net.join("monitor") as monitor, net.join("sim-cf1") as worker:
+        monitor.subscribe("swarm/t/@worker/**", monitor_inbox)
+        own = m.worker_states_key(FLEET, "sim-cf1")
+        keep_sending(  # the station and the monitor hear the worker's own frames
+            lambda: worker.publish(own, frame("sim-cf1", ("cf1", "cf2"), 0)),
+            lambda: station.wait_key(own, RETRY_S) and monitor_inbox.wait_key(own, RETRY_S),
+        )
+        forbidden = [
+            (m.worker_states_key(FLEET, "sim-cf3"), frame("sim-cf3", ("cf3",), 1)),
+            (m.worker_setpoints_key(FLEET, "sim-cf1"), batch("sim-cf1", ("cf1",), 9)),  # its own
+            (m.worker_setpoints_key(FLEET, "sim-cf3"), batch("sim-cf3", ("cf3",), 9)),
+        ]
+        for key, payload in forbidden:
+            worker.publish(key, payload)
+        sentinel = m.status_key(FLEET, "cf2")
+        worker.publish(sentinel, b"sentinel")
+        net.station.subscribe(sentinel, station)
+        keep_sending(lambda: worker.publish(sentinel, b"sentinel"),
+                     lambda: station.wait_key(sentinel, RETRY_S))  # fmt: skip
+        for key, _ in forbidden:
+            assert key not in station.keys() and key not in monitor_inbox.keys(), key
+
+
+@pytest.mark.integration
+def test_worker_receives_only_its_own_batches(net: Net) -> None:
+    with net.join("sim-cf3") as cf3_worker, net.join("sim-cf1") as cf1_worker:
+        inbox3, inbox1 = Inbox(), Inbox()
+        cf3_worker.subscribe(m.worker_setpoints_key(FLEET, "sim-cf3"), inbox3)
+        cf3_worker.subscribe(m.worker_setpoints_key(FLEET, "sim-cf1"), inbox3)  # refused
+        cf3_worker.subscribe(m.worker_setpoints_key(FLEET, "*"), inbox3)  # refused too
+        cf1_worker.subscribe(m.worker_setpoints_key(FLEET, "sim-cf1"), inbox1)
+        theirs = m.worker_setpoints_key(FLEET, "sim-cf1")
+        own = m.worker_setpoints_key(FLEET, "sim-cf3")
+        seq = iter(range(10**6))
+
+        def send() -> None:
+            n = next(seq)
+            net.station.publish(theirs, batch("sim-cf1", ("cf1", "cf2"), n))
+            net.station.publish(own, batch("sim-cf3", ("cf3",), n))
+
+        keep_sending(
+            send, lambda: inbox3.wait_key(own, RETRY_S) and inbox1.wait_key(theirs, RETRY_S)
+        )
+        assert set(inbox3.keys()) == {own}
+        assert set(inbox1.keys()) == {theirs}
+
+
 @pytest.mark.integration
 def test_subscriptions_declared_after_a_worker_connected_hear_it(net: Net) -> None:
     # A Zenoh client only sends where it knows of a subscriber: the rules must let the router
@@ -539,7 +608,7 @@ def test_a_real_sim_worker_runs_under_the_rules(net: Net) -> None:
     from drones.simproc import SimWorker
 
     states, status, alive = Inbox(), Inbox(), Inbox()
-    net.station.subscribe(m.state_key(FLEET, "*"), states)
+    net.station.subscribe(m.worker_states_key(FLEET, "*"), states)  # it speaks frames
     net.station.subscribe(m.status_key(FLEET, "*"), status)
     net.station.watch_liveliness(m.worker_alive_key(FLEET, "*"), alive)
     drones = [net.fleet.drone("cf1"), net.fleet.drone("cf2")]
@@ -553,8 +622,7 @@ def test_a_real_sim_worker_runs_under_the_rules(net: Net) -> None:
         thread.start()
         try:
             assert alive.wait(lambda items: (token, True) in items)
-            for d in ("cf1", "cf2"):
-                assert states.wait_key(m.state_key(FLEET, d))
+            assert states.wait_key(m.worker_states_key(FLEET, "sim-cf1"))
             for n in range(20):  # the station's setpoints pass its wildcard subscription
                 net.station.publish(m.setpoint_key(FLEET, "cf1"), setpoint("cf1", n))
         finally:

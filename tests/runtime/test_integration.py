@@ -29,7 +29,9 @@ from station.io.security import SessionSecurity, client_security, worker_securit
 from station.messages import (
     Command,
     Setpoint,
+    SetpointBatch,
     State,
+    StateFrame,
     Status,
     command_key,
     decode,
@@ -37,6 +39,8 @@ from station.messages import (
     setpoint_key,
     state_key,
     status_key,
+    worker_setpoints_key,
+    worker_states_key,
 )
 
 pytestmark = pytest.mark.integration
@@ -235,14 +239,33 @@ class Observer:
         self.bus.subscribe(setpoint_key("itest", "*"), self._on_setpoint)
         self.bus.subscribe(state_key("itest", "*"), self._on_state)
         self.bus.subscribe(status_key("itest", "*"), self._on_status)
+        # the simulator processes speak frames: states and setpoints of all their drones
+        self.bus.subscribe(worker_states_key("itest", "*"), self._on_frame)
+        self.bus.subscribe(worker_setpoints_key("itest", "*"), self._on_batch)
 
     def _on_setpoint(self, key: str, payload: bytes) -> None:
         sp = decode(Setpoint, payload)
+        self._mode(sp.drone, sp.mode)
+
+    def _mode(self, drone: str, mode: str) -> None:
         with self.cond:
-            seq = self.modes[sp.drone]
-            if not seq or seq[-1][1] != sp.mode:
-                seq.append((time.monotonic(), sp.mode))
+            seq = self.modes[drone]
+            if not seq or seq[-1][1] != mode:
+                seq.append((time.monotonic(), mode))
                 self.cond.notify_all()
+
+    def _on_batch(self, key: str, payload: bytes) -> None:
+        b = decode(SetpointBatch, payload)
+        for d, mode in zip(b.drones, b.mode_names(), strict=True):
+            self._mode(d, mode)
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        f = decode(StateFrame, payload)
+        with self.cond:
+            for d, row in zip(f.drones, f.rows().tolist(), strict=True):
+                self.z[d] = row[2]
+                self.max_z[d] = max(self.max_z[d], row[2])
+            self.cond.notify_all()
 
     def _on_state(self, key: str, payload: bytes) -> None:
         try:
@@ -319,8 +342,9 @@ def test_four_drone_processes_fly_the_circle_and_land(run):
         if topic.endswith("/pose"):
             top[topic] = max(top.get(topic, 0.0), msg["pose"]["position"]["z"])
     for d in DRONES:
-        for leaf in ("state", "pose", "reference", "setpoint", "mode", "status"):
+        for leaf in ("pose", "reference", "setpoint", "mode", "status"):
             assert counts.get(f"/{d}/{leaf}", 0) > 0, (d, leaf)
+        assert counts.get(f"/@frames/sim-{d}", 0) > 0  # its states: frames of its process
         assert top[f"/{d}/pose"] > 0.45
     assert counts["/station/tick"] > 100
     meta = read_metadata(log)

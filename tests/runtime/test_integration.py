@@ -382,7 +382,7 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
     stop = threading.Event()
     cf4_creds = worker_security(fleet, "sim-cf4", run.creds / "sim-cf4.credentials")
     with ZenohBus(fleet.zenoh.client_of(), cf4_creds) as client:
-        bus = MutableBus(client, state_key("itest", "cf4"))
+        bus = MutableBus(client, worker_states_key("itest", "sim-cf4"))  # its frames
         worker = SimWorker("itest", "sim-cf4", [fleet.drone("cf4")], bus, state_rate_hz=50)
         thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
         thread.start()

@@ -1,0 +1,318 @@
+"""Frames: a multi-drone worker's states as one StateFrame, its setpoints as one SetpointBatch.
+
+In memory first (the station's intake and sender against a SimWorker on a MemoryBus), then
+``station up`` with real processes: every state the simulator sent is in the log, and
+``station replay --check`` passes on it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drones.simproc import SimWorker
+from station.analysis.logs import load_log
+from station.config import load_fleet, parse_fleet
+from station.io.bus import MemoryBus
+from station.io.console import Console
+from station.io.mcap_read import read_messages
+from station.io.recorder import Recorder, run_metadata
+from station.messages import (
+    MAX_FRAME_DRONES,
+    Setpoint,
+    SetpointBatch,
+    StateFrame,
+    decode,
+    encode,
+    pack_rows,
+    setpoint_key,
+    station_alive_key,
+    worker_setpoints_key,
+    worker_states_key,
+)
+from station.mission.planning import build_mission
+from station.runtime.runner import StationRunner
+from station.topology import WorkerSpec
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests" / "runtime"))
+from test_loop import PD, SimClock, fleet_doc  # noqa: E402
+
+FLEET = "looptest"
+
+
+def frame(worker: str, drones: tuple[str, ...], seq: int, stamp_ns: int, z: float = 0.0,
+          sender: str = "5e") -> bytes:  # fmt: skip
+    rows = np.zeros((len(drones), 7))
+    rows[:, 2] = z
+    return encode(StateFrame(seq=seq, stamp_ns=stamp_ns, sender=sender, worker=worker,
+                             drones=drones, data=pack_rows(rows)))  # fmt: skip
+
+
+class Harness:
+    """A runner on a MemoryBus with one simulator worker ``sim`` serving a and b."""
+
+    def __init__(self, tmp_path: Path | None = None, workers: list[WorkerSpec] | None = None,
+                 decimation: int = 1, real_wall: bool = False) -> None:  # fmt: skip
+        doc = fleet_doc()
+        doc["recording"] = {"state_decimation": decimation}
+        self.fleet = parse_fleet(doc)
+        self.bus = MemoryBus()
+        self.clock = SimClock()
+        self.recorder = None
+        if tmp_path is not None:
+            self.recorder = Recorder(tmp_path / "run.mcap", run_metadata("fleet", {"x": "k"}))
+        self.singles: list[Setpoint] = []
+        self.batches: list[SetpointBatch] = []
+        self.bus.subscribe(setpoint_key(FLEET, "*"),
+                           lambda k, p: self.singles.append(decode(Setpoint, p)))  # fmt: skip
+        self.bus.subscribe(worker_setpoints_key(FLEET, "*"),
+                           lambda k, p: self.batches.append(decode(SetpointBatch, p)))  # fmt: skip
+        self.runner = StationRunner(
+            self.fleet, build_mission(self.fleet), PD(), self.bus, recorder=self.recorder,
+            workers=workers if workers is not None else [WorkerSpec("sim", "sim", ("a", "b"))],
+            console=Console(io.StringIO(), live=False), clock_ns=self.clock.monotonic,
+            wall_ns=time.time_ns if real_wall else self.clock.wall, sleep=self.clock.sleep,
+        )  # fmt: skip
+
+    @property
+    def drops(self) -> dict[str, int]:
+        return self.runner.dropped
+
+
+def test_frames_feed_the_station_and_its_setpoints_come_back_as_one_batch():
+    h = Harness(real_wall=True)  # the SimWorker stamps its frames with the wall clock
+    sim = SimWorker(FLEET, "sim", h.fleet.drones, h.bus, state_rate_hz=100)
+    sim.follower.on_token(station_alive_key(FLEET, h.runner.station_id), True)
+    h.runner.tick(h.clock.ns)  # no frame yet: per-drone setpoints, as to any worker
+    assert [s.drone for s in h.singles] == ["a", "b"] and h.batches == []
+    sim.publish_states()
+    h.runner.tick(h.clock.ns)
+    assert len(h.singles) == 2  # none more: a worker that sends frames gets batches
+    (b,) = h.batches
+    assert b.worker == "sim" and b.drones == ("a", "b") and b.seq == 2
+    assert b.sender == h.runner.station_id
+    np.testing.assert_array_equal(h.runner.intake.states.pos_m, sim.sim.measure().pos_m)
+    rows = b.rows()
+    assert b.mode_names() == ["waiting", "waiting"] and np.all(rows[:, 0] == 0.0)
+    # and the worker takes it (through the station follower and the seq guard)
+    assert sim.accept_batch(encode(b), 0)
+    assert len(sim._pending) == 2
+    assert not sim.accept_batch(encode(b), 0)  # the same batch again: a replay
+    assert sim.dropped == 1
+
+
+def test_the_tick_takes_the_newest_of_many_frames_and_records_every_one(tmp_path):
+    h = Harness(tmp_path)
+    for k in range(1, 51):  # 50 frames between two ticks: 0.5 s at 100 Hz
+        h.bus.publish(worker_states_key(FLEET, "sim"),
+                      frame("sim", ("a", "b"), k, h.clock.wall(), z=0.01 * k))  # fmt: skip
+    h.runner.tick(h.clock.ns)
+    st = h.runner.intake.states
+    np.testing.assert_array_equal(st.pos_m[:, 2], [0.5, 0.5])  # the 50th: newest wins
+    assert st.frames_received == 50 and h.drops == {}
+    h.runner.records.flush()
+    h.recorder.close()
+    frames = [m for t, _, m in read_messages(tmp_path / "run.mcap") if t == "/@frames/sim"]
+    assert [f["seq"] for f in frames] == list(range(1, 51))  # every one, in order
+    log = load_log(tmp_path / "run.mcap")
+    assert log.drones["a"].state_seq.tolist() == list(range(1, 51))
+    np.testing.assert_array_equal(log.drones["b"].state_pos_m[:, 2], 0.01 * np.arange(1, 51))
+
+
+@pytest.mark.parametrize("decimation", [1, 3, 7])
+def test_state_decimation_keeps_one_in_n_per_worker_and_per_drone(tmp_path, decimation):
+    h = Harness(tmp_path, decimation=decimation)
+    from station.messages import State, state_key
+
+    for k in range(1, 31):
+        h.bus.publish(worker_states_key(FLEET, "sim"), frame("sim", ("a", "b"), k, h.clock.wall()))
+    h.runner.tick(h.clock.ns)
+    for k in range(1, 31):  # per-drone states of b, from another sender
+        h.bus.publish(state_key(FLEET, "b"), encode(State(
+            seq=k, stamp_ns=h.clock.wall(), drone="b", pos_m=(0, 0, 0), vel_mps=(0, 0, 0),
+            yaw_rad=0.0, sender="77")))  # fmt: skip
+    h.clock.sleep(0.1)
+    h.runner.tick(h.clock.ns)
+    h.runner.records.flush()
+    h.recorder.close()
+    msgs = list(read_messages(tmp_path / "run.mcap"))
+    kept = [m["seq"] for t, _, m in msgs if t == "/@frames/sim"]
+    assert kept == list(range(1, 31, decimation))
+    assert [m["seq"] for t, _, m in msgs if t == "/b/state"] == list(range(1, 31, decimation))
+
+
+def test_malformed_foreign_replayed_and_stale_frames_are_dropped_and_counted():
+    h = Harness(workers=[WorkerSpec("sim-a", "sim", ("a",)), WorkerSpec("sim-b", "sim", ("b",))])
+    key_a = worker_states_key(FLEET, "sim-a")
+    now = h.clock.wall()
+    h.bus.publish(key_a, frame("sim-a", ("a",), 5, now, z=0.3))  # the good one
+    bad = [
+        (key_a, b"\xffnot json"),
+        (key_a, b"{}"),
+        (key_a, frame("sim-b", ("b",), 1, now)),  # another worker's frame on sim-a's key
+        (key_a, frame("sim-a", ("a", "b"), 6, now)),  # a drone it does not serve
+        (key_a, frame("sim-a", ("zz",), 7, now)),  # a drone of no fleet
+        (key_a, frame("sim-a", ("a",), 5, now, z=9.0)),  # replayed seq
+        (key_a, frame("sim-a", ("a",), 8, now - 10**10, z=9.0)),  # stamped 10 s ago
+        (key_a, frame("sim-a", ("a",), 9, now + 10**10, z=9.0)),  # 10 s in the future
+        (worker_states_key(FLEET, "intruder"), frame("intruder", ("a",), 1, now, z=9.0)),
+    ]
+    for key, payload in bad:
+        h.bus.publish(key, payload)
+    h.runner.tick(h.clock.ns)
+    assert h.drops == {"frame": len(bad)}
+    assert h.runner.intake.states.pos_m[0, 2] == 0.3  # no bad frame reached the step
+    assert np.isnan(h.runner.intake.states.pos_m[1, 2])  # b: never heard from
+    # a restarted worker (a new sender) starts its own count
+    h.bus.publish(key_a, frame("sim-a", ("a",), 1, now, z=0.4, sender="99"))
+    h.clock.sleep(0.1)
+    h.runner.tick(h.clock.ns)
+    assert h.runner.intake.states.pos_m[0, 2] == 0.4 and h.drops == {"frame": len(bad)}
+    assert [(b.worker, b.drones) for b in h.batches[-1:]] == [("sim-a", ("a",))]
+
+
+def test_batches_a_worker_must_refuse():
+    h = Harness(real_wall=True)
+    sim = SimWorker(FLEET, "sim", h.fleet.drones, h.bus, state_rate_hz=100)
+    station = "ab"
+    sim.follower.on_token(station_alive_key(FLEET, station), True)
+
+    def batch(seq: int, worker: str = "sim", drones=("a", "b"), sender: str = station) -> bytes:
+        rows = np.tile([9.81, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], (len(drones), 1))
+        return encode(SetpointBatch(seq=seq, stamp_ns=1, sender=sender, worker=worker,
+                                    drones=drones, data=pack_rows(rows),
+                                    modes="2" * len(drones)))  # fmt: skip
+
+    assert sim.accept_batch(batch(1), 0)
+    refused = [b"junk", batch(2, worker="sim-x"), batch(3, drones=("a", "zz")),
+               batch(4, sender="cd"), batch(1)]  # fmt: skip
+    for payload in refused:
+        assert not sim.accept_batch(payload, 0)
+    assert sim.dropped == len(refused) and sim.follower.refused == 1
+    # what a drone gets from a batch is what it gets from the same per-drone setpoint
+    sp = Setpoint(seq=1, stamp_ns=1, sender=station, drone="a", thrust_mps2=9.81, roll_rad=0.0,
+                  pitch_rad=0.0, yawrate_rad_s=0.0, v_mps2=(0, 0, 0), mode="tracking")  # fmt: skip
+    assert sim.accept(setpoint_key(FLEET, "a"), encode(sp), 0)
+    cmds = sorted((i, c) for _, _, i, c in sim._pending)
+    assert cmds[0][1] == cmds[1][1]  # a from the batch, a from its own setpoint
+
+
+def test_a_large_fleet_is_chunked_into_frames_of_at_most_max_frame_drones():
+    from station.config import SimDrone
+
+    n = MAX_FRAME_DRONES + 7
+    drones = [SimDrone(kind="sim", id=f"d{i}", initial_pos_m=(0.5 * i, 0.0, 0.0))
+              for i in range(n)]  # fmt: skip
+    bus = MemoryBus()
+    got: list[StateFrame] = []
+    bus.subscribe(worker_states_key(FLEET, "*"), lambda k, p: got.append(decode(StateFrame, p)))
+    SimWorker(FLEET, "sim", drones, bus, state_rate_hz=100).publish_states()
+    assert [len(f.drones) for f in got] == [MAX_FRAME_DRONES, 7]
+    assert [d for f in got for d in f.drones] == [d.id for d in drones]
+
+
+# --- real processes ---------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+SIX = """\
+name: frames
+zenoh:
+  mode: router
+  listen: ["tcp/127.0.0.1:{port}"]
+controller:
+  horizon: 10
+mission:
+  takeoff_height_m: 0.4
+  trajectory:
+    shape: setpoint
+    targets_m: {{{targets}}}
+    hold_s: 0.5
+recording:
+  state_decimation: {decimation}
+drones:
+{drones}
+sim:
+  state_rate_hz: 100
+"""
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    path = tmp_path_factory.mktemp("law-cache")
+    old = os.environ.get("STATION_CACHE_DIR")
+    os.environ["STATION_CACHE_DIR"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("STATION_CACHE_DIR", None)
+    else:
+        os.environ["STATION_CACHE_DIR"] = old
+
+
+def fly(tmp: Path, decimation: int) -> tuple[Path, int]:
+    """``station up`` of six sim drones in one process; the log and the frames dropped."""
+    from station.runtime.up import UpOptions, up
+
+    drones = "\n".join(
+        f"  - {{kind: sim, id: d{i}, initial_pos_m: [{0.6 * i - 1.5}, 0, 0], noise_pos_m: 0.002}}"
+        for i in range(6)
+    )
+    path = tmp / "fleet.yaml"
+    targets = ", ".join(f"d{i}: [{0.6 * i - 1.4}, 0.1, 0.4]" for i in range(6))
+    path.write_text(SIX.format(port=free_port(), drones=drones, decimation=decimation,
+                               targets=targets))  # fmt: skip
+    out = io.StringIO()
+    # one simulator process for the six drones: one frame per period
+    status = up(load_fleet(path), UpOptions(log_dir=tmp / "logs", duration_s=1.0, sim_procs=1),
+                Console(out, live=False))  # fmt: skip
+    assert status == 0, out.getvalue()
+    (log,) = (tmp / "logs").glob("*.mcap")
+    m = re.search(r"messages dropped: .*?frame (\d+)", out.getvalue())
+    return log, int(m.group(1)) if m else 0
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("decimation", [1, 4])
+def test_six_sim_drones_fly_on_frames_every_state_recorded_and_replay_checks(
+    cache, tmp_path, decimation
+):
+    log, dropped = fly(tmp_path, decimation)
+    msgs = list(read_messages(log))
+    frames = [m for t, _, m in msgs if t == "/@frames/sim"]
+    assert not [t for t, _, _ in msgs if t.endswith("/state")]  # no per-drone state at all
+    seqs = [f["seq"] for f in frames]
+    # the simulator counts its frames (seq): from the first the station heard to the last,
+    # every one it sent is in the log, one in ``decimation``, but for those the station
+    # refused and counted (stale on arrival: a loaded machine starving the station's thread)
+    gaps = np.diff(seqs) - decimation
+    assert gaps.min() >= 0 and gaps.sum() <= dropped, (gaps.sum(), dropped)
+    t_s = (frames[-1]["stamp_ns"] - frames[0]["stamp_ns"]) / 1e9
+    assert len(frames) >= 0.8 * 100 * t_s / decimation  # 100 Hz: the frames kept coming
+    assert len(frames) > 150 / decimation  # takeoff, hold, landing: a few seconds of flight
+    run = load_log(log)
+    for i in range(6):
+        d = run.drones[f"d{i}"]
+        assert d.state_seq.size == len(frames)
+        assert d.state_pos_m[:, 2].max() > 0.1  # took off (it lands 1 s after the start)
+        assert d.sp_mode[-1] == "landed"
+    r = subprocess.run([sys.executable, "-m", "station.cli.main", "replay", str(log), "--check",
+                        "--json"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads(r.stdout)
+    assert s["check"]["ok"] and s["check"]["compared"] > 0 and s["malformed"]["total"] == 0

@@ -20,6 +20,8 @@ import threading
 from collections.abc import Sequence
 from typing import Any, Protocol
 
+import numpy as np
+
 from station.errors import StationError
 from station.io import recorder as rec
 from station.messages import drone_of_key, worker_of_key
@@ -287,6 +289,10 @@ _POSE = (
     '{"x":%r,"y":%r,"z":%r},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}'
 )
 _REFERENCE = '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"acc_mps2":[%r,%r,%r]}'
+_INPUT = (
+    '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"yaw_rad":%r,"dead_reckoned":%s,'
+    '"state_stamp_ns":%d,"dist_mps2":[%r,%r,%r]}'
+)
 
 
 def pose_json(stamp_ns: int, pos_m: Sequence[float], yaw_rad: float) -> bytes | dict[str, Any]:
@@ -360,10 +366,21 @@ class TickRecorder:
         ``stamp_ns`` (n,), ``pos_m`` (n, 3), ``yaw_rad`` (n,)."""
         b = self._batch.append
         topics_p = self.topics["pose"]
-        for i in idx:
-            st = int(stamp_ns[i])
-            b((topics_p[i], pose_json(st, pos_m[i], yaw_rad[i]), wall_ns, "foxglove.PoseInFrame",
-               st))  # fmt: skip
+        if len(idx) == 0:
+            return
+        ix = np.asarray(idx, dtype=np.intp)
+        half = 0.5 * np.asarray(yaw_rad)[ix]
+        vals = np.column_stack([np.asarray(pos_m)[ix], np.sin(half), np.cos(half)])
+        ok, rows = np.isfinite(vals).all(axis=1).tolist(), vals.tolist()
+        stamps = np.asarray(stamp_ns)[ix].tolist()
+        for k, i in enumerate(ix.tolist()):
+            st = int(stamps[k])
+            if ok[k]:
+                sec, nsec = divmod(st, 1_000_000_000)
+                pose: bytes | dict[str, Any] = (_POSE % (sec, nsec, *rows[k])).encode()
+            else:
+                pose = rec.pose_record(st, np.asarray(pos_m)[i], float(np.asarray(yaw_rad)[i]))
+            b((topics_p[i], pose, wall_ns, "foxglove.PoseInFrame", st))
 
     def states(self, fresh: Sequence[tuple[int, bytes, Any]], wall_ns: int) -> None:
         """States as received (verbatim payloads) and their poses, ``(index, payload, State)``."""
@@ -385,19 +402,32 @@ class TickRecorder:
         dead-reckoned state, which no ``/<drone>/state`` message holds).
         """
         b = self._batch.append
-        ref_p, ref_v, ref_a = r.ref_pos_m.tolist(), r.ref_vel_mps.tolist(), r.ref_acc_mps2.tolist()
         t_ref, t_sp, t_in = self.topics["reference"], self.topics["setpoint"], self.topics["input"]
-        pos, vel, yaw = r.pos_m.tolist(), r.vel_mps.tolist(), r.yaw_rad.tolist()
+        # the fleet is a batch: finiteness once per array, then one format per record (a
+        # non-finite row falls back to the dict, stored as null and logged by the recorder)
+        refs = np.column_stack([r.ref_pos_m, r.ref_vel_mps, r.ref_acc_mps2])
+        ref_ok: list[bool] = np.isfinite(refs).all(axis=1).tolist()  # type: ignore[assignment]
+        ref_rows: list[list[float]] = refs.tolist()
+        dist = np.zeros((len(sent), 3)) if r.dist_mps2 is None else r.dist_mps2
+        ins = np.column_stack([r.pos_m, r.vel_mps, r.yaw_rad, dist])
+        in_ok: list[bool] = np.isfinite(ins).all(axis=1).tolist()  # type: ignore[assignment]
+        in_rows: list[list[float]] = ins.tolist()
         dead = r.dead_reckoned.tolist()
-        dist = [[0.0, 0.0, 0.0]] * len(sent) if r.dist_mps2 is None else r.dist_mps2.tolist()
         schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
+        stamp = int(stamp_ns)
         for i, payload in enumerate(sent):
-            b((t_ref[i], reference_json(stamp_ns, ref_p[i], ref_v[i], ref_a[i]), wall_ns,
-               "Reference", None))  # fmt: skip
+            q = ref_rows[i]
+            ref = (_REFERENCE % (stamp, *q)).encode() if ref_ok[i] else rec.reference_record(
+                stamp, q[:3], q[3:6], q[6:])  # fmt: skip
+            b((t_ref[i], ref, wall_ns, "Reference", None))
             b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
-            b((t_in[i], rec.input_record(stamp_ns, pos[i], vel[i], yaw[i], dead[i],
-                                         state_stamp_ns[i], dist[i]), wall_ns, schema_in,
-               None))  # fmt: skip
+            x, st = in_rows[i], int(state_stamp_ns[i])
+            inp = (
+                (_INPUT % (stamp, *x[:7], "true" if dead[i] else "false", st, *x[7:])).encode()
+                if in_ok[i]
+                else rec.input_record(stamp, x[:3], x[3:6], x[6], dead[i], st, x[7:])
+            )
+            b((t_in[i], inp, wall_ns, schema_in, None))
         t_mode = self.topics["mode"]
         for e in r.events:
             b((t_mode[e.drone], rec.mode_record(stamp_ns, e.new_name, e.reason), wall_ns, "Mode",

@@ -101,6 +101,13 @@ class Sent:
     done_wall_ns: int
 
 
+_SETPOINT_TAIL = (
+    ',"drone":"%s","thrust_mps2":%r,"roll_rad":%r,"pitch_rad":%r,"yawrate_rad_s":%r,'
+    '"v_mps2":[%r,%r,%r],"mode":"%s"}'
+)
+"""The rest of ``encode(Setpoint(...))`` after ``sender``: the same fields in the same order."""
+
+
 class SetpointSender:
     """The setpoints of one tick: one ``SetpointBatch`` per worker that sends frames (on
     ``swarm/<fleet>/@worker/<worker>/setpoints``, at most ``MAX_FRAME_DRONES`` drones each),
@@ -170,9 +177,13 @@ class SetpointSender:
             payloads[i] = one(i)
             self.bus.publish(self.keys[i], payloads[i])
         done = self.wall_ns()
-        for _key, _worker, _chunk, idx in self._batches:  # for the log, after the publish
-            for i in idx.tolist():
-                payloads[i] = one(i)
+        if self._batches:  # for the log, after the publish: the Setpoint each batch carried
+            head = f'{{"v":1,"seq":{int(seq)},"stamp_ns":{int(stamp)},"sender":"{self.sender_id}"'
+            for _key, _worker, _chunk, idx in self._batches:  # rows finite: the batch says so
+                for i in idx.tolist():
+                    payloads[i] = (head + _SETPOINT_TAIL % (
+                        self.ids[i], thrust[i], roll[i], pitch[i], yawrate[i], *v[i], modes[i]
+                    )).encode()  # fmt: skip
         return Sent(payloads, stamp, done)
 
 

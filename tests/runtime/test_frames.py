@@ -112,6 +112,29 @@ def test_frames_feed_the_station_and_its_setpoints_come_back_as_one_batch():
     assert sim.dropped == 1
 
 
+def test_the_log_holds_the_setpoints_each_batch_carried(tmp_path):
+    h = Harness(tmp_path, real_wall=True)
+    sim = SimWorker(FLEET, "sim", h.fleet.drones, h.bus, state_rate_hz=100)
+    h.runner.command("start")
+    for _ in range(15):  # into takeoff: thrust, attitude and v non-zero
+        sim.publish_states()
+        h.runner.tick(h.clock.ns)
+        h.clock.sleep(0.1)
+    h.runner.records.flush()
+    h.recorder.close()
+    logged = {(m["drone"], m["seq"]): m for t, _, m in read_messages(tmp_path / "run.mcap")
+              if t.endswith("/setpoint")}  # fmt: skip
+    assert len(h.batches) == 15 and h.batches[-1].mode_names() == ["takeoff", "takeoff"]
+    for b in h.batches:
+        for k, d in enumerate(b.drones):
+            sp = decode(Setpoint, json.dumps(logged[(d, b.seq)]).encode())
+            row = b.rows()[k]
+            assert (sp.sender, sp.stamp_ns, sp.mode) == (b.sender, b.stamp_ns, b.mode_names()[k])
+            assert [sp.thrust_mps2, sp.roll_rad, sp.pitch_rad, sp.yawrate_rad_s, *sp.v_mps2] == (
+                row.tolist()
+            )  # the same floats: repr and float64 bytes both round-trip exactly
+
+
 def test_the_tick_takes_the_newest_of_many_frames_and_records_every_one(tmp_path):
     h = Harness(tmp_path)
     for k in range(1, 51):  # 50 frames between two ticks: 0.5 s at 100 Hz

@@ -86,6 +86,12 @@ sim:
   physics_substeps: 10          # integration steps per state message (1 kHz)
   seed: 0                       # noise seed, for repeatable runs
 
+# What the log keeps. Every state received is recorded, per drone, in order (the frames of a
+# simulator process as they came): about 100 states per drone per second. A very large
+# fleet may keep one in N instead (per drone; per worker for frames). Optional.
+recording:
+  state_decimation: 1           # 1 = every state; N = one state in N
+
 drones:
   - kind: sim
     id: cf1

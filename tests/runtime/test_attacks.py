@@ -37,15 +37,19 @@ from station.io.security import worker_security
 from station.messages import (
     Command,
     Setpoint,
+    SetpointBatch,
     State,
+    StateFrame,
     command_key,
     decode,
     encode,
     new_sender_id,
+    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
     worker_alive_key,
+    worker_states_key,
 )
 
 pytestmark = pytest.mark.integration
@@ -60,7 +64,22 @@ class Watch(Observer):
         self.senders: set[str] = set()
         self.thrust: dict[str, list[tuple[str, float]]] = {d: [] for d in DRONES}
         self.state_sender: dict[str, tuple[str, int]] = {}
+        self.frame_sender: dict[str, tuple[str, int]] = {}  # per worker: its frames' sender, seq
         super().__init__(fleet_path, creds)
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        f = decode(StateFrame, payload)
+        with self.cond:
+            self.frame_sender[f.worker] = (f.sender, f.seq)
+        super()._on_frame(key, payload)
+
+    def _on_batch(self, key: str, payload: bytes) -> None:
+        b = decode(SetpointBatch, payload)
+        with self.cond:
+            self.senders.add(b.sender)
+            for d, mode, row in zip(b.drones, b.mode_names(), b.rows().tolist(), strict=True):
+                self.thrust[d].append((mode, row[0]))
+        super()._on_batch(key, payload)
 
     def _on_state(self, key: str, payload: bytes) -> None:
         try:
@@ -168,17 +187,20 @@ def test_a_buggy_worker_lies_about_its_drone_dropped_and_counted(run):
 
             crash = lie(1, now).replace(str(now).encode(), str(2**63).encode())  # > int64
             assert str(2**63).encode() in crash
-            with obs.cond:
-                real, real_seq = obs.state_sender["cf1"]
-            backwards = encode(State(seq=real_seq - 20, stamp_ns=time.time_ns(), sender=real,
-                                     drone="cf1", pos_m=(1.5, 1.5, 0.05), vel_mps=(0.0, 0.0, 0.0),
-                                     yaw_rad=0.0))  # fmt: skip
-            lies = [crash, lie(2, now - 86_400 * 10**9), lie(3, now + 3600 * 10**9), backwards]
-            for payload in lies:
+            with obs.cond:  # the simulator process sends frames: replay one of its own
+                real, real_seq = obs.frame_sender["sim-cf1"]
+            rows = pack_rows([[1.5, 1.5, 0.05, 0.0, 0.0, 0.0, 0.0]])
+            backwards = encode(StateFrame(seq=real_seq - 20, stamp_ns=time.time_ns(),
+                                          sender=real, worker="sim-cf1", drones=("cf1",),
+                                          data=rows))  # fmt: skip
+            frame_key = worker_states_key("itest", "sim-cf1")
+            lies = [(key, crash), (key, lie(2, now - 86_400 * 10**9)),
+                    (key, lie(3, now + 3600 * 10**9)), (frame_key, backwards)]  # fmt: skip
+            for lie_key, payload in lies:
                 # one lie per tick: the station keeps the newest state (and the newest refused
                 # one) per key between two ticks, so lies within one tick count once
                 n0 = len(obs.thrust["cf1"])
-                worker.publish(key, payload)
+                worker.publish(lie_key, payload)
                 obs.wait(lambda n0=n0: len(obs.thrust["cf1"]) >= n0 + 2, 2.0, "two ticks")
             n0 = len(obs.thrust["cf1"])
             obs.wait(lambda: len(obs.thrust["cf1"]) >= n0 + 10, 3.0, "10 more ticks")
@@ -192,8 +214,9 @@ def test_a_buggy_worker_lies_about_its_drone_dropped_and_counted(run):
     assert "final modes: landed 4" in summary
     f = figures(summary)
     assert f["worst_rms_cm"] is not None and f["worst_rms_cm"] < 5.0, summary
-    # stamp 2**63, a day old, an hour ahead, seq backwards: each dropped and counted
-    assert dropped(summary).get("state", 0) >= 4, summary
+    # stamp 2**63, a day old, an hour ahead, a frame's seq backwards: each dropped, counted
+    assert dropped(summary).get("state", 0) >= 3, summary
+    assert dropped(summary).get("frame", 0) >= 1, summary
 
 
 # --- Commands --------------------------------------------------------------------------------

@@ -483,11 +483,12 @@ def test_killing_the_station_leaves_the_drones_to_their_workers_landing(run):
                 phases[s.drone].append(fs)
             cond.notify_all()
 
-    def on_state(key: str, payload: bytes) -> None:
-        s = decode(State, payload)
+    def on_state(key: str, payload: bytes) -> None:  # the simulator processes send frames
+        f = decode(StateFrame, payload)
         with cond:
-            z[s.drone].append(s.pos_m[2])
-            vz[s.drone].append(s.vel_mps[2])
+            for d, row in zip(f.drones, f.rows().tolist(), strict=True):
+                z[d].append(row[2])
+                vz[d].append(row[5])
             cond.notify_all()
 
     # a router on the station's port admitting the run's users (the killed station left its
@@ -496,7 +497,7 @@ def test_killing_the_station_leaves_the_drones_to_their_workers_landing(run):
                              dictionary_file=str(run.creds / "dictionary.txt"))  # fmt: skip
     with ZenohBus(fleet.zenoh, router) as bus:
         bus.subscribe(status_key("itest", "*"), on_status)
-        bus.subscribe(state_key("itest", "*"), on_state)
+        bus.subscribe(worker_states_key("itest", "*"), on_state)
         with cond:
             # after 0.5 s without a setpoint each worker lands its drones (0.3 m/s), motors
             # off on the floor (z within the 2 mm position noise of 0)

@@ -439,6 +439,9 @@ class MonitorResult:
     in_s : (P,) when that smallest distance is reached (s from now).
     conflict : (P,) bool, predicted below the monitor threshold.
     pairs : the pairs these arrays are about.
+    rows : the pairs computed, ascending (the others are NaN and not in conflict); None: any.
+        Lets ``conflicts`` and ``worst`` look at those only (a 1000-drone fleet has 500k pairs
+        and a few thousand computed), with the same answers.
     """
 
     pairs: Pairs
@@ -446,10 +449,12 @@ class MonitorResult:
     predicted: Array
     in_s: Array
     conflict: BoolArray
+    rows: IntArray | None = None
 
     def conflicts(self) -> list[tuple[int, int, float, float, float]]:
         """``(i, j, now, predicted, in_s)`` of every conflicting pair, closest first."""
-        rows = np.flatnonzero(self.conflict)
+        rows = (np.flatnonzero(self.conflict) if self.rows is None
+                else self.rows[self.conflict[self.rows]])  # fmt: skip
         rows = rows[np.argsort(self.predicted[rows], kind="stable")]
         return [
             (int(self.pairs.i[p]), int(self.pairs.j[p]), float(self.now[p]),
@@ -459,6 +464,11 @@ class MonitorResult:
 
     def worst(self) -> int | None:
         """Index of the pair with the smallest distance now (None if none is watched)."""
+        if self.rows is not None:  # ascending: the first smallest is nanargmin's over all
+            now = self.now[self.rows]
+            if now.size == 0 or not np.any(np.isfinite(now)):
+                return None
+            return int(self.rows[np.nanargmin(now)])
         if self.now.size == 0 or not np.any(np.isfinite(self.now)):
             return None
         return int(np.nanargmin(self.now))
@@ -553,4 +563,4 @@ def monitor(
     predicted[rows] = pred
     in_s[rows] = s * horizon_s
     conflict[rows] = pred < pairs.monitor_threshold[rows]
-    return MonitorResult(pairs, now, predicted, in_s, conflict)
+    return MonitorResult(pairs, now, predicted, in_s, conflict, rows)

@@ -231,3 +231,7 @@ def test_the_sliced_k_d_tree_gives_the_brute_force_answers_on_random_fleets(seed
     np.testing.assert_array_equal(pruned.now[kept], full.now[kept])
     np.testing.assert_array_equal(pruned.predicted[kept], full.predicted[kept])
     np.testing.assert_array_equal(pruned.in_s[kept], full.in_s[kept])
+    # looking at the computed rows only answers as looking at every pair
+    for m in (pruned, full):
+        every = sep.MonitorResult(m.pairs, m.now, m.predicted, m.in_s, m.conflict)
+        assert m.worst() == every.worst() and m.conflicts() == every.conflicts()

@@ -231,6 +231,14 @@ class StateFrame(_Frame):
 
     COLUMNS = FRAME_COLUMNS
 
+    def states(self) -> list[State]:
+        """The frame as one ``State`` per drone (same seq, stamp and sender)."""
+        return [
+            State(seq=self.seq, stamp_ns=self.stamp_ns, sender=self.sender, drone=d,
+                  pos_m=(r[0], r[1], r[2]), vel_mps=(r[3], r[4], r[5]), yaw_rad=r[6])
+            for d, r in zip(self.drones, self.rows().tolist(), strict=True)
+        ]  # fmt: skip
+
 
 class SetpointBatch(_Frame):
     """The setpoints of one tick for several drones of one worker.
@@ -251,6 +259,15 @@ class SetpointBatch(_Frame):
 
     def mode_names(self) -> list[Mode]:
         return [MODES[int(c)] for c in self.modes]
+
+    def setpoints(self) -> list[Setpoint]:
+        """The batch as one ``Setpoint`` per drone (same seq, stamp and sender)."""
+        return [
+            Setpoint(seq=self.seq, stamp_ns=self.stamp_ns, sender=self.sender, drone=d,
+                     thrust_mps2=r[0], roll_rad=r[1], pitch_rad=r[2], yawrate_rad_s=r[3],
+                     v_mps2=(r[4], r[5], r[6]), mode=m)
+            for d, r, m in zip(self.drones, self.rows().tolist(), self.mode_names(), strict=True)
+        ]  # fmt: skip
 
 
 MESSAGE_TYPES: tuple[type[_Message], ...] = (

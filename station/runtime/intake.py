@@ -106,6 +106,17 @@ class Inbox:
         return items
 
 
+class _Handles:
+    """Several subscriptions undeclared as one."""
+
+    def __init__(self, handles: Sequence[Handle]) -> None:
+        self.handles = list(handles)
+
+    def undeclare(self) -> None:
+        while self.handles:
+            self.handles.pop().undeclare()
+
+
 class StateIntake:
     """The newest state of every drone, from ``swarm/<fleet>/*/state`` (one State per drone)
     and ``swarm/<fleet>/@worker/*/states`` (StateFrame: many drones of one worker).
@@ -114,8 +125,9 @@ class StateIntake:
     of the newest valid state, NaN before the first; ``recv_ns`` (n,) station clock when it
     was taken, -1 before the first; ``stamp_ns`` (n,) the sender's stamp.
 
-    Frames are validated on the subscriber thread (kind, worker of the key, the worker's own
-    drones when ``workers`` is given, freshness, ``seq`` per worker key) and their rows
+    Frames (of the ``workers`` given only, else of any worker) are validated on the
+    subscriber thread (kind, worker of the key, the worker's own drones when ``workers`` is
+    given, freshness, ``seq`` per worker key) and their rows
     written into staging arrays, newest per drone; ``take`` copies those in O(n): the tick's
     cost does not depend on how many frames arrived. Every valid state and frame received is
     kept for the log (``take_received``; with ``decimation`` N, one in N per drone or per
@@ -165,7 +177,11 @@ class StateIntake:
         reads batches), the others on the per-drone keys."""
         self.routes_version = 0
         self.latest: Latest = bus.subscribe_latest(state_key(fleet, "*"), self._valid)
-        self.frames: Handle = bus.subscribe(worker_states_key(fleet, "*"), self._on_frame)
+        # the frames of this station's own workers only (a shard never hears another shard's
+        # workers); any worker's when the station does not know its workers
+        names = ["*"] if self.workers is None else sorted(self.workers)
+        self.frames = _Handles([bus.subscribe(worker_states_key(fleet, w), self._on_frame)
+                                for w in names])  # fmt: skip
 
     def _valid(self, key: str, payload: bytes) -> bool:
         """Subscriber-thread filter: a state the tick would drop never hides a good one."""

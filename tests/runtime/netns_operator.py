@@ -21,13 +21,17 @@ from station.io.security import client_security
 from station.messages import (
     Command,
     Setpoint,
+    SetpointBatch,
     State,
+    StateFrame,
     command_key,
     decode,
     encode,
     new_sender_id,
     setpoint_key,
     state_key,
+    worker_setpoints_key,
+    worker_states_key,
 )
 
 FLEW_M = 0.3
@@ -55,13 +59,25 @@ def main() -> int:
             print(line, flush=True)
 
     def on_setpoint(key: str, payload: bytes) -> None:
-        sp = decode(Setpoint, payload)
+        setpoint(decode(Setpoint, payload))
+
+    def on_batch(key: str, payload: bytes) -> None:  # a simulator process's setpoints
+        for sp in decode(SetpointBatch, payload).setpoints():
+            setpoint(sp)
+
+    def on_frame(key: str, payload: bytes) -> None:  # a simulator process's states
+        for s in decode(StateFrame, payload).states():
+            state(s)
+
+    def setpoint(sp: Setpoint) -> None:
         if modes.get(sp.drone) != sp.mode:
             modes[sp.drone] = sp.mode
             say(f"MODE {sp.drone} {sp.mode}")
 
     def on_state(key: str, payload: bytes) -> None:
-        s = decode(State, payload)
+        state(decode(State, payload))
+
+    def state(s: State) -> None:
         z[s.drone] = s.pos_m[2]
         if s.pos_m[2] > FLEW_M:
             flew.add(s.drone)
@@ -73,6 +89,8 @@ def main() -> int:
     with ZenohBus(settings, security) as bus:
         bus.subscribe(setpoint_key(fleet.name, "*"), on_setpoint)
         bus.subscribe(state_key(fleet.name, "*"), on_state)
+        bus.subscribe(worker_setpoints_key(fleet.name, "*"), on_batch)
+        bus.subscribe(worker_states_key(fleet.name, "*"), on_frame)
         say("READY")
         for line in sys.stdin:
             what = line.strip()

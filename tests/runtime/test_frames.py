@@ -189,10 +189,12 @@ def test_malformed_foreign_replayed_and_stale_frames_are_dropped_and_counted():
         (key_a, frame("sim-a", ("a",), 5, now, z=9.0)),  # replayed seq
         (key_a, frame("sim-a", ("a",), 8, now - 10**10, z=9.0)),  # stamped 10 s ago
         (key_a, frame("sim-a", ("a",), 9, now + 10**10, z=9.0)),  # 10 s in the future
-        (worker_states_key(FLEET, "intruder"), frame("intruder", ("a",), 1, now, z=9.0)),
     ]
     for key, payload in bad:
         h.bus.publish(key, payload)
+    # a worker the station does not know: its key is not even subscribed (a shard hears only
+    # its own workers)
+    h.bus.publish(worker_states_key(FLEET, "intruder"), frame("intruder", ("a",), 1, now, z=9.0))
     h.runner.tick(h.clock.ns)
     assert h.drops == {"frame": len(bad)}
     assert h.runner.intake.states.pos_m[0, 2] == 0.3  # no bad frame reached the step

@@ -25,7 +25,19 @@ from station.config import ZenohSettings
 from station.io.bus import ZenohBus
 from station.io.mcap_read import read_messages, read_metadata
 from station.io.security import client_security
-from station.messages import Command, Setpoint, State, command_key, decode, encode, setpoint_key
+from station.messages import (
+    Command,
+    Setpoint,
+    SetpointBatch,
+    State,
+    StateFrame,
+    command_key,
+    decode,
+    encode,
+    setpoint_key,
+    worker_setpoints_key,
+    worker_states_key,
+)
 from station.messages import state_key as state_key_of
 
 pytestmark = pytest.mark.integration
@@ -125,15 +137,30 @@ class Watch:
         self.modes: dict[str, list[str]] = {d: [] for d in DRONES}
         bus.subscribe(state_key_of("itest", "*"), self._on_state)
         bus.subscribe(setpoint_key("itest", "*"), self._on_setpoint)
+        # simulator processes speak frames (states) and batches (setpoints)
+        bus.subscribe(worker_states_key("itest", "*"), self._on_frame)
+        bus.subscribe(worker_setpoints_key("itest", "*"), self._on_batch)
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        for s in decode(StateFrame, payload).states():
+            self._state(s)
+
+    def _on_batch(self, key: str, payload: bytes) -> None:
+        for sp in decode(SetpointBatch, payload).setpoints():
+            self._setpoint(sp)
 
     def _on_state(self, key: str, payload: bytes) -> None:
-        s = decode(State, payload)
+        self._state(decode(State, payload))
+
+    def _state(self, s: State) -> None:
         with self.cond:
             self.z[s.drone] = s.pos_m[2]
             self.cond.notify_all()
 
     def _on_setpoint(self, key: str, payload: bytes) -> None:
-        sp = decode(Setpoint, payload)
+        self._setpoint(decode(Setpoint, payload))
+
+    def _setpoint(self, sp: Setpoint) -> None:
         with self.cond:
             if not self.modes[sp.drone] or self.modes[sp.drone][-1] != sp.mode:
                 self.modes[sp.drone].append(sp.mode)

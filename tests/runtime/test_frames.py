@@ -43,10 +43,7 @@ from station.messages import (
 from station.mission.planning import build_mission
 from station.runtime.runner import StationRunner
 from station.topology import WorkerSpec
-
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests" / "runtime"))
-from test_loop import PD, SimClock, fleet_doc  # noqa: E402
+from tests.runtime.test_loop import PD, SimClock, fleet_doc
 
 FLEET = "looptest"
 

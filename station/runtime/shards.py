@@ -44,18 +44,21 @@ from pathlib import Path
 from typing import IO, Any
 
 from station.config import Fleet
-from station.errors import ConfigError, StationError
+from station.errors import ConfigError, MessageError, StationError
 from station.identity import shard_alive_key
 from station.io.bus import Latest
 from station.io.console import Console, names
 from station.messages import (
     Command,
+    SetpointBatch,
     command_key,
+    decode,
     encode,
     new_sender_id,
     setpoint_key,
     state_key,
     status_key,
+    worker_setpoints_key,
 )
 from station.mission.modes import ModeCommand
 from station.mission.planning import MissionPlan
@@ -409,13 +412,23 @@ class FleetCommands:
         self._seq = 0
         self._seen: set[str] = set()
         self._lock = threading.Lock()
-        self._sub = (
-            bus.subscribe(setpoint_key(fleet.name, "*"), self._on_setpoint) if watch else None
-        )
+        self._subs = [
+            bus.subscribe(setpoint_key(fleet.name, "*"), self._on_setpoint),
+            # a simulator process gets its drones' setpoints as one batch
+            bus.subscribe(worker_setpoints_key(fleet.name, "*"), self._on_batch),
+        ] if watch else []  # fmt: skip
 
     def _on_setpoint(self, key: str, payload: bytes) -> None:
         with self._lock:
             self._seen.add(key.split("/")[2])
+
+    def _on_batch(self, key: str, payload: bytes) -> None:
+        try:
+            drones = decode(SetpointBatch, payload).drones
+        except MessageError:
+            return
+        with self._lock:
+            self._seen.update(drones)
 
     def waiting_for(self) -> list[str]:
         """Drones no shard has sent a setpoint for yet (the shards' loops run once empty)."""
@@ -429,8 +442,8 @@ class FleetCommands:
         self.bus.publish(command_key(self.fleet), encode(msg))
 
     def close(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
+        while self._subs:
+            self._subs.pop().undeclare()
 
 
 def launcher_zenoh(fleet: Fleet) -> Any:

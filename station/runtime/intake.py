@@ -125,10 +125,11 @@ class StateIntake:
     of the newest valid state, NaN before the first; ``recv_ns`` (n,) station clock when it
     was taken, -1 before the first; ``stamp_ns`` (n,) the sender's stamp.
 
-    Frames (of the ``workers`` given only, else of any worker) are validated on the
-    subscriber thread (kind, worker of the key, the worker's own drones when ``workers`` is
-    given, freshness, ``seq`` per worker key) and their rows
-    written into staging arrays, newest per drone; ``take`` copies those in O(n): the tick's
+    Frames are validated on the subscriber thread (kind, worker of the key, drones of this
+    station, a worker of ``workers`` serving its own drones only, freshness, ``seq`` per
+    worker key; who may publish on a worker's key at all is the access rules' job; a frame
+    of none of this station's drones, another shard's worker's, is ignored, not counted) and
+    their rows written into staging arrays, newest per drone; ``take`` copies those in O(n): the tick's
     cost does not depend on how many frames arrived. Every valid state and frame received is
     kept for the log (``take_received``; with ``decimation`` N, one in N per drone or per
     worker key), bounded by ``MAX_RECORD_BACKLOG``.
@@ -177,11 +178,7 @@ class StateIntake:
         reads batches), the others on the per-drone keys."""
         self.routes_version = 0
         self.latest: Latest = bus.subscribe_latest(state_key(fleet, "*"), self._valid)
-        # the frames of this station's own workers only (a shard never hears another shard's
-        # workers); any worker's when the station does not know its workers
-        names = ["*"] if self.workers is None else sorted(self.workers)
-        self.frames = _Handles([bus.subscribe(worker_states_key(fleet, w), self._on_frame)
-                                for w in names])  # fmt: skip
+        self.frames = _Handles([bus.subscribe(worker_states_key(fleet, "*"), self._on_frame)])
 
     def _valid(self, key: str, payload: bytes) -> bool:
         """Subscriber-thread filter: a state the tick would drop never hides a good one."""
@@ -247,9 +244,10 @@ class StateIntake:
             return why
         idx = self._frame_index.get((worker, msg.drones))
         if idx is None:
+            ours = [d for d in msg.drones if d in self._drone_index]
+            if not ours:
+                return ""  # another station's drones (a shard hears the other shards' workers)
             allowed = None if self.workers is None else self.workers.get(worker)
-            if self.workers is not None and allowed is None:
-                return f"frame of worker {worker!r}, not one of this station's workers"
             foreign = [d for d in msg.drones if d not in self._drone_index
                        or (allowed is not None and d not in allowed)]  # fmt: skip
             if foreign:

@@ -182,16 +182,15 @@ def test_malformed_foreign_replayed_and_stale_frames_are_dropped_and_counted():
         (key_a, b"{}"),
         (key_a, frame("sim-b", ("b",), 1, now)),  # another worker's frame on sim-a's key
         (key_a, frame("sim-a", ("a", "b"), 6, now)),  # a drone it does not serve
-        (key_a, frame("sim-a", ("zz",), 7, now)),  # a drone of no fleet
+        (key_a, frame("sim-a", ("a", "zz"), 7, now)),  # and a drone of no fleet
         (key_a, frame("sim-a", ("a",), 5, now, z=9.0)),  # replayed seq
         (key_a, frame("sim-a", ("a",), 8, now - 10**10, z=9.0)),  # stamped 10 s ago
         (key_a, frame("sim-a", ("a",), 9, now + 10**10, z=9.0)),  # 10 s in the future
     ]
     for key, payload in bad:
         h.bus.publish(key, payload)
-    # a worker the station does not know: its key is not even subscribed (a shard hears only
-    # its own workers)
-    h.bus.publish(worker_states_key(FLEET, "intruder"), frame("intruder", ("a",), 1, now, z=9.0))
+    # frames of other stations' drones (a shard hears the other shards' workers): ignored
+    h.bus.publish(worker_states_key(FLEET, "sim-c"), frame("sim-c", ("zz", "yy"), 1, now))
     h.runner.tick(h.clock.ns)
     assert h.drops == {"frame": len(bad)}
     assert h.runner.intake.states.pos_m[0, 2] == 0.3  # no bad frame reached the step

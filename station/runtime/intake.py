@@ -130,9 +130,9 @@ class StateIntake:
     worker key; who may publish on a worker's key at all is the access rules' job; a frame
     of none of this station's drones, another shard's worker's, is ignored, not counted) and
     their rows written into staging arrays, newest per drone; ``take`` copies those in O(n):
-    the tick's cost does not depend on how many frames arrived. Every valid state and frame received is
-    kept for the log (``take_received``; with ``decimation`` N, one in N per drone or per
-    worker key), bounded by ``MAX_RECORD_BACKLOG``.
+    the tick's cost does not depend on how many frames arrived. Every valid state and frame
+    received is kept for the log (``take_received``; with ``decimation`` N, one in N per
+    drone or per worker key), bounded by ``MAX_RECORD_BACKLOG``.
     """
 
     def __init__(

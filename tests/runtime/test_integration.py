@@ -402,7 +402,13 @@ def test_stale_state_of_one_drone_lands_it_alone(run):
             for d in DRONES[:3]:
                 seq = [m for _, m in obs.modes[d]]
                 assert seq[:2] == ["takeoff", "tracking"] and seq[2:3] in ([], ["hold"]), seq
-            # dead-reckoned, held and landed for real: the simulated cf4 is on the floor
+            # dead-reckoned, held and landed for real: the simulated cf4 ends on the floor.
+            # Open loop for ~7 s, the dead reckoning drifts by up to ~0.1 m (a 2 mm-noise
+            # velocity error integrated), so the motors may be cut a few cm above the floor:
+            # the drone then drops (0.15 s from 0.12 m); 1 s is ample for that drop
+            deadline = time.monotonic() + 1.0
+            while worker.sim.pos_m[0, 2] >= 0.06 and time.monotonic() < deadline:
+                time.sleep(0.01)  # polling the in-process simulator: no event to wait on
             assert worker.sim.pos_m[0, 2] < 0.06, worker.sim.pos_m
         finally:
             stop.set()

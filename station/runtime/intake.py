@@ -507,6 +507,19 @@ class WorkerWatch:
                     self.lost[i] = True
                     self.lost_why[i] = f"worker {name} lost"
 
+    def link_lost(self, i: int, drone: str, detail: str) -> None:
+        """A worker says its radio link to drone ``i`` is lost: that drone holds, then lands.
+
+        Its states may still flow (a motion-capture bridge keeps publishing poses), but no
+        setpoint reaches it: it must not be tracked as if it flew what the station sends.
+        The worker's reconnect rules (drones/radio.py) then apply on the drone's side.
+        """
+        if self.lost[i]:
+            return
+        self.lost[i] = True
+        self.lost_why[i] = "radio link lost" + (f" ({detail})" if detail else "")
+        self.console.line(f"{drone}: its worker reports the radio link lost: it holds, then lands")
+
     def describe(self, drone: str) -> str:
         """``cf1 (worker sim: token alive)``: for an error naming a silent drone."""
         by_worker = {d: w.name for w in self.workers.values() for d in w.drone_ids}

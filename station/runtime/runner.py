@@ -367,6 +367,8 @@ class StationRunner:
             if alive:
                 self.notes.append(f"another station ({station}) appeared during the run")
         for i, payload, status, wall in self.intake.status.take():
+            if status.link == "lost":
+                self.intake.workers.link_lost(i, self.ids[i], status.detail[:80])
             if self.records is not None:
                 self.records.add(f"/{self.ids[i]}/status", payload, wall, "Status", status.stamp_ns)
         fresh = self.intake.states.take(now_ns)

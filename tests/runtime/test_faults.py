@@ -7,7 +7,16 @@ import pytest
 from test_loop import PD, TS, Harness
 
 from station.errors import StationError
-from station.messages import Command, State, command_key, encode, state_key, station_alive_key
+from station.messages import (
+    Command,
+    State,
+    Status,
+    command_key,
+    encode,
+    state_key,
+    station_alive_key,
+    status_key,
+)
 from station.mission.modes import ModeCommand
 
 
@@ -171,3 +180,21 @@ def test_a_failing_tick_lands_everyone_then_gives_up_and_says_so() -> None:
     assert "3 ticks failed in a row" in summary.errors[1]
     assert "tick failed (OverflowError" in h.out.getvalue()
     assert "ERROR: a tick failed" in summary.text()
+
+
+def test_a_worker_reporting_its_radio_link_lost_makes_that_drone_hold_though_states_flow() -> None:
+    # a motion-capture Crazyflie: the bridge's poses keep coming while its radio link is down,
+    # so no stale state would ever stop the station tracking a drone that gets no setpoint
+    h = Harness()
+    fly_to_tracking(h)
+    lost = Status(seq=1, sender="99", stamp_ns=h.clock.wall(), drone="a", link="lost",
+                  detail="radio link lost")  # fmt: skip
+    h.bus.publish(status_key("looptest", "a"), encode(lost))
+    for _ in range(3):
+        h.clock.sleep(TS)
+        h.advance_plant()
+        h.publish_states()  # fresh states of both drones all along
+        h.runner.tick(h.clock.ns)
+    assert h.setpoints["a"][-1].mode == "hold"
+    assert h.setpoints["b"][-1].mode == "tracking"  # the other drone flies on
+    assert "a: its worker reports the radio link lost" in h.out.getvalue()

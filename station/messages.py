@@ -46,6 +46,12 @@ What the station echoes for watchers (``station monitor``), the same JSON as its
 
     swarm/<fleet>/<drone>/reference | input    the reference and the controller's input per tick
     swarm/<fleet>/@station/tick                one Tick record per control period
+    swarm/<fleet>/@station/echo                the references and inputs of all drones of
+                                               one tick as one message (``encode_echo_frame``)
+
+``station up``'s echo sends the references and inputs as echo frames (one put per tick
+instead of two per drone); ``station replay --publish`` uses the per-drone keys; a monitor
+reads both.
 """
 
 from __future__ import annotations
@@ -453,6 +459,49 @@ def drone_record_key(fleet: str, drone: str, leaf: str) -> str:
 def station_record_key(fleet: str, leaf: str) -> str:
     """``swarm/<fleet>/@station/<leaf>`` (``tick``: the station's tick records)."""
     return f"{fleet_prefix(fleet)}/@station/{check_name(leaf, 'topic leaf')}"
+
+
+ECHO_FRAME_MAGIC = b"swarm-echo 1\n"
+"""First line of an echo frame (``encode_echo_frame``): the format and its version."""
+
+
+def echo_frame_key(fleet: str) -> str:
+    """``swarm/<fleet>/@station/echo``: one echo frame per tick (``encode_echo_frame``)."""
+    return station_record_key(fleet, "echo")
+
+
+def encode_echo_frame(records: list[tuple[str, bytes]]) -> bytes:
+    """One tick's echoed records ``(topic, JSON payload)`` as one message.
+
+    ``ECHO_FRAME_MAGIC``, then one line per record: the log topic (``/<drone>/reference``),
+    a tab, the record's JSON as logged (compact JSON holds no raw newline or tab). Raises
+    ``MessageError`` for a topic or payload that would break the lines.
+    """
+    parts = [ECHO_FRAME_MAGIC]
+    for topic, payload in records:
+        if "\t" in topic or "\n" in topic or b"\n" in payload:
+            raise MessageError(f"echo record {topic!r}: a tab or newline breaks the frame")
+        parts.append(b"%s\t%s\n" % (topic.encode(), payload))
+    return b"".join(parts)
+
+
+def decode_echo_frame(payload: bytes) -> list[tuple[str, bytes]]:
+    """The records of an echo frame, in order; ``MessageError`` if it is not one."""
+    if not payload.startswith(ECHO_FRAME_MAGIC):
+        raise MessageError("not an echo frame (version line missing)")
+    body = payload[len(ECHO_FRAME_MAGIC) :]
+    if body and not body.endswith(b"\n"):
+        raise MessageError("echo frame truncated (last line unterminated)")
+    out = []
+    for line in body.split(b"\n")[:-1]:
+        topic, sep, rec = line.partition(b"\t")
+        if not sep:
+            raise MessageError(f"echo frame line without a tab: {line[:60]!r}")
+        try:
+            out.append((topic.decode(), rec))
+        except UnicodeDecodeError as exc:
+            raise MessageError(f"echo frame topic not UTF-8: {topic[:60]!r}") from exc
+    return out
 
 
 def drone_of_key(key: str) -> str:

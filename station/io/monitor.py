@@ -5,7 +5,8 @@
 
 The monitor only subscribes: states and frames, setpoints and batches (mode, thrust), statuses
 (link, battery), the station's echo (references, the controller's inputs and ticks,
-``station.runtime.echo``) and the liveliness tokens of the station and the workers. It never
+``station.runtime.echo``: echo frames from ``station up``, per-drone records from ``station
+replay --publish``) and the liveliness tokens of the station and the workers. It never
 declares a publisher, a token or a queryable: watching cannot disturb the flight. When the
 station goes away (its token vanishes, or its ticks stop for ``SILENT_S``), the table says so
 and keeps waiting; a station that comes back is shown again.
@@ -118,6 +119,7 @@ class FleetMonitor:
             bus.subscribe(f"{p}/*/reference", self._on_reference),
             bus.subscribe(f"{p}/*/input", self._on_input),
             bus.subscribe(messages.station_record_key(fleet, "tick"), self._on_tick),
+            bus.subscribe(messages.echo_frame_key(fleet), self._on_echo),
             bus.watch_liveliness(f"{p}/@alive/*", self._on_alive),
             bus.watch_liveliness(f"{p}/@alive/station/*", self._on_station),
         ]
@@ -223,6 +225,26 @@ class FleetMonitor:
         if row is not None and rec is not None:
             with self._lock:
                 self._pair(row, row.inputs, rec["stamp_ns"], rec.get("pos_m"))
+
+    def _on_echo(self, key: str, payload: bytes) -> None:
+        """An echo frame of ``station up``: references and inputs of many drones, one tick."""
+        try:
+            records = messages.decode_echo_frame(payload)
+        except MessageError:
+            with self._lock:
+                self.malformed += 1
+            return
+        for topic, body in records:
+            parts = topic.split("/")  # the log's topic: /<drone>/<leaf>
+            row = self.rows.get(parts[1]) if len(parts) == 3 and not parts[0] else None
+            leaf = parts[-1]
+            if row is None or leaf not in ("reference", "input"):
+                continue  # another shard's drone, or a leaf this monitor does not show
+            rec = self._record(body)
+            if rec is not None:
+                with self._lock:
+                    table = row.refs if leaf == "reference" else row.inputs
+                    self._pair(row, table, rec["stamp_ns"], rec.get("pos_m"))
 
     def _on_tick(self, key: str, payload: bytes) -> None:
         rec = self._record(payload)

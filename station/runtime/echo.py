@@ -2,10 +2,13 @@
 
 ``station monitor`` runs elsewhere and only listens; the tracking error and the tick figures
 exist only inside the station. ``BusEcho`` is one more record sink (next to the recorder and
-the live view) that puts, per tick, each drone's ``/<drone>/reference`` and ``/<drone>/input``
-on ``swarm/<fleet>/<drone>/reference | input`` and ``/station/tick`` on
-``swarm/<fleet>/@station/tick``: the payloads of the log, on the keys ``station replay
---publish`` uses, so a monitor watches a replayed log the same way.
+the live view) that puts, per tick, every drone's ``/<drone>/reference`` and ``/<drone>/input``
+as echo frames on ``swarm/<fleet>/@station/echo`` (``station.messages.encode_echo_frame``: the
+log's topic and payload per line, a frame per ~60 KB: a few puts per tick instead of two per
+drone, which at 1000 drones cost the station's process 20,000 puts/s) and ``/station/tick`` on
+``swarm/<fleet>/@station/tick``: the payloads of the log. ``station replay --publish`` puts
+the same records on the per-drone keys ``swarm/<fleet>/<drone>/reference | input``; a monitor
+reads both.
 
 The tick only appends its batch to a bounded deque (oldest dropped when a put blocks: the
 bus uses congestion control BLOCK); a thread does the puts.
@@ -20,6 +23,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from station import messages
+from station.errors import MessageError
 from station.io.bus import Bus
 from station.io.handoff import DropOldest
 from station.runtime.recording import Record
@@ -28,6 +32,9 @@ logger = logging.getLogger(__name__)
 
 ECHOED_LEAVES = ("reference", "input")
 MAX_PENDING_BATCHES = 10
+ECHO_FRAME_BYTES = 60_000
+"""Records per echo frame at most this many bytes (under the bus's 64 KiB payload bound): at
+1000 drones about 8 puts per tick instead of 2000."""
 
 
 class BusEcho:
@@ -40,7 +47,9 @@ class BusEcho:
             for d in drone_ids
             for leaf in ECHOED_LEAVES
         }
-        self.keys["/station/tick"] = messages.station_record_key(fleet, "tick")
+        self._tick_key = messages.station_record_key(fleet, "tick")
+        self.keys["/station/tick"] = self._tick_key
+        self.frame_key = messages.echo_frame_key(fleet)
         self.path = f"{messages.fleet_prefix(fleet)}/..."
         self.failures = 0
         self._queue: DropOldest[list[Record]] = DropOldest(MAX_PENDING_BATCHES)
@@ -67,14 +76,38 @@ class BusEcho:
     def _run(self) -> None:
         keys = self.keys
         while (batch := self._queue.take()) is not None:
+            rows: list[tuple[str, bytes]] = []
+            size = 0
             for topic, payload, *_ in batch:
                 key = keys.get(topic)
                 if key is None:
                     continue
-                try:
-                    self.bus.publish(key, _payload(payload))
-                except Exception:  # a closing bus at the end of the run: counted, not raised
-                    self.failures += 1
+                if topic == "/station/tick":
+                    self._put(key, _payload(payload))
+                    continue
+                row = (topic, _payload(payload))
+                more = len(row[0]) + len(row[1]) + 2
+                if rows and size + more > ECHO_FRAME_BYTES:
+                    self._put_frame(rows)
+                    rows, size = [], 0
+                rows.append(row)
+                size += more
+            if rows:
+                self._put_frame(rows)
+
+    def _put_frame(self, rows: list[tuple[str, bytes]]) -> None:
+        try:
+            frame = messages.encode_echo_frame(rows)
+        except MessageError:  # a payload with a raw newline: never built by the recorder
+            self.failures += 1
+            return
+        self._put(self.frame_key, frame)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        try:
+            self.bus.publish(key, payload)
+        except Exception:  # a closing bus at the end of the run: counted, not raised
+            self.failures += 1
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Put what is queued (up to ``timeout_s``) and stop the thread. Idempotent."""

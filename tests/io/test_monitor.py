@@ -71,3 +71,70 @@ def test_the_monitor_authenticates_as_a_monitor(tmp_path) -> None:
     sec = monitor_security(fleet, creds, None)
     assert sec is not None and sec.user == "monitor"
     assert monitor_security(fleet, None, None) is None  # no security section, no file
+
+
+def test_echo_frames_of_a_large_fleet_reach_the_monitor_in_a_few_puts() -> None:
+    """``station up``'s echo puts the references and inputs of a tick as echo frames (each
+    under the bus's 64 KiB bound), and the monitor pairs them per drone as it does the
+    per-drone records of ``station replay --publish``."""
+    from station.runtime.echo import BusEcho
+    from station.runtime.recording import reference_json
+
+    n = 1000
+    ids = [f"d{k}" for k in range(n)]
+    bus = MemoryBus()
+    mon = FleetMonitor(bus, "f", ids)
+    echo = BusEcho(bus, "f", ids)
+    batch = []
+    for k, d in enumerate(ids):
+        ref = reference_json(7, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        inp = json.dumps({"stamp_ns": 7, "pos_m": [0.001 * k, 0.0, 1.0]}).encode()
+        batch += [(f"/{d}/reference", ref, 1, "Reference", None),
+                  (f"/{d}/input", inp, 1, "ControlInput", None),
+                  (f"/{d}/setpoint", b"{}", 1, "Setpoint", 7)]  # fmt: skip
+    tick = {"stamp_ns": 7, "seq": 3, "compute_ms": 1.0, "overrun": False, "overruns_total": 0,
+            "n_drones": n}  # fmt: skip
+    batch.append(("/station/tick", tick, 1, "Tick", None))
+    echo.write_batch(batch)
+    echo.close()
+    assert echo.problems() == []
+    frames = bus.published[messages.echo_frame_key("f")]
+    size = sum(len(t) + len(p) + 2 for t, p, *_ in batch if t.endswith(("reference", "input")))
+    least = -(-size // 60_000)
+    assert least >= 2  # this fleet does not fit one frame
+    # greedy packing wastes less than one record (~100 B) per 60 kB frame
+    assert least <= frames <= least + 1, (frames, size)
+    assert bus.published[messages.station_record_key("f", "tick")] == 1
+    assert not any(k.endswith(("/reference", "/input", "/setpoint")) for k in bus.published)
+    assert mon.malformed == 0
+    for k in range(n):  # every drone, whichever frame carried it (none was oversized)
+        err = mon.rows[f"d{k}"].err_m
+        assert err is not None and abs(err - 0.001 * k) < 1e-12, (k, err)
+    assert "station: up | tick 3" in "\n".join(mon.table())
+    mon.close()
+
+
+def test_echo_frames_round_trip_and_bad_ones_are_counted() -> None:
+    rows = [("/cf1/reference", b'{"stamp_ns":1}'), ("/cf2/input", b'{"stamp_ns":2}')]
+    frame = messages.encode_echo_frame(rows)
+    assert messages.decode_echo_frame(frame) == rows
+    assert messages.decode_echo_frame(messages.encode_echo_frame([])) == []
+    for bad in (b"", b"swarm-echo 2\n", frame[:-1], messages.ECHO_FRAME_MAGIC + b"no tab\n"):
+        try:
+            messages.decode_echo_frame(bad)
+        except messages.MessageError:
+            continue
+        raise AssertionError(f"accepted {bad!r}")
+    try:
+        messages.encode_echo_frame([("/cf1/reference", b"{\n}")])
+        raise AssertionError("a payload with a newline was framed")
+    except messages.MessageError:
+        pass
+    bus = MemoryBus()
+    mon = FleetMonitor(bus, "f", ["cf1"])
+    bus.publish(messages.echo_frame_key("f"), b"garbage")
+    bus.publish(messages.echo_frame_key("f"), messages.encode_echo_frame(
+        [("/cf1/reference", b"[1]"), ("/zz/input", b'{"stamp_ns":1}')]))  # fmt: skip
+    assert mon.malformed == 2  # the frame that is not one, the record that is not a record
+    assert mon.rows["cf1"].err_m is None
+    mon.close()

@@ -26,7 +26,7 @@ from station import messages
 from station.errors import MessageError
 from station.io.bus import Bus
 from station.io.handoff import DropOldest
-from station.runtime.recording import Record
+from station.runtime.recording import Record, expand
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +56,9 @@ class BusEcho:
         self._thread = threading.Thread(target=self._run, name="station-echo", daemon=True)
         self._thread.start()
 
+    accepts_rows = True
+    """``StepRows`` are formatted in the echo's thread, not the tick's."""
+
     def write_batch(self, records: list[Record]) -> None:
         """Queue one tick's records (the oldest queued batch goes when full). Never blocks."""
         self._queue.put(records)
@@ -78,7 +81,7 @@ class BusEcho:
         while (batch := self._queue.take()) is not None:
             rows: list[tuple[str, bytes]] = []
             size = 0
-            for topic, payload, *_ in batch:
+            for topic, payload, *_ in expand(batch):
                 key = keys.get(topic)
                 if key is None:
                     continue

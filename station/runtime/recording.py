@@ -68,9 +68,18 @@ class FanOut:
         """The log's path: the one given, else the first sink's ("" : nothing recorded)."""
         return self.sinks[0].path if self._path is None else self._path
 
+    accepts_rows = True
+    """Sinks with ``accepts_rows`` get the batch as given, the others it ``expand``-ed (once)."""
+
     def write_batch(self, records: list[Record]) -> None:
+        expanded: list[Record] | None = None
         for sink in self.sinks:
-            sink.write_batch(records)
+            if getattr(sink, "accepts_rows", False):
+                sink.write_batch(records)
+            else:
+                if expanded is None:
+                    expanded = expand(records)
+                sink.write_batch(expanded)
 
     def problems(self) -> list[str]:
         return [p for sink in self.sinks for p in sink.problems()]
@@ -162,6 +171,9 @@ class RecorderProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    accepts_rows = True
+    """``StepRows`` items go down the pipe as arrays; the child writes their records."""
 
     def write_batch(self, records: list[Record]) -> None:
         """Queue records ``(topic, payload, log_time_ns, schema, publish_time_ns)``."""
@@ -259,7 +271,7 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
                     data = conn.recv_bytes()
                 except (EOFError, OSError):
                     break
-                for record in pickle.loads(data):
+                for record in expand(pickle.loads(data)):
                     try:
                         recorder.write(*record)
                     except OSError as exc:  # the disk: nothing more can be written
@@ -316,6 +328,82 @@ def reference_json(
     return (_REFERENCE % (int(stamp_ns), *(float(v) for v in vals))).encode()
 
 
+class StepRows:
+    """One step's per-drone records as arrays (``TickRecorder.step``): ``records()`` builds the
+    ``/<drone>/reference | setpoint | input`` records, in drone order.
+
+    A sink with ``accepts_rows = True`` gets this one object in its batch instead of three
+    records per drone (``RecorderProcess``: a few arrays down the pipe, the child formats;
+    ``BusEcho``: its thread formats): at 1000 drones that work (~15 ms per tick) leaves the
+    tick. Other sinks get the records (``expand``). Picklable.
+    """
+
+    __slots__ = ("topics", "refs", "ins", "dead", "sent", "stamp_ns", "state_stamp_ns",
+                 "wall_ns")  # fmt: skip
+
+    def __init__(self, topics: tuple[Sequence[str], Sequence[str], Sequence[str]], refs: Any,
+                 ins: Any, dead: Any, sent: Sequence[bytes], stamp_ns: int,
+                 state_stamp_ns: Any, wall_ns: int) -> None:  # fmt: skip
+        self.topics = topics
+        self.refs, self.ins, self.dead, self.sent = refs, ins, dead, list(sent)
+        self.stamp_ns, self.state_stamp_ns, self.wall_ns = int(stamp_ns), state_stamp_ns, wall_ns
+
+    def __getstate__(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, k) for k in self.__slots__)
+
+    def __setstate__(self, state: tuple[Any, ...]) -> None:
+        for k, v in zip(self.__slots__, state, strict=True):
+            setattr(self, k, v)
+
+    def records(self) -> list[Record]:
+        """The records, as ``TickRecorder.step`` wrote them before rows existed."""
+        out: list[Record] = []
+        b = out.append
+        t_ref, t_sp, t_in = self.topics
+        wall_ns, stamp_ns = self.wall_ns, self.stamp_ns
+        # the fleet is a batch: finiteness once per array, then one format per record (a
+        # non-finite row falls back to the dict, stored as null and logged by the recorder)
+        ref_ok: list[bool] = np.isfinite(self.refs).all(axis=1).tolist()  # type: ignore[assignment]
+        ref_rows: list[list[float]] = self.refs.tolist()
+        in_ok: list[bool] = np.isfinite(self.ins).all(axis=1).tolist()  # type: ignore[assignment]
+        in_rows: list[list[float]] = self.ins.tolist()
+        dead = np.asarray(self.dead).tolist()
+        state_stamps = np.asarray(self.state_stamp_ns).tolist()
+        schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
+        stamp = stamp_ns
+        for i, payload in enumerate(self.sent):
+            q = ref_rows[i]
+            ref = (_REFERENCE % (stamp, *q)).encode() if ref_ok[i] else rec.reference_record(
+                stamp, q[:3], q[3:6], q[6:])  # fmt: skip
+            b((t_ref[i], ref, wall_ns, "Reference", None))
+            b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
+            x, st = in_rows[i], int(state_stamps[i])
+            inp = (
+                (_INPUT % (stamp, *x[:7], "true" if dead[i] else "false", st, *x[7:])).encode()
+                if in_ok[i]
+                else rec.input_record(stamp, x[:3], x[3:6], x[6], dead[i], st, x[7:])
+            )
+            b((t_in[i], inp, wall_ns, schema_in, None))
+        return out
+
+
+ROWS_TOPIC = "@rows"
+"""The topic of a ``StepRows`` item in a batch (never written as such: ``expand``)."""
+
+
+def expand(records: list[Record]) -> list[Record]:
+    """``records`` with each ``StepRows`` item replaced by its records (in place of it)."""
+    if not any(r[0] == ROWS_TOPIC for r in records):
+        return records
+    out: list[Record] = []
+    for r in records:
+        if r[0] == ROWS_TOPIC:
+            out.extend(r[1].records())
+        else:
+            out.append(r)
+    return out
+
+
 class TickRecorder:
     """The records of one run, collected per tick and handed to a sink as one batch.
 
@@ -333,6 +421,9 @@ class TickRecorder:
         }
         self._batch: list[Record] = []
         self._received_topics: dict[str, tuple[str, str]] = {}
+        t = self.topics
+        self._step_topics = (t["reference"], t["setpoint"], t["input"])
+        self._rows = bool(getattr(sink, "accepts_rows", False))
 
     def add(
         self, topic: str, payload: Any, log_ns: int, schema: str, pub_ns: int | None = None
@@ -402,32 +493,21 @@ class TickRecorder:
         dead-reckoned state, which no ``/<drone>/state`` message holds).
         """
         b = self._batch.append
-        t_ref, t_sp, t_in = self.topics["reference"], self.topics["setpoint"], self.topics["input"]
-        # the fleet is a batch: finiteness once per array, then one format per record (a
-        # non-finite row falls back to the dict, stored as null and logged by the recorder)
-        refs = np.column_stack([r.ref_pos_m, r.ref_vel_mps, r.ref_acc_mps2])
-        ref_ok: list[bool] = np.isfinite(refs).all(axis=1).tolist()  # type: ignore[assignment]
-        ref_rows: list[list[float]] = refs.tolist()
         dist = np.zeros((len(sent), 3)) if r.dist_mps2 is None else r.dist_mps2
-        ins = np.column_stack([r.pos_m, r.vel_mps, r.yaw_rad, dist])
-        in_ok: list[bool] = np.isfinite(ins).all(axis=1).tolist()  # type: ignore[assignment]
-        in_rows: list[list[float]] = ins.tolist()
-        dead = r.dead_reckoned.tolist()
-        schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
-        stamp = int(stamp_ns)
-        for i, payload in enumerate(sent):
-            q = ref_rows[i]
-            ref = (_REFERENCE % (stamp, *q)).encode() if ref_ok[i] else rec.reference_record(
-                stamp, q[:3], q[3:6], q[6:])  # fmt: skip
-            b((t_ref[i], ref, wall_ns, "Reference", None))
-            b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
-            x, st = in_rows[i], int(state_stamp_ns[i])
-            inp = (
-                (_INPUT % (stamp, *x[:7], "true" if dead[i] else "false", st, *x[7:])).encode()
-                if in_ok[i]
-                else rec.input_record(stamp, x[:3], x[3:6], x[6], dead[i], st, x[7:])
-            )
-            b((t_in[i], inp, wall_ns, schema_in, None))
+        rows = StepRows(
+            self._step_topics,
+            np.column_stack([r.ref_pos_m, r.ref_vel_mps, r.ref_acc_mps2]),
+            np.column_stack([r.pos_m, r.vel_mps, r.yaw_rad, dist]),
+            np.asarray(r.dead_reckoned, dtype=bool),
+            sent,
+            stamp_ns,
+            np.asarray(state_stamp_ns, dtype=np.int64),
+            wall_ns,
+        )
+        if self._rows:
+            b((ROWS_TOPIC, rows, wall_ns, "", None))
+        else:
+            self._batch.extend(rows.records())
         t_mode = self.topics["mode"]
         for e in r.events:
             b((t_mode[e.drone], rec.mode_record(stamp_ns, e.new_name, e.reason), wall_ns, "Mode",

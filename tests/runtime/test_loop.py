@@ -657,3 +657,66 @@ def test_a_disk_that_fills_stops_the_recording_not_the_run(small_disk):
         rp.write_batch([("/a/mode", payload, 0, "Mode", None)])  # ignored, never blocks
     finally:
         rp.close(timeout_s=10.0)
+
+
+def test_step_rows_written_by_the_recording_child_match_the_in_process_records(tmp_path):
+    """``RecorderProcess`` (and the echo) take a step as ``StepRows`` and format the per-drone
+    records themselves; the log must hold byte for byte what the tick's own formatting writes
+    (a ``Recorder`` sink), non-finite rows included; a sink without rows gets them expanded."""
+    from mcap.reader import make_reader
+
+    from station.io.recorder import Recorder
+    from station.runtime.recording import FanOut, RecorderProcess, TickRecorder
+
+    n = 5
+    ids = [f"d{k}" for k in range(n)]
+    rng = np.random.default_rng(3)
+    r = SimpleNamespace(
+        ref_pos_m=rng.normal(size=(n, 3)), ref_vel_mps=rng.normal(size=(n, 3)),
+        ref_acc_mps2=rng.normal(size=(n, 3)), pos_m=rng.normal(size=(n, 3)),
+        vel_mps=rng.normal(size=(n, 3)), yaw_rad=rng.normal(size=n),
+        dist_mps2=rng.normal(size=(n, 3)), dead_reckoned=np.array([0, 1, 0, 0, 1], bool),
+        events=[], separation=None)  # fmt: skip
+    r.ref_pos_m[1, 2] = np.nan  # falls back to the dict (null in the log)
+    r.vel_mps[3, 0] = np.inf
+    sent = [f'{{"seq":{k}}}'.encode() for k in range(n)]
+    stamps = [1_000 + k for k in range(n)]
+
+    class Collect:
+        path = ""
+
+        def __init__(self) -> None:
+            self.batches: list = []
+
+        def write_batch(self, records) -> None:
+            self.batches.append(records)
+
+        def problems(self) -> list[str]:
+            return []
+
+    meta = {"fleet": {"text": "name: x"}}
+    with Recorder(tmp_path / "direct.mcap", meta) as direct:
+        tr = TickRecorder(direct, ids)
+        tr.step(r, sent, 777, stamps, 999)
+        tr.flush()
+    collect = Collect()
+    with RecorderProcess(tmp_path / "child.mcap", meta) as child:
+        tr = TickRecorder(FanOut([child, collect]), ids)
+        assert tr._rows  # the fan-out takes rows: the tick formats nothing
+        tr.step(r, sent, 777, stamps, 999)
+        tr.flush()
+
+    def messages_of(path):
+        with open(path, "rb") as f:
+            return [(c.topic, m.data, m.log_time, m.publish_time)
+                    for _, c, m in make_reader(f).iter_messages(log_time_order=False)]  # fmt: skip
+
+    written = messages_of(tmp_path / "direct.mcap")
+    assert len(written) == 3 * n
+    assert messages_of(tmp_path / "child.mcap") == written
+    (batch,) = collect.batches  # the sink without rows got the records themselves
+    assert [(t, p, lt, lt if pt is None else pt)  # the log's publish time defaults to log time
+            for t, p, lt, _, pt in batch if isinstance(p, bytes)] == \
+        [w for w in written if b"null" not in w[1]]  # fmt: skip
+    assert sum(isinstance(p, dict) for _, p, *_ in batch) == 2  # the two non-finite rows
+    assert {t for t, *_ in written} >= {"/d1/reference", "/d3/input", "/d4/setpoint"}

@@ -40,7 +40,11 @@ class RecordSink(Protocol):
     def path(self) -> str: ...
 
     def write_batch(self, records: list[Record]) -> None:
-        """Take one tick's records; never blocks the tick."""
+        """Take one tick's records; never blocks the tick.
+
+        A sink whose class sets ``accepts_rows = True`` may get ``StepRows`` items (topic
+        ``ROWS_TOPIC``) and writes their records itself (``expand``); others never see one.
+        """
         ...
 
     def problems(self) -> list[str]:

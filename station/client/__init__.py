@@ -59,8 +59,10 @@ from station.messages import (
     Event,
     Request,
     Setpoint,
+    SetpointBatch,
     SplineWire,
     State,
+    StateFrame,
     decode,
     encode,
     event_key,
@@ -69,6 +71,8 @@ from station.messages import (
     request_key,
     setpoint_key,
     state_key,
+    worker_setpoints_key,
+    worker_states_key,
 )
 from trajectories import Reference
 
@@ -264,6 +268,9 @@ class Fleet:
     def _open(self) -> None:
         self.bus.subscribe(state_key(self.name, "*"), self._on_state)
         self.bus.subscribe(setpoint_key(self.name, "*"), self._on_setpoint)
+        # a worker serving several drones (the simulator) sends frames and gets batches
+        self.bus.subscribe(worker_states_key(self.name, "*"), self._on_frame)
+        self.bus.subscribe(worker_setpoints_key(self.name, "*"), self._on_batch)
         self.bus.subscribe(event_key(self.name), self._on_event)
         self._token = self.bus.declare_token(operator_alive_key(self.name, self.sender))
         deadline = time.monotonic() + CONNECT_RETRY_S
@@ -300,14 +307,38 @@ class Fleet:
             self._states[s.drone] = s
             self._cond.notify_all()
 
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        try:
+            states = decode(StateFrame, payload).states()
+        except MessageError:
+            return
+        with self._cond:
+            for s in states:
+                self._states[s.drone] = s
+            self._cond.notify_all()
+
     def _on_setpoint(self, key: str, payload: bytes) -> None:
         try:
             sp = decode(Setpoint, payload)
         except MessageError:
             return
+        self._new_modes([sp])
+
+    def _on_batch(self, key: str, payload: bytes) -> None:
+        try:
+            setpoints = decode(SetpointBatch, payload).setpoints()
+        except MessageError:
+            return
+        self._new_modes(setpoints)
+
+    def _new_modes(self, setpoints: Sequence[Setpoint]) -> None:
         with self._cond:
-            if self._modes.get(sp.drone) != sp.mode:
-                self._modes[sp.drone] = sp.mode
+            changed = False
+            for sp in setpoints:
+                if self._modes.get(sp.drone) != sp.mode:
+                    self._modes[sp.drone] = sp.mode
+                    changed = True
+            if changed:
                 self._cond.notify_all()
 
     def _on_event(self, key: str, payload: bytes) -> None:

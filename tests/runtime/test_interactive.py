@@ -194,7 +194,10 @@ def requests_of(log: Path) -> list[dict]:
 
 
 def max_z(log: Path, drone: str) -> float:
-    return max(m["pos_m"][2] for topic, _, m in read_messages(log) if topic == f"/{drone}/state")
+    # the pose of the state each tick used (the states themselves arrive in the simulator's
+    # frames, /@frames/<worker>)
+    return max(m["pose"]["position"]["z"] for topic, _, m in read_messages(log)
+               if topic == f"/{drone}/pose")  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -305,7 +308,8 @@ def test_a_lost_script_leaves_the_fleet_holding_then_landing(station):
     # while holding, the drones stopped where they were: short of their 1.2 m targets
     log = st.log()
     for d in DRONES:
-        xs = [abs(m["pos_m"][0]) for topic, _, m in read_messages(log) if topic == f"/{d}/state"]
+        xs = [abs(m["pose"]["position"]["x"]) for topic, _, m in read_messages(log)
+              if topic == f"/{d}/pose"]  # fmt: skip
         assert 0.45 < max(xs) < 1.1, max(xs)
     kinds = [(a["request"]["request"], a["reason"][:20]) for a in requests_of(log)]
     assert any(r.startswith("operator") for _, r in kinds), kinds

@@ -346,7 +346,11 @@ def test_a_station_frozen_0_3_s_flies_on_or_lands_and_says_which(run):
     summary = summary_of(out)
     assert "final modes: landed 4" in summary
     assert "paused" not in out and "stopped" not in summary
-    faulted = [d for d in DRONES if re.search(rf"{d}\s+landed .* stale state", summary)]
+    # a drone that came round the circle upon a held one is held by the separation monitor
+    faulted = [d for d in DRONES
+               if re.search(rf"{d}\s+landed .* (stale state|separation: cf)", summary)]  # fmt: skip
+    assert not faulted or any(re.search(rf"{d}\s+landed .* stale state", summary)
+                              for d in DRONES), summary  # fmt: skip
     assert code == (1 if faulted else 0), out
     for d in DRONES:
         seq = [m for _, m in obs.modes[d]]

@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import signal
 import sys
 import tempfile
@@ -185,6 +186,7 @@ def case_second_station(run: Run, st: Proc, obs: Watch) -> str:
         if second.proc.poll() is None:
             second.proc.kill()
             second.wait(10.0)
+        shutil.rmtree(tmp, ignore_errors=True)
     said = "another station" in second.text
     return f"second station --no-spawn: exit {code}, says another station: {said}"
 
@@ -247,6 +249,7 @@ def run_case(name: str, cache: Path, duration_s: float) -> dict[str, object]:
         return out
     finally:
         run.cleanup()
+        shutil.rmtree(tmp, ignore_errors=True)  # logs and credentials of the case
 
 
 # --- the flood ramp ----------------------------------------------------------------------------
@@ -342,6 +345,7 @@ def ramp(cache: Path, step_s: float, max_rate: float) -> dict[str, object]:
         return results
     finally:
         run.cleanup()
+        shutil.rmtree(tmp, ignore_errors=True)  # logs and credentials of the case
 
 
 def main() -> None:

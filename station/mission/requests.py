@@ -493,6 +493,18 @@ def _rest(now: Now, idx: Sequence[int]) -> bool:
     )
 
 
+def _placed(plan: MissionPlan, now: Now, idx: Sequence[int], ref: Reference) -> MissionPlan:
+    """``plan`` with ``ref`` split into the parts of drones ``idx``, each starting now."""
+    offsets = {i: now.t_s - now.modes.mission_t0_s[i] for i in idx}
+    return _with_parts(plan, dict(zip(idx, _split(ref, len(idx)), strict=True)), offsets)
+
+
+def _check_apart(new: MissionPlan, now: Now, limits: RequestLimits) -> None:
+    """Separation of ``new`` over its future from now (RequestRefused naming the pair)."""
+    check_separation(new, now.modes, now.t_s, now.pos_m, limits,
+                     _future_horizon(new, now.modes, now.t_s))  # fmt: skip
+
+
 def plan_go_to(
     plan: MissionPlan, now: Now, drones: Sequence[int], targets_m: Array, duration_s: float,
     limits: RequestLimits, name: str = "go_to",
@@ -523,11 +535,9 @@ def plan_go_to(
 
     ref, T, factor = fit_box(build, duration_s, limits, rest_start=rest)
     _workspace(ref, limits)
-    offsets = {i: now.t_s - now.modes.mission_t0_s[i] for i in idx}
-    new = _with_parts(plan, dict(zip(idx, _split(ref, len(idx)), strict=True)), offsets)
+    new = _placed(plan, now, idx, ref)
     try:
-        check_separation(new, now.modes, now.t_s, now.pos_m, limits,
-                         _future_horizon(new, now.modes, now.t_s))  # fmt: skip
+        _check_apart(new, now, limits)
     except RequestRefused as exc:
         if not (rest and len(idx) > 1 and limits.pairs is not None):
             raise RequestRefused(f"{name} refused: {exc}") from None
@@ -576,11 +586,9 @@ def _waves(
     except RequestRefused as exc:
         raise RequestRefused(f"{name} refused: {first}; in {len(stages)} waves: {exc}") from None
     _workspace(ref, limits)
-    offsets = {i: now.t_s - now.modes.mission_t0_s[i] for i in idx}
-    new = _with_parts(plan, dict(zip(idx, _split(ref, len(idx)), strict=True)), offsets)
+    new = _placed(plan, now, idx, ref)
     try:
-        check_separation(new, now.modes, now.t_s, now.pos_m, limits,
-                         _future_horizon(new, now.modes, now.t_s))  # fmt: skip
+        _check_apart(new, now, limits)
     except RequestRefused as exc:
         raise RequestRefused(f"{name} refused: {exc} (even in {len(stages)} waves)") from None
     return new, ref.duration_s, len(stages)
@@ -622,11 +630,9 @@ def plan_follow(
             parts_ref = concatenate([tr, traj], tol_pos_m=1e-6, tol_vel_mps=1e-6, tol_acc_mps2=1e-5)
         except InfeasibleError as exc:  # not expected: the transfer ends on the start state
             raise RequestRefused(f"follow refused: {exc}") from None
-    offsets = {i: now.t_s - now.modes.mission_t0_s[i] for i in idx}
-    new = _with_parts(plan, dict(zip(idx, _split(parts_ref, len(idx)), strict=True)), offsets)
+    new = _placed(plan, now, idx, parts_ref)
     try:
-        check_separation(new, now.modes, now.t_s, now.pos_m, limits,
-                         _future_horizon(new, now.modes, now.t_s))  # fmt: skip
+        _check_apart(new, now, limits)
     except RequestRefused as exc:
         raise RequestRefused(f"follow refused: {exc}") from None
     note = _scaled_note(factor, trajectory.duration_s, traj.duration_s)
@@ -677,8 +683,7 @@ def plan_hold(
     ref = quintic(p0, v0, a0, to, T, name="hold").with_drone_ids(
         tuple(plan.drone_ids[i] for i in idx)
     )
-    offsets = {i: now.t_s - now.modes.mission_t0_s[i] for i in idx}
-    new = _with_parts(plan, dict(zip(idx, _split(ref, len(idx)), strict=True)), offsets)
+    new = _placed(plan, now, idx, ref)
     return Planned(new, (), T, 1.0, "", drones=tuple(idx))
 
 

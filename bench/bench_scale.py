@@ -259,6 +259,7 @@ def run_one(n: int, duration_s: float, state_rate_hz: float, decimation: int,
 
 def analyse(log: Path, n: int, clock: BatchClock) -> dict:
     tick_ms, overrun = [], []
+    sections: dict[str, list[float]] = {}
     frame_states, seq_first, seq_last = 0, {}, {}
     per_frame: dict[str, int] = {}
     lat_ms: list[float] = []
@@ -268,6 +269,8 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
         if topic == "/station/tick":
             tick_ms.append(msg["compute_ms"])
             overrun.append(bool(msg["overrun"]))
+            for k, v in (msg.get("sections_ms") or {}).items():
+                sections.setdefault(k, []).append(v)
         elif topic.startswith("/@frames/"):
             k = len(msg["drones"])
             frame_states += k
@@ -280,11 +283,15 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
                 inputs.setdefault(msg["stamp_ns"], []).append(msg["state_stamp_ns"])
         elif topic == "/d0/setpoint":
             sp_seq[msg["stamp_ns"]] = msg["seq"]
+    age_ms: list[float] = []  # state stamp -> the tick's setpoint stamp (before the publish)
+    delivery_ms: list[float] = []  # setpoint stamp -> the batch's arrival
     for stamp, states in inputs.items():
         seq = sp_seq.get(stamp)
         arrival = clock.last_arrival.get(seq) if seq is not None else None
         if arrival is not None:
             lat_ms.extend((arrival - s) / 1e6 for s in states)
+            age_ms.extend((stamp - s) / 1e6 for s in states)
+            delivery_ms.append((arrival - stamp) / 1e6)
     # a frame's seq counts the worker's frames over all its chunks: the states sent between
     # the first and last logged frame are the frames numbered in between, chunk by chunk
     n_chunks = max(len(per_frame), 1)
@@ -303,7 +310,13 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
             "p50": float(np.nanpercentile(lat, 50)),
             "p99": float(np.nanpercentile(lat, 99)),
             "samples": len(lat_ms),
+            "state_age_p50": float(np.percentile(age_ms, 50)) if age_ms else np.nan,
+            "state_age_p99": float(np.percentile(age_ms, 99)) if age_ms else np.nan,
+            "delivery_p50": float(np.percentile(delivery_ms, 50)) if delivery_ms else np.nan,
+            "delivery_p99": float(np.percentile(delivery_ms, 99)) if delivery_ms else np.nan,
         },  # fmt: skip
+        "sections_ms": {k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
+                        for k, v in sections.items()},  # fmt: skip
         "states_recorded": frame_states,
         "states_sent": sent,
     }

@@ -133,6 +133,9 @@ class TickRecord(_Record):
     overrun: bool
     overruns_total: int
     n_drones: int
+    sections_ms: dict[str, float] | None = None
+    """Where the tick's work went (ms): intake, step, publish (the setpoints sent), record;
+    absent in logs written before it was added."""
 
 
 class SeparationConflict(_Record):
@@ -319,9 +322,10 @@ def tick_record(
     overrun: bool,
     overruns_total: int,
     n_drones: int,
+    sections_ms: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
-    """A ``Tick`` dict."""
-    return {
+    """A ``Tick`` dict (``sections_ms``: where the work went, see ``TickRecord``)."""
+    out: dict[str, Any] = {
         "stamp_ns": int(stamp_ns),
         "seq": int(seq),
         "compute_ms": float(compute_ms),
@@ -329,6 +333,9 @@ def tick_record(
         "overruns_total": int(overruns_total),
         "n_drones": int(n_drones),
     }
+    if sections_ms is not None:
+        out["sections_ms"] = {k: round(float(v), 3) for k, v in sections_ms.items()}
+    return out
 
 
 # --- writing ----------------------------------------------------------------------------------

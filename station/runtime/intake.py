@@ -345,6 +345,11 @@ class StateIntake:
         """Drones never heard from."""
         return [d for i, d in enumerate(self.ids) if self.recv_ns[i] < 0]
 
+    def older_than(self, now_ns: int, age_s: float) -> list[str]:
+        """Drones heard from whose newest state arrived more than ``age_s`` before ``now_ns``."""
+        late = (self.recv_ns >= 0) & (now_ns - self.recv_ns > round(age_s * 1e9))
+        return [self.ids[i] for i in np.flatnonzero(late)]
+
 
 COMMAND_MAX_AGE_S = 1.0
 """A command from the bus stamped longer ago than this is refused (a replayed command)."""

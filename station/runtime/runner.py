@@ -70,7 +70,7 @@ from station.mission.step import (
     control_step,
 )
 from station.runtime.intake import Fresh, Intake
-from station.runtime.recording import RecordSink, TickRecorder, separation_status
+from station.runtime.recording import RecordSink, SentSetpoints, TickRecorder, separation_status
 from station.runtime.shards import ShardRole
 from station.runtime.summary import RunSummary
 from station.runtime.workers import Children, tail
@@ -88,24 +88,21 @@ MAX_TICK_FAILURES = 3
 """Ticks failing in a row after which the loop gives up (the first one lands everyone)."""
 WAIT_POLL_S = 0.05
 """How often ``wait_for_states`` looks for the first states."""
+STEADY_S = 0.5
+"""``wait_for_states`` returns once every drone's newest state has stayed fresh (no older
+than ``controller.stale_state_s``) for this long: the first state alone says a worker is up,
+not that its stream flows (a 1,000-drone simulator's first periods are slow, and a take-off
+on them faulted every drone for a stale state 0.3 s later)."""
 
 
 @dataclass(frozen=True)
 class Sent:
-    """The setpoints of one tick as published: per drone in batch order its ``Setpoint``
-    payload (for a drone served by a batch: the Setpoint the batch carried, same seq, stamp,
-    sender and values), their stamp (ns), when the last was published (wall ns)."""
+    """The setpoints of one tick as published: their payloads for the log
+    (``SentSetpoints``), their stamp (ns), when the last was published (wall ns)."""
 
-    payloads: list[bytes]
+    payloads: SentSetpoints
     stamp_ns: int
     done_wall_ns: int
-
-
-_SETPOINT_TAIL = (
-    ',"drone":"%s","thrust_mps2":%r,"roll_rad":%r,"pitch_rad":%r,"yawrate_rad_s":%r,'
-    '"v_mps2":[%r,%r,%r],"mode":"%s"}'
-)
-"""The rest of ``encode(Setpoint(...))`` after ``sender``: the same fields in the same order."""
 
 
 class SetpointSender:
@@ -147,14 +144,9 @@ class SetpointSender:
 
     def send(self, r: StepResult, seq: int) -> Sent:
         stamp = self.wall_ns()
-        thrust, roll, pitch = r.thrust_mps2.tolist(), r.roll_rad.tolist(), r.pitch_rad.tolist()
-        yawrate, v = r.yawrate_rad_s.tolist(), r.v_mps2.tolist()
+        rows = np.column_stack([r.thrust_mps2, r.roll_rad, r.pitch_rad, r.yawrate_rad_s, r.v_mps2])
         modes = [MODES[m] for m in r.mode.tolist()]
-        payloads: list[bytes] = [b""] * len(self.ids)
         if self._batches:
-            rows = np.column_stack(
-                [r.thrust_mps2, r.roll_rad, r.pitch_rad, r.yawrate_rad_s, r.v_mps2]
-            )
             codes = (np.asarray(r.mode, dtype=np.uint8) + ord("0")).tobytes().decode("ascii")
             for key, worker, chunk, idx in self._batches:
                 batch = SetpointBatch(
@@ -162,29 +154,22 @@ class SetpointSender:
                     data=pack_rows(rows[idx]), modes="".join(codes[i] for i in idx.tolist()),
                 )  # fmt: skip
                 self.bus.publish(key, encode(batch))
-
-        def one(i: int) -> bytes:
-            return encode(
-                Setpoint(
-                    seq=seq, stamp_ns=stamp, sender=self.sender_id, drone=self.ids[i],
-                    thrust_mps2=thrust[i], roll_rad=roll[i],
-                    pitch_rad=pitch[i], yawrate_rad_s=yawrate[i], v_mps2=tuple(v[i]),
-                    mode=modes[i],
-                )
-            )  # fmt: skip
-
-        for i in self._single:
-            payloads[i] = one(i)
-            self.bus.publish(self.keys[i], payloads[i])
+        published: dict[int, bytes] = {}
+        if self._single:
+            values = rows.tolist()
+            for i in self._single:
+                t, ro, pi, yr, *v = values[i]
+                published[i] = encode(
+                    Setpoint(
+                        seq=seq, stamp_ns=stamp, sender=self.sender_id, drone=self.ids[i],
+                        thrust_mps2=t, roll_rad=ro, pitch_rad=pi, yawrate_rad_s=yr,
+                        v_mps2=tuple(v), mode=modes[i],
+                    )
+                )  # fmt: skip
+                self.bus.publish(self.keys[i], published[i])
         done = self.wall_ns()
-        if self._batches:  # for the log, after the publish: the Setpoint each batch carried
-            head = f'{{"v":1,"seq":{int(seq)},"stamp_ns":{int(stamp)},"sender":"{self.sender_id}"'
-            for _key, _worker, _chunk, idx in self._batches:  # rows finite: the batch says so
-                for i in idx.tolist():
-                    payloads[i] = (head + _SETPOINT_TAIL % (
-                        self.ids[i], thrust[i], roll[i], pitch[i], yawrate[i], *v[i], modes[i]
-                    )).encode()  # fmt: skip
-        return Sent(payloads, stamp, done)
+        return Sent(SentSetpoints(seq, stamp, self.sender_id, self.ids, rows, modes, published),
+                    stamp, done)  # fmt: skip
 
 
 class TickHook(Protocol):
@@ -384,20 +369,30 @@ class StationRunner:
             commands.extend(self.shard.due(wall_ns))
         return fresh, commands
 
-    def wait_for_states(self, timeout_s: float, children: Children | None = None) -> None:
-        """Block until every drone has sent a state (polling every ``WAIT_POLL_S``).
+    def wait_for_states(
+        self, timeout_s: float, children: Children | None = None, steady_s: float = STEADY_S
+    ) -> None:
+        """Block until every drone has sent a state and every drone's newest state has stayed
+        fresh for ``steady_s`` (polling every ``WAIT_POLL_S``; see ``STEADY_S``).
 
-        Raises StationError naming the missing drones and their workers on timeout, or when a
-        spawned worker exits first.
+        Raises StationError on timeout, naming the drones never heard from and their workers,
+        or those whose states do not keep coming; or when a spawned worker exits first.
         """
         deadline = self.clock_ns() + round(timeout_s * 1e9)
+        steady_ns = round(steady_s * 1e9)
+        steady_since: int | None = None
         while True:
             now, wall = self.clock_ns(), self.wall_ns()
             fresh, _ = self._take_inputs(now, wall)
             if self.records is not None:
                 self._record_states(fresh, wall)
             missing = self.intake.states.missing()
-            if not missing:
+            late = [] if missing else self.intake.states.older_than(now, self.config.stale_s)
+            if missing or late:
+                steady_since = None
+            elif steady_since is None:
+                steady_since = now
+            if steady_since is not None and now - steady_since >= steady_ns:
                 return
             if children is not None:
                 for spec, code, path in children.exited():
@@ -406,12 +401,20 @@ class StationRunner:
                         f"{code} before its drones reported; its log {path}:\n{tail(path)}"
                     )
             if now >= deadline:
-                detail = [self.intake.workers.describe(d) for d in missing[:10]]
-                raise StationError(
-                    f"no state after {timeout_s:g} s from {len(missing)} of {self.n} drones: "
-                    + ", ".join(detail)
-                    + f"; is every worker connected to {self.fleet.zenoh.listen}?"
-                )
+                if missing:
+                    detail = [self.intake.workers.describe(d) for d in missing[:10]]
+                    raise StationError(
+                        f"no state after {timeout_s:g} s from {len(missing)} of {self.n} drones: "
+                        + ", ".join(detail)
+                        + f"; is every worker connected to {self.fleet.zenoh.listen}?"
+                    )
+                if late:
+                    raise StationError(
+                        f"states not steady after {timeout_s:g} s: {len(late)} of {self.n} "
+                        f"drones' newest state older than {self.config.stale_s:g} s "
+                        f"(controller.stale_state_s): {names(late)}; is their worker "
+                        "overloaded?"
+                    )
             if self.records is not None:
                 self.records.flush()
             self.sleep(WAIT_POLL_S)
@@ -575,8 +578,9 @@ class StationRunner:
                 self.times.tick_ms.append(tick_ms)
                 self.overruns += missed > 0
                 if self.records is not None:
+                    sections = {k: v[-1] for k, v in self.times.section_ms.items() if v}
                     self.records.tick(self._stamp_ns, self.ticks, tick_ms, missed > 0,
-                                      self.overruns, self.n)  # fmt: skip
+                                      self.overruns, self.n, sections)  # fmt: skip
                 if ending.done(r):
                     break
                 if max_ticks is not None and self.ticks >= max_ticks:

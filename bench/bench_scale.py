@@ -315,8 +315,10 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
             "delivery_p50": float(np.percentile(delivery_ms, 50)) if delivery_ms else np.nan,
             "delivery_p99": float(np.percentile(delivery_ms, 99)) if delivery_ms else np.nan,
         },  # fmt: skip
-        "sections_ms": {k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
-                        for k, v in sections.items()},  # fmt: skip
+        "sections_ms": {
+            k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
+            for k, v in sections.items()
+        },  # fmt: skip
         "states_recorded": frame_states,
         "states_sent": sent,
     }

@@ -15,7 +15,8 @@ period 1 / ``sim.state_rate_hz``):
 3. publishes the states of all its drones as one ``StateFrame`` on
    ``swarm/<fleet>/@worker/<worker>/states`` (one frame per ``MAX_FRAME_DRONES`` drones;
    position noise and ``latency_s`` applied by the SimFleet; ``frames=False``: one ``State``
-   per drone on its own key instead) and, at ~2 Hz, a ``Status`` per drone (link ``up``;
+   per drone on its own key instead) and a ``Status`` per drone every 0.5 s, a few drones per
+   period (never all at once; link ``up``;
    ``detail`` names the watchdog state).
 
 What a simulated drone receives is what the radio worker would send: the thrust goes through
@@ -382,11 +383,15 @@ class SimWorker:
         cut, level = self.sim.cut, self.sim.leveling
         return ["cut" if c else "level" if lv else "ok" for c, lv in zip(cut, level, strict=True)]
 
-    def publish_status(self, link: Literal["up", "closed"] = "up") -> None:
-        """One Status per drone; detail: watchdog state, dropped setpoints, overruns."""
+    def publish_status(
+        self, link: Literal["up", "closed"] = "up", drones: range | None = None
+    ) -> None:
+        """One Status per drone (of ``drones``, indices; default all); detail: watchdog state,
+        dropped setpoints, overruns."""
         stamp = time.time_ns()
-        phases = self.failsafe_phases()
-        for i, wd in enumerate(self.watchdog_states()):
+        cut, level = self.sim.cut, self.sim.leveling
+        for i in range(self.sim.n) if drones is None else drones:
+            wd = "cut" if cut[i] else "level" if level[i] else "ok"
             self._seq += 1
             msg = Status(
                 seq=self._seq,
@@ -395,8 +400,8 @@ class SimWorker:
                 drone=self.ids[i],
                 link=link,
                 battery_v=None,
-                detail=f"sim watchdog={wd} failsafe={phases[i]} dropped={self.dropped} "
-                f"overruns={self.overruns}",
+                detail=f"sim watchdog={wd} failsafe={self.policies[i].phase} "
+                f"dropped={self.dropped} overruns={self.overruns}",
             )
             self.bus.publish(self._status_keys[i], encode(msg))
 
@@ -410,8 +415,11 @@ class SimWorker:
         stations = self.bus.watch_liveliness(self.stations_key, self.follower.on_token)
         deadlines = Deadlines(self.period_ns)
         t0 = deadlines.start_ns
-        next_status = t0
+        # the Status of drone i is due at t0 + (i / n + k) STATUS_PERIOD_S: each period sends
+        # those that came due, never all at once (1,000 in a burst stalled this loop)
+        n = self.sim.n
         status_ns = round(STATUS_PERIOD_S * 1e9)
+        sent_status, status_round = 0, 0  # drones whose Status went out in this round
         try:
             while not stop.is_set():
                 now = time.monotonic_ns()
@@ -426,9 +434,11 @@ class SimWorker:
                 if dt_s > 0.0:
                     self.sim.step(dt_s)
                 self.publish_states()
-                if now >= next_status:
-                    self.publish_status()
-                    next_status += status_ns
+                due, sent_status, status_round = status_due(
+                    now - t0, n, status_ns, sent_status, status_round
+                )
+                for drones in due:
+                    self.publish_status(drones=drones)
                 self.ticks += 1
                 if deadlines.advance():
                     self.overruns += 1
@@ -442,6 +452,27 @@ class SimWorker:
             except StationError:
                 logger.warning("could not publish the final status", exc_info=True)
             token.undeclare()
+
+
+def status_due(
+    elapsed_ns: int, n: int, period_ns: int, sent: int, round_: int
+) -> tuple[list[range], int, int]:
+    """Which of ``n`` drones' Status are due ``elapsed_ns`` into the loop: drone ``i``'s at
+    ``(i / n + k) * period_ns``. ``sent``: drones already sent in round ``round_``.
+
+    Returns (index ranges to send now, sent, round) for the next call.
+    """
+    rnd, into = divmod(elapsed_ns, period_ns)
+    out = []
+    if rnd != round_:  # a new round: the rest of the last one first
+        if sent < n:
+            out.append(range(sent, n))
+        sent, round_ = 0, rnd
+    due = into * n // period_ns + 1  # due so far in this round, 1..n
+    if due > sent:
+        out.append(range(sent, due))
+        sent = due
+    return out, sent, round_
 
 
 def select_sim_drones(fleet: Any, wanted: Sequence[str] | None) -> list[Any]:

@@ -135,6 +135,10 @@ class Bus(Protocol):
 
     def publish(self, key: str, payload: bytes) -> None: ...
 
+    def has_subscribers(self, key: str) -> bool:
+        """Whether a subscription anywhere matches ``key`` now (work for nobody is skipped)."""
+        ...
+
     def subscribe_latest(
         self, key_expr: str, accept: Callable[[str, bytes], bool] | None = None
     ) -> Latest: ...
@@ -276,6 +280,21 @@ class ZenohBus(_BusBase):
 
     def publish(self, key: str, payload: bytes) -> None:
         """Put ``payload`` on ``key`` through a publisher declared once per key (BLOCK)."""
+        pub = self._publisher(key)
+        try:
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"publish on {key!r} failed: {exc}") from None
+
+    def has_subscribers(self, key: str) -> bool:
+        """Zenoh's matching status of this key's publisher: a subscriber anywhere in the
+        routed network (its declaration reached this session) matches ``key``."""
+        try:
+            return bool(self._publisher(key).matching_status.matching)
+        except zenoh.ZError as exc:
+            raise BusError(f"matching status of {key!r} failed: {exc}") from None
+
+    def _publisher(self, key: str) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
             with self._lock:
@@ -288,10 +307,7 @@ class ZenohBus(_BusBase):
                         congestion_control=zenoh.CongestionControl.BLOCK,
                     )
                     self._publishers[key] = pub
-        try:
-            pub.put(payload)
-        except zenoh.ZError as exc:
-            raise BusError(f"publish on {key!r} failed: {exc}") from None
+        return pub
 
     def subscribe_latest(
         self, key_expr: str, accept: Callable[[str, bytes], bool] | None = None
@@ -486,6 +502,11 @@ class MemoryBus(_BusBase):
                 self._oversized.drop(key, len(payload))
                 continue
             self._guard.call(key, cb, key, payload)
+
+    def has_subscribers(self, key: str) -> bool:
+        _check_key(key)
+        with self._lock:
+            return any(ke.intersects(key) for ke, _ in self._subs.values())
 
     def subscribe_latest(
         self, key_expr: str, accept: Callable[[str, bytes], bool] | None = None

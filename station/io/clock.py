@@ -83,3 +83,76 @@ class Deadlines:
             stop.wait(delay_s)
         else:
             self._sleep(delay_s)
+
+    def shift(self, delta_ns: int) -> None:
+        """Move the grid by ``delta_ns`` from the next deadline on (``ArrivalPhase``)."""
+        self.next_ns += int(delta_ns)
+        self.start_ns += int(delta_ns)
+
+
+BURST_NS = 1_500_000
+"""Messages of one source arriving closer than this (ns) belong to one burst: the chunks of
+one frame period (a 1,000-drone simulator sends 3 back to back)."""
+PHASE_HISTORY = 16
+"""Bursts kept per source to estimate its period."""
+
+
+class ArrivalPhase:
+    """When a periodic source's messages arrive: the end of its newest burst and its period.
+
+    ``note`` is called on the subscriber thread at each arrival (monotonic ns, the clock of
+    the ``Deadlines``); ``estimate`` gives ``(last burst end, period)`` once the period is
+    steady (at least half of the last ``PHASE_HISTORY`` intervals within 20 % of their
+    median), else None. Thread-safe enough: one writer, and readers see whole tuples.
+    """
+
+    def __init__(self) -> None:
+        self._starts: list[int] = []
+        self._last = -1
+
+    def note(self, t_ns: int) -> None:
+        if self._last < 0 or t_ns - self._last >= BURST_NS:
+            starts = [*self._starts[-(PHASE_HISTORY - 1) :], int(t_ns)]
+            self._starts = starts
+        self._last = int(t_ns)
+
+    def estimate(self) -> tuple[int, int] | None:
+        starts, last = self._starts, self._last
+        if len(starts) < PHASE_HISTORY // 2 + 1:
+            return None
+        gaps = sorted(b - a for a, b in zip(starts[:-1], starts[1:], strict=True))
+        period = gaps[len(gaps) // 2]
+        if period <= 0 or sum(abs(g - period) <= 0.2 * period for g in gaps) * 2 < len(gaps):
+            return None
+        return last, period
+
+
+def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
+                   margin_ns: int = 1_000_000, min_gain_ns: int = 1_000_000) -> int:  # fmt: skip
+    """How far to move the next deadline ``next_ns`` so that it falls just after the sources'
+    bursts: ``margin_ns`` after the predicted end of a burst of every source at once as far
+    as can be (the largest age over the sources, smallest), moving by at most half a period.
+
+    ``sources``: ``(last burst end, period)`` (ns). Only sources at least twice as fast as
+    the ticks (``tick_ns``) whose period divides it (within 2 %) count: their phase against
+    the ticks stays put, so one shift holds. 0 when no shift gains ``min_gain_ns`` of age.
+    """
+    useful = []
+    for last, period in sources:
+        ratio = tick_ns / period
+        if period > 0 and ratio >= 2.0 and abs(ratio - round(ratio)) <= 0.02 * ratio:
+            useful.append((last, period))
+    if not useful:
+        return 0
+
+    def worst_age(t: int) -> int:
+        return max((t - last - margin_ns) % period for last, period in useful)
+
+    candidates = [0]
+    for last, period in useful:
+        d = (last + margin_ns - next_ns) % period
+        candidates.append(d - period if d > period // 2 else d)
+    best = min(candidates, key=lambda d: (worst_age(next_ns + d), abs(d)))
+    if worst_age(next_ns) - worst_age(next_ns + best) < min_gain_ns:
+        return 0
+    return int(best)

@@ -10,6 +10,10 @@ drone, which at 1000 drones cost the station's process 20,000 puts/s) and ``/sta
 the same records on the per-drone keys ``swarm/<fleet>/<drone>/reference | input``; a monitor
 reads both.
 
+Nobody watching, nothing done: while no subscription matches the echo frames' key (Zenoh's
+matching status), the thread only forwards the tick record (if watched) and never formats the
+per-drone records.
+
 The tick only appends its batch to a bounded deque (oldest dropped when a put blocks: the
 bus uses congestion control BLOCK); a thread does the puts.
 """
@@ -26,7 +30,7 @@ from station import messages
 from station.errors import MessageError
 from station.io.bus import Bus
 from station.io.handoff import DropOldest
-from station.runtime.recording import Record, expand
+from station.runtime.recording import PoseRows, Record, expand
 
 logger = logging.getLogger(__name__)
 
@@ -79,8 +83,16 @@ class BusEcho:
     def _run(self) -> None:
         keys = self.keys
         while (batch := self._queue.take()) is not None:
+            if not self._watched(self.frame_key):
+                # nobody subscribed to the frames: the tick record only (its own key), and
+                # the rows (~10 ms per tick at 1,000 drones) are never formatted
+                for topic, payload, *_ in batch:
+                    if topic == "/station/tick" and self._watched(self._tick_key):
+                        self._put(self._tick_key, _payload(payload))
+                continue
             rows: list[tuple[str, bytes]] = []
             size = 0
+            batch = [r for r in batch if not isinstance(r[1], PoseRows)]  # poses: not echoed
             for topic, payload, *_ in expand(batch):
                 key = keys.get(topic)
                 if key is None:
@@ -97,6 +109,12 @@ class BusEcho:
                 size += more
             if rows:
                 self._put_frame(rows)
+
+    def _watched(self, key: str) -> bool:
+        try:
+            return self.bus.has_subscribers(key)
+        except Exception:  # a closing bus at the end of the run
+            return False
 
     def _put_frame(self, rows: list[tuple[str, bytes]]) -> None:
         try:

@@ -21,6 +21,7 @@ import numpy.typing as npt
 from station.errors import MessageError, StationError
 from station.identity import SeqGuard, freshness
 from station.io.bus import Bus, Handle, Latest
+from station.io.clock import ArrivalPhase, phase_shift_ns
 from station.io.console import Console, names
 from station.messages import (
     Command,
@@ -139,9 +140,13 @@ class StateIntake:
         self, bus: Bus, fleet: str, drone_ids: Sequence[str], drops: Drops, *, stale_s: float,
         wall_ns: Callable[[], int] = time.time_ns,
         workers: Mapping[str, Sequence[str]] | None = None, decimation: int = 1,
-        record: bool = False,
+        record: bool = False, clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:  # fmt: skip
         self.ids = tuple(drone_ids)
+        self.clock_ns = clock_ns
+        self.phases: dict[str, ArrivalPhase] = {}
+        """Per frame key (and ``@states`` for the per-drone states together): when its
+        messages arrive (``phase_shift``)."""
         self.drops = drops
         self.stale_s = stale_s
         self.wall_ns = wall_ns
@@ -195,6 +200,8 @@ class StateIntake:
             and not freshness(msg.stamp_ns, wall, self.stale_s)
             and not self.seqs.is_old(key, msg.sender, msg.seq)  # a replay hides nothing either
         )
+        if ok:
+            self._note_arrival("@states")
         if ok and self.record:
             self._kept[i] += 1
             if (self._kept[i] - 1) % self.decimation == 0:
@@ -262,11 +269,27 @@ class StateIntake:
             self._st_stamp[idx] = msg.stamp_ns
             self._st_new[idx] = True
             self.frames_received += 1
+        self._note_arrival(key)
         if self.record:
             self._frames_kept[key] += 1
             if (self._frames_kept[key] - 1) % self.decimation == 0:
                 self._keep((key, payload, wall, msg.stamp_ns))
         return ""
+
+    def _note_arrival(self, key: str) -> None:
+        phase = self.phases.get(key)
+        if phase is None:
+            if len(self.phases) >= MAX_PHASE_SOURCES:
+                return
+            phase = self.phases[key] = ArrivalPhase()
+        phase.note(self.clock_ns())
+
+    def phase_shift(self, next_ns: int, tick_ns: int) -> int:
+        """How far to move the next tick (ns) so that it starts just after the periodic
+        sources' newest states arrive (``station.io.clock.phase_shift_ns``): a 100 Hz
+        simulator's frames are then ~1 ms old when the tick takes them, not 0-10 ms."""
+        sources = [e for e in (p.estimate() for p in list(self.phases.values())) if e]
+        return phase_shift_ns(next_ns, sources, tick_ns)
 
     def _route(self, worker: str, drones: Sequence[str]) -> None:
         """Subscriber thread: ``drones`` are served by ``worker`` from now on."""
@@ -357,6 +380,8 @@ MAX_QUEUED_COMMANDS = 64
 """Commands from the bus queued between two ticks at most (the oldest are dropped)."""
 MAX_QUEUED_LIVELINESS = 10_000
 """Liveliness changes queued between two ticks at most (needs liveliness rights to flood)."""
+MAX_PHASE_SOURCES = 64
+"""Frame keys whose arrival phase is followed at most (a fleet has a few frame workers)."""
 MAX_QUEUED_STATUS_PER_DRONE = 4
 """Status messages queued per drone between two ticks at most (the oldest are dropped)."""
 
@@ -570,7 +595,7 @@ class Intake:
         self.states = StateIntake(
             bus, fleet, drone_ids, self.drops, stale_s=stale_s, wall_ns=wall_ns,
             workers={w.name: w.drone_ids for w in workers} if workers else None,
-            decimation=state_decimation, record=record_states,
+            decimation=state_decimation, record=record_states, clock_ns=clock_ns,
         )  # fmt: skip
         self.commands = CommandInbox(drone_ids, self.drops, wall_ns, sender=station_id)
         self.status = StatusInbox(fleet, drone_ids, self.drops, wall_ns)

@@ -102,11 +102,6 @@ DISK_FAILED_EXIT = 3
 
 MAX_PENDING_BATCHES = 50
 """Ticks of records the recording process may fall behind before batches are dropped."""
-RECORDER_NICE = 5
-"""The recording process runs this much nicer than the station (``os.nice``): on a busy
-machine the loop and the workers get the CPU first and the recorder catches up in between
-(it is behind by up to ``MAX_PENDING_BATCHES`` ticks, never a deadline). On 2 cores at 1,000
-drones it moved the setpoints' p99 latency from ~70 to ~?? ms."""
 
 
 class RecorderProcess:
@@ -264,10 +259,6 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        os.nice(RECORDER_NICE)
-    except OSError:  # not allowed here: record at the station's priority
-        logger.warning("could not lower the recording process's priority", exc_info=True)
     try:
         recorder = rec.Recorder(path, metadata)
     except Exception as exc:  # reported to the station, which refuses to start
@@ -461,12 +452,49 @@ class StepRows:
         return out
 
 
+class PoseRows:
+    """The ``/<drone>/pose`` records of one tick as arrays (``TickRecorder.poses``), built by
+    ``records()`` where the sink wants them (as ``StepRows``). Picklable."""
+
+    __slots__ = ("topics", "stamp_ns", "pos_m", "yaw_rad", "wall_ns")
+
+    def __init__(self, topics: Sequence[str], stamp_ns: Any, pos_m: Any, yaw_rad: Any,
+                 wall_ns: int) -> None:  # fmt: skip
+        self.topics, self.stamp_ns, self.pos_m = list(topics), stamp_ns, pos_m
+        self.yaw_rad, self.wall_ns = yaw_rad, int(wall_ns)
+
+    def __getstate__(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, k) for k in self.__slots__)
+
+    def __setstate__(self, state: tuple[Any, ...]) -> None:
+        for k, v in zip(self.__slots__, state, strict=True):
+            setattr(self, k, v)
+
+    def records(self) -> list[Record]:
+        half = 0.5 * np.asarray(self.yaw_rad, dtype=float)
+        vals = np.column_stack([np.asarray(self.pos_m, dtype=float), np.sin(half), np.cos(half)])
+        ok, rows = np.isfinite(vals).all(axis=1).tolist(), vals.tolist()
+        stamps = np.asarray(self.stamp_ns).tolist()
+        wall_ns = self.wall_ns
+        out: list[Record] = []
+        for k, topic in enumerate(self.topics):
+            st = int(stamps[k])
+            if ok[k]:
+                sec, nsec = divmod(st, 1_000_000_000)
+                pose: bytes | dict[str, Any] = (_POSE % (sec, nsec, *rows[k])).encode()
+            else:
+                pose = rec.pose_record(st, self.pos_m[k], float(self.yaw_rad[k]))
+            out.append((topic, pose, wall_ns, "foxglove.PoseInFrame", st))
+        return out
+
+
 ROWS_TOPIC = "@rows"
 """The topic of a ``StepRows`` item in a batch (never written as such: ``expand``)."""
 
 
 def expand(records: list[Record]) -> list[Record]:
-    """``records`` with each ``StepRows`` item replaced by its records (in place of it)."""
+    """``records`` with each ``StepRows`` / ``PoseRows`` item replaced by its records (in
+    place of it)."""
     if not any(r[0] == ROWS_TOPIC for r in records):
         return records
     out: list[Record] = []
@@ -529,23 +557,18 @@ class TickRecorder:
               wall_ns: int) -> None:  # fmt: skip
         """The poses of drones ``idx`` (those with a new state this tick), from the arrays
         ``stamp_ns`` (n,), ``pos_m`` (n, 3), ``yaw_rad`` (n,)."""
-        b = self._batch.append
-        topics_p = self.topics["pose"]
         if len(idx) == 0:
             return
         ix = np.asarray(idx, dtype=np.intp)
-        half = 0.5 * np.asarray(yaw_rad)[ix]
-        vals = np.column_stack([np.asarray(pos_m)[ix], np.sin(half), np.cos(half)])
-        ok, rows = np.isfinite(vals).all(axis=1).tolist(), vals.tolist()
-        stamps = np.asarray(stamp_ns)[ix].tolist()
-        for k, i in enumerate(ix.tolist()):
-            st = int(stamps[k])
-            if ok[k]:
-                sec, nsec = divmod(st, 1_000_000_000)
-                pose: bytes | dict[str, Any] = (_POSE % (sec, nsec, *rows[k])).encode()
-            else:
-                pose = rec.pose_record(st, np.asarray(pos_m)[i], float(np.asarray(yaw_rad)[i]))
-            b((topics_p[i], pose, wall_ns, "foxglove.PoseInFrame", st))
+        rows = PoseRows(
+            [self.topics["pose"][i] for i in ix.tolist()],
+            np.asarray(stamp_ns)[ix].copy(), np.asarray(pos_m)[ix].copy(),
+            np.asarray(yaw_rad)[ix].copy(), wall_ns,
+        )  # fmt: skip
+        if self._rows:
+            self._batch.append((ROWS_TOPIC, rows, wall_ns, "", None))
+        else:
+            self._batch.extend(rows.records())
 
     def states(self, fresh: Sequence[tuple[int, bytes, Any]], wall_ns: int) -> None:
         """States as received (verbatim payloads) and their poses, ``(index, payload, State)``."""

@@ -86,6 +86,10 @@ STATUS_EVERY_TICKS = 5
 """The live status line is redrawn every this many ticks."""
 MAX_TICK_FAILURES = 3
 """Ticks failing in a row after which the loop gives up (the first one lands everyone)."""
+ALIGN_EVERY_TICKS = 10
+"""Every this many ticks the loop moves its deadline grid (by at most half a state period)
+to start just after the periodic state sources' newest frames arrive
+(``StateIntake.phase_shift``): fresher states, the same period."""
 WAIT_POLL_S = 0.05
 """How often ``wait_for_states`` looks for the first states."""
 STEADY_S = 0.5
@@ -195,6 +199,8 @@ class TickTimes:
         """Tick start to the last setpoint published."""
         self.latency_ms: list[np.ndarray] = []
         """Per tick, per drone with a fresh state: state stamp to setpoint published."""
+        self.shifts_ms: list[float] = []
+        """Each move of the deadline grid onto the states' arrivals (ms, ``ALIGN_EVERY_TICKS``)."""
 
 
 class StationRunner:
@@ -210,6 +216,8 @@ class StationRunner:
     console : where events and the live status go.
     clock_ns, wall_ns : monotonic clock (deadlines, ages) and wall clock (stamps).
     sleep : waits a number of seconds (tests pass a simulated clock's).
+    align_ticks : move the tick grid onto the periodic state sources' arrivals
+        (``ALIGN_EVERY_TICKS``); off: the grid stays where the loop started.
     """
 
     def __init__(
@@ -226,8 +234,11 @@ class StationRunner:
         wall_ns: Callable[[], int] = time.time_ns,
         sleep: Callable[[float], None] = time.sleep,
         shard: ShardRole | None = None,
+        align_ticks: bool = True,
     ) -> None:
         self.fleet = fleet
+        self.align_ticks = align_ticks
+        """Move the tick grid onto the periodic state sources' arrivals (``ALIGN_EVERY_TICKS``)."""
         self.shard = shard
         """A shard of a sharded fleet (``runtime.shards``): its own copy check, the fleet-wide
         start on the shared tick grid; None: the whole fleet."""
@@ -575,6 +586,11 @@ class StationRunner:
                     self.records.flush()  # this tick's records; its tick record goes with the next
                 missed = deadlines.advance()
                 tick_ms = (self.clock_ns() - now) / 1e6
+                if self.align_ticks and self.ticks % ALIGN_EVERY_TICKS == 1:
+                    shift = self.intake.states.phase_shift(deadlines.next_ns, self.period_ns)
+                    if shift:
+                        deadlines.shift(shift)
+                        self.times.shifts_ms.append(shift / 1e6)
                 self.times.tick_ms.append(tick_ms)
                 self.overruns += missed > 0
                 if self.records is not None:

@@ -34,6 +34,7 @@ what the operator script asks; ``/station/request`` records each request with it
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -160,6 +161,7 @@ def run_station(
     state timeout) for a failed start.
     """
     console = console or Console()
+    sys.setswitchinterval(float(os.environ.get("STATION_SWITCH_S", "0.005")))
     plan = build_mission(fleet)
     console.line(separation_note(plan))
     controller = build_controller(fleet, plan, console.synthesizing)

@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -287,3 +288,27 @@ def test_simproc_closes_cleanly_on_sigterm(router_and_process):
         1.0,
         "the final closed status",
     )
+
+
+@pytest.mark.parametrize("n", [1, 3, 1000])
+def test_status_goes_out_a_few_drones_per_period_every_drone_every_half_second(n):
+    from drones.simproc import STATUS_PERIOD_S, status_due
+
+    period_ns, status_ns = 10_000_000, round(STATUS_PERIOD_S * 1e9)  # a 100 Hz loop
+    sent_at: dict[int, list[int]] = {i: [] for i in range(n)}
+    sent, rnd, most = 0, 0, 0
+    for k in range(300):  # 3 s
+        t = k * period_ns
+        due, sent, rnd = status_due(t, n, status_ns, sent, rnd)
+        now = [i for r in due for i in r]
+        most = max(most, len(now))
+        for i in now:
+            sent_at[i].append(t)
+    for i, times in sent_at.items():  # one Status per drone per 0.5 s, evenly
+        # drone i is due at (i / n + k) 0.5 s and goes out in the first period from then on
+        first = -(-i * status_ns // n // period_ns) * period_ns
+        assert times[0] == first, (i, times)
+        assert np.all(np.diff(times) == status_ns)
+        assert len(times) == len(range(first, 300 * period_ns, status_ns))
+    # never a burst: at most the drones of one period (+1 for the rounding)
+    assert most <= -(-n * period_ns // status_ns) + 1

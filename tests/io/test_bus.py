@@ -185,6 +185,16 @@ def test_pubsub_both_ways(trio: tuple[Bus, Bus, Bus]) -> None:
     assert at_a[0] == ("swarm/t/cf1/setpoint", sp)
 
 
+def test_has_subscribers_follows_the_subscriptions(trio: tuple[Bus, Bus, Bus]) -> None:
+    station, a, _ = trio
+    key = "swarm/f/@station/echo"
+    assert not station.has_subscribers(key)
+    handle = a.subscribe("swarm/f/@station/**", lambda k, p: None)
+    assert wait_for(lambda: station.has_subscribers(key), 5.0)  # the subscription is known
+    handle.undeclare()
+    assert wait_for(lambda: not station.has_subscribers(key), 5.0)  # and gone
+
+
 def test_latest_keeps_newest_per_key(trio: tuple[Bus, Bus, Bus]) -> None:
     station, a, b = trio
     seen: list[bytes] = []

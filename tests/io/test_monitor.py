@@ -114,6 +114,27 @@ def test_echo_frames_of_a_large_fleet_reach_the_monitor_in_a_few_puts() -> None:
     mon.close()
 
 
+def test_echo_with_nobody_watching_puts_nothing_and_starts_once_watched() -> None:
+    from station.runtime.echo import BusEcho
+
+    bus = MemoryBus()
+    echo = BusEcho(bus, "f", ["d0"])
+    tick = {"stamp_ns": 7, "seq": 1, "compute_ms": 1.0, "overrun": False, "overruns_total": 0,
+            "n_drones": 1}  # fmt: skip
+    batch = [("/d0/reference", b'{"stamp_ns":7}', 1, "Reference", None),
+             ("/station/tick", tick, 1, "Tick", None)]  # fmt: skip
+    echo.write_batch(batch)
+    echo.close()
+    assert bus.published == {}  # no subscription matches: no put at all
+    got: list[str] = []
+    bus.subscribe(messages.fleet_prefix("f") + "/@station/**", lambda k, p: got.append(k))
+    echo = BusEcho(bus, "f", ["d0"])
+    echo.write_batch(batch)
+    echo.close()
+    assert sorted(got) == sorted([messages.echo_frame_key("f"),
+                                  messages.station_record_key("f", "tick")])  # fmt: skip
+
+
 def test_echo_frames_round_trip_and_bad_ones_are_counted() -> None:
     rows = [("/cf1/reference", b'{"stamp_ns":1}'), ("/cf2/input", b'{"stamp_ns":2}')]
     frame = messages.encode_echo_frame(rows)

@@ -337,3 +337,102 @@ def test_six_sim_drones_fly_on_frames_every_state_recorded_and_replay_checks(
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads(r.stdout)
     assert s["check"]["ok"] and s["check"]["compared"] > 0 and s["malformed"]["total"] == 0
+
+
+class SteppingClock(SimClock):
+    """A SimClock whose sleeps pass in 1 ms steps, calling ``on_ms`` at each."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.on_ms = None
+
+    def sleep(self, s: float) -> None:
+        end = self.ns + round(s * 1e9)
+        while self.ns < end:
+            self.ns = min(end, self.ns + 1_000_000)
+            if self.on_ms is not None:
+                self.on_ms()
+
+
+@pytest.mark.parametrize("align", [True, False])
+def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
+    """A simulator's frames at 100 Hz, 3 ms after the station's ticks: aligned, the tick
+    starts ~1 ms after a frame (the newest state 1 ms old instead of 7); the period stays
+    100 ms."""
+    fleet = parse_fleet(fleet_doc())
+    bus, clock = MemoryBus(), SteppingClock()
+    t0 = clock.ns
+    seq = [0]
+
+    def on_ms() -> None:
+        if (clock.ns - t0) % 10_000_000 == 3_000_000:  # frames at phase 3 ms of each 10 ms
+            seq[0] += 1
+            bus.publish(worker_states_key(FLEET, "sim"),
+                        frame("sim", ("a", "b"), seq[0], clock.wall()))  # fmt: skip
+
+    clock.on_ms = on_ms
+    runner = StationRunner(
+        fleet, build_mission(fleet), PD(), bus, workers=[WorkerSpec("sim", "sim", ("a", "b"))],
+        console=Console(io.StringIO(), live=False), clock_ns=clock.monotonic,
+        wall_ns=clock.wall, sleep=clock.sleep, align_ticks=align,
+    )  # fmt: skip
+    ages_ms, starts = [], []
+
+    class Watch:
+        def before_step(self, r, t_s, states, wall_ns):
+            ages_ms.append((wall_ns - int(r.intake.states.stamp_ns.max())) / 1e6)
+            starts.append(clock.ns)
+            return []
+
+        def after_step(self, r, result, wall_ns):
+            pass
+
+    runner.hooks.append(Watch())
+    clock.sleep(0.05)  # 5 frames before the loop starts (on a tick grid at phase 0)
+    runner.run(handle_signals=False, max_ticks=40)
+    late = ages_ms[20:]
+    if align:
+        assert runner.times.shifts_ms, "the grid never moved"
+        assert max(late) <= 1.0  # the margin: 1 ms after the frame's arrival
+    else:
+        assert not runner.times.shifts_ms and min(late) >= 7.0
+    assert set(np.diff(starts[20:])) == {100_000_000}  # the period: unchanged
+
+
+def test_sent_setpoints_are_the_setpoints_encoded_and_travel_to_the_recorder_as_arrays():
+    import pickle
+
+    from station.messages import MODES
+    from station.runtime.recording import SentSetpoints
+
+    rng = np.random.default_rng(5)
+    ids = ["a", "b", "c"]
+    rows = rng.normal(size=(3, 7))
+    modes = [MODES[k] for k in (1, 3, 0)]
+    own = encode(Setpoint(seq=9, stamp_ns=123, sender="5e", drone="c", thrust_mps2=0.0,
+                          roll_rad=0.0, pitch_rad=0.0, yawrate_rad_s=0.0,
+                          v_mps2=(0.0, 0.0, -9.81), mode=modes[2]))  # fmt: skip
+    sent = SentSetpoints(9, 123, "5e", ids, rows, modes, {2: own})
+    back = pickle.loads(pickle.dumps(sent))
+    want = (
+        [
+            encode(
+                Setpoint(
+                    seq=9,
+                    stamp_ns=123,
+                    sender="5e",
+                    drone=d,
+                    thrust_mps2=q[0],
+                    roll_rad=q[1],
+                    pitch_rad=q[2],
+                    yawrate_rad_s=q[3],
+                    v_mps2=tuple(q[4:]),
+                    mode=m,
+                )
+            )  # fmt: skip
+            for d, q, m in zip(ids[:2], rows.tolist(), modes, strict=False)
+        ]
+        + [own]
+    )
+    assert list(sent) == want and list(back) == want  # byte for byte, as encode writes them
+    assert [sent[k] for k in range(3)] == want and sent[-1] == own and len(sent) == 3

@@ -698,12 +698,14 @@ def test_step_rows_written_by_the_recording_child_match_the_in_process_records(t
     with Recorder(tmp_path / "direct.mcap", meta) as direct:
         tr = TickRecorder(direct, ids)
         tr.step(r, sent, 777, stamps, 999)
+        tr.poses([0, 2, 3], np.array(stamps), r.pos_m, r.yaw_rad, 999)
         tr.flush()
     collect = Collect()
     with RecorderProcess(tmp_path / "child.mcap", meta) as child:
         tr = TickRecorder(FanOut([child, collect]), ids)
         assert tr._rows  # the fan-out takes rows: the tick formats nothing
         tr.step(r, sent, 777, stamps, 999)
+        tr.poses([0, 2, 3], np.array(stamps), r.pos_m, r.yaw_rad, 999)
         tr.flush()
 
     def messages_of(path):
@@ -712,11 +714,30 @@ def test_step_rows_written_by_the_recording_child_match_the_in_process_records(t
                     for _, c, m in make_reader(f).iter_messages(log_time_order=False)]  # fmt: skip
 
     written = messages_of(tmp_path / "direct.mcap")
-    assert len(written) == 3 * n
+    assert len(written) == 3 * n + 3  # and the poses of the 3 drones with a new state
     assert messages_of(tmp_path / "child.mcap") == written
     (batch,) = collect.batches  # the sink without rows got the records themselves
     assert [(t, p, lt, lt if pt is None else pt)  # the log's publish time defaults to log time
             for t, p, lt, _, pt in batch if isinstance(p, bytes)] == \
         [w for w in written if b"null" not in w[1]]  # fmt: skip
     assert sum(isinstance(p, dict) for _, p, *_ in batch) == 2  # the two non-finite rows
-    assert {t for t, *_ in written} >= {"/d1/reference", "/d3/input", "/d4/setpoint"}
+    assert {t for t, *_ in written} >= {"/d1/reference", "/d3/input", "/d4/setpoint", "/d2/pose"}
+
+
+def test_runner_wait_for_states_wants_them_to_keep_coming():
+    """One state per drone says the worker is up, not that its stream flows: the wait
+    returns only after STEADY_S of fresh states, and names the drones whose states stop."""
+    from station.errors import StationError
+    from station.runtime.runner import STEADY_S
+
+    h = Harness()
+    h.clock.on_sleep = h.publish_states  # a state per drone per poll
+    start = h.clock.ns
+    h.runner.wait_for_states(5.0)
+    assert (h.clock.ns - start) / 1e9 >= STEADY_S
+    h = Harness()
+    h.clock.on_sleep = lambda: h.publish_states(only=("a",))  # b sent one, then nothing
+    h.publish_states()
+    with pytest.raises(StationError, match=r"states not steady after 2 s: 1 of 2 drones' "
+                       r"newest state older than 0.3 s \(controller.stale_state_s\): b"):  # fmt: skip
+        h.runner.wait_for_states(2.0)

@@ -738,6 +738,6 @@ def test_runner_wait_for_states_wants_them_to_keep_coming():
     h = Harness()
     h.clock.on_sleep = lambda: h.publish_states(only=("a",))  # b sent one, then nothing
     h.publish_states()
-    with pytest.raises(StationError, match=r"states not steady after 2 s: 1 of 2 drones' "
-                       r"newest state older than 0.3 s \(controller.stale_state_s\): b"):  # fmt: skip
+    why = r"states not steady after 2 s: 1 of 2 drones' newest state older than 0.3 s"
+    with pytest.raises(StationError, match=why + r" \(controller.stale_state_s\): b"):
         h.runner.wait_for_states(2.0)

@@ -133,14 +133,14 @@ def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
     bursts: ``margin_ns`` after the predicted end of a burst of every source at once as far
     as can be (the largest age over the sources, smallest), moving by at most half a period.
 
-    ``sources``: ``(last burst end, period)`` (ns). Only sources at least twice as fast as
+    ``sources``: ``(last burst end, period)`` (ns). Only sources at least 4 times as fast as
     the ticks (``tick_ns``) whose period divides it (within 2 %) count: their phase against
     the ticks stays put, so one shift holds. 0 when no shift gains ``min_gain_ns`` of age.
     """
     useful = []
     for last, period in sources:
         ratio = tick_ns / period
-        if period > 0 and ratio >= 2.0 and abs(ratio - round(ratio)) <= 0.02 * ratio:
+        if period > 0 and ratio >= 4.0 and abs(ratio - round(ratio)) <= 0.02 * ratio:
             useful.append((last, period))
     if not useful:
         return 0

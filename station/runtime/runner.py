@@ -25,6 +25,11 @@ flying is landed ``duration_s`` after the loop started (the run then lasts until
 down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still up are stopped).
 ``wait_start`` waits for a start command instead of taking off at once.
 
+Phase. The deadlines lie on one grid, but every ``ALIGN_EVERY_TICKS`` ticks the grid may move
+(by at most half a state period) so that a tick starts ~1 ms after the periodic state
+sources' newest frames arrive (``StateIntake.phase_shift``): a 100 Hz simulator's states are
+then ~1 ms old when taken instead of 0-10 ms; the period does not change.
+
 Hooks (``TickHook``, in ``hooks``) run on the loop's thread just before the step (they may
 replace the plan and add mode commands to the step: ``station.runtime.interactive``) and
 just after it.

@@ -9,8 +9,9 @@
    even when the station is killed).
 3. Spawns the workers unless ``spawn=False`` (``station.topology`` names them; without
    spawning, the station expects workers under the same names to notice a lost one).
-4. Waits until every drone's state has arrived (``state_timeout_s``, then a clear error that
-   names the missing drones and their workers).
+4. Waits until every drone's state has arrived and kept arriving for 0.5 s
+   (``runner.STEADY_S``; ``state_timeout_s``, then a clear error that names the missing
+   drones and their workers, or those whose states stopped).
    With ``live`` (``station up --live``), the same records also go to a Foxglove WebSocket
    server (``station.io.live``), started before the drones are awaited; references,
    inputs and ticks are echoed on the bus for ``station monitor`` (``runtime.echo``).

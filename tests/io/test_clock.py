@@ -42,4 +42,5 @@ def test_phase_shift_lands_the_tick_just_after_every_source():
     assert (1000 * MS + shift) % (10 * MS) == 6 * MS
     # a source as slow as the ticks, or whose period does not divide them: left alone
     assert phase_shift_ns(1000 * MS, [(953 * MS, 100 * MS)], tick) == 0
+    assert phase_shift_ns(1000 * MS, [(953 * MS, 50 * MS)], tick) == 0  # a poll, not a stream
     assert phase_shift_ns(1000 * MS, [(993 * MS, 30 * MS)], tick) == 0

@@ -36,7 +36,7 @@ from station.control.tracking import TrackingController
 from station.errors import ConfigError, InfeasibleError
 from station.mission.modes import MissionPhases
 from station.mission.separation import (
-    Closest,
+    MissionCheck,
     Pairs,
     assign_slots,
     check_reference,
@@ -73,7 +73,8 @@ class MissionPlan:
     phases : take-off end, landing start (inf without landing), end (s).
     initial_pos_m : (n, 3) planned initial positions (m).
     pairs : the drone pairs with their separation radii and margin.
-    closest : per pair (order of ``pairs``), its closest approach over the mission.
+    check : the whole-mission separation check: its closest pair (``check.closest``) and
+        the pairs too close (none in a plan that was built).
     slots : (n,) the formation slot of each drone (identity unless reassigned).
     transfer_waves : number of waves the transfer was split into (0: no transfer).
     """
@@ -83,7 +84,7 @@ class MissionPlan:
     phases: MissionPhases
     initial_pos_m: Array
     pairs: Pairs | None = None
-    closest: tuple[Closest, ...] = ()
+    check: MissionCheck = MissionCheck()
     slots: npt.NDArray[np.intp] | None = None
     transfer_waves: int = 0
 
@@ -153,7 +154,7 @@ def _transfer(
 def _check_formation(traj: Reference, pairs: Pairs, source: str) -> None:
     """Refuse a trajectory whose drones come too close by themselves (no transfer or
     staggering can help then), before the transfer is planned."""
-    bad = [c for c in check_reference(traj, pairs) if not c.ok]
+    bad = check_reference(traj, pairs).failing
     if bad:
         worst = min(bad, key=lambda c: (c.t_s, c.normalized))
         more = f" ({len(bad) - 1} more pair(s) too close)" if len(bad) > 1 else ""
@@ -204,8 +205,8 @@ def build_mission(fleet: Fleet) -> MissionPlan:
         check_workspace(ref, ws.lo_m, ws.hi_m)
     except (ConfigError, InfeasibleError) as exc:
         raise ConfigError(f"{source}: mission.trajectory: {exc}") from None
-    closest = tuple(check_reference(ref, pairs))
-    bad = [c for c in closest if not c.ok]
+    check = check_reference(ref, pairs)
+    bad = check.failing
     if bad:
         worst = min(bad, key=lambda c: (c.t_s, c.normalized))
         more = f" ({len(bad) - 1} more pair(s) too close)" if len(bad) > 1 else ""
@@ -216,14 +217,14 @@ def build_mission(fleet: Fleet) -> MissionPlan:
         landing_start_s=end - down.duration_s if down is not None else np.inf,
         end_s=end,
     )
-    return MissionPlan(ids, ref, phases, p0, pairs, closest, slots, waves)
+    return MissionPlan(ids, ref, phases, p0, pairs, check, slots, waves)
 
 
 def separation_note(plan: MissionPlan) -> str:
     """One line on the plan's separation: closest pair, slots reassigned, transfer waves."""
-    if not plan.closest:
+    c = plan.check.closest
+    if c is None:
         return "separation: one drone, nothing to check"
-    c = min(plan.closest, key=lambda c: c.normalized)
     ids = plan.drone_ids
     text = (
         f"separation: closest planned pair {ids[c.i]}-{ids[c.j]} {c.normalized:.2f} of the "

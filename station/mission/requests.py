@@ -60,7 +60,12 @@ from station.mission.modes import (
     own_reference,
 )
 from station.mission.planning import MissionPlan
-from station.mission.separation import Pairs, stagger_transfer
+from station.mission.separation import (
+    PRUNE_ABOVE_PAIRS,
+    MissionCheck,
+    Pairs,
+    stagger_transfer,
+)
 from trajectories import Reference, RefSample, Segment, concatenate, takeoff, vref_box
 from trajectories.feasibility import check_workspace
 
@@ -322,27 +327,26 @@ def check_separation(
     pairs = limits.pairs
     if pairs is None or pairs.n_pairs == 0:
         return
+    fly = airborne(modes.mode)
+    if not np.any(fly):
+        return
     h = float(np.clip(horizon_s, SEPARATION_DT_S, MAX_FUTURE_S))
     times = t_s + np.arange(0.0, h + SEPARATION_DT_S, SEPARATION_DT_S)
     p = future_positions(plan, modes, t_s, times, pos_m)
-    fly = airborne(modes.mode)
-    watched = fly[pairs.i] | fly[pairs.j]
-    if not np.any(watched):
-        return
     finite = np.all(np.isfinite(p), axis=(1, 2))
-    watched &= finite[pairs.i] & finite[pairs.j]
     # pairs whose sampled paths' bounding boxes are already far enough apart cannot conflict
     # at the samples (the normalized gap of the boxes bounds d_ij from below): skip them
     lo, hi = np.min(p, axis=1), np.max(p, axis=1)  # (n, 3)
-    gap = np.maximum(0.0, np.maximum(lo[pairs.j] - hi[pairs.i], lo[pairs.i] - hi[pairs.j]))
-    near = watched & (np.linalg.norm(gap / pairs.radii_m, axis=1) < pairs.plan_threshold)
+    a, b = _near_boxes(lo, hi, finite, pairs)
+    watched = (fly[a] | fly[b]) & finite[a] & finite[b]
+    ps = pairs.among(a[watched], b[watched])
+    gap = np.maximum(0.0, np.maximum(lo[ps.j] - hi[ps.i], lo[ps.i] - hi[ps.j]))
+    near = np.linalg.norm(gap / ps.radii_m, axis=1) < ps.plan_threshold
     if not np.any(near):
         return
-    rows = np.flatnonzero(near)
-    d = np.full((pairs.n_pairs, times.size), np.inf)
-    r = pairs.radii_m[rows][:, None, :]
-    d[rows] = np.linalg.norm((p[pairs.i[rows]] - p[pairs.j[rows]]) / r, axis=-1)  # (P', k)
-    short = d < pairs.plan_threshold[:, None]
+    ps = pairs.among(ps.i[near], ps.j[near])
+    d = np.linalg.norm((p[ps.i] - p[ps.j]) / ps.radii_m[:, None, :], axis=-1)  # (P', k)
+    short = d < ps.plan_threshold[:, None]
     if not np.any(short):
         return
     # the earliest conflict, and the pair's closest approach
@@ -351,11 +355,54 @@ def check_separation(
     j = int(np.argmin(d[q]))
     ids = plan.drone_ids
     raise RequestRefused(
-        f"separation: {ids[pairs.i[q]]} and {ids[pairs.j[q]]} would come to "
+        f"separation: {ids[ps.i[q]]} and {ids[ps.j[q]]} would come to "
         f"{d[q, j]:.2f} of their ellipsoid {times[j] - t_s:.1f} s from now, below the "
-        f"planning threshold {pairs.plan_threshold[q]:.2f} by "
-        f"{pairs.plan_threshold[q] - d[q, j]:.2f}"
+        f"planning threshold {ps.plan_threshold[q]:.2f} by "
+        f"{ps.plan_threshold[q] - d[q, j]:.2f}"
     )
+
+
+def _near_boxes(
+    lo: Array, hi: Array, ok: npt.NDArray[np.bool_], pairs: Pairs
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """(a, b) drone pairs, a < b in pair order, a superset of the pairs of drones ``ok``
+    whose boxes [lo, hi] ((n, 3) each, m) are less than their planning threshold apart.
+
+    Every pair of a small fleet; above ``PRUNE_ABOVE_PAIRS`` pairs a k-d tree on the boxes'
+    centres c, scaled by the largest radii (r_ij <= r_max: the scaled gap is the smaller):
+    with e_i the scaled half-diagonal of box i, the boxes' gap g obeys ``||g|| >= ||c_i - c_j||
+    - e_i - e_j``, so a near pair has ``||c_i - c_j|| < thr_max + e_i + e_j``. Drones with
+    ``e_i <= thr_max`` (at rest or slow) are paired in one query at ``3 thr_max``, each other
+    one (moving far) by a ball query at ``thr_max + e_i + max e``.
+    """
+    if pairs.n_pairs <= PRUNE_ABOVE_PAIRS:
+        return pairs.every.i, pairs.every.j
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(ok)
+    none = np.zeros(0, dtype=np.intp)
+    if idx.size < 2:
+        return none, none
+    c = (lo[idx] + hi[idx]) / 2.0 / pairs.r_max_m
+    e = np.linalg.norm((hi[idx] - lo[idx]) / 2.0 / pairs.r_max_m, axis=1)
+    thr = pairs.plan_threshold_max * (1.0 + 1e-9)  # rounding: a superset
+    small = np.flatnonzero(e <= thr)
+    keys = []
+    if small.size >= 2:
+        ab = cKDTree(c[small]).query_pairs(3.0 * thr, output_type="ndarray").reshape(-1, 2)
+        keys.append(np.sort(idx[small[ab]], axis=1))
+    big = np.flatnonzero(e > thr)
+    if big.size:
+        tree = cKDTree(c)
+        for k, near in zip(big, tree.query_ball_point(c[big], thr + e[big] + e.max()), strict=True):
+            other = np.asarray(near, dtype=np.intp)
+            other = other[other != k]
+            keys.append(np.sort(np.column_stack([np.full(other.size, idx[k]), idx[other]]), axis=1))
+    if not keys:
+        return none, none
+    ab = np.concatenate(keys).astype(np.int64)
+    key = np.unique(ab[:, 0] * pairs.n + ab[:, 1])
+    return (key // pairs.n).astype(np.intp), (key % pairs.n).astype(np.intp)
 
 
 # --- requests -----------------------------------------------------------------------------------
@@ -707,7 +754,7 @@ def interactive_plan(plan: MissionPlan, takeoff_height_m: float) -> MissionPlan:
         plan,
         reference=ref,
         phases=MissionPhases(up.duration_s, np.inf, up.duration_s),
-        closest=(),
+        check=MissionCheck(),
         transfer_waves=0,
     )
 

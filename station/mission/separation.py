@@ -52,6 +52,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -66,44 +67,63 @@ BoolArray = npt.NDArray[np.bool_]
 SLACK = 0.02
 """How far (normalized units) d_ij may dip between two samples of the mission check."""
 MAX_SAMPLES_PER_CHUNK = 2_000_000
-"""Pair-samples evaluated at once by ``check_reference`` (memory: ~50 MB)."""
+"""Positions (drone-samples) or pair-samples evaluated at once by ``check_reference``
+(memory: ~50 MB)."""
 
 
 # --- pairs ------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, eq=False)
-class Pairs:
-    """Every pair of a fleet with its radii and thresholds.
+class PairSet:
+    """Some pairs of a fleet with their radii and thresholds (``Pairs.among``).
 
     Attributes
     ----------
-    i, j : (P,) drone indices of each pair, i < j (``numpy.triu_indices`` order).
+    i, j : (P,) drone indices of each pair, i < j.
     radii_m : (P, 3) the pair's radii: the larger of the two drones' on each axis (m).
-    margin_m : the tracking-error margin per drone (m).
     plan_threshold : (P,) the normalized distance references must keep: 1 + 2 margin / min(r).
     monitor_threshold : (P,) below this predicted distance a pair conflicts in flight:
         1 + margin / min(r).
-    drone_radii_m : (n, 3) each drone's radii (m).
+    margin_m : the tracking-error margin per drone (m).
     """
 
     i: IntArray
     j: IntArray
     radii_m: Array
-    margin_m: float
     plan_threshold: Array
     monitor_threshold: Array
+    margin_m: float
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.i.size)
+
+
+@dataclass(frozen=True, eq=False)
+class Pairs:
+    """The drones of a fleet as pairs: each drone's radii and the margin, O(n) memory.
+
+    The pairs themselves are made on demand: ``among(i, j)`` for the pairs a computation
+    needs (a spatial index finds them), ``every`` (and ``i``, ``j``, ``radii_m``,
+    ``plan_threshold``, ``monitor_threshold``, which are its arrays) for all n(n-1)/2 of them
+    in ``numpy.triu_indices`` order: small fleets and tests only (10,000 drones: 50 M pairs,
+    gigabytes). The station's planning and its loop never touch ``every`` above
+    ``PRUNE_ABOVE_PAIRS`` pairs.
+
+    Attributes
+    ----------
+    drone_radii_m : (n, 3) each drone's radii (m).
+    margin_m : the tracking-error margin per drone (m).
+    """
+
     drone_radii_m: Array
+    margin_m: float
 
     @classmethod
     def of(cls, radii_m: npt.ArrayLike, margin_m: float) -> Pairs:
         """The pairs of drones with ``radii_m`` (n, 3) (m) each."""
-        r = np.asarray(radii_m, dtype=float).reshape(-1, 3)
-        i, j = np.triu_indices(r.shape[0], 1)
-        rij = np.maximum(r[i], r[j])
-        small = rij.min(axis=1)
-        m = float(margin_m)
-        return cls(i, j, rij, m, 1.0 + 2.0 * m / small, 1.0 + m / small, r)
+        return cls(np.asarray(radii_m, dtype=float).reshape(-1, 3), float(margin_m))
 
     @property
     def n(self) -> int:
@@ -111,17 +131,82 @@ class Pairs:
 
     @property
     def n_pairs(self) -> int:
-        return int(self.i.size)
+        return self.n * (self.n - 1) // 2
+
+    def among(self, i: IntArray, j: IntArray) -> PairSet:
+        """The pairs (i[k], j[k]) (arrays of drone indices, i < j) with their radii."""
+        r = self.drone_radii_m
+        i, j = np.asarray(i, dtype=np.intp), np.asarray(j, dtype=np.intp)
+        rij = np.maximum(r[i], r[j])
+        small = rij.min(axis=1) if rij.size else np.zeros(0)
+        m = self.margin_m
+        return PairSet(i, j, rij, 1.0 + 2.0 * m / small, 1.0 + m / small, m)
+
+    @cached_property
+    def every(self) -> PairSet:
+        """Every pair, ``numpy.triu_indices`` order: n(n-1)/2 rows (see the class docstring)."""
+        i, j = np.triu_indices(self.n, 1)
+        return self.among(i, j)
+
+    @property
+    def every_built(self) -> bool:
+        """Whether ``every`` was made (the all-pairs arrays exist)."""
+        return "every" in self.__dict__
+
+    @property
+    def i(self) -> IntArray:
+        return self.every.i
+
+    @property
+    def j(self) -> IntArray:
+        return self.every.j
+
+    @property
+    def radii_m(self) -> Array:
+        return self.every.radii_m
+
+    @property
+    def plan_threshold(self) -> Array:
+        return self.every.plan_threshold
+
+    @property
+    def monitor_threshold(self) -> Array:
+        return self.every.monitor_threshold
 
     def index(self, i: IntArray, j: IntArray) -> IntArray:
-        """Pair index of drones (i, j), i < j (arrays)."""
+        """Pair index of drones (i, j), i < j (arrays), in the order of ``every``."""
         n = self.n
         out: IntArray = i * (2 * n - i - 1) // 2 + (j - i - 1)
         return out
 
+    @cached_property
+    def r_min_m(self) -> Array:
+        """(3,) the smallest radius of any pair on each axis (m): the second smallest drone
+        radius per axis (a pair takes the larger of its two; ones with fewer than two
+        drones)."""
+        if self.n < 2:
+            return np.ones(3)
+        return np.asarray(np.partition(self.drone_radii_m, 1, axis=0)[1])
 
-def normalized_distance(pos_m: Array, pairs: Pairs) -> Array:
-    """d_ij of every pair.
+    @cached_property
+    def r_max_m(self) -> Array:
+        """(3,) the largest radius of any drone on each axis (m)."""
+        return np.asarray(self.drone_radii_m.max(axis=0)) if self.n else np.ones(3)
+
+    @property
+    def plan_threshold_max(self) -> float:
+        """The largest ``plan_threshold`` of any pair (exact: the smallest min(r_ij) of all
+        pairs is ``min(r_min_m)``)."""
+        return 1.0 + 2.0 * self.margin_m / float(self.r_min_m.min())
+
+    @property
+    def monitor_threshold_max(self) -> float:
+        """The largest ``monitor_threshold`` of any pair (exact, as ``plan_threshold_max``)."""
+        return 1.0 + self.margin_m / float(self.r_min_m.min())
+
+
+def normalized_distance(pos_m: Array, pairs: Pairs | PairSet) -> Array:
+    """d_ij of every pair (of ``pairs.every`` for a ``Pairs``: small fleets).
 
     Parameters
     ----------
@@ -131,9 +216,10 @@ def normalized_distance(pos_m: Array, pairs: Pairs) -> Array:
     -------
     (P,) or (P, k) normalized distances (1 = on the ellipsoid).
     """
+    ps = pairs.every if isinstance(pairs, Pairs) else pairs
     p = np.asarray(pos_m, dtype=float)
-    r = pairs.radii_m if p.ndim == 2 else pairs.radii_m[:, None, :]
-    d: Array = np.linalg.norm((p[pairs.i] - p[pairs.j]) / r, axis=-1)
+    r = ps.radii_m if p.ndim == 2 else ps.radii_m[:, None, :]
+    d: Array = np.linalg.norm((p[ps.i] - p[ps.j]) / r, axis=-1)
     return d
 
 
@@ -148,6 +234,18 @@ def _segment_min(a: Array, b: Array) -> tuple[Array, Array]:
         s = np.where(dd > 0.0, -np.einsum("ij,ij->i", a, d) / dd, 0.0)
     s = np.clip(s, 0.0, 1.0)
     return np.asarray(np.linalg.norm(a + s[:, None] * d, axis=1)), s
+
+
+def _pairs_within(x: Array, reach: float) -> IntArray:
+    """(P, 2) the pairs (a < b, ascending) of points ``x`` (n, 3) at most ``reach`` apart."""
+    from scipy.spatial import cKDTree
+
+    if x.shape[0] < 2:
+        return np.zeros((0, 2), dtype=np.intp)
+    ab = np.asarray(cKDTree(x).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
+    ab = ab.reshape(-1, 2)
+    ab = np.sort(ab, axis=1)  # query_pairs gives i < j already; kept explicit
+    return ab[np.lexsort((ab[:, 1], ab[:, 0]))]
 
 
 # --- the whole-mission check ------------------------------------------------------------------
@@ -169,6 +267,26 @@ class Closest:
         return self.normalized >= self.threshold
 
 
+@dataclass(frozen=True)
+class MissionCheck:
+    """What ``check_reference`` found over a whole reference.
+
+    Attributes
+    ----------
+    failing : the pairs whose sampled distance fell below their threshold, each at its
+        closest approach, in pair order (i, then j).
+    closest : the pair with the smallest sampled normalized distance (ties: the first in pair
+        order, its earliest time); None with fewer than two drones.
+    """
+
+    failing: tuple[Closest, ...] = ()
+    closest: Closest | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not self.failing
+
+
 def _speed_bounds(ref: Reference) -> list[Array]:
     """Per segment, (n, 3) bounds of |velocity| per drone and axis (m/s): the largest absolute
     B-spline coefficient of the velocity (convex hull property)."""
@@ -182,7 +300,7 @@ def _speed_bounds(ref: Reference) -> list[Array]:
 def _segment_grids(ref: Reference, pairs: Pairs, step: float) -> list[tuple[Array, float]]:
     """Per segment: its sample times (s), ends included, at a step of ``2 step / L``, and
     ``L`` (1/s), the bound on how fast any d_ij changes in it (see the module docstring)."""
-    r_min = pairs.radii_m.min(axis=0) if pairs.n_pairs else np.ones(3)
+    r_min = pairs.r_min_m
     starts = ref.segment_starts_s
     out = []
     for k, vbar in enumerate(_speed_bounds(ref)):
@@ -193,18 +311,75 @@ def _segment_grids(ref: Reference, pairs: Pairs, step: float) -> list[tuple[Arra
     return out
 
 
+def _positions(ref: Reference, t_s: Array, drones: IntArray | None = None) -> Array:
+    """(n', m, 3) reference positions of ``drones`` (all: None) at times ``t_s`` (m,), inside
+    [0, duration_s]; the same numbers as ``ref.evaluate(t_s).pos_m`` (rows ``drones``)."""
+    from scipy.interpolate import BSpline
+
+    idx = ref.segment_index(t_s)
+    starts = ref.segment_starts_s
+    n = ref.n_drones if drones is None else int(drones.size)
+    out = np.zeros((t_s.size, n, 3))
+    for k, seg in enumerate(ref.segments):
+        mask = idx == k
+        if not np.any(mask):
+            continue
+        spl = seg.spline
+        if drones is not None:
+            spl = BSpline(spl.t, spl.c[:, drones, :], spl.k, extrapolate=False)
+        out[mask] = spl(np.clip(t_s[mask] - starts[k], 0.0, seg.duration_s))
+    return np.swapaxes(out, 0, 1)
+
+
 COARSE = 1.0
 """Dip of d_ij allowed between the samples of the first, coarse pass (normalized): only the
 pairs and intervals that could come within ``threshold + slack`` are sampled finely."""
+PRUNE_ABOVE_PAIRS = 20_000
+"""Fleets with more pairs than this are searched with a k-d tree (the mission check at each
+coarse sample, the monitor at each step) instead of taking every pair (about 200 drones)."""
 
 
-def check_reference(ref: Reference, pairs: Pairs, slack: float = SLACK) -> list[Closest]:
-    """The closest approach of every pair over the whole reference.
+def _coarse_pairs(pos: Array, pairs: Pairs, reach: float) -> tuple[IntArray, IntArray]:
+    """(a, b) the pairs to look at in the positions ``pos`` (n, 3) (m): a superset of those
+    with ``d_ij <= reach``, and the pair with the smallest d_ij (see ``check_reference``)."""
+    if pairs.n_pairs <= PRUNE_ABOVE_PAIRS:
+        return pairs.every.i, pairs.every.j
+    from scipy.spatial import cKDTree
+
+    x = pos / pairs.r_max_m
+    tree = cKDTree(x)
+    _, nn = tree.query(x, k=2)
+    a = np.arange(pairs.n)
+    b = np.where(nn[:, 1] == a, nn[:, 0], nn[:, 1])  # a drone's own point may come second
+    ps = pairs.among(np.minimum(a, b), np.maximum(a, b))
+    upper = float(np.linalg.norm((pos[ps.i] - pos[ps.j]) / ps.radii_m, axis=1).min())
+    # d_ij >= ||(p_i - p_j) / r_max||: every pair within max(reach, upper) in d is within it
+    # in the scaled space (a relative 1e-9 for rounding)
+    ab = _pairs_within(x, max(reach, upper) * (1.0 + 1e-9) + 1e-12)
+    return ab[:, 0], ab[:, 1]
+
+
+def check_reference(ref: Reference, pairs: Pairs, slack: float = SLACK) -> MissionCheck:
+    """The pairs that come too close over the whole reference, and the closest pair.
 
     Two passes per segment: a coarse grid (d_ij can dip by ``COARSE`` between samples), then,
     for the pairs and intervals whose coarse samples come within ``threshold + slack +
     COARSE``, a fine grid (dip at most ``slack``). Both grids follow the module docstring's
-    bound, so a pair reported ok is ok at every instant.
+    bound, so a pair reported ok is ok at every instant: a pair none of whose coarse samples
+    comes within ``threshold + slack + COARSE`` stays above ``threshold + slack`` between
+    them; a pair sampled finely on an interval is known there to within ``slack``.
+
+    Candidates. Above ``PRUNE_ABOVE_PAIRS`` pairs, the pairs of each coarse sample are
+    found with a k-d tree, not taken all: with ``r_max`` the largest drone radius on each
+    axis, ``r_ij <= r_max`` per axis, so ``d_ij >= ||(p_i - p_j) / r_max||``, and every pair
+    with ``d_ij <= R`` lies within ``R`` in the positions scaled by ``1 / r_max``: one
+    ``query_pairs`` at ``R = max plan_threshold + slack + COARSE`` returns (a superset of)
+    every pair that can make an interval near, then filtered by its own d_ij and threshold.
+    (Scaling by the smallest radii instead would make the scaled distance the larger one and
+    the query could miss a pair with larger radii.) For the closest pair, each drone's
+    nearest neighbour in the scaled space gives an upper bound ``U`` on the smallest d_ij of
+    that sample; the query runs at ``max(R, U)``, so the sample's closest pair is among its
+    answers. Cost per coarse sample: O(n log n) plus the pairs found, instead of n(n-1)/2.
 
     Parameters
     ----------
@@ -215,50 +390,84 @@ def check_reference(ref: Reference, pairs: Pairs, slack: float = SLACK) -> list[
 
     Returns
     -------
-    One ``Closest`` per pair (index order), at its smallest sampled distance.
+    MissionCheck: the failing pairs and the closest pair, each at its smallest sampled
+    distance (the same numbers a check of every pair on the same grids gives).
     """
-    if pairs.n_pairs == 0:
-        return []
-    n_p = pairs.n_pairs
-    need = pairs.plan_threshold + slack
-    best = np.full(n_p, np.inf)
-    best_t = np.zeros(n_p)
-    best_m = np.zeros(n_p)
+    n = pairs.n
+    if n < 2:
+        return MissionCheck()
+    reach = pairs.plan_threshold_max + slack + COARSE
+    fine_steps = max(1, int(np.ceil(COARSE / slack)))
+    chunk = max(2, MAX_SAMPLES_PER_CHUNK // n)
+    # per interval and pair sampled finely: its key a * n + b, smallest d, when, metres
+    keys: list[npt.NDArray[np.int64]] = []
+    vals: list[Array] = []
+    times: list[Array] = []
+    metres: list[Array] = []
+    best: tuple[float, int, int, float, float] | None = None  # d, a, b, t, m: the closest
 
-    def sample(t: Array, rows: IntArray) -> Array:
-        """d (len(rows), len(t)) of the pairs ``rows``; updates the best so far."""
-        pos = ref.evaluate(t).pos_m  # (n, m, 3)
-        diff = pos[pairs.i[rows]] - pos[pairs.j[rows]]
-        d = np.linalg.norm(diff / pairs.radii_m[rows, None, :], axis=-1)
-        arg = np.argmin(d, axis=1)
-        k = np.arange(rows.size)
-        dmin = d[k, arg]
-        better = dmin < best[rows]
-        upd = rows[better]
-        best[upd] = dmin[better]
-        best_t[upd] = t[arg[better]]
-        best_m[upd] = np.linalg.norm(diff[k, arg], axis=-1)[better]
-        return np.asarray(d)
+    def keep(d: Array, a: IntArray, b: IntArray, t: Array, m: Array) -> None:
+        nonlocal best
+        if d.size:
+            k = int(np.lexsort((t, b, a, d))[0])
+            c = (float(d[k]), int(a[k]), int(b[k]), float(t[k]), float(m[k]))
+            if best is None or c < best:
+                best = c
 
-    every = np.arange(n_p)
-    coarse = _segment_grids(ref, pairs, COARSE)
-    for t, _lip in coarse:
-        chunk = max(2, MAX_SAMPLES_PER_CHUNK // n_p)
-        for k0 in range(0, t.size - 1, chunk - 1):
-            tc = t[k0 : k0 + chunk]
-            d = sample(tc, every)
-            near = np.minimum(d[:, :-1], d[:, 1:]) < (need + COARSE)[:, None]  # (P, m - 1)
-            if not np.any(near):
-                continue
-            fine_steps = max(1, int(np.ceil(COARSE / slack)))
-            for q in np.flatnonzero(np.any(near, axis=0)):
-                rows = np.flatnonzero(near[:, q])
-                sample(np.linspace(tc[q], tc[q + 1], fine_steps + 1), rows)
-    thr = need
-    return [
-        Closest(int(a), int(b), float(tt), float(m), float(d), float(h))
-        for a, b, tt, m, d, h in zip(pairs.i, pairs.j, best_t, best_m, best, thr, strict=True)
-    ]
+    def fine(t0: float, t1: float, key: npt.NDArray[np.int64]) -> None:
+        t = np.linspace(t0, t1, fine_steps + 1)
+        a, b = key // n, key % n
+        drones, inv = np.unique(np.concatenate([a, b]), return_inverse=True)
+        pos = _positions(ref, t, drones)
+        ps = pairs.among(a, b)
+        for s in range(0, key.size, max(1, MAX_SAMPLES_PER_CHUNK // t.size)):
+            sl = slice(s, s + max(1, MAX_SAMPLES_PER_CHUNK // t.size))
+            diff = pos[inv[: key.size][sl]] - pos[inv[key.size :][sl]]
+            d = np.linalg.norm(diff / ps.radii_m[sl, None, :], axis=-1)
+            arg = np.argmin(d, axis=1)
+            r = np.arange(arg.size)
+            keys.append(key[sl])
+            vals.append(d[r, arg])
+            times.append(t[arg])
+            metres.append(np.linalg.norm(diff[r, arg], axis=-1))
+
+    for grid, _lip in _segment_grids(ref, pairs, COARSE):
+        for k0 in range(0, grid.size - 1, chunk - 1):
+            tc = grid[k0 : k0 + chunk]
+            pos = _positions(ref, tc)  # (n, m, 3)
+            near: list[npt.NDArray[np.int64]] = []
+            for q in range(tc.size):
+                a, b = _coarse_pairs(pos[:, q], pairs, reach)
+                ps = pairs.among(a, b)
+                diff = pos[a, q] - pos[b, q]
+                d = np.linalg.norm(diff / ps.radii_m, axis=1)
+                keep(d, a, b, np.full(d.size, tc[q]), np.linalg.norm(diff, axis=1))
+                close = d < ps.plan_threshold + slack + COARSE
+                near.append(a[close].astype(np.int64) * n + b[close])
+            for q in range(tc.size - 1):
+                both = np.union1d(near[q], near[q + 1])
+                if both.size:
+                    fine(float(tc[q]), float(tc[q + 1]), both)
+    failing: tuple[Closest, ...] = ()
+    if keys:
+        key = np.concatenate(keys)
+        d, t, m = (np.concatenate(x) for x in (vals, times, metres))
+        order = np.lexsort((t, d, key))  # per pair: its smallest d first, earliest time first
+        first = order[np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])]
+        key, d, t, m = key[first], d[first], t[first], m[first]
+        a, b = (key // n).astype(np.intp), (key % n).astype(np.intp)
+        keep(d, a, b, t, m)
+        need = pairs.among(a, b).plan_threshold + slack
+        bad = np.flatnonzero(d < need)
+        failing = tuple(
+            Closest(int(a[k]), int(b[k]), float(t[k]), float(m[k]), float(d[k]), float(need[k]))
+            for k in bad
+        )
+    if best is None:
+        return MissionCheck(failing)
+    bd, ba, bb, bt, bm = best
+    thr = float(pairs.among(np.array([ba]), np.array([bb])).plan_threshold[0]) + slack
+    return MissionCheck(failing, Closest(ba, bb, bt, bm, bd, thr))
 
 
 def describe(
@@ -271,8 +480,8 @@ def describe(
         k = int(ref.segment_index([c.t_s])[0])
         k = min(max(k, 0), len(ref.segments) - 1)
         where = f" ({ref.segments[k].name})"
-    p = int(np.flatnonzero((pairs.i == c.i) & (pairs.j == c.j))[0])
-    r = ", ".join(f"{x:.2f}" for x in pairs.radii_m[p])
+    rij = np.maximum(pairs.drone_radii_m[c.i], pairs.drone_radii_m[c.j])
+    r = ", ".join(f"{x:.2f}" for x in rij)
     return (
         f"{ids[c.i]} and {ids[c.j]} at {c.t_s:.2f} s {when}{where}: "
         f"{c.distance_m:.3f} m apart, {c.normalized:.2f} of their separation ellipsoid "
@@ -306,20 +515,26 @@ def assign_slots(start_m: Array, slots_m: Array, scale_m: npt.ArrayLike) -> IntA
     return slot
 
 
+def _with(k: int, others: IntArray, pairs: Pairs) -> PairSet:
+    """The pairs of drone ``k`` with each of ``others`` (radii and thresholds; the pair's
+    order of drones does not matter to them)."""
+    return pairs.among(np.full(others.size, k, dtype=np.intp), others)
+
+
 def _wave_safe(
     k: int, w: int, others: IntArray, their_w: IntArray, a: Array, b: Array, pairs: Pairs,
-    pair_of: npt.NDArray[np.intp], slack: float,
+    slack: float,
 ) -> bool:  # fmt: skip
     """Whether drone ``k`` moving in wave ``w`` is safe with the drones ``others`` moving in
     their waves ``their_w`` (closed form, see the module docstring).
 
-    a, b : (n, 3) transfer starts and ends (m).  pair_of : (n, n) pair index.
+    a, b : (n, 3) transfer starts and ends (m).
     """
     if others.size == 0:
         return True
-    p = pair_of[k, others]
-    r = pairs.radii_m[p]
-    need = pairs.plan_threshold[p] + slack
+    ps = _with(k, others, pairs)
+    r = ps.radii_m
+    need = ps.plan_threshold + slack
     same, before, after = their_w == w, their_w < w, their_w > w
     # same wave: both move on one time law; the other moved before: k moves past its goal
     # and it moved while k waited at its start; the other moves after: the reverse.
@@ -361,9 +576,6 @@ def stagger_transfer(
     close, the whole-mission check refuses the mission naming the pair.
     """
     n = start_m.shape[0]
-    pair_of = np.zeros((n, n), dtype=np.intp)
-    pair_of[pairs.i, pairs.j] = np.arange(pairs.n_pairs)
-    pair_of[pairs.j, pairs.i] = np.arange(pairs.n_pairs)
     moving = np.flatnonzero(np.linalg.norm(end_m - start_m, axis=1) > 1e-9)
     # longest moves first: they conflict most and set the waves' durations
     order = moving[np.argsort(-np.linalg.norm(end_m[moving] - start_m[moving], axis=1),
@@ -377,10 +589,11 @@ def stagger_transfer(
         parked = np.setdiff1d(np.arange(n), np.concatenate([others, moving]))
         ok_parked = True
         if parked.size:  # drones that never move: k's path must pass them at any time
-            r = pairs.radii_m[pair_of[k, parked]]
+            ps = _with(k, parked, pairs)
+            r = ps.radii_m
             dmin, _ = _segment_min((start_m[k] - start_m[parked]) / r,
                                    (end_m[k] - start_m[parked]) / r)  # fmt: skip
-            ok_parked = bool(np.all(dmin >= pairs.plan_threshold[pair_of[k, parked]] + slack))
+            ok_parked = bool(np.all(dmin >= ps.plan_threshold + slack))
         # Places in the order of waves: wave w is at 2w, a new wave before it at 2w - 1.
         # Joining a wave is tried first (fewer waves), then a new wave at the end, then one
         # at any earlier place.
@@ -390,7 +603,7 @@ def stagger_transfer(
         chosen = None
         if ok_parked:
             for place in places:
-                if _wave_safe(k, place, others, their, start_m, end_m, pairs, pair_of, slack):
+                if _wave_safe(k, place, others, their, start_m, end_m, pairs, slack):
                     chosen = place
                     break
         if chosen is None:
@@ -404,8 +617,8 @@ def stagger_transfer(
     up = np.array(unplaced, dtype=np.intp)
     lift = 0.0
     if up.size:  # straight above another drone is safe at this height difference
-        need = float(np.max(pairs.plan_threshold + slack))
-        lift = 1.05 * need * float(np.max(pairs.radii_m[:, 2]))
+        need = pairs.plan_threshold_max + slack
+        lift = 1.05 * need * float(pairs.r_max_m[2])
         top = float(np.max(np.maximum(start_m[up, 2], end_m[up, 2])))
         lift = max(0.0, min(lift, ceiling_m - top))
         here = here.copy()
@@ -429,32 +642,29 @@ def stagger_transfer(
 
 @dataclass(frozen=True, eq=False)
 class MonitorResult:
-    """The separation of a fleet at one step.
+    """The separation of a fleet at one step, for the pairs computed.
 
     Attributes
     ----------
-    now : (P,) normalized distance of every pair now (NaN where a drone has no position or
-        both are on the ground).
-    predicted : (P,) smallest normalized distance over the horizon (NaN likewise).
+    pairs : the pairs computed, in pair order (i, then j): both drones' states known and one
+        of them airborne; in a fleet of more than ``PRUNE_ABOVE_PAIRS`` pairs only those
+        near enough to conflict within the horizon (``_candidates``). A pair left out is not
+        in conflict.
+    now : (P,) normalized distance of each pair now.
+    predicted : (P,) smallest normalized distance over the horizon.
     in_s : (P,) when that smallest distance is reached (s from now).
-    conflict : (P,) bool, predicted below the monitor threshold.
-    pairs : the pairs these arrays are about.
-    rows : the pairs computed, ascending (the others are NaN and not in conflict); None: any.
-        Lets ``conflicts`` and ``worst`` look at those only (a 1000-drone fleet has 500k pairs
-        and a few thousand computed), with the same answers.
+    conflict : (P,) bool, predicted below the pair's monitor threshold.
     """
 
-    pairs: Pairs
+    pairs: PairSet
     now: Array
     predicted: Array
     in_s: Array
     conflict: BoolArray
-    rows: IntArray | None = None
 
     def conflicts(self) -> list[tuple[int, int, float, float, float]]:
         """``(i, j, now, predicted, in_s)`` of every conflicting pair, closest first."""
-        rows = (np.flatnonzero(self.conflict) if self.rows is None
-                else self.rows[self.conflict[self.rows]])  # fmt: skip
+        rows = np.flatnonzero(self.conflict)
         rows = rows[np.argsort(self.predicted[rows], kind="stable")]
         return [
             (int(self.pairs.i[p]), int(self.pairs.j[p]), float(self.now[p]),
@@ -463,28 +673,21 @@ class MonitorResult:
         ]  # fmt: skip
 
     def worst(self) -> int | None:
-        """Index of the pair with the smallest distance now (None if none is watched)."""
-        if self.rows is not None:  # ascending: the first smallest is nanargmin's over all
-            now = self.now[self.rows]
-            if now.size == 0 or not np.any(np.isfinite(now)):
-                return None
-            return int(self.rows[np.nanargmin(now)])
-        if self.now.size == 0 or not np.any(np.isfinite(self.now)):
+        """Index (in ``pairs``) of the pair with the smallest distance now (None if none)."""
+        if self.now.size == 0:
             return None
-        return int(np.nanargmin(self.now))
+        return int(np.argmin(self.now))
 
 
-PRUNE_ABOVE_PAIRS = 20_000
-"""Fleets with more pairs than this are pruned with a k-d tree before the monitor's exact
-computation (about 200 drones)."""
 MAX_SLICES = 16
 """Most time slices of the horizon the pruning searches (one k-d tree query each)."""
 
 
 def _candidates(
     pos: Array, vel: Array, known: BoolArray, pairs: Pairs, horizon_s: float
-) -> IntArray:
-    """Pair indices that can conflict within the horizon (a superset), by a k-d tree.
+) -> tuple[IntArray, IntArray]:
+    """(a, b) drone pairs (a < b, pair order) that can conflict within the horizon (a
+    superset), by a k-d tree.
 
     In the space scaled by the largest radii of the fleet, r_max, every pair's normalized
     distance is at least the scaled one, ``||q_i(t) - q_j(t)||`` with ``q_i(t) = (p_i + t v_i)
@@ -497,13 +700,14 @@ def _candidates(
     """
     from scipy.spatial import cKDTree
 
-    r_max = pairs.drone_radii_m.max(axis=0)
+    none = np.zeros(0, dtype=np.intp)
+    r_max = pairs.r_max_m
     idx = np.flatnonzero(known)
     if idx.size < 2:
-        return np.zeros(0, dtype=np.intp)
+        return none, none
     q, w = pos[idx] / r_max, vel[idx] / r_max
     speed = np.linalg.norm(w, axis=1)
-    thr = float(pairs.monitor_threshold.max())
+    thr = pairs.monitor_threshold_max
     reach_all = horizon_s * float(speed.max())
     k = int(min(MAX_SLICES, max(1, np.ceil(reach_all / thr))))
     h = horizon_s / k
@@ -517,10 +721,11 @@ def _candidates(
         keep = gap < thr + 0.5 * h * (speed[a] + speed[b])
         found.append(ab[keep])
     if not found:
-        return np.zeros(0, dtype=np.intp)
+        return none, none
     ab = np.concatenate(found)
     a, b = idx[ab[:, 0]], idx[ab[:, 1]]
-    return np.unique(pairs.index(np.minimum(a, b), np.maximum(a, b)))
+    key = np.unique(np.minimum(a, b).astype(np.int64) * pairs.n + np.maximum(a, b))
+    return (key // pairs.n).astype(np.intp), (key % pairs.n).astype(np.intp)
 
 
 def monitor(
@@ -537,30 +742,23 @@ def monitor(
 
     Returns
     -------
-    MonitorResult, arrays per pair of ``pairs``. In a fleet of more than
+    MonitorResult over the pairs computed (its docstring). In a fleet of more than
     ``PRUNE_ABOVE_PAIRS`` pairs, the pairs too far apart to conflict within the horizon
-    (``_candidates``) are left out, NaN like unwatched ones.
+    (``_candidates``) are left out: memory and time grow with the pairs near each other, not
+    with n(n-1)/2; the conflicts are the same as over every pair.
     """
     pos = np.asarray(pos_m, dtype=float)
     vel = np.where(watched[:, None], np.asarray(vel_mps, dtype=float), 0.0)
     known = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
     if pairs.n_pairs > PRUNE_ABOVE_PAIRS:
-        rows = _candidates(pos, vel, known, pairs, horizon_s)
+        i, j = _candidates(pos, vel, known, pairs, horizon_s)
     else:
-        rows = np.arange(pairs.n_pairs)
-    i, j = pairs.i[rows], pairs.j[rows]
+        i, j = pairs.every.i, pairs.every.j
     active = (watched[i] | watched[j]) & known[i] & known[j]
-    rows, i, j = rows[active], i[active], j[active]
-    r = pairs.radii_m[rows]
-    dp = (pos[i] - pos[j]) / r
-    dv = (vel[i] - vel[j]) / r
+    ps = pairs.among(i[active], j[active])
+    r = ps.radii_m
+    dp = (pos[ps.i] - pos[ps.j]) / r
+    dv = (vel[ps.i] - vel[ps.j]) / r
     pred, s = _segment_min(dp, dp + horizon_s * dv)
-    now = np.full(pairs.n_pairs, np.nan)
-    predicted = now.copy()
-    in_s = now.copy()
-    conflict = np.zeros(pairs.n_pairs, dtype=bool)
-    now[rows] = np.linalg.norm(dp, axis=1)
-    predicted[rows] = pred
-    in_s[rows] = s * horizon_s
-    conflict[rows] = pred < pairs.monitor_threshold[rows]
-    return MonitorResult(pairs, now, predicted, in_s, conflict, rows)
+    now = np.linalg.norm(dp, axis=1)
+    return MonitorResult(ps, now, pred, s * horizon_s, pred < ps.monitor_threshold)

@@ -33,7 +33,9 @@ law keeps flying it), then lands, as for any fault. Policy: no resume. Rejoining
 whose clock moved on while the others flew would need a new transfer planned against the
 drones in flight; holding then landing is what every other fault does and is safe. A drone
 that keeps tracking keeps being watched: one that comes close to a held drone holds in turn.
-The result is in ``StepResult.separation``.
+The result is in ``StepResult.separation``. Above ``separation.PRUNE_ABOVE_PAIRS`` pairs
+the monitor looks only at the pairs a k-d tree finds near enough to conflict (the same
+conflicts; no array of every pair is made).
 
 Hover thrust. Per drone, the step estimates the thrust scale theta (its thrust is 1 + theta
 times what its thrust model says) from fresh measurements in free flight
@@ -254,7 +256,8 @@ class StepResult:
         controller got the reference input ref_acc_mps2 - dist_mps2; zeros on the ground).
     dist_saturated : (n,) bool, the estimate is at its bound (the offset is not removed).
     events : mode changes.  notices : refused or ignored commands.  state : for the next step.
-    separation : the separation monitor's view of every pair (None without a monitor).
+    separation : the separation monitor's view of the pairs it computed (None without a
+        monitor): ``MonitorResult.pairs`` says which.
     """
 
     state: LoopState
@@ -286,10 +289,11 @@ class StepResult:
 
 
 def _separation_faults(
-    sep: MonitorResult, pairs: Pairs, ids: Sequence[str], fly: BoolArray
+    sep: MonitorResult, ids: Sequence[str], fly: BoolArray
 ) -> tuple[BoolArray, dict[int, str]]:
     """(n,) bool, the drones of a conflicting pair, and why (the closest conflict each)."""
     n = len(ids)
+    pairs = sep.pairs
     hit = np.zeros(n, dtype=bool)
     why: dict[int, str] = {}
     rows = np.flatnonzero(sep.conflict)
@@ -485,7 +489,7 @@ def control_step(
     if config.pairs is not None and config.pairs.n_pairs:
         sep = monitor(pos, vel, fly0, config.pairs, config.sep_horizon_s)
         if np.any(sep.conflict):
-            sep_hit, sep_why = _separation_faults(sep, config.pairs, plan.drone_ids, fly0)
+            sep_hit, sep_why = _separation_faults(sep, plan.drone_ids, fly0)
             for i, text in sep_why.items():
                 why.setdefault(i, text)
     faults = Faults(stale | ~seen, outside, lost, why, sep_hit)

@@ -62,7 +62,7 @@ def test_the_mission_check_cannot_miss_a_close_pass(seed):
     a, b = rng.uniform(-1, 1, (2, 3)), rng.uniform(-1, 1, (2, 3))
     ref = concatenate([hold(a, 0.5), setpoint(a, b, duration_s=2.0)])
     pairs = Pairs.of([R, R], 0.0)
-    (c,) = check_reference(ref, pairs)
+    c = check_reference(ref, pairs).closest
     t = np.linspace(0.0, ref.duration_s, 200_001)
     dense = normalized_distance(ref.evaluate(t).pos_m, pairs)[0]
     # the check samples the true curve: never below the true minimum (to rounding), and by
@@ -85,7 +85,7 @@ def test_crossed_starts_fly_the_square_apart():
     assert plan.slots.tolist() == [2, 3, 0, 1]
     # each drone's trajectory starts right above it: no transfer at all
     assert [s.name for s in plan.reference.segments] == ["takeoff", "square_formation", "landing"]
-    assert min(c.normalized for c in plan.closest) > 6.0  # 0.8 m side / 0.12 m
+    assert plan.check.closest.normalized > 6.0  # 0.8 m side / 0.12 m
 
 
 def test_an_unsafe_formation_is_refused_naming_the_pair_time_and_distance():
@@ -114,12 +114,12 @@ def test_head_on_transfers_are_staggered_or_detoured():
     doc = fleet_doc({"shape": "setpoint", "targets_m": tg}, [(-1.0, 0, 0), (1.0, 0, 0)])
     plan = build_mission(parse_fleet(doc))
     assert plan.transfer_waves == 4
-    assert all(c.ok for c in plan.closest)
+    assert plan.check.ok and plan.check.closest.ok
     # crossing paths (goals away from the starts): waiting is enough
     tg = {"cf1": [0.8, 0.8, 1.0], "cf2": [0.8, -0.8, 1.0]}
     doc = fleet_doc({"shape": "setpoint", "targets_m": tg}, [(0.0, -0.8, 0), (0.0, 0.8, 0)])
     plan = build_mission(parse_fleet(doc))
-    assert plan.transfer_waves == 2 and all(c.ok for c in plan.closest)
+    assert plan.transfer_waves == 2 and plan.check.ok and plan.check.closest.ok
 
 
 def test_per_drone_radii_override():
@@ -135,7 +135,7 @@ def test_per_drone_radii_override():
 @pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.yaml")), ids=lambda p: p.name)
 def test_every_shipped_config_is_safe_by_the_planner(path):
     plan = build_mission(load_fleet(path))
-    assert all(c.ok for c in plan.closest)
+    assert plan.check.ok and (plan.check.closest is None or plan.check.closest.ok)
 
 
 def test_monitor_predicts_at_constant_velocity():
@@ -153,28 +153,185 @@ def test_monitor_predicts_at_constant_velocity():
     assert m.conflict.tolist() == [True, False, False]
     # a pair of drones on the ground is not watched
     m = monitor(pos, vel, np.zeros(3, bool), pairs, horizon_s=1.0)
-    assert np.isnan(m.now).all() and not m.conflict.any()
+    assert m.pairs.n_pairs == 0 and m.worst() is None and m.conflicts() == []
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_the_k_d_tree_pruning_of_a_large_fleet_misses_no_conflict(seed, monkeypatch):
+def brute_monitor(pos, vel, watched, radii, margin_m, horizon_s):
+    """The monitor's answers from every pair, written out here: {(i, j): (now, predicted,
+    in_s)} of the pairs watched, and the conflicts as ``MonitorResult.conflicts`` lists them."""
+    n = len(pos)
+    vel = np.where(watched[:, None], vel, 0.0)
+    known = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+    out, conflicts = {}, []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if not ((watched[i] or watched[j]) and known[i] and known[j]):
+                continue
+            r = np.maximum(radii[i], radii[j])
+            dp, dv = (pos[i] - pos[j]) / r, (vel[i] - vel[j]) / r
+            # closest point of the segment dp + s horizon dv, s in [0, 1]
+            s = 0.0 if not dv.any() else float(np.clip(-(dp @ dv) / (dv @ dv) / horizon_s, 0, 1))
+            pred = float(np.linalg.norm(dp + s * horizon_s * dv))
+            out[i, j] = (float(np.linalg.norm(dp)), pred, s * horizon_s)
+            if pred < 1.0 + margin_m / r.min():
+                conflicts.append((i, j, *out[i, j]))
+    conflicts.sort(key=lambda c: c[3])  # stable: pair order among equals
+    return out, conflicts
+
+
+def by_pair(m):
+    return {(int(a), int(b)): (float(x), float(y), float(z))
+            for a, b, x, y, z in zip(m.pairs.i, m.pairs.j, m.now, m.predicted, m.in_s,
+                                     strict=True)}  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_sliced_k_d_tree_gives_the_brute_force_answers_on_random_fleets(seed, monkeypatch):
+    """Random fleets, fast and slow, some drones unknown (NaN) or on the ground: the pruned
+    monitor flags exactly the pairs every pair's computation flags, with the same numbers."""
     import station.mission.separation as sep
 
-    rng = np.random.default_rng(seed)
-    n = 250  # 31125 pairs: pruned
-    radii = np.where(rng.random((n, 1)) < 0.1, [0.2, 0.2, 0.5], R)
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(210, 400))  # above PRUNE_ABOVE_PAIRS pairs: pruned
+    radii = np.where(rng.random((n, 1)) < 0.2, [0.2, 0.2, 0.5], R)
     pairs = Pairs.of(radii, 0.05)
-    pos = rng.uniform([-2, -2, 0], [2, 2, 2], (n, 3))
-    vel = rng.normal(0.3, 0.3, (n, 3))
+    side = rng.uniform(2.0, 8.0)
+    pos = rng.uniform([-side, -side, 0.0], [side, side, 3.0], (n, 3))
+    speed_mps = [0.1, 1.0, 3.0][seed % 3]
+    d = rng.normal(size=(n, 3))
+    vel = speed_mps * d / np.linalg.norm(d, axis=1, keepdims=True)  # all directions
+    vel[rng.random(n) < 0.05] *= 5.0  # a few much faster ones
+    pos[rng.random(n) < 0.03] = np.nan
     watched = rng.random(n) < 0.9
-    pruned = monitor(pos, vel, watched, pairs, 1.0)
+    horizon_s = float(rng.uniform(0.5, 2.0))
+    pruned = monitor(pos, vel, watched, pairs, horizon_s)
+    assert not pairs.every_built  # no array of every pair was made
     monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 10**9)
-    full = monitor(pos, vel, watched, pairs, 1.0)
-    assert full.conflict.sum() > 10  # a crowded sky: the comparison means something
-    np.testing.assert_array_equal(pruned.conflict, full.conflict)
-    kept = np.isfinite(pruned.now)
-    np.testing.assert_array_equal(pruned.now[kept], full.now[kept])
-    assert pruned.worst() == full.worst()
+    full = monitor(pos, vel, watched, pairs, horizon_s)
+    brute, brute_conflicts = brute_monitor(pos, vel, watched, radii, 0.05, horizon_s)
+    assert len(brute_conflicts) >= 3  # conflicts to find: the comparison means something
+    assert pruned.conflicts() == full.conflicts()  # same operations on the same pairs
+    # against the loop above: the same pairs in the same order, numbers to rounding (the
+    # vectorised and the scalar arithmetic differ in the last bits)
+    got = pruned.conflicts()
+    assert [c[:2] for c in got] == [c[:2] for c in brute_conflicts]
+    np.testing.assert_allclose([c[2:] for c in got], [c[2:] for c in brute_conflicts],
+                               rtol=1e-12, atol=1e-12)  # fmt: skip
+    assert set(by_pair(full)) == set(brute)
+    kept = by_pair(pruned)
+    assert len(kept) < 0.2 * len(brute)  # the index did prune
+    full_by = by_pair(full)
+    assert all(full_by[p] == v for p, v in kept.items())  # bit-identical where computed
+    # the closest pair now: the same when it is near enough to be a candidate
+    w = full.worst()
+    if full.now[w] < pairs.monitor_threshold_max:
+        pw = pruned.worst()
+        assert (pruned.pairs.i[pw], pruned.pairs.j[pw], pruned.now[pw]) == (
+            full.pairs.i[w], full.pairs.j[w], full.now[w])  # fmt: skip
+
+
+def random_mission(rng, n, side_m):
+    """n drones holding at random places, then flying random straight moves (some drones
+    resting), then holding: a reference with crossings and near passes."""
+    a = rng.uniform([-side_m, -side_m, 0.5], [side_m, side_m, 2.0], (n, 3))
+    b = a + rng.normal(0.0, side_m / 2, (n, 3)) * (rng.random((n, 1)) < 0.7)
+    b[:, 2] = np.clip(b[:, 2], 0.3, 2.5)
+    c = b + rng.normal(0.0, 0.3, (n, 3))
+    return concatenate([hold(a, 0.4), setpoint(a, b, duration_s=float(rng.uniform(1.0, 4.0))),
+                        setpoint(b, c, duration_s=1.5), hold(c, 0.3)])  # fmt: skip
+
+
+def brute_check(ref, pairs, slack=SLACK):
+    """Every pair sampled on the check's fine grid over the whole reference (every coarse
+    interval cut into COARSE / slack steps): {(i, j): (min d, t at the first min)}."""
+    import station.mission.separation as sep
+
+    steps = int(np.ceil(sep.COARSE / slack)) + 1
+    grids = [t for t, _ in sep._segment_grids(ref, pairs, sep.COARSE)]
+    ts = [np.linspace(t[k], t[k + 1], steps) for t in grids for k in range(t.size - 1)]
+    t = np.unique(np.concatenate(ts))
+    d = normalized_distance(ref.evaluate(t).pos_m, pairs)  # (P, K)
+    k = np.argmin(d, axis=1)
+    return {(int(i), int(j)): (float(d[p, k[p]]), float(t[k[p]]))
+            for p, (i, j) in enumerate(zip(pairs.i, pairs.j, strict=True))}  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_indexed_mission_check_gives_the_brute_force_answers(seed, monkeypatch):
+    """Random fleets and references: the check with its k-d tree (forced on these small
+    fleets) fails the same pairs as sampling every pair on its fine grid everywhere, with the
+    same distances, and finds the closest pair within the coarse bound."""
+    import station.mission.separation as sep
+
+    rng = np.random.default_rng(200 + seed)
+    n = int(rng.integers(20, 60))
+    radii = np.where(rng.random((n, 1)) < 0.3, [0.2, 0.2, 0.5], R)
+    pairs = Pairs.of(radii, float(rng.uniform(0.0, 0.1)))
+    ref = random_mission(rng, n, side_m=float(rng.uniform(1.0, 3.0)))
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 0)
+    got = check_reference(ref, pairs)
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 10**9)
+    every = check_reference(ref, pairs)
+    assert got == every  # the index finds what looking at every pair finds, bit for bit
+    brute = brute_check(ref, pairs)
+    need = {p: 1.0 + 2.0 * pairs.margin_m / np.maximum(radii[p[0]], radii[p[1]]).min() + SLACK
+            for p in brute}  # fmt: skip
+    failing = {p for p, (d, _) in brute.items() if d < need[p]}
+    assert len(failing) >= 2  # a crowded sky: the comparison means something
+    assert {(c.i, c.j) for c in got.failing} == failing
+    for c in got.failing:
+        # the same samples, evaluated through another path (Reference.evaluate): rounding
+        assert c.normalized == pytest.approx(brute[c.i, c.j][0], rel=1e-12)
+        assert c.threshold == pytest.approx(need[c.i, c.j], rel=1e-12)
+    # the closest pair: the check samples a far pair only coarsely (within COARSE of its
+    # fine samples, by the module docstring's bound), a near one as finely as here
+    lowest = min(d for d, _ in brute.values())
+    assert lowest - 1e-12 <= got.closest.normalized <= lowest + sep.COARSE
+    assert got.closest.normalized == pytest.approx(min(c.normalized for c in got.failing))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_coarse_query_is_conservative(seed, monkeypatch):
+    """At one coarse sample, the k-d tree returns every pair within the reach in normalized
+    distance, whatever its radii, and the closest pair (which may lie beyond the reach)."""
+    import station.mission.separation as sep
+
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 0)
+    rng = np.random.default_rng(300 + seed)
+    n = 400
+    radii = np.where(rng.random((n, 1)) < 0.5, [0.3, 0.25, 0.6], R)  # half of them large
+    pairs = Pairs.of(radii, 0.05)
+    pos = rng.uniform([-4, -4, 0.0], [4, 4, 3.0], (n, 3)) * [1, 1, seed % 2 + 0.5]
+    reach = pairs.plan_threshold_max + SLACK + sep.COARSE
+    a, b = sep._coarse_pairs(pos, pairs, reach)
+    d = normalized_distance(pos, pairs)
+    within = {(int(i), int(j)) for i, j, x in zip(pairs.i, pairs.j, d, strict=True)
+              if x <= reach}  # fmt: skip
+    assert len(within) > 50  # pairs to find
+    found = set(zip(a.tolist(), b.tolist(), strict=True))
+    assert within <= found
+    k = int(np.argmin(d))
+    assert (int(pairs.i[k]), int(pairs.j[k])) in found
+    # and the tree did prune: far fewer pairs than all of them
+    assert len(found) < 0.1 * pairs.n_pairs
+
+
+def test_no_array_of_every_pair_in_a_large_fleets_planning_and_loop():
+    """300 drones on a 0.6 m grid (44,850 pairs): build_mission and a monitor step make no
+    all-pairs array, and the check still sees the drones' closest pair."""
+    side, n = 18, 300
+    starts = [(0.6 * (k % side), 0.6 * (k // side), 0.0) for k in range(n)]
+    tg = {f"cf{k + 1}": [x, y, 1.0] for k, (x, y, _) in enumerate(starts)}
+    doc = fleet_doc({"shape": "setpoint", "targets_m": tg, "hold_s": 1.0}, starts)
+    doc["workspace"] = {"lo_m": [-1.0, -1.0, 0.0], "hi_m": [12.0, 12.0, 2.5]}
+    plan = build_mission(parse_fleet(doc))
+    assert not plan.pairs.every_built
+    c = plan.check.closest
+    assert plan.check.ok and c.normalized == pytest.approx(0.6 / 0.12)  # grid neighbours
+    pos = plan.reference.evaluate([plan.phases.takeoff_end_s]).pos_m[:, 0]
+    m = monitor(pos, np.zeros_like(pos), np.ones(n, bool), plan.pairs, 1.0)
+    assert not plan.pairs.every_built and m.conflicts() == []
+    assert m.pairs.n_pairs < 5 * n  # only neighbours: the query radius is a few ellipsoids
 
 
 def test_the_plan_says_what_separation_did():
@@ -198,40 +355,3 @@ def test_the_plan_says_what_separation_did():
 def test_bad_separation_settings_name_the_field(separation, match):
     with pytest.raises(ConfigError, match=match):
         parse_fleet(fleet_doc(SQUARE, CROSSED, separation=separation))
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_the_sliced_k_d_tree_gives_the_brute_force_answers_on_random_fleets(seed, monkeypatch):
-    """Random fleets, fast and slow, some drones unknown (NaN) or on the ground: the pruned
-    monitor flags exactly the pairs the full computation flags, with the same numbers."""
-    import station.mission.separation as sep
-
-    rng = np.random.default_rng(100 + seed)
-    n = int(rng.integers(210, 400))  # above PRUNE_ABOVE_PAIRS pairs: pruned
-    radii = np.where(rng.random((n, 1)) < 0.2, [0.2, 0.2, 0.5], R)
-    pairs = Pairs.of(radii, 0.05)
-    side = rng.uniform(2.0, 8.0)
-    pos = rng.uniform([-side, -side, 0.0], [side, side, 3.0], (n, 3))
-    speed_mps = [0.1, 1.0, 3.0][seed % 3]
-    d = rng.normal(size=(n, 3))
-    vel = speed_mps * d / np.linalg.norm(d, axis=1, keepdims=True)  # all directions
-    vel[rng.random(n) < 0.05] *= 5.0  # a few much faster ones
-    pos[rng.random(n) < 0.03] = np.nan
-    watched = rng.random(n) < 0.9
-    horizon_s = float(rng.uniform(0.5, 2.0))
-    pruned = monitor(pos, vel, watched, pairs, horizon_s)
-    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 10**9)
-    full = monitor(pos, vel, watched, pairs, horizon_s)
-    assert full.conflict.sum() >= 3  # conflicts to find: the comparison means something
-    np.testing.assert_array_equal(pruned.conflict, full.conflict)
-    assert pruned.conflicts() == full.conflicts()
-    kept = np.isfinite(pruned.now)
-    assert kept.sum() < 0.2 * np.isfinite(full.now).sum()  # the index did prune
-    # same operations on the same pairs: bit-identical, no tolerance
-    np.testing.assert_array_equal(pruned.now[kept], full.now[kept])
-    np.testing.assert_array_equal(pruned.predicted[kept], full.predicted[kept])
-    np.testing.assert_array_equal(pruned.in_s[kept], full.in_s[kept])
-    # looking at the computed rows only answers as looking at every pair
-    for m in (pruned, full):
-        every = sep.MonitorResult(m.pairs, m.now, m.predicted, m.in_s, m.conflict)
-        assert m.worst() == every.worst() and m.conflicts() == every.conflicts()

@@ -284,3 +284,34 @@ def test_the_separation_check_agrees_with_every_sample_of_every_pair(plan0, limi
     except RequestRefused:
         refused = True
     assert refused == brute
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_box_index_finds_every_pair_whose_boxes_come_near(seed, monkeypatch):
+    """The k-d tree on the future's bounding boxes (forced on) returns a superset of the
+    pairs whose boxes are nearer than their planning threshold, for resting and far-moving
+    drones and mixed radii: what the check then filters, as it filters every pair."""
+    import station.mission.requests as rq
+    from station.mission.separation import Pairs
+
+    monkeypatch.setattr(rq, "PRUNE_ABOVE_PAIRS", 0)
+    rng = np.random.default_rng(400 + seed)
+    n = 300
+    radii = np.where(rng.random((n, 1)) < 0.3, [0.25, 0.2, 0.5], [0.12, 0.12, 0.3])
+    pairs = Pairs.of(radii, 0.05)
+    lo = rng.uniform([-5, -5, 0.0], [5, 5, 2.0], (n, 3))
+    size = np.where(
+        rng.random((n, 1)) < 0.1, rng.uniform(0, 3, (n, 3)), rng.uniform(0, 0.4, (n, 3))
+    )
+    hi = lo + size  # a tenth of them move far, the rest hover or creep
+    ok = rng.random(n) < 0.95
+    a, b = rq._near_boxes(lo, hi, ok, pairs)
+    gap = np.maximum(0.0, np.maximum(lo[pairs.j] - hi[pairs.i], lo[pairs.i] - hi[pairs.j]))
+    near = (np.linalg.norm(gap / pairs.radii_m, axis=1) < pairs.plan_threshold) & ok[
+        pairs.i] & ok[pairs.j]  # fmt: skip
+    want = set(zip(pairs.i[near].tolist(), pairs.j[near].tolist(), strict=True))
+    assert len(want) > 30  # pairs to find
+    got = list(zip(a.tolist(), b.tolist(), strict=True))
+    assert got == sorted(set(got)) and all(x < y for x, y in got)  # pair order, no repeat
+    assert want <= set(got)
+    assert len(got) < 0.2 * pairs.n_pairs  # and it did prune

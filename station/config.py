@@ -90,8 +90,9 @@ PWM_MAX = 60000
 
 # Sizes: each limit is far beyond any real flight (a Crazyflie battery lasts ~7 minutes) and
 # low enough that planning the mission stays a matter of seconds and megabytes.
-MAX_DRONES = 1000
-"""Most drones in one fleet (the station loop is benchmarked up to 1000)."""
+MAX_DRONES = 10_000
+"""Most drones in one fleet (one station is benchmarked up to 1000, the separation machinery
+and the planning up to 10,000: ``bench/bench_separation.py``; more drones: shards)."""
 MAX_LAPS = 100.0
 """Most laps of a circle or square trajectory."""
 MAX_PERIOD_S = 600.0
@@ -747,14 +748,26 @@ class Fleet(_Strict):
                     f"model (hover_pwm {d.hover_pwm}); set tmax_g <= "
                     f"{math.floor(reach_g * 1000) / 1000}"
                 )
+        # Two drones closer than MIN_SEPARATION_M lie in neighbouring cells of that size: each
+        # drone is compared with the earlier ones in the 27 cells around it (O(n), not every
+        # pair: 10,000 drones), the first pair reported as a loop over every pair would.
+        cells: dict[tuple[int, ...], list[int]] = {}
         for i, a in enumerate(self.drones):
-            for j in range(i):
+            cell = tuple(math.floor(x / MIN_SEPARATION_M) for x in a.initial_pos_m)
+            near = [
+                j
+                for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+                for j in cells.get((cell[0] + dx, cell[1] + dy, cell[2] + dz), ())
+                if math.dist(a.initial_pos_m, self.drones[j].initial_pos_m) < MIN_SEPARATION_M
+            ]  # fmt: skip
+            if near:
+                j = min(near)
                 dist = math.dist(a.initial_pos_m, self.drones[j].initial_pos_m)
-                if dist < MIN_SEPARATION_M:
-                    raise ValueError(
-                        f"drones[{i}].initial_pos_m: {dist:.3f} m from drones[{j}] "
-                        f"(at least {MIN_SEPARATION_M} m apart)"
-                    )
+                raise ValueError(
+                    f"drones[{i}].initial_pos_m: {dist:.3f} m from drones[{j}] "
+                    f"(at least {MIN_SEPARATION_M} m apart)"
+                )
+            cells.setdefault(cell, []).append(i)
 
     def _check_mission(self) -> None:
         ws, ids = self.workspace, set(self.drone_ids)

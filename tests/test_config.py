@@ -419,6 +419,32 @@ def test_drone_count_is_bounded(tmp_path: Path) -> None:
     assert ": drones: " in message and str(MAX_DRONES) in message
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_drones_starting_too_close_are_refused_naming_the_first_pair(seed: int) -> None:
+    import math
+    import random
+
+    from station.config import MIN_SEPARATION_M, parse_fleet
+
+    rng = random.Random(seed)
+    n = 60
+    pts = [[rng.uniform(-1.9, 1.9), rng.uniform(-1.9, 1.9), rng.choice([0.0, 0.1, 0.3])]
+           for _ in range(n)]  # fmt: skip
+    doc = copy.deepcopy(MINIMAL)
+    doc["drones"] = [{"kind": "sim", "id": f"d{i}", "initial_pos_m": p} for i, p in enumerate(pts)]
+    # the first pair a loop over every pair meets (i ascending, then j < i ascending)
+    first = next(((i, j) for i in range(n) for j in range(i)
+                  if math.dist(pts[i], pts[j]) < MIN_SEPARATION_M), None)  # fmt: skip
+    assert first is not None  # 60 drones in 4 m x 4 m: some start too close
+    i, j = first
+    with pytest.raises(ConfigError) as info:
+        parse_fleet(doc)
+    assert (
+        f"drones[{i}].initial_pos_m: {math.dist(pts[i], pts[j]):.3f} m from drones[{j}] "
+        f"(at least {MIN_SEPARATION_M} m apart)"
+    ) in str(info.value)
+
+
 def _loads_within(path: Path, seconds: float = 10.0) -> str:
     """The ConfigError message of load_fleet(path), failing (not hanging) if it blocks."""
     out: list[BaseException] = []

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.interpolate import BSpline
 
 from station.errors import ConfigError, InfeasibleError
 from trajectories.reference import AXES, Reference, Segment
@@ -457,16 +458,25 @@ def check_workspace(
         raise ConfigError(f"workspace needs lo_m < hi_m, (3,) each: got {lo_w}, {hi_w}")
     starts = ref.segment_starts_s
     for j, seg in enumerate(ref.segments):
+        # convex hull property: a drone whose B-spline coefficients all lie in the box stays
+        # in it, at the samples too; only the others are sampled (the same first violation:
+        # the excluded drones have none), so a fleet of 10,000 costs its coefficients
+        c = np.asarray(seg.spline.c)  # (n_coef, n_drones, 3)
+        check = np.flatnonzero(np.any((c > hi_w) | (c < lo_w), axis=(0, 2)))
+        if check.size == 0:
+            continue
+        spl = BSpline(seg.spline.t, c[:, check, :], seg.spline.k, extrapolate=False)
         tau = _sample_grid(seg, samples_per_interval)[0].ravel()
-        p = seg.spline(tau)  # (n, n_drones, 3)
+        p = spl(tau)  # (n, len(check), 3)
         over = np.maximum(p - hi_w, lo_w - p)
         if np.any(over > 0.0):
-            n, d, i = np.unravel_index(int(np.argmax(over)), over.shape)
-            upper = p[n, d, i] > hi_w[i]
+            n, k, i = (int(x) for x in np.unravel_index(int(np.argmax(over)), over.shape))
+            x, by = float(p[n, k, i]), float(over[n, k, i])
+            upper = x > hi_w[i]
             raise InfeasibleError(
-                f"reference leaves the workspace: drone {ref.drone_ids[d]}, segment {j} "
-                f"{seg.name!r}, t = {starts[j] + tau[n]:.2f} s, {AXES[i]} = {p[n, d, i]:.3f} m "
-                f"is {over[n, d, i]:.3g} m {'above the upper' if upper else 'below the lower'} "
+                f"reference leaves the workspace: drone {ref.drone_ids[int(check[k])]}, "
+                f"segment {j} {seg.name!r}, t = {starts[j] + tau[n]:.2f} s, {AXES[i]} = "
+                f"{x:.3f} m is {by:.3g} m {'above the upper' if upper else 'below the lower'} "
                 f"bound {(hi_w if upper else lo_w)[i]:.3f} m"
             )
 

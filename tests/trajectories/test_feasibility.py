@@ -279,6 +279,48 @@ def test_max_volume_box_rejects_a_polytope_without_the_origin() -> None:
         max_volume_box(A_VC, b2)
 
 
+def _first_exit_sampling_every_drone(ref: Reference, lo, hi) -> str | None:
+    """The workspace check as it was before its convex-hull shortcut: every drone sampled."""
+    from trajectories.feasibility import SAMPLES_PER_INTERVAL, _sample_grid
+
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    for j, seg in enumerate(ref.segments):
+        tau = _sample_grid(seg, SAMPLES_PER_INTERVAL)[0].ravel()
+        p = seg.spline(tau)
+        over = np.maximum(p - hi, lo - p)
+        if np.any(over > 0.0):
+            n, d, i = np.unravel_index(int(np.argmax(over)), over.shape)
+            t = ref.segment_starts_s[j] + tau[n]
+            axis, x = "xyz"[i], p[n, d, i]
+            return (
+                f"drone {ref.drone_ids[d]}, segment {j} {seg.name!r}, t = {t:.2f} s, "
+                f"{axis} = {x:.3f} m is {over[n, d, i]:.3g} m"
+            )
+    return None
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_workspace_check_samples_only_drones_whose_spline_can_leave(seed: int) -> None:
+    # many drones, a few of them sent outside (or grazing the box): the first violation
+    # reported is the one sampling every drone finds
+    rng = np.random.default_rng(seed)
+    n = 200
+    a = rng.uniform([-1.0, -1.0, 0.2], [1.0, 1.0, 1.3], (n, 3))
+    b = a.copy()
+    out = rng.random(n) < 0.02 * (seed % 3)
+    b[out] += rng.normal(0.0, 0.6, (int(out.sum()), 3))
+    ref = concatenate([hold(a, 0.5), setpoint(a, b, duration_s=2.0), hold(b, 0.5)])
+    ref = ref.with_drone_ids([f"d{k}" for k in range(n)])
+    lo, hi = (-1.2, -1.2, 0.0), (1.2, 1.2, 1.5)
+    want = _first_exit_sampling_every_drone(ref, lo, hi)
+    if want is None:
+        check_workspace(ref, lo, hi)
+    else:
+        with pytest.raises(InfeasibleError) as info:
+            check_workspace(ref, lo, hi)
+        assert want in str(info.value)
+
+
 def test_workspace_rejection_names_drone_segment_axis_and_amount() -> None:
     check_workspace(_gentle_flight(), (-1.0, -1.0, 0.0), (2.0, 1.0, 1.5))  # lands on the floor
     ref = _aggressive_fleet()

@@ -19,12 +19,26 @@ normalized norm, two references ``d`` apart keep the drones at least
 ``d - 2 margin_m / min(r_ij)`` apart, so the plan requires ``d >= 1 + 2 margin_m / min(r_ij)``
 (``plan_threshold``).
 
-Whole-mission check (``check_reference``). Each segment of the reference is sampled with a time
-step ``dt = 2 slack / L``, where ``L = 2 max_i ||vbar_i / r_min||`` bounds how fast any d_ij can
-change (``vbar_i``: per axis, the largest velocity coefficient of drone i's B-spline, which
-bounds its speed by the convex-hull property; ``r_min``: the smallest radius on each axis).
-Between two samples d_ij can dip by at most ``L dt / 2 = slack`` below the nearer sample, so
-requiring ``threshold + slack`` at the samples cannot miss a conflict.
+Whole-mission check (``check_reference``). ``L = 2 max_i ||vbar_i / r_min||`` bounds how fast
+any d_ij can change in a segment (``vbar_i``: per axis, the largest velocity coefficient of
+drone i's B-spline, which bounds its speed by the convex-hull property; ``r_min``: the smallest
+radius of any pair on each axis): ``|d/dt d_ij| <= ||(v_i - v_j) / r_ij|| <= L``. Between two
+samples ``dt`` apart, d_ij is then at least ``(d_q + d_q+1 - L dt) / 2 >= min(d_q, d_q+1) -
+L dt / 2``. A coarse grid (``L dt / 2 = COARSE``) is sampled first: an interval whose two ends
+are at least ``threshold + slack + COARSE`` stays above ``threshold + slack``; the pairs with
+an end below that ("near") are sampled on that interval on a fine grid (``L dt / 2 = slack``),
+where requiring ``threshold + slack`` at the samples cannot miss a conflict. So a pair
+reported ok is ok at every instant.
+
+Which pairs are near at a coarse sample: below ``PRUNE_ABOVE_PAIRS`` pairs, all are computed;
+above, a k-d tree finds them. With ``r_max`` the largest drone radius per axis, ``r_ij <=
+r_max`` and so ``||(p_i - p_j) / r_max|| <= d_ij``: a near pair (``d_ij < threshold_ij + slack
++ COARSE <= R``, R with the largest threshold) lies within R of each other in the positions
+scaled by ``1 / r_max``, and one ``query_pairs`` at R returns all of them (a superset, then
+filtered by its own d_ij and threshold). Scaling by the smallest radii would not do: the
+scaled distance would be the larger one and a pair of larger drones could be missed. The
+check returns the failing pairs and the closest pair (``MissionCheck``), not one answer per
+pair: a spread-out fleet of 10,000 drones costs O(n log n) per coarse sample, not 50 M pairs.
 
 Slots (``assign_slots``). For a formation (circle, square), the drone-to-slot assignment that
 minimises the total squared (normalized) distance from take-off to the formation's first
@@ -45,7 +59,11 @@ In flight (``monitor``). From the states the step uses, every pair with at least
 airborne is predicted at constant velocity over ``horizon_s``; the pair conflicts when the
 smallest predicted d_ij falls below ``monitor_threshold`` = ``1 + margin_m / min(r_ij)``
 (half the planning margin: a mission flown within ``margin_m / 2`` of its references never
-trips it).
+trips it). Above ``PRUNE_ABOVE_PAIRS`` pairs a sliced k-d tree (``_candidates``) leaves out the
+pairs that cannot meet within the horizon; the result holds the pairs computed only.
+
+Memory. ``Pairs`` holds each drone's radii (O(n)); the arrays of every pair (``Pairs.every``)
+are made only on demand, for small fleets and tests.
 """
 
 from __future__ import annotations

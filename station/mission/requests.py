@@ -60,12 +60,7 @@ from station.mission.modes import (
     own_reference,
 )
 from station.mission.planning import MissionPlan
-from station.mission.separation import (
-    PRUNE_ABOVE_PAIRS,
-    MissionCheck,
-    Pairs,
-    stagger_transfer,
-)
+from station.mission.separation import MissionCheck, Pairs, box_pairs, stagger_transfer
 from trajectories import Reference, RefSample, Segment, concatenate, takeoff, vref_box
 from trajectories.feasibility import check_workspace
 
@@ -337,7 +332,7 @@ def check_separation(
     # pairs whose sampled paths' bounding boxes are already far enough apart cannot conflict
     # at the samples (the normalized gap of the boxes bounds d_ij from below): skip them
     lo, hi = np.min(p, axis=1), np.max(p, axis=1)  # (n, 3)
-    a, b = _near_boxes(lo, hi, finite, pairs)
+    a, b = box_pairs(lo, hi, finite, pairs, pairs.plan_threshold_max)
     watched = (fly[a] | fly[b]) & finite[a] & finite[b]
     ps = pairs.among(a[watched], b[watched])
     gap = np.maximum(0.0, np.maximum(lo[ps.j] - hi[ps.i], lo[ps.i] - hi[ps.j]))
@@ -360,49 +355,6 @@ def check_separation(
         f"planning threshold {ps.plan_threshold[q]:.2f} by "
         f"{ps.plan_threshold[q] - d[q, j]:.2f}"
     )
-
-
-def _near_boxes(
-    lo: Array, hi: Array, ok: npt.NDArray[np.bool_], pairs: Pairs
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-    """(a, b) drone pairs, a < b in pair order, a superset of the pairs of drones ``ok``
-    whose boxes [lo, hi] ((n, 3) each, m) are less than their planning threshold apart.
-
-    Every pair of a small fleet; above ``PRUNE_ABOVE_PAIRS`` pairs a k-d tree on the boxes'
-    centres c, scaled by the largest radii (r_ij <= r_max: the scaled gap is the smaller):
-    with e_i the scaled half-diagonal of box i, the boxes' gap g obeys ``||g|| >= ||c_i - c_j||
-    - e_i - e_j``, so a near pair has ``||c_i - c_j|| < thr_max + e_i + e_j``. Drones with
-    ``e_i <= thr_max`` (at rest or slow) are paired in one query at ``3 thr_max``, each other
-    one (moving far) by a ball query at ``thr_max + e_i + max e``.
-    """
-    if pairs.n_pairs <= PRUNE_ABOVE_PAIRS:
-        return pairs.every.i, pairs.every.j
-    from scipy.spatial import cKDTree
-
-    idx = np.flatnonzero(ok)
-    none = np.zeros(0, dtype=np.intp)
-    if idx.size < 2:
-        return none, none
-    c = (lo[idx] + hi[idx]) / 2.0 / pairs.r_max_m
-    e = np.linalg.norm((hi[idx] - lo[idx]) / 2.0 / pairs.r_max_m, axis=1)
-    thr = pairs.plan_threshold_max * (1.0 + 1e-9)  # rounding: a superset
-    small = np.flatnonzero(e <= thr)
-    keys = []
-    if small.size >= 2:
-        ab = cKDTree(c[small]).query_pairs(3.0 * thr, output_type="ndarray").reshape(-1, 2)
-        keys.append(np.sort(idx[small[ab]], axis=1))
-    big = np.flatnonzero(e > thr)
-    if big.size:
-        tree = cKDTree(c)
-        for k, near in zip(big, tree.query_ball_point(c[big], thr + e[big] + e.max()), strict=True):
-            other = np.asarray(near, dtype=np.intp)
-            other = other[other != k]
-            keys.append(np.sort(np.column_stack([np.full(other.size, idx[k]), idx[other]]), axis=1))
-    if not keys:
-        return none, none
-    ab = np.concatenate(keys).astype(np.int64)
-    key = np.unique(ab[:, 0] * pairs.n + ab[:, 1])
-    return (key // pairs.n).astype(np.intp), (key % pairs.n).astype(np.intp)
 
 
 # --- requests -----------------------------------------------------------------------------------

@@ -377,6 +377,52 @@ def _coarse_pairs(pos: Array, pairs: Pairs, reach: float) -> tuple[IntArray, Int
     return ab[:, 0], ab[:, 1]
 
 
+def box_pairs(
+    lo_m: Array, hi_m: Array, ok: BoolArray, pairs: Pairs, reach: float
+) -> tuple[IntArray, IntArray]:
+    """(a, b) drone pairs, a < b in pair order: a superset of the pairs of drones ``ok`` whose
+    boxes [lo_m, hi_m] ((n, 3) each, m) are less than ``reach`` apart in normalized distance
+    (the norm of the per-axis gap over r_ij).
+
+    Every pair of a fleet of at most ``PRUNE_ABOVE_PAIRS`` pairs; above, a k-d tree on the
+    boxes' centres c, scaled by the largest radii (r_ij <= r_max: the scaled gap is the
+    smaller): with e_i the scaled half-diagonal of box i, the gap g of two boxes obeys
+    ``||g|| >= ||c_i - c_j|| - e_i - e_j``, so a pair within reach has ``||c_i - c_j|| < reach +
+    e_i + e_j``. Boxes with ``e_i <= reach`` (drones at rest or slow) are paired in one query
+    at ``3 reach``, each other one (a drone moving far) by a ball query at ``reach + e_i + max
+    e``.
+    """
+    if pairs.n_pairs <= PRUNE_ABOVE_PAIRS:
+        return pairs.every.i, pairs.every.j
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(ok)
+    none = np.zeros(0, dtype=np.intp)
+    if idx.size < 2:
+        return none, none
+    c = (lo_m[idx] + hi_m[idx]) / 2.0 / pairs.r_max_m
+    e = np.linalg.norm((hi_m[idx] - lo_m[idx]) / 2.0 / pairs.r_max_m, axis=1)
+    r = float(reach) * (1.0 + 1e-9)  # rounding: a superset
+    small = np.flatnonzero(e <= r)
+    keys = []
+    if small.size >= 2:
+        ab = cKDTree(c[small]).query_pairs(3.0 * r, output_type="ndarray").reshape(-1, 2)
+        keys.append(np.sort(idx[small[ab]], axis=1))
+    big = np.flatnonzero(e > r)
+    if big.size:
+        balls = cKDTree(c).query_ball_point(c[big], r + e[big] + e.max())
+        for k, near in zip(big, balls, strict=True):
+            other = np.asarray(near, dtype=np.intp)
+            other = other[other != k]
+            mine = np.full(other.size, idx[k])
+            keys.append(np.sort(np.column_stack([mine, idx[other]]), axis=1))
+    if not keys:
+        return none, none
+    ab = np.concatenate(keys).astype(np.int64)
+    key = np.unique(ab[:, 0] * pairs.n + ab[:, 1])
+    return (key // pairs.n).astype(np.intp), (key % pairs.n).astype(np.intp)
+
+
 def check_reference(ref: Reference, pairs: Pairs, slack: float = SLACK) -> MissionCheck:
     """The pairs that come too close over the whole reference, and the closest pair.
 

@@ -291,10 +291,10 @@ def test_the_box_index_finds_every_pair_whose_boxes_come_near(seed, monkeypatch)
     """The k-d tree on the future's bounding boxes (forced on) returns a superset of the
     pairs whose boxes are nearer than their planning threshold, for resting and far-moving
     drones and mixed radii: what the check then filters, as it filters every pair."""
-    import station.mission.requests as rq
+    import station.mission.separation as sep
     from station.mission.separation import Pairs
 
-    monkeypatch.setattr(rq, "PRUNE_ABOVE_PAIRS", 0)
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 0)
     rng = np.random.default_rng(400 + seed)
     n = 300
     radii = np.where(rng.random((n, 1)) < 0.3, [0.25, 0.2, 0.5], [0.12, 0.12, 0.3])
@@ -305,7 +305,7 @@ def test_the_box_index_finds_every_pair_whose_boxes_come_near(seed, monkeypatch)
     )
     hi = lo + size  # a tenth of them move far, the rest hover or creep
     ok = rng.random(n) < 0.95
-    a, b = rq._near_boxes(lo, hi, ok, pairs)
+    a, b = sep.box_pairs(lo, hi, ok, pairs, pairs.plan_threshold_max)
     gap = np.maximum(0.0, np.maximum(lo[pairs.j] - hi[pairs.i], lo[pairs.i] - hi[pairs.j]))
     near = (np.linalg.norm(gap / pairs.radii_m, axis=1) < pairs.plan_threshold) & ok[
         pairs.i] & ok[pairs.j]  # fmt: skip

@@ -16,18 +16,24 @@ setpoint at or before that instant; a drone without setpoints counts as airborne
 the smallest normalized distance ``||(p_i - p_j) / r_ij||`` (``r_ij`` the larger radius of the
 two per axis, from the recorded fleet, else the defaults) and when it happened. A fleet with
 more than ``SEPARATION_MAX_SAMPLES`` pair-samples is evaluated on every k-th stamp (said in
-``stride``).
+``stride``). Above ``separation.PRUNE_ABOVE_PAIRS`` pairs (~200 drones) not every pair is
+computed: per window of stamps a k-d tree on each drone's box finds the pairs that come within
+``reach`` (``SEPARATION_REACH``, or the closest pair's distance if larger), and only those are
+listed (``reach`` in the summary; None: every pair); the stride then bounds the drone-samples
+(``SEPARATION_MAX_POSITIONS``).
 """
 
 from __future__ import annotations
 
 import math
 import re
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from station.analysis.logs import (
     CONTROLLED_MODES,
@@ -43,10 +49,18 @@ from station.analysis.logs import (
 from station.config import SEPARATION_RADII_M
 from station.control.flat import G_MPS2
 from station.errors import ConfigError
-from station.mission.separation import Pairs
+from station.mission.separation import PRUNE_ABOVE_PAIRS, Pairs, PairSet, box_pairs
 
 SEPARATION_MAX_SAMPLES = 20_000_000
 """Pair-samples the separation summary evaluates at most (then on every k-th stamp)."""
+SEPARATION_MAX_POSITIONS = 4_000_000
+"""Above ``PRUNE_ABOVE_PAIRS`` pairs: interpolated positions (drone-samples) the separation
+summary keeps at most (then on every k-th stamp; 10,000 drones: 400 stamps, ~100 MB)."""
+SEPARATION_REACH = 3.0
+"""Above ``PRUNE_ABOVE_PAIRS`` pairs the summary lists the pairs that came within this
+normalized distance of each other (and the closest pair, wherever it is)."""
+SEPARATION_WINDOW = 20
+"""Stamps per window of the search for those pairs (one box per drone and window)."""
 
 # --- analysis ---------------------------------------------------------------------------------
 
@@ -257,26 +271,77 @@ def requests_of(log: RunLog, t0: int) -> list[dict[str, Any]]:
 
 @dataclass(frozen=True, eq=False)
 class SeparationSeries:
-    """Every pair's normalized distance over a run (see the module docstring).
+    """The pairs' normalized distances over a run (see the module docstring).
 
-    names : the drones with states.  pairs : their pairs (margin 0).  t_ns : (K,) the grid
-    (state stamps).  d : (P, K) normalized distances, NaN where a drone has no state or
-    neither drone of the pair flies.  pos_m : (n, K, 3) the interpolated positions.
+    names : the drones with states.  pairs : the pairs computed (margin 0), pair order: every
+    pair, or above ``PRUNE_ABOVE_PAIRS`` pairs those that came within ``reach``.  t_ns : (K,)
+    the grid (state stamps).  d : (P, K) normalized distances, NaN where a drone has no state
+    or neither drone of the pair flies.  pos_m : (n, K, 3) the interpolated positions.
     radii_source : "fleet" or the defaults.  stride : every stride-th stamp was used.
+    reach : None (every pair), or the normalized distance within which every pair was found
+    (at least ``SEPARATION_REACH``, and at least the closest pair's).
     """
 
     names: list[str]
-    pairs: Pairs
+    pairs: PairSet
     t_ns: IntArray
     d: Array
     pos_m: Array
     radii_source: str
     stride: int
+    reach: float | None = None
+
+
+def _near_pairs(pos: Array, air: npt.NDArray[np.bool_], every: Pairs) -> tuple[PairSet, float]:
+    """The pairs that come within the reach at some stamp where one of them flies, and the
+    reach: ``max(SEPARATION_REACH, U)``, U an upper bound of the smallest counted distance (the
+    drones' nearest neighbours at one stamp per window), so the closest pair is among them.
+
+    Per window of ``SEPARATION_WINDOW`` stamps, a pair within the reach at one of its stamps
+    has its two boxes (each drone's positions over the window) within the reach:
+    ``separation.box_pairs``.
+    """
+    from scipy.spatial import cKDTree
+
+    n, k = pos.shape[:2]
+    finite = np.all(np.isfinite(pos), axis=2)  # (n, K)
+    upper = np.inf
+    for w0 in range(0, k, SEPARATION_WINDOW):
+        q = min(w0 + SEPARATION_WINDOW // 2, k - 1)
+        idx = np.flatnonzero(finite[:, q])
+        if idx.size < 2:
+            continue
+        x = pos[idx, q] / every.r_max_m
+        _, nn = cKDTree(x).query(x, k=2)
+        own = np.arange(idx.size)
+        a, b = idx, idx[np.where(nn[:, 1] == own, nn[:, 0], nn[:, 1])]
+        valid = air[a, q] | air[b, q]
+        if np.any(valid):
+            rij = np.maximum(every.drone_radii_m[a], every.drone_radii_m[b])
+            d = np.linalg.norm((pos[a, q] - pos[b, q]) / rij, axis=1)
+            upper = min(upper, float(d[valid].min()))
+    reach = max(SEPARATION_REACH, upper) if np.isfinite(upper) else SEPARATION_REACH
+    keys = []
+    for w0 in range(0, k, SEPARATION_WINDOW):
+        win, seen = pos[:, w0 : w0 + SEPARATION_WINDOW], finite[:, w0 : w0 + SEPARATION_WINDOW]
+        ok = np.any(seen, axis=1)
+        if np.count_nonzero(ok) < 2:
+            continue
+        flies = np.any(air[:, w0 : w0 + SEPARATION_WINDOW] & seen, axis=1)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: not ``ok``
+            lo, hi = np.nanmin(win, axis=1), np.nanmax(win, axis=1)
+        a, b = box_pairs(lo, hi, ok, every, reach)
+        keep = flies[a] | flies[b]
+        keys.append(a[keep].astype(np.int64) * n + b[keep])
+    key = np.unique(np.concatenate(keys)) if keys else np.zeros(0, dtype=np.int64)
+    return every.among((key // n).astype(np.intp), (key % n).astype(np.intp)), reach
 
 
 def separation_series(log: RunLog) -> SeparationSeries | None:
-    """The normalized distance of every pair on the union of the state stamps (None with
-    fewer than two drones with states)."""
+    """The normalized distance of every pair (above ``PRUNE_ABOVE_PAIRS`` pairs: of the pairs
+    that came near, ``_near_pairs``) on the union of the state stamps (None with fewer than two
+    drones with states)."""
     names = [n for n, d in log.drones.items() if len(d.state_t_ns) >= 1]
     if len(names) < 2:
         return None
@@ -288,9 +353,13 @@ def separation_series(log: RunLog) -> SeparationSeries | None:
         source = "fleet"
     except ConfigError:
         pass
-    pairs = Pairs.of(np.array([radii[n] for n in names], dtype=float), 0.0)
+    every = Pairs.of(np.array([radii[n] for n in names], dtype=float), 0.0)
+    large = every.n_pairs > PRUNE_ABOVE_PAIRS
     grid = np.unique(np.concatenate([log.drones[n].state_t_ns for n in names]))
-    stride = max(1, int(np.ceil(pairs.n_pairs * grid.size / SEPARATION_MAX_SAMPLES)))
+    budget = (
+        (every.n, SEPARATION_MAX_POSITIONS) if large else (every.n_pairs, SEPARATION_MAX_SAMPLES)
+    )
+    stride = max(1, int(np.ceil(budget[0] * grid.size / budget[1])))
     grid = grid[::stride]
     base = int(grid[0])
     x = (grid - base).astype(float)
@@ -309,23 +378,27 @@ def separation_series(log: RunLog) -> SeparationSeries | None:
             flying = np.array([d.sp_mode[i] in CONTROLLED_MODES for i in so])
             at = np.searchsorted(d.sp_t_ns[so], grid, side="right") - 1
             air[k] = np.where(at >= 0, flying[np.maximum(at, 0)], False)
+    pairs, reach = _near_pairs(pos, air, every) if large else (every.every, None)
     dist = np.full((pairs.n_pairs, grid.size), np.nan)
-    for p in range(pairs.n_pairs):
-        i, j = int(pairs.i[p]), int(pairs.j[p])
-        dn = np.linalg.norm((pos[i] - pos[j]) / pairs.radii_m[p], axis=1)
-        dist[p] = np.where(air[i] | air[j], dn, np.nan)
-    return SeparationSeries(names, pairs, grid, dist, pos, source, stride)
+    rows = max(1, SEPARATION_MAX_SAMPLES // (20 * grid.size))  # ~25 MB of differences
+    for s in range(0, pairs.n_pairs, rows):
+        i, j, r = pairs.i[s : s + rows], pairs.j[s : s + rows], pairs.radii_m[s : s + rows]
+        dn = np.linalg.norm((pos[i] - pos[j]) / r[:, None, :], axis=-1)
+        dist[s : s + rows] = np.where(air[i] | air[j], dn, np.nan)
+    return SeparationSeries(names, pairs, grid, dist, pos, source, stride, reach)
 
 
 def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
     """The closest approach of every pair of drones (see the module docstring).
 
-    Returns ``{"radii_source", "stride", "min_normalized", "inside", "pairs": [{"a", "b",
-    "min_normalized", "min_m", "t_s", "t_ns"}, ...]}``, pairs closest first; ``inside`` counts
-    the pairs that came inside their ellipsoid (min_normalized < 1).
+    Returns ``{"radii_source", "stride", "reach", "min_normalized", "inside", "pairs": [{"a",
+    "b", "min_normalized", "min_m", "t_s", "t_ns"}, ...]}``, pairs closest first; ``inside``
+    counts the pairs that came inside their ellipsoid (min_normalized < 1). ``reach``: None
+    when every pair is listed; above ``PRUNE_ABOVE_PAIRS`` pairs, only those whose closest
+    approach is within it (the closest pair always is).
     """
-    out: dict[str, Any] = {"radii_source": None, "stride": 1, "min_normalized": None,
-                           "inside": 0, "pairs": []}  # fmt: skip
+    out: dict[str, Any] = {"radii_source": None, "stride": 1, "reach": None,
+                           "min_normalized": None, "inside": 0, "pairs": []}  # fmt: skip
     series = separation_series(log)
     if series is None:
         return out
@@ -336,6 +409,8 @@ def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
         if not np.any(ok):
             continue
         q = int(np.flatnonzero(ok)[np.argmin(series.d[p][ok])])
+        if series.reach is not None and series.d[p, q] > series.reach:
+            continue  # found with its box, but never within the reach: not listed
         i, j = int(pairs.i[p]), int(pairs.j[p])
         dist_m = float(np.linalg.norm(series.pos_m[i, q] - series.pos_m[j, q]))
         rows.append({"a": names[i], "b": names[j], "min_normalized": float(series.d[p, q]),
@@ -345,6 +420,7 @@ def separation_summary(log: RunLog, t0: int) -> dict[str, Any]:
     out.update(
         radii_source=series.radii_source,
         stride=series.stride,
+        reach=series.reach,
         min_normalized=rows[0]["min_normalized"] if rows else None,
         inside=sum(r["min_normalized"] < 1.0 for r in rows),
         pairs=rows,

@@ -158,7 +158,8 @@ def _f(x: float | None, fmt: str = ".3g") -> str:
 
 
 SEPARATION_ROWS = 10
-"""Pairs listed by the readable summary (closest first); ``--json`` has them all."""
+"""Pairs listed by the readable summary (closest first); ``--json`` has them all (above ~200
+drones, the pairs that came within the summary's ``reach``)."""
 
 
 def _print_separation(sep: dict[str, Any] | None) -> None:
@@ -173,6 +174,7 @@ def _print_separation(sep: dict[str, Any] | None) -> None:
         f"radii from the {sep['radii_source']}), "
         + (f"{inside} pair(s) INSIDE" if inside else "no pair inside")
         + (f", every {sep['stride']}th state" if sep["stride"] > 1 else "")
+        + (f"; pairs that came within {sep['reach']:.2f} only" if sep.get("reach") else "")
     )
     rows = [
         {"pair": f"{r['a']}-{r['b']}", "min": f"{r['min_normalized']:.3f}",

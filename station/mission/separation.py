@@ -641,16 +641,28 @@ def stagger_transfer(
     """
     n = start_m.shape[0]
     moving = np.flatnonzero(np.linalg.norm(end_m - start_m, axis=1) > 1e-9)
+    is_moving = np.zeros(n, dtype=bool)
+    is_moving[moving] = True
+    # Each drone stays in the box of its move during the whole transfer (at its start, on
+    # its segment or at its goal): a pair whose boxes are at least the threshold apart is
+    # safe in any order of waves, so only the pairs ``box_pairs`` returns are checked
+    # (every pair of a small fleet).
+    a, b = box_pairs(np.minimum(start_m, end_m), np.maximum(start_m, end_m),
+                     np.ones(n, dtype=bool), pairs, pairs.plan_threshold_max + slack)  # fmt: skip
+    src, dst = np.concatenate([a, b]), np.concatenate([b, a])
+    by = np.argsort(src, kind="stable")
+    dst = dst[by]
+    first = np.searchsorted(src[by], np.arange(n + 1))
     # longest moves first: they conflict most and set the waves' durations
     order = moving[np.argsort(-np.linalg.norm(end_m[moving] - start_m[moving], axis=1),
                               kind="stable")]  # fmt: skip
     waves: list[list[int]] = []
+    wave_of = np.full(n, -1, dtype=np.intp)  # the wave of each placed drone
     unplaced: list[int] = []
     for k in (int(x) for x in order):
-        placed = [d for wave in waves for d in wave]
-        where = {d: w for w, wave in enumerate(waves) for d in wave}
-        others = np.array(placed, dtype=np.intp)
-        parked = np.setdiff1d(np.arange(n), np.concatenate([others, moving]))
+        near = dst[first[k] : first[k + 1]]
+        others = near[wave_of[near] >= 0]
+        parked = near[~is_moving[near]]
         ok_parked = True
         if parked.size:  # drones that never move: k's path must pass them at any time
             ps = _with(k, parked, pairs)
@@ -663,7 +675,7 @@ def stagger_transfer(
         # at any earlier place.
         places = [2 * w for w in range(len(waves))] + [2 * len(waves)]
         places += [2 * w - 1 for w in range(len(waves))]
-        their = np.array([2 * where[d] for d in placed], dtype=np.intp)
+        their = 2 * wave_of[others]
         chosen = None
         if ok_parked:
             for place in places:
@@ -674,8 +686,12 @@ def stagger_transfer(
             unplaced.append(k)
         elif chosen % 2 == 0 and chosen // 2 < len(waves):
             waves[chosen // 2].append(k)
+            wave_of[k] = chosen // 2
         else:
-            waves.insert((chosen + 1) // 2, [k])
+            w = (chosen + 1) // 2
+            wave_of[wave_of >= w] += 1
+            waves.insert(w, [k])
+            wave_of[k] = w
     stages: list[Array] = []
     here = start_m.copy()
     up = np.array(unplaced, dtype=np.intp)

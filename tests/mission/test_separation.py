@@ -316,6 +316,33 @@ def test_the_coarse_query_is_conservative(seed, monkeypatch):
     assert len(found) < 0.1 * pairs.n_pairs
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_staggering_with_the_box_index_gives_the_same_waves(seed, monkeypatch):
+    """Random transfers, some drones staying: the waves found checking only the pairs whose
+    move boxes come near (k-d tree, forced on) are the waves found checking every pair."""
+    import station.mission.separation as sep
+
+    rng = np.random.default_rng(500 + seed)
+    n = 150  # on a 15 x 10 grid, 0.7 m apart: moves of one cell, most pairs far apart
+    radii = np.where(rng.random((n, 1)) < 0.3, [0.2, 0.2, 0.5], R)
+    pairs = Pairs.of(radii, 0.05)
+    start = np.column_stack([np.arange(n) % 15 * 0.7, np.arange(n) // 15 * 0.7, np.ones(n)])
+    steps = np.array([[0.7, 0, 0], [-0.7, 0, 0], [0, 0.7, 0], [0, -0.7, 0], [0.35, 0.35, 0.1]])
+    moves = rng.random(n) < 0.5
+    end = start + steps[rng.integers(0, len(steps), n)] * moves[:, None]
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 0)
+    got = sep.stagger_transfer(start, end, pairs, ceiling_m=3.0)
+    lo, hi = np.minimum(start, end), np.maximum(start, end)
+    a, _ = sep.box_pairs(lo, hi, np.ones(n, bool), pairs, pairs.plan_threshold_max + SLACK)
+    assert a.size < 0.2 * pairs.n_pairs  # the index leaves most pairs out
+    monkeypatch.setattr(sep, "PRUNE_ABOVE_PAIRS", 10**9)
+    every = sep.stagger_transfer(start, end, pairs, ceiling_m=3.0)
+    assert len(every) >= 3  # moves that conflict: the comparison means something
+    assert len(got) == len(every)
+    for g, e in zip(got, every, strict=True):
+        np.testing.assert_array_equal(g, e)
+
+
 def test_no_array_of_every_pair_in_a_large_fleets_planning_and_loop():
     """300 drones on a 0.6 m grid (44,850 pairs): build_mission and a monitor step make no
     all-pairs array, and the check still sees the drones' closest pair."""

@@ -58,6 +58,7 @@ import sys
 import tempfile
 import threading
 import time
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,7 +84,8 @@ LOCAL_PORT = 7447  # each host's own loopback
 LOCAL = f"tcp/127.0.0.1:{LOCAL_PORT}"
 COMPONENTS = ("station", "simulator", "recorder", "router")
 START_TIMEOUT_S = 300.0
-"""How long a run may take to plan, load its laws and hear every drone (s)."""
+"""Default ``--start-timeout``: how long a run may take to plan, load its laws and hear every
+drone (s); large fleets plan for longer (every shard checks the whole fleet's plan)."""
 
 
 # --- the fleet ------------------------------------------------------------------------------
@@ -252,7 +254,7 @@ def monitor_main(args: argparse.Namespace) -> int:
     tls = fleet.security.tls if fleet.security is not None else None
     settings = ZenohSettings(mode="client", listen=[], connect=[args.connect])
     clock = BatchClock()
-    deadline = time.monotonic() + START_TIMEOUT_S
+    deadline = time.monotonic() + float(args.start_timeout)
     bus = None
     while bus is None and not stop.is_set():  # the shard's router may not listen yet
         try:
@@ -283,10 +285,11 @@ def read_clock(path: Path) -> BatchClock:
 
 
 def monitor_argv(fleet: Path, connect: str, credentials: Path, user: str, workers: list[str],
-                 out: Path) -> list[str]:  # fmt: skip
+                 out: Path, start_timeout_s: float) -> list[str]:  # fmt: skip
     return [sys.executable, str(Path(__file__).resolve()), "--monitor", "--fleet", str(fleet),
             "--connect", connect, "--credentials", str(credentials), "--user", user,
-            "--workers", ",".join(workers), "--out", str(out)]  # fmt: skip
+            "--workers", ",".join(workers), "--out", str(out),
+            "--start-timeout", f"{start_timeout_s:g}"]  # fmt: skip
 
 
 # --- one shard's log ------------------------------------------------------------------------
@@ -305,7 +308,9 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
     seq_last: dict[str, int] = {}
     chunk: dict[str, int] = {}  # per worker chunk: drones
     chunks_of: dict[str, set[str]] = {}
-    inputs: dict[int, list[int]] = {}
+    # every fresh input: its tick's stamp and its state's stamp (flat int64 arrays: 10,000
+    # drones x 600 ticks are 6 M samples)
+    in_tick, in_state = array("q"), array("q")
     sp_seq: dict[int, int] = {}
     takeoff_ns: int | None = None
     land_ns: int | None = None
@@ -321,7 +326,8 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
             chunks_of.setdefault(topic, set()).add(w)
         elif topic.endswith("/input"):
             if not msg.get("dead_reckoned") and msg.get("state_stamp_ns"):
-                inputs.setdefault(msg["stamp_ns"], []).append(msg["state_stamp_ns"])
+                in_tick.append(msg["stamp_ns"])
+                in_state.append(msg["state_stamp_ns"])
         elif topic == f"/{first}/setpoint":
             sp_seq[msg["stamp_ns"]] = msg["seq"]
         elif topic == f"/{first}/mode" and msg["mode"] == "takeoff" and takeoff_ns is None:
@@ -330,12 +336,20 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
             land_ns = msg["stamp_ns"]
     t0 = takeoff_ns if takeoff_ns is not None else (ticks[0][0] if ticks else 0)
     t1 = land_ns if land_ns is not None else (ticks[-1][0] if ticks else 0)
-    lat_ms: list[float] = []
-    for stamp, states in inputs.items():
-        seq = sp_seq.get(stamp)
-        arrival = clock.last_arrival.get(seq) if seq is not None else None
-        if arrival is not None and t0 <= stamp < t1:
-            lat_ms.extend((arrival - s) / 1e6 for s in states)
+    tick_of = np.frombuffer(in_tick, dtype=np.int64)
+    state_of = np.frombuffer(in_state, dtype=np.int64)
+    arrival_of = {  # tick stamp -> the arrival of its batch at the monitor (flight only)
+        stamp: clock.last_arrival[seq]
+        for stamp, seq in sp_seq.items()
+        if t0 <= stamp < t1 and seq in clock.last_arrival
+    }
+    stamps = np.fromiter(arrival_of, dtype=np.int64, count=len(arrival_of))
+    arrivals = np.fromiter(arrival_of.values(), dtype=np.int64, count=len(arrival_of))
+    order = np.argsort(stamps)
+    stamps, arrivals = stamps[order], arrivals[order]
+    at = np.searchsorted(stamps, tick_of).clip(0, max(len(stamps) - 1, 0))
+    timed = (stamps[at] == tick_of) if len(stamps) else np.zeros(len(tick_of), bool)
+    lat_ms = (arrivals[at][timed] - state_of[timed]) / 1e6
     # a frame's seq counts the worker's frames over all its chunks
     sent = 0
     for ws in chunks_of.values():
@@ -361,14 +375,14 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
     }
 
 
-def pct(values: Sequence[float], q: float) -> float:
+def pct(values: Sequence[float] | np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
 
 def figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
     """Tick work and latency percentiles over one or several shards' samples."""
     work = [w for p in parts for w in p["tick_work_ms"]]
-    lat = [x for p in parts for x in p["latency_samples_ms"]]
+    lat = np.concatenate([p["latency_samples_ms"] for p in parts]) if parts else np.zeros(0)
     return {
         "ticks": sum(p["ticks"] for p in parts),
         "ticks_span": sum(p["ticks_span"] for p in parts),
@@ -438,17 +452,17 @@ def run_local(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
     station = Child("station up", [
         sys.executable, "-m", "station.cli.main", "up", "--fleet", str(fleet_path), "--duration",
         f"{args.duration:g}", "--sim-procs", "1", "--log-dir", str(tmp / "logs"),
-        "--credentials-dir", str(creds), "--state-timeout", f"{START_TIMEOUT_S:g}"],
+        "--credentials-dir", str(creds), "--state-timeout", f"{args.start_timeout:g}"],
         tmp / "station-up.out")  # fmt: skip
     monitors: dict[str, Child] = {}
     watched: dict[str, list[Watched]] = {}
     extra: list[int] = []
     try:
         for s in parts:
-            m = station.wait_line(rf"^shard {s} \(.*\): pid (\d+)", START_TIMEOUT_S)
+            m = station.wait_line(rf"^shard {s} \(.*\): pid (\d+)", args.start_timeout)
             extra.append(int(m.group(1)))
             watched[s] = [Watched(CpuWatch(int(m.group(1))))]  # station, simulator, recorder
-        deadline = time.monotonic() + START_TIMEOUT_S
+        deadline = time.monotonic() + args.start_timeout
         while not (creds / "monitor.credentials").exists():
             if station.proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError("station up ended before writing its credentials:\n"
@@ -457,11 +471,12 @@ def run_local(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
         for s, drones in parts.items():
             (connect,) = [e for e in fleet.shard_zenoh(s).listen if "127.0.0.1" in e]
             argv = monitor_argv(fleet_path, connect, creds / "monitor.credentials", "monitor",
-                                [worker_of(drones)], tmp / f"clock-{s}.json")  # fmt: skip
+                                [worker_of(drones)], tmp / f"clock-{s}.json",
+                                args.start_timeout)  # fmt: skip
             monitors[s] = Child(f"monitor {s}", argv, tmp / f"monitor-{s}.out")
         for mon in monitors.values():
-            mon.wait_line(r"^READY", START_TIMEOUT_S)
-        station.wait_line(r"^fleet-wide start sent", START_TIMEOUT_S)
+            mon.wait_line(r"^READY", args.start_timeout)
+        station.wait_line(r"^fleet-wide start sent", args.start_timeout)
         code = station.proc.wait(args.duration + 600.0)
     finally:
         station.stop(signal.SIGINT, 60.0)  # the launcher lands every shard on SIGINT
@@ -593,10 +608,10 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
         for s in parts:  # shard s0 first: the others connect to it
             st = start(s, s, "-m", "station.cli.main", "up", "--fleet", str(fleet_path),
                        "--shard", s, "--no-spawn", "--sim-procs", "1", "--state-timeout",
-                       f"{START_TIMEOUT_S:g}", "--log-dir", str(tmp / "logs"),
+                       f"{args.start_timeout:g}", "--log-dir", str(tmp / "logs"),
                        stdin=True)  # fmt: skip
             watched[s].append(Watched(CpuWatch(st.pid)))  # station, its recorder
-            st.wait_line(r"^station: fleet ", START_TIMEOUT_S)
+            st.wait_line(r"^station: fleet ", args.start_timeout)
         for j in range(k):
             children[f"router-h{j}"].wait_line(rf"^router h{j} of fleet", 60.0)
         for j, (s, drones) in enumerate(parts.items()):
@@ -605,11 +620,11 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
                         "--router", f"h{j}")  # fmt: skip
             watched[s].append(Watched(CpuWatch(sim.pid), {"station": "simulator"}))
             argv = monitor_argv(fleet_path, LOCAL, creds, "monitor", [workers[s]],
-                                tmp / f"clock-{s}.json")  # fmt: skip
+                                tmp / f"clock-{s}.json", args.start_timeout)  # fmt: skip
             start(f"monitor-{s}", f"h{j}", *argv[1:])  # start() puts the interpreter first
         for s, drones in parts.items():
             children[s].wait_line(rf"all {len(drones)} drones reported; waiting for start",
-                                  START_TIMEOUT_S)  # fmt: skip
+                                  args.start_timeout)  # fmt: skip
             m = re.search(r"recording \S+ \(pid (\d+)\)", "\n".join(children[s].lines))
             if m:
                 extra.append(int(m.group(1)))
@@ -653,6 +668,10 @@ def run_one(n: int, k: int, args: argparse.Namespace) -> dict[str, Any]:
         for w in watches:
             w.totals()  # stops the sampling thread
         load_after = loadavg()
+        failed = {name: code for name, code in got["exit"].items() if code != 0}
+        if failed:  # the figures still count: the logs say what happened
+            print(f"bench_shards: {args.where} {n}x{k}: exit statuses {failed} "
+                  f"(None: did not exit in time)", file=sys.stderr)  # fmt: skip
         shards: dict[str, Any] = {}
         parts_of: list[dict[str, Any]] = []
         cpu_of: dict[str, dict[str, float]] = {}
@@ -718,6 +737,8 @@ def main() -> int:
     p.add_argument("--state-rate", type=float, default=100.0, help="sim states per s per drone")
     p.add_argument("--decimation", type=int, default=1, help="recording.state_decimation")
     p.add_argument("--keep", action="store_true", help="keep each run's directory (logs)")
+    p.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
+                   help="how long a run may take to plan and hear every drone (s)")  # fmt: skip
     # the monitor child (started by the bench itself)
     p.add_argument("--monitor", action="store_true", help=argparse.SUPPRESS)
     for opt in ("--fleet", "--connect", "--credentials", "--user", "--workers", "--out"):

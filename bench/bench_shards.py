@@ -73,7 +73,7 @@ sys.path.insert(0, str(REPO / "bench"))
 from bench_scale import BatchClock, CpuWatch, fleet_text, loadavg  # noqa: E402
 
 from station.config import ZenohSettings, load_fleet  # noqa: E402
-from station.io.mcap_read import read_messages  # noqa: E402
+from station.io.mcap_read import iter_raw  # noqa: E402
 
 PERIOD_S = 0.1
 """The station's control period (``controller.ts_s`` of ``fleet_text``'s fleets)."""
@@ -314,7 +314,13 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
     sp_seq: dict[int, int] = {}
     takeoff_ns: int | None = None
     land_ns: int | None = None
-    for topic, _, msg in read_messages(log):
+    wanted = (f"/{first}/setpoint", f"/{first}/mode", "/station/tick", "/station/command")
+    for topic, _, data in iter_raw(log):
+        # decode only what is counted: most records are other drones' references, poses and
+        # setpoints (a 10,000-drone minute holds tens of millions)
+        if not (topic in wanted or topic.endswith("/input") or topic.startswith("/@frames/")):
+            continue
+        msg = json.loads(data)
         if topic == "/station/tick":
             ticks.append((msg["stamp_ns"], msg["compute_ms"], bool(msg["overrun"])))
         elif topic.startswith("/@frames/"):

@@ -26,15 +26,18 @@ shard k's router on one machine, to simulator host ``h<k>``'s router, inside tha
 on namespaced hosts) times the arrival of shard k's setpoint batches, on the path its
 simulator gets them. Per shard and in total, it prints:
 
-- missed deadlines / ticks, over the whole log of each shard (waiting, flight, landing), and
-  the flight: ticks from the take-off tick to the land command, against the flight's length
-  over the 0.1 s period (equal when no tick was skipped);
+- missed deadlines / ticks / grid slots, over the whole log of each shard (waiting, flight,
+  landing), and the flight's (from the take-off tick to the land command) ticks / grid slots
+  and length: ticks and slots are equal when no tick was skipped, and a D s flight holds
+  about 10 D ticks;
 - tick work p50 / p99 / max (ms), ``/station/tick``, every tick;
 - pose-to-setpoint latency p50 / p99 (ms), in flight: the stamp of the state each tick used
   (``/<drone>/input`` ``state_stamp_ns``) to the arrival of that tick's batch at the monitor;
 - CPU per component (station, simulator, recorder, router: ``station router`` processes of the
   simulator hosts; on one machine the shards' stations are the routers) in microseconds per
-  drone per tick in flight, from ``/proc/<pid>/stat`` (``bench_scale.CpuWatch``);
+  drone per tick in flight, from ``/proc/<pid>/stat`` (``bench_scale.CpuWatch``), and the
+  cores they keep busy: a shard's host (station + recorder) and its simulator's host
+  (simulator + router), what one core per shard must carry;
 - states recorded / sent: the states in each shard's logged frames, and the states of the
   frames its simulator numbered (``seq``) between the first and the last logged (equal when
   none was lost; with ``--decimation D`` about sent / D are recorded);
@@ -372,6 +375,10 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
         else len(ticks),
         "flight_s": (t1 - t0) / 1e9,
         "flight_ticks": len(flight),
+        # the grid slots from the flight's first tick to its last (equal when none was skipped)
+        "flight_slots": round((flight[-1][0] - flight[0][0]) / (PERIOD_S * 1e9)) + 1
+        if flight
+        else 0,
         "flight_missed": sum(o for *_, o in flight),
         "flight_window_ns": [t0, t1],
         "tick_work_ms": [float(w) for w in work],
@@ -394,6 +401,7 @@ def figures(parts: list[dict[str, Any]]) -> dict[str, Any]:
         "ticks_span": sum(p["ticks_span"] for p in parts),
         "missed": sum(p["missed"] for p in parts),
         "flight_ticks": sum(p["flight_ticks"] for p in parts),
+        "flight_slots": sum(p["flight_slots"] for p in parts),
         "flight_missed": sum(p["flight_missed"] for p in parts),
         "tick_ms": {"p50": pct(work, 50), "p99": pct(work, 99), "max": max(work, default=np.nan)},
         "latency_ms": {"p50": pct(lat, 50), "p99": pct(lat, 99), "samples": len(lat)},
@@ -435,6 +443,16 @@ def cpu_us(watched: list[Watched], window_ns: Sequence[int], drones: int) -> dic
                 out[comp] += 1e6 * s / (drones * ticks)
                 seen.add(comp)
     return {c: (out[c] if c in seen else float("nan")) for c in COMPONENTS}
+
+
+def cores(cpu: dict[str, float], drones: int) -> dict[str, float]:
+    """Cores busy in flight (CPU s per s) on a shard's host (station + recorder) and on its
+    simulator's host (simulator + router: on one machine, the station is the router)."""
+
+    def busy(*comps: str) -> float:
+        return float(np.nansum([cpu[c] for c in comps])) * drones * 1e-6 / PERIOD_S
+
+    return {"shard_host": busy("station", "recorder"), "sim_host": busy("simulator", "router")}
 
 
 def cpu_total(per_shard: dict[str, dict[str, float]], sizes: dict[str, int]) -> dict[str, float]:
@@ -687,10 +705,13 @@ def run_one(n: int, k: int, args: argparse.Namespace) -> dict[str, Any]:
             cpu_of[s] = cpu_us(got["watched"][s], a["flight_window_ns"], len(drones))
             shards[s] = {"drones": len(drones), **figures([a]),
                          "flight_s": a["flight_s"],
-                         "cpu_us_per_drone_tick": cpu_of[s]}  # fmt: skip
-        total = {"drones": n, **figures(parts_of),
-                 "cpu_us_per_drone_tick": cpu_total(cpu_of, {s: len(d) for s, d in
-                                                             got["parts"].items()})}  # fmt: skip
+                         "cpu_us_per_drone_tick": cpu_of[s],
+                         "cores": cores(cpu_of[s], len(drones))}  # fmt: skip
+        sizes = {s: len(d) for s, d in got["parts"].items()}
+        cpu_all = cpu_total(cpu_of, sizes)
+        total = {"drones": n, **figures(parts_of), "cpu_us_per_drone_tick": cpu_all,
+                 "cores": {h: sum(shards[s]["cores"][h] for s in shards)
+                           for h in ("shard_host", "sim_host")}}  # fmt: skip
         out = {"where": args.where, "n": n, "shards": k, "duration_s": args.duration,
                "state_rate_hz": args.state_rate, "decimation": args.decimation,
                "exit": got["exit"], "load_before": load_before, "load_after": load_after,
@@ -707,8 +728,9 @@ def run_one(n: int, k: int, args: argparse.Namespace) -> dict[str, Any]:
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = (f"{'run':<16} {'shard':<6} {'drones':>6} {'load':>9} {'missed/ticks/slots':>19} "
-            f"{'flight ticks':>12} {'tick p50/p99/max ms':>20} {'lat p50/p99 ms':>14} "
-            f"{'cpu us/drone/tick st/sim/rec/rtr':>34} {'recorded/sent':>21}")  # fmt: skip
+            f"{'flight ticks/slots':>19} {'tick p50/p99/max ms':>20} {'lat p50/p99 ms':>14} "
+            f"{'cpu us/drone/tick st/sim/rec/rtr':>34} {'cores sh/sim':>12} "
+            f"{'recorded/sent':>21}")  # fmt: skip
     lines = [head]
 
     def num(x: float, w: int) -> str:
@@ -718,17 +740,18 @@ def table(rows: list[dict[str, Any]]) -> str:
         run = f"{r['where']} {r['n']}x{r['shards']}"
         load = f"{r['load_before']:>4.1f}-{r['load_after']:<4.1f}"
         for name, f in [*r["per_shard"].items(), ("all", r["total"])]:
-            t, lat, c = f["tick_ms"], f["latency_ms"], f["cpu_us_per_drone_tick"]
-            # ticks the flight window holds: equal to flight ticks when none was skipped
-            expect = f"/{np.ceil(f['flight_s'] / PERIOD_S - 1e-6):.0f}" if "flight_s" in f else ""
-            flight = f"{f['flight_ticks']}{expect}"
+            t, lat, c, u = f["tick_ms"], f["latency_ms"], f["cpu_us_per_drone_tick"], f["cores"]
+            flight = f"{f['flight_ticks']}/{f['flight_slots']}" + (
+                f" {f['flight_s']:.1f}s" if "flight_s" in f else ""
+            )
             lines.append(
                 f"{run:<16} {name:<6} {f['drones']:>6} {load:>9} "
-                f"{f['missed']:>6}/{f['ticks']:>6}/{f['ticks_span']:<6} {flight:>12} "
+                f"{f['missed']:>6}/{f['ticks']:>6}/{f['ticks_span']:<6} {flight:>19} "
                 f"{num(t['p50'], 6)}/{num(t['p99'], 6)}/{num(t['max'], 6)} "
                 f"{num(lat['p50'], 6)}/{num(lat['p99'], 7)} "
                 f"{num(c['station'], 8)}/{num(c['simulator'], 8)}/{num(c['recorder'], 7)}/"
-                f"{num(c['router'], 7)} {f['states_recorded']:>10}/{f['states_sent']:<10}"
+                f"{num(c['router'], 7)} {u['shard_host']:>6.2f}/{u['sim_host']:<5.2f} "
+                f"{f['states_recorded']:>10}/{f['states_sent']:<10}"
             )  # fmt: skip
     return "\n".join(lines)
 

@@ -233,12 +233,35 @@ class Child:
         self.reader.join(5.0)
 
 
-def kill_pid(pid: int) -> None:
-    """SIGKILL a process of ours that outlived its parent (a recorder child); quiet if gone."""
+def started(pid: int) -> int | None:
+    """A process's start time (clock ticks after boot: with the PID, its identity), or None."""
     try:
-        os.kill(pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class Grandchild:
+    """A process our children started (a shard of the launcher, a station's recorder), known
+    by PID and start time: stopped only while that PID is still the same process."""
+
+    pid: int
+    start: int | None
+
+    @classmethod
+    def of(cls, pid: int) -> Grandchild:
+        return cls(pid, started(pid))
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """SIGTERM (a station lands), wait, then SIGKILL; nothing once it is gone."""
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            if self.start is None or started(self.pid) != self.start:
+                return
+            os.kill(self.pid, sig)
+            deadline = time.monotonic() + timeout_s
+            while started(self.pid) == self.start and time.monotonic() < deadline:
+                time.sleep(0.1)
 
 
 # --- the monitor client (a child process of the bench) --------------------------------------
@@ -480,11 +503,11 @@ def run_local(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
         tmp / "station-up.out")  # fmt: skip
     monitors: dict[str, Child] = {}
     watched: dict[str, list[Watched]] = {}
-    extra: list[int] = []
+    extra: list[Grandchild] = []
     try:
         for s in parts:
             m = station.wait_line(rf"^shard {s} \(.*\): pid (\d+)", args.start_timeout)
-            extra.append(int(m.group(1)))
+            extra.append(Grandchild.of(int(m.group(1))))
             watched[s] = [Watched(CpuWatch(int(m.group(1))))]  # station, simulator, recorder
         deadline = time.monotonic() + args.start_timeout
         while not (creds / "monitor.credentials").exists():
@@ -506,8 +529,8 @@ def run_local(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
         station.stop(signal.SIGINT, 60.0)  # the launcher lands every shard on SIGINT
         for mon in monitors.values():
             mon.stop()
-        for pid in extra:  # shards the launcher left behind (it stops them itself)
-            kill_pid(pid)
+        for g in extra:  # shards the launcher left behind (it stops them itself)
+            g.stop()
     logs = {s: next((tmp / "logs").glob(f"*-{s}.mcap")) for s in parts}
     return {"exit": {"station up": code}, "parts": parts, "logs": logs,
             "clocks": {s: read_clock(tmp / f"clock-{s}.json") for s in parts},
@@ -616,7 +639,7 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
     py = sys.executable
     children: dict[str, Child] = {}
     watched: dict[str, list[Watched]] = {s: [] for s in parts}
-    extra: list[int] = []
+    extra: list[Grandchild] = []
     codes: dict[str, int | None] = {}
 
     def start(name: str, host: str, *argv: str, stdin: bool = False) -> Child:
@@ -635,7 +658,9 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
                        f"{args.start_timeout:g}", "--log-dir", str(tmp / "logs"),
                        stdin=True)  # fmt: skip
             watched[s].append(Watched(CpuWatch(st.pid)))  # station, its recorder
-            st.wait_line(r"^station: fleet ", args.start_timeout)
+            st.wait_line(r"^station: fleet ", args.start_timeout)  # its router is up
+            m = st.wait_line(r"^recording \S+ \(pid (\d+)\)", 60.0)
+            extra.append(Grandchild.of(int(m.group(1))))
         for j in range(k):
             children[f"router-h{j}"].wait_line(rf"^router h{j} of fleet", 60.0)
         for j, (s, drones) in enumerate(parts.items()):
@@ -649,9 +674,6 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
         for s, drones in parts.items():
             children[s].wait_line(rf"all {len(drones)} drones reported; waiting for start",
                                   args.start_timeout)  # fmt: skip
-            m = re.search(r"recording \S+ \(pid (\d+)\)", "\n".join(children[s].lines))
-            if m:
-                extra.append(int(m.group(1)))
             children[f"monitor-{s}"].wait_line(r"^READY", 60.0)
         first = children["s0"]
         first.send("start")  # typed into shard s0's terminal: fleet-wide
@@ -670,8 +692,8 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
         for name, c in children.items():
             if name not in parts:
                 c.stop()
-        for pid in extra:
-            kill_pid(pid)
+        for g in extra:  # a recorder whose station was killed
+            g.stop(5.0)
         hosts.close()
     logs = {s: next((tmp / "logs").glob(f"*-{s}-*.mcap")) for s in parts}
     return {"exit": codes, "parts": parts, "logs": logs,

@@ -706,7 +706,6 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
 
 def run_one(n: int, k: int, args: argparse.Namespace) -> dict[str, Any]:
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-shards-{args.where}-{n}x{k}-"))
-    os.chmod(tmp, 0o755)
     load_before = loadavg()
     try:
         got = (run_local if args.where == "local" else run_netns)(n, k, args, tmp)

@@ -391,17 +391,12 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
     return {
         "ticks": len(ticks),
         "missed": sum(o for *_, o in ticks),
-        # grid slots from the second tick to the last, plus the first: the first tick runs
-        # as the loop starts, off the wall-clock grid that the next ones keep
-        "ticks_span": round((ticks[-1][0] - ticks[1][0]) / (PERIOD_S * 1e9)) + 2
-        if len(ticks) > 1
-        else len(ticks),
+        # the first tick runs as the loop starts, off the grid that the next ones keep
+        "ticks_span": slots([t for t, *_ in ticks[1:]]) + 1 if ticks else 0,
         "flight_s": (t1 - t0) / 1e9,
         "flight_ticks": len(flight),
         # the grid slots from the flight's first tick to its last (equal when none was skipped)
-        "flight_slots": round((flight[-1][0] - flight[0][0]) / (PERIOD_S * 1e9)) + 1
-        if flight
-        else 0,
+        "flight_slots": slots([t for t, *_ in flight]),
         "flight_missed": sum(o for *_, o in flight),
         "flight_window_ns": [t0, t1],
         "tick_work_ms": [float(w) for w in work],
@@ -409,6 +404,15 @@ def analyse_shard(log: Path, first: str, clock: BatchClock) -> dict[str, Any]:
         "states_recorded": frame_states,
         "states_sent": sent,
     }
+
+
+def slots(stamps_ns: Sequence[int]) -> int:
+    """The grid slots consecutive ticks span: 1 per gap of about a period, 2 per gap of about
+    two (a tick skipped), ... (the loop moves its grid by at most half a state period at a
+    time onto the states' arrivals, ``ALIGN_EVERY_TICKS``: a gap stays within 1.5 periods)."""
+    period_ns = PERIOD_S * 1e9
+    gaps = (b - a for a, b in zip(stamps_ns[:-1], stamps_ns[1:], strict=True))
+    return sum(max(1, round(g / period_ns)) for g in gaps) + 1 if len(stamps_ns) else 0
 
 
 def pct(values: Sequence[float] | np.ndarray, q: float) -> float:

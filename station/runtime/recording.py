@@ -100,8 +100,15 @@ def fan_out(*sinks: RecordSink | None) -> RecordSink | None:
 DISK_FAILED_EXIT = 3
 """Exit status of the recording process when the disk refuses a write (full, gone)."""
 
-MAX_PENDING_BATCHES = 50
-"""Ticks of records the recording process may fall behind before batches are dropped."""
+MAX_PENDING_BATCHES = 100
+"""Ticks of records the recording process may fall behind before batches are dropped (at
+1,000 drones a tick's batch is ~1 MB: 100 MB at most)."""
+RECORDER_NICE = 5
+"""The recording process runs this much nicer than the station (``os.nice``): when the
+machine is busy the loop and the simulator get the CPU first and the recorder catches up in
+between, up to ``MAX_PENDING_BATCHES`` ticks behind. At 1,000 drones on 2 cores (4 x 30 s,
+alternated): pose-to-setpoint p99 37-40 ms against 63-82 ms at the same priority, the
+simulator's periods over 15 ms 10-13 % against 15-32 %, every state recorded in all four."""
 
 
 class RecorderProcess:
@@ -259,6 +266,10 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        os.nice(RECORDER_NICE)
+    except OSError:  # not allowed here: record at the station's priority
+        logger.warning("could not lower the recording process's priority", exc_info=True)
     try:
         recorder = rec.Recorder(path, metadata)
     except Exception as exc:  # reported to the station, which refuses to start

@@ -1,12 +1,14 @@
-"""The motion-capture bridge: rigid bodies from libmotioncapture -> per-drone State messages.
+"""The motion-capture bridge: rigid bodies from libmotioncapture -> the drones' states.
 
 One process per fleet (``python -m drones.mocap --fleet FLEET.yaml``, started by ``station up``
 when the fleet file has a ``mocap`` section). It reads the system at its frame rate with the
 ``motioncapture`` package (libmotioncapture's Python bindings, the library Crazyswarm2 uses:
 ``motioncapture.connect(type, {"hostname": ...})``, ``waitForNextFrame()``, ``rigidBodies``
 mapping each name to a body with ``position`` (float32 (3,)) and ``rotation`` (w, x, y, z))
-and publishes, per Crazyflie whose ``pose_source`` is ``mocap``, a State on
-``swarm/<fleet>/<drone>/state``:
+and publishes the state of every Crazyflie it serves (``pose_source: mocap``) once per
+motion-capture frame: serving several drones, as one ``StateFrame`` per frame (one per
+``MAX_FRAME_DRONES`` drones) on its own key ``swarm/<fleet>/@worker/<bridge>/states``; serving
+one drone, as a State on ``swarm/<fleet>/<drone>/state``. Per drone:
 
 * position: the body's, in the motion-capture frame (z up), which is the station's frame;
 * velocity: the finite difference of two frames through a first-order low-pass
@@ -14,10 +16,13 @@ and publishes, per Crazyflie whose ``pose_source`` is ``mocap``, a State on
 * yaw: from the quaternion, ``atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))``.
 
 A body absent from a frame or with a non-finite pose (how the systems report occlusion) is
-not published; after ``lost_after_s`` the bridge logs it lost (and again when it is back), and
-the station's stale-state check holds, then lands the drone. The radio workers subscribe to
-these States and forward each one to its Crazyflie (cflib ``extpos.send_extpos``) so the
-on-board estimator fuses it, and use its altitude for their own failsafe landing.
+not published (left out of the frame); after ``lost_after_s`` the bridge logs it lost (and
+again when it is back), and the station's stale-state check holds, then lands the drone.
+The radio workers subscribe to these states (both keys: the frames, and the per-drone
+States of a one-drone bridge) and forward their own drones' to the Crazyflie (cflib
+``extpos.send_extpos``) so the on-board estimator fuses it, and use its altitude for their
+own failsafe landing. The bridge reads no setpoints: the station sends its drones' to their
+radio workers (``station.topology.reads_batches``).
 
 Layers: :class:`PoseFilter` and :class:`MocapBridge` are pure (the caller gives times and
 bodies); :func:`run_bridge` is the loop (frames on a reader thread, since ``waitForNextFrame``
@@ -39,7 +44,17 @@ from dataclasses import dataclass
 from typing import Any
 
 from station.errors import ConfigError, StationError
-from station.messages import State, encode, new_sender_id, state_key, worker_alive_key
+from station.messages import (
+    MAX_FRAME_DRONES,
+    State,
+    StateFrame,
+    encode,
+    new_sender_id,
+    pack_rows,
+    state_key,
+    worker_alive_key,
+    worker_states_key,
+)
 from station.topology import MOCAP_WORKER
 
 logger = logging.getLogger(__name__)
@@ -123,6 +138,7 @@ class MocapBridge:
         self.lost: set[str] = {d.id for d in self.drones}  # lost until first seen
         self.frames = 0
         self._seq = 0
+        self._frame_seq = 0
         self.sender = sender or new_sender_id()
 
     def on_frame(
@@ -133,6 +149,7 @@ class MocapBridge:
         ``bodies``: name -> (position, quaternion w x y z) of every body in the frame.
         """
         self.frames += 1
+        stamp = time.time_ns() if wall_ns is None else wall_ns  # one instant per frame
         states: list[State] = []
         back: list[str] = []
         for d in self.drones:
@@ -152,7 +169,7 @@ class MocapBridge:
                 State(
                     seq=self._seq,
                     sender=self.sender,
-                    stamp_ns=time.time_ns() if wall_ns is None else wall_ns,
+                    stamp_ns=stamp,
                     drone=d.id,
                     pos_m=pos,
                     vel_mps=vel,
@@ -168,6 +185,20 @@ class MocapBridge:
                 self.lost.add(d.id)
                 newly_lost.append(d.id)
         return states, newly_lost, back
+
+    def state_frames(self, states: Sequence[State], worker: str) -> list[StateFrame]:
+        """``states`` (one frame's, one instant) as StateFrames of ``worker``, at most
+        ``MAX_FRAME_DRONES`` drones each, ``seq`` counting the frames sent; none for none."""
+        out = []
+        for k in range(0, len(states), MAX_FRAME_DRONES):
+            chunk = states[k : k + MAX_FRAME_DRONES]
+            rows = [(*s.pos_m, *s.vel_mps, s.yaw_rad) for s in chunk]
+            self._frame_seq += 1
+            out.append(StateFrame(seq=self._frame_seq, stamp_ns=chunk[0].stamp_ns,
+                                  sender=self.sender, worker=worker,
+                                  drones=tuple(s.drone for s in chunk),
+                                  data=pack_rows(rows)))  # fmt: skip
+        return out
 
 
 def bodies_of(mc: Any) -> dict[str, Pose]:
@@ -224,7 +255,8 @@ def run_bridge(
     worker: str = BRIDGE_NAME,
     read: Callable[[Any], dict[str, Pose]] = bodies_of,
 ) -> bool:
-    """Publish every frame's States until ``stop``; frames are read on a daemon thread
+    """Publish every frame's states until ``stop`` (a StateFrame on ``worker``'s key when the
+    bridge serves several drones, else the drone's State); frames are read on a daemon thread
     (``waitForNextFrame`` blocks in C and cannot be interrupted: a stuck system must not keep
     the process from stopping). Returns False when that thread is still blocked in the
     system after one more second: the process must then leave with ``os._exit`` (a Python
@@ -247,6 +279,8 @@ def run_bridge(
                 ready.notify()
 
     token = bus.declare_token(worker_alive_key(fleet_name, worker))
+    frames_key = worker_states_key(fleet_name, worker)
+    per_frame = len(bridge.drones) > 1  # several drones: frames; one: its per-drone key
     thread = threading.Thread(target=reader, name="mocap frames", daemon=True)
     thread.start()
     try:
@@ -258,8 +292,12 @@ def run_bridge(
                 raise StationError(f"motion capture stopped: {failure[0]}")
             for t_ns, bodies in batch:
                 states, lost, back = bridge.on_frame(t_ns, bodies)
-                for st in states:
-                    bus.publish(state_key(fleet_name, st.drone), encode(st))
+                if per_frame:
+                    for frame in bridge.state_frames(states, worker):
+                        bus.publish(frames_key, encode(frame))
+                else:
+                    for st in states:
+                        bus.publish(state_key(fleet_name, st.drone), encode(st))
                 for d in lost:
                     logger.warning("%s: rigid body lost (not seen for %.2f s)", d,
                                    bridge.lost_after_ns / 1e9)  # fmt: skip

@@ -66,9 +66,21 @@ reconnect :meth:`DroneLink.reconnected` resumes, lands the drone or keeps it mot
 what the firmware's watchdog did meanwhile (see DroneLink). Arming (``requires_arming``,
 2.1 Brushless and Bolt): ``supervisor.send_arming_request(True)`` before the first airborne
 setpoint after motors off, ``False`` with the first motors-off one after it. Motion capture
-(a fleet ``mocap`` section, ``drones.mocap``): the worker subscribes to the bridge's States
-of its drones, forwards each to the Crazyflie as ``extpos.send_extpos`` and lands on their
+(a fleet ``mocap`` section, ``drones.mocap``): the worker subscribes to the bridge's states
+of its drones (the bridge's frames on ``swarm/<fleet>/@worker/<bridge>/states``, which carry
+every drone of the bridge: the worker keeps its own; and the per-drone States of a one-drone
+bridge), forwards each to the Crazyflie as ``extpos.send_extpos`` and lands on their
 altitude (closed loop) after a station pause.
+
+Keys. One drone: setpoints on ``swarm/<fleet>/<drone>/setpoint``, onboard states on
+``swarm/<fleet>/<drone>/state``, as ever. Several drones: the onboard states of one loop
+period as one ``StateFrame`` on ``swarm/<fleet>/@worker/<worker>/states``, and the station
+sends the setpoints as one ``SetpointBatch`` per tick on ``.../@worker/<worker>/setpoints``
+(``station.topology.reads_batches``). The worker reads both setpoint keys whatever it
+serves (a worker started on fewer drones than the fleet file puts on its radio still gets
+them); a batch setpoint goes through exactly the per-drone path (station follower, the
+link's seq guard, the newest per loop period), so watchdog, keep-alive, failsafe and link
+loss do not depend on the key it came on.
 """
 
 from __future__ import annotations
@@ -80,6 +92,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -93,21 +106,27 @@ from station.errors import ConfigError, MessageError, StationError
 from station.identity import SeqGuard, StationFollower
 from station.io.clock import Deadlines
 from station.messages import (
+    MAX_FRAME_DRONES,
     MOTORS_OFF_MODES,
     Setpoint,
+    SetpointBatch,
     State,
+    StateFrame,
     Status,
     decode,
     drone_of_key,
     encode,
     new_sender_id,
+    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
     status_key,
     worker_alive_key,
+    worker_setpoints_key,
+    worker_states_key,
 )
-from station.topology import radio_index, radio_worker_name
+from station.topology import MOCAP_WORKER, radio_index, radio_worker_name
 
 logger = logging.getLogger(__name__)
 
@@ -120,6 +139,9 @@ ARM_RESEND_S = 1.0
 request would leave it unable to spin; one that arrives twice is harmless)."""
 POSE_FRESH_S = 0.2
 """A motion-capture state older than this is not forwarded nor used to land the drone."""
+MAX_QUEUED_FRAMES = 64
+"""Setpoint batches, and bridge frames, queued between two loop periods at most (the oldest
+are dropped): a few per period arrive (one per tick; one per mocap frame and chunk)."""
 
 
 # --- conversion -------------------------------------------------------------------------------
@@ -471,6 +493,9 @@ class RadioWorker:
     connect_timeout_s : bound on one connection attempt; failed drones are retried every
         ``retry_s`` while the others fly.
     connection_factory : builds a CrazyflieConnection-like object per drone (tests).
+    bridge : the motion-capture bridge's worker name (whose frames carry the bridged drones).
+
+    Serving several drones, the onboard states go out as StateFrames (see the module doc).
     """
 
     def __init__(
@@ -485,6 +510,7 @@ class RadioWorker:
         connect_timeout_s: float = 10.0,
         retry_s: float = 2.0,
         connection_factory: Callable[[RadioDrone], Any] | None = None,
+        bridge: str = MOCAP_WORKER,
     ) -> None:
         if not drones:
             raise ValueError("RadioWorker needs at least one drone")
@@ -509,6 +535,17 @@ class RadioWorker:
         self.sender = new_sender_id()
         self.follower = StationFollower()
         self.overruns = 0
+        self.bridge = bridge
+        self.frames = len(self.drones) > 1  # onboard states as StateFrames
+        self.frame_key = worker_states_key(fleet, worker)
+        self.batch_key = worker_setpoints_key(fleet, worker)
+        self._frame_seq = 0
+        self._batches: deque[bytes] = deque(maxlen=MAX_QUEUED_FRAMES)
+        self._bridge_frames: deque[bytes] = deque(maxlen=MAX_QUEUED_FRAMES)
+        self._ids = {d.id for d in self.drones}
+        self._bridged = {d.id for d in self.drones if d.mocap_bridge}
+        self.batch_drops = 0  # batches refused whole (malformed, another worker's)
+        self.foreign = 0  # setpoints in a batch for drones this worker does not serve
 
     def _connect_loop(self, drone: RadioDrone, stop: threading.Event) -> None:
         """Background: (re)connect one drone until stop; a lost link is retried."""
@@ -538,6 +575,11 @@ class RadioWorker:
             for d in self.drones
             if d.mocap_bridge
         }
+        frames, batches = self._bridge_frames, self._batches
+        handles = [self.bus.subscribe(self.batch_key, lambda _k, p: batches.append(p))]
+        if self._bridged:
+            bridge_key = worker_states_key(self.fleet, self.bridge)
+            handles.append(self.bus.subscribe(bridge_key, lambda _k, p: frames.append(p)))
         connectors = [
             threading.Thread(
                 target=self._connect_loop, args=(d, stop), name=f"connect {d.id}", daemon=True
@@ -562,7 +604,7 @@ class RadioWorker:
         finally:
             for link in self.links.values():
                 link.shutdown()
-            for sub in [*subs.values(), *pose_subs.values()]:
+            for sub in [*subs.values(), *pose_subs.values(), *handles]:
                 sub.undeclare()
             for conn in self.connections.values():
                 conn.close()
@@ -571,7 +613,27 @@ class RadioWorker:
             token.undeclare()
 
     def _take_poses(self, pose_subs: dict[str, Any], now: int) -> None:
-        """The bridge's newest States: forwarded at once to each drone's estimator."""
+        """The bridge's newest states (frames first, then per-drone States): forwarded at
+        once to each drone's estimator."""
+        newest: dict[str, State] = {}
+        while self._bridge_frames:
+            try:
+                frame = decode(StateFrame, self._bridge_frames.popleft())
+            except MessageError:
+                continue
+            if frame.worker != self.bridge:
+                continue
+            mine = [k for k, d in enumerate(frame.drones) if d in self._bridged]
+            if not mine:
+                continue  # the other radios' drones: the ACL cannot keep them from us
+            rows = frame.rows()
+            for k in mine:
+                r = rows[k].tolist()
+                newest[frame.drones[k]] = State(
+                    seq=frame.seq, stamp_ns=frame.stamp_ns, sender=frame.sender,
+                    drone=frame.drones[k], pos_m=(r[0], r[1], r[2]), vel_mps=(r[3], r[4], r[5]),
+                    yaw_rad=r[6],
+                )  # fmt: skip
         for drone_id, sub in pose_subs.items():
             for key, payload in sub.take().items():
                 try:
@@ -580,11 +642,41 @@ class RadioWorker:
                     continue
                 if st.drone != drone_id or drone_of_key(key) != drone_id:
                     continue
-                self.poses[drone_id] = (st, now)
-                self._pose_new.add(drone_id)
-                link = self.links.get(drone_id)
-                if link is not None:
-                    link.send_pose(st.pos_m)  # State carries yaw only: position, not extpose
+                newest[drone_id] = st
+        for drone_id, st in newest.items():
+            self.poses[drone_id] = (st, now)
+            self._pose_new.add(drone_id)
+            link = self.links.get(drone_id)
+            if link is not None:
+                link.send_pose(st.pos_m)  # State carries yaw only: position, not extpose
+
+    def _take_batches(self) -> dict[str, Setpoint]:
+        """The newest setpoint per drone of the batches queued (as the per-drone keys keep the
+        newest); a malformed batch, or another worker's, is dropped and counted."""
+        out: dict[str, Setpoint] = {}
+        while self._batches:
+            try:
+                batch = decode(SetpointBatch, self._batches.popleft())
+            except MessageError as exc:
+                self._drop_batch(f"malformed setpoint batch: {exc}")
+                continue
+            if batch.worker != self.worker:
+                self._drop_batch(f"setpoint batch for worker {batch.worker!r} on {self.batch_key}")
+                continue
+            for sp in batch.setpoints():
+                if sp.drone in self._ids:
+                    out[sp.drone] = sp
+                else:
+                    self.foreign += 1  # the fleet file's drone of this radio, not served here
+                    if self.foreign & (self.foreign - 1) == 0:
+                        logger.info("setpoints for %s not served by this worker (%d so far)",
+                                    sp.drone, self.foreign)  # fmt: skip
+        return out
+
+    def _drop_batch(self, why: str) -> None:
+        self.batch_drops += 1
+        if self.batch_drops & (self.batch_drops - 1) == 0:
+            logger.warning("dropped %d setpoint batch(es) so far: %s", self.batch_drops, why)
 
     def _fresh_pose(self, drone_id: str, now: int) -> tuple[float | None, float | None]:
         """(z, vz) of a bridge State younger than POSE_FRESH_S, else (None, None)."""
@@ -596,6 +688,8 @@ class RadioWorker:
     def _serve(self, subs: dict[str, Any], now: int) -> None:
         with self._lock:
             unlock, self._pending_unlock = self._pending_unlock, set()
+        batched = self._take_batches()
+        rows: list[tuple[str, tuple[float, ...]]] = []  # onboard states, for the frame
         for drone in self.drones:
             conn = self.connections[drone.id]
             link = self.links.get(drone.id)
@@ -618,6 +712,7 @@ class RadioWorker:
                 else:
                     link.reconnected(conn.cf, now, *self._fresh_pose(drone.id, now))
             payloads = subs[drone.id].take()
+            from_batch = batched.get(drone.id)
             if link is None:
                 continue  # not connected yet: the setpoints would have nowhere to go
             for key, payload in payloads.items():
@@ -633,11 +728,9 @@ class RadioWorker:
                 except MessageError as exc:
                     link.drop(f"malformed setpoint: {exc}")
                     continue
-                why = self.follower.accept(sp)
-                if why:
-                    link.drop(why)
-                    continue
-                link.on_setpoint(sp, now)
+                self._forward(link, sp, now)
+            if from_batch is not None:
+                self._forward(link, from_batch, now)
             estimate = conn.take_estimate() if drone.pose_source == "onboard" else None
             if estimate is None:
                 # a bridge altitude once per State (the landing's loop integrates per update)
@@ -647,6 +740,9 @@ class RadioWorker:
             else:
                 pos, vel, yaw = estimate
                 link.tick(now, pos[2], vel[2])  # the altitude sizes a worker landing
+                if self.frames:
+                    rows.append((drone.id, (*pos, *vel, yaw)))
+                    continue
                 self._seq += 1
                 msg = State(
                     seq=self._seq,
@@ -658,6 +754,27 @@ class RadioWorker:
                     yaw_rad=yaw,
                 )
                 self.bus.publish(state_key(self.fleet, drone.id), encode(msg))
+        if rows:
+            self._publish_frames(rows)
+
+    def _forward(self, link: DroneLink, sp: Setpoint, now: int) -> None:
+        """One station setpoint (from its key or a batch) to its link, if from our station."""
+        why = self.follower.accept(sp)
+        if why:
+            link.drop(why)
+            return
+        link.on_setpoint(sp, now)
+
+    def _publish_frames(self, rows: list[tuple[str, tuple[float, ...]]]) -> None:
+        """This period's onboard states as StateFrames (``MAX_FRAME_DRONES`` drones each)."""
+        stamp = time.time_ns()
+        for k in range(0, len(rows), MAX_FRAME_DRONES):
+            chunk = rows[k : k + MAX_FRAME_DRONES]
+            self._frame_seq += 1
+            frame = StateFrame(seq=self._frame_seq, stamp_ns=stamp, sender=self.sender,
+                               worker=self.worker, drones=tuple(d for d, _ in chunk),
+                               data=pack_rows([r for _, r in chunk]))  # fmt: skip
+            self.bus.publish(self.frame_key, encode(frame))
 
     def _publish_status(self) -> None:
         for drone in self.drones:

@@ -44,6 +44,28 @@ class WorkerSpec:
     drone_ids: tuple[str, ...]
 
 
+def reads_batches(spec: WorkerSpec) -> bool | None:
+    """Whether the station sends ``spec``'s drones their setpoints as ``SetpointBatch``.
+
+    The one routing rule (``station.runtime.intake.StateIntake.routes``):
+
+    * ``False`` for the motion-capture bridge: it publishes states only (frames when it
+      serves several drones); its drones' setpoints go to their radio worker;
+    * ``True`` for a radio worker serving several drones: it reads its batch key (and the
+      per-drone keys as well), so the station routes its drones to batches as soon as its
+      liveliness token is up, whatever its drones' pose source (its mocap drones' states
+      come from the bridge, not from it);
+    * ``None`` (decided by the worker's frames): a simulator process, or a radio worker of
+      one drone, gets batches for the drones it sends frames of (a simulator sends frames,
+      a single-drone radio worker per-drone States).
+    """
+    if spec.kind == "mocap":
+        return False
+    if spec.kind == "radio" and len(spec.drone_ids) > 1:
+        return True
+    return None
+
+
 def radio_index(uri: str) -> int | None:
     """The Crazyradio index of a ``radio://<index>/...`` URI, else None."""
     if not uri.startswith("radio://"):

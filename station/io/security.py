@@ -125,6 +125,15 @@ def acl_rules(
     its batches on ``swarm/f/@worker/<worker>/setpoints``, its own two keys only; the station
     reads every worker's frames and writes every worker's batches; readers read both.
 
+    A motion-capture bridge puts its drones' per-drone states and its own frame key
+    ``swarm/f/@worker/<bridge>/states`` only, and reads nothing. The radio worker of bridged
+    drones reads their per-drone states and the bridge's frame key, to forward them as extpos.
+    The rules cannot narrow a frame to some of its drones (one key, one payload with all the
+    bridge's drones): such a worker receives the poses of *every* drone of that bridge, and
+    keeps its own (``drones.radio``). It reads them only; it may no longer put a bridged
+    drone's state (its states come from the bridge alone; the station also refuses frames of
+    them from any other worker, ``station.runtime.intake``).
+
     A worker may *declare* a subscriber on ``swarm/<f>/*/setpoint`` (``drones.simproc`` does),
     but the router forwards it only its own drones' setpoints: the egress rule is what keeps
     another worker's setpoints from it. A subscriber declared on another drone's key alone is
@@ -234,7 +243,8 @@ def acl_rules(
                     f"{sid}-put",
                     ["put"],
                     "ingress",
-                    [f"{p}/{d}/{leaf}" for d in own for leaf in ("state", "status")]
+                    [f"{p}/{d}/state" for d in own if d not in bridged]
+                    + [f"{p}/{d}/status" for d in own]
                     + [f"{p}/@worker/{worker}/states"],
                 ),
                 allow(
@@ -252,6 +262,8 @@ def acl_rules(
                 ),
             ]
         states = [f"{p}/{d}/state" for d in own if d in bridged]  # from the bridge, to forward
+        states += [f"{p}/@worker/{b}/states" for b in sorted({bridged[d] for d in own
+                                                               if d in bridged})]  # fmt: skip
         if states:
             ids += [
                 allow(f"{sid}-states", ["declare_subscriber"], "ingress", states),
@@ -274,7 +286,8 @@ def acl_rules(
         sid = f"bridge-{bridge}"
         ids = [allow(f"{sid}-token", ["liveliness_token"], "ingress", [f"{p}/@alive/{bridge}"])]
         if drones:
-            ids.append(allow(f"{sid}-put", ["put"], "ingress", [f"{p}/{d}/state" for d in drones]))
+            puts = [f"{p}/{d}/state" for d in drones] + [f"{p}/@worker/{bridge}/states"]
+            ids.append(allow(f"{sid}-put", ["put"], "ingress", puts))
         subject(sid, [bridge], [*ids, announce])
 
     # Readers: everything in, nothing out; operators may also send commands.

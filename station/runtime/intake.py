@@ -12,7 +12,7 @@ import queue
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,7 +40,7 @@ from station.messages import (
 )
 from station.mission.modes import ModeCommand
 from station.mission.step import StateBatch
-from station.topology import WorkerSpec
+from station.topology import WorkerSpec, reads_batches
 
 logger = logging.getLogger(__name__)
 
@@ -134,6 +134,12 @@ class StateIntake:
     the tick's cost does not depend on how many frames arrived. Every valid state and frame
     received is kept for the log (``take_received``; with ``decimation`` N, one in N per
     drone or per worker key), bounded by ``MAX_RECORD_BACKLOG``.
+
+    Routes (``routes``: which drones' setpoints go to which worker as ``SetpointBatch``):
+    a worker gets the drones it sends valid frames of, unless it is in ``states_only`` (a
+    motion-capture bridge: its drones' setpoints go to their radio worker), and the drones
+    :meth:`reads_batches` names (a multi-drone radio worker, when its token appears). The
+    rule per worker kind is ``station.topology.reads_batches``.
     """
 
     def __init__(
@@ -141,8 +147,11 @@ class StateIntake:
         wall_ns: Callable[[], int] = time.time_ns,
         workers: Mapping[str, Sequence[str]] | None = None, decimation: int = 1,
         record: bool = False, clock_ns: Callable[[], int] = time.monotonic_ns,
+        states_only: Collection[str] = (),
     ) -> None:  # fmt: skip
         self.ids = tuple(drone_ids)
+        self.states_only = frozenset(states_only)
+        self._route_lock = threading.Lock()  # frames and liveliness arrive on two threads
         self.clock_ns = clock_ns
         self.phases: dict[str, ArrivalPhase] = {}
         """Per frame key (and ``@states`` for the per-drone states together): when its
@@ -178,9 +187,8 @@ class StateIntake:
         self.frame_fresh: npt.NDArray[np.intp] = np.zeros(0, dtype=np.intp)
         """Drones whose state came in a frame in the last ``take``."""
         self.routes: dict[str, dict[str, int]] = {}
-        """Worker -> {drone: index} of the drones whose valid frames it sent: the station
-        sends those drones' setpoints to it as ``SetpointBatch`` (a worker that speaks frames
-        reads batches), the others on the per-drone keys."""
+        """Worker -> {drone: index}: the station sends those drones' setpoints to it as
+        ``SetpointBatch``, the others' on the per-drone keys (see the class docstring)."""
         self.routes_version = 0
         self.latest: Latest = bus.subscribe_latest(state_key(fleet, "*"), self._valid)
         self.frames = _Handles([bus.subscribe(worker_states_key(fleet, "*"), self._on_frame)])
@@ -262,7 +270,8 @@ class StateIntake:
             idx = np.array([self._drone_index[d] for d in msg.drones], dtype=np.intp)
             if len(self._frame_index) < 1024:  # a bounded cache: the chunks of a few workers
                 self._frame_index[(worker, msg.drones)] = idx
-            self._route(worker, msg.drones)
+            if worker not in self.states_only:  # a bridge's drones are flown by their radio
+                self._route(worker, msg.drones)
         rows = msg.rows()
         with self._stage_lock:
             self._st_rows[idx] = rows
@@ -291,17 +300,26 @@ class StateIntake:
         sources = [e for e in (p.estimate() for p in list(self.phases.values())) if e]
         return phase_shift_ns(next_ns, sources, tick_ns)
 
+    def reads_batches(self, worker: str, drones: Sequence[str]) -> None:
+        """``worker`` reads its batch key for ``drones`` (those of this station's): route
+        them to it (a bus thread: the liveliness callback of a multi-drone radio worker)."""
+        ours = [d for d in drones if d in self._drone_index]
+        if ours and worker not in self.states_only:
+            self._route(worker, ours)
+
     def _route(self, worker: str, drones: Sequence[str]) -> None:
         """Subscriber thread: ``drones`` are served by ``worker`` from now on."""
-        mine = self.routes.get(worker, {})
-        if all(d in mine for d in drones):
-            return
-        routes = {
-            w: {d: i for d, i in r.items() if d not in drones} for w, r in self.routes.items()
-        }
-        routes[worker] = {**routes.get(worker, {}), **{d: self._drone_index[d] for d in drones}}
-        self.routes = {w: r for w, r in routes.items() if r}  # one assignment: the tick reads it
-        self.routes_version += 1
+        with self._route_lock:
+            mine = self.routes.get(worker, {})
+            if all(d in mine for d in drones):
+                return
+            routes = {
+                w: {d: i for d, i in r.items() if d not in drones} for w, r in self.routes.items()
+            }
+            routes[worker] = {**routes.get(worker, {}),
+                              **{d: self._drone_index[d] for d in drones}}  # fmt: skip
+            self.routes = {w: r for w, r in routes.items() if r}  # one assignment: the tick reads
+            self.routes_version += 1
 
     def take(self, now_ns: int) -> list[Fresh]:
         """Every state that arrived since the last take, validated; the arrays updated."""
@@ -592,11 +610,21 @@ class Intake:
             )
         self.station_id = station_id
         self.drops = Drops()
+        # whose frames may carry which drones' states: a bridged drone's come from its
+        # bridge only, never from its radio worker (which still flies it)
+        bridged = {d for w in workers if w.kind == "mocap" for d in w.drone_ids}
+        sources = {
+            w.name: w.drone_ids if w.kind == "mocap"
+            else tuple(d for d in w.drone_ids if d not in bridged)
+            for w in workers
+        }  # fmt: skip
         self.states = StateIntake(
             bus, fleet, drone_ids, self.drops, stale_s=stale_s, wall_ns=wall_ns,
-            workers={w.name: w.drone_ids for w in workers} if workers else None,
+            workers=sources if workers else None,
             decimation=state_decimation, record=record_states, clock_ns=clock_ns,
+            states_only=[w.name for w in workers if reads_batches(w) is False],
         )  # fmt: skip
+        self._batch_readers = {w.name: w.drone_ids for w in workers if reads_batches(w)}
         self.commands = CommandInbox(drone_ids, self.drops, wall_ns, sender=station_id)
         self.status = StatusInbox(fleet, drone_ids, self.drops, wall_ns)
         self.other_stations: deque[tuple[str, bool]] = deque(maxlen=64)
@@ -607,10 +635,17 @@ class Intake:
             self.states.frames,
             bus.subscribe(command_key(fleet), self.commands.put),
             bus.subscribe(status_key(fleet, "*"), self.status.put),
-            bus.watch_liveliness(worker_alive_key(fleet, "*"), self.workers.put),
+            bus.watch_liveliness(worker_alive_key(fleet, "*"), self._on_worker),
             bus.declare_token(station_alive_key(fleet, station_id)),
             bus.watch_liveliness(others_key, self._on_station),
         ]
+
+    def _on_worker(self, key: str, alive: bool) -> None:
+        """A worker's token (bus thread): watched; a batch reader's drones routed to it."""
+        self.workers.put(key, alive)
+        name = key.rsplit("/", 1)[-1]
+        if alive and name in self._batch_readers:
+            self.states.reads_batches(name, self._batch_readers[name])
 
     def _on_station(self, key: str, alive: bool) -> None:
         station = key.rsplit("/", 1)[-1]

@@ -35,13 +35,16 @@ from station.io.security import (
     worker_security,
 )
 from station.messages import (
+    MAX_FRAME_DRONES,
+    MAX_PAYLOAD_BYTES,
     State,
+    StateFrame,
     decode,
-    drone_of_key,
     encode,
     setpoint_key,
     state_key,
     worker_alive_key,
+    worker_states_key,
 )
 from station.runtime.workers import worker_argv
 from station.topology import plan_workers
@@ -157,57 +160,107 @@ def test_station_up_plans_the_bridge_first_and_starts_drones_mocap():
     assert [s.kind for s in plan_workers(parse_fleet(doc))] == ["radio"]  # no section, no bridge
 
 
-def test_bridge_acl_puts_only_its_drones_states():
+def test_bridge_acl_puts_only_its_drones_states_and_its_frames():
     acl = acl_rules("lab", {"radio0": ["cf1", "cf2"], "radio1": ["cf3"]},
                     bridges={"mocap": ["cf1", "cf2"]})  # fmt: skip
     rules = {r["id"]: r for r in acl["rules"]}
     policy = next(p for p in acl["policies"] if p["subjects"] == ["bridge-mocap"])
     puts = [rules[r] for r in policy["rules"] if "put" in rules[r]["messages"]]
     assert len(puts) == 1 and puts[0]["flows"] == ["ingress"]
-    assert puts[0]["key_exprs"] == ["swarm/lab/cf1/state", "swarm/lab/cf2/state"]
-    # and the radio worker may now receive its own drones' states (to forward them)
-    assert rules["worker-radio0-bridged"]["key_exprs"] == ["swarm/lab/cf1/state",
-                                                           "swarm/lab/cf2/state"]  # fmt: skip
+    assert puts[0]["key_exprs"] == ["swarm/lab/cf1/state", "swarm/lab/cf2/state",
+                                    "swarm/lab/@worker/mocap/states"]  # fmt: skip
+    # and the radio worker may now receive its own drones' states (to forward them), and the
+    # bridge's frames (all its drones': the worker keeps its own)
+    bridged = ["swarm/lab/cf1/state", "swarm/lab/cf2/state", "swarm/lab/@worker/mocap/states"]
+    assert rules["worker-radio0-bridged"]["key_exprs"] == bridged
     assert rules["worker-radio0-bridged"]["flows"] == ["egress"]
+    assert rules["worker-radio0-states"]["key_exprs"] == bridged
     assert "worker-radio1-bridged" not in rules  # cf3 is not bridged: its worker gets none
+    # the radio worker no longer puts its bridged drones' states: only the bridge does
+    assert rules["worker-radio0-put"]["key_exprs"] == [
+        "swarm/lab/cf1/status", "swarm/lab/cf2/status", "swarm/lab/@worker/radio0/states"]
+    assert "swarm/lab/cf3/state" in rules["worker-radio1-put"]["key_exprs"]
     with pytest.raises(ValueError, match="both bridges"):
         acl_rules("lab", {"radio0": ["cf1"]}, bridges={"m1": ["cf1"], "m2": ["cf1"]})
     with pytest.raises(ValueError, match="cannot be both"):
         acl_rules("lab", {"mocap": ["cf1"]}, bridges={"mocap": ["cf1"]})
 
 
-def test_bridge_on_libmotioncapture_mock_publishes_states_at_the_frame_rate():
-    fleet = parse_fleet(fleet_doc(rate_hz=100))
-    system, cfg = connect_config(fleet)
-    assert system == "mock" and "cf2.body(1.0,0.0,0.0,1,0,0,0)" in cfg["rigid_bodies"]
-    # a third drone whose body the system does not have: reported lost, never published
-    cfg["rigid_bodies"] = cfg["rigid_bodies"].replace("cf1(", "other(")
-    mc = open_system(system, cfg)
-    bridge = MocapBridge([BridgeDrone("cf1", "cf1"), BridgeDrone("cf2", "cf2.body")])
+def _run_mock_bridge(bridge: MocapBridge, cfg: dict[str, str], n: int):
+    """Run the bridge on libmotioncapture's mock until ``n`` messages came; (States on the
+    per-drone keys, StateFrames on the bridge's key, liveliness changes)."""
+    mc = open_system("mock", cfg)
     bus = MemoryBus()
-    got: list[tuple[int, State]] = []
+    got: list[State] = []
+    frames: list[StateFrame] = []
     alive: list[tuple[str, bool]] = []
     bus.watch_liveliness(worker_alive_key("lab", "*"), lambda k, a: alive.append((k, a)))
-    subs = [bus.subscribe(state_key("lab", d), lambda k, p: got.append((time.monotonic_ns(),
-            decode(State, p)))) for d in ("cf1", "cf2")]  # fmt: skip
+    subs = [
+        bus.subscribe(state_key("lab", "*"), lambda k, p: got.append(decode(State, p))),
+        bus.subscribe(worker_states_key("lab", "*"),
+                      lambda k, p: frames.append(decode(StateFrame, p))),
+    ]  # fmt: skip
     stop = threading.Event()
     t = threading.Thread(target=run_bridge, args=("lab", bridge, mc, bus, stop), daemon=True)
     t.start()
     deadline = time.monotonic() + 5.0
-    while len(got) < 50 and time.monotonic() < deadline:
+    while len(got) + len(frames) < n and time.monotonic() < deadline:
         time.sleep(0.01)
     stop.set()
     t.join(2.0)
     for s in subs:
         s.undeclare()
-    assert not t.is_alive() and len(got) >= 50
-    assert {s.drone for _, s in got} == {"cf2"}  # cf1's body is not in the system
+    assert not t.is_alive()
+    return got, frames, alive
+
+
+def test_bridge_on_libmotioncapture_mock_publishes_one_frame_per_frame_read():
+    fleet = parse_fleet(fleet_doc(rate_hz=100))
+    system, cfg = connect_config(fleet)
+    assert system == "mock" and "cf2.body(1.0,0.0,0.0,1,0,0,0)" in cfg["rigid_bodies"]
+    cfg["rigid_bodies"] += ";cf3(2.0,1.0,0.5,1,0,0,0)"
+    # a drone whose body the system does not have: reported lost, never published
+    cfg["rigid_bodies"] = cfg["rigid_bodies"].replace("cf1(", "other(")
+    bridge = MocapBridge([BridgeDrone("cf1", "cf1"), BridgeDrone("cf2", "cf2.body"),
+                          BridgeDrone("cf3", "cf3")])  # fmt: skip
+    got, frames, alive = _run_mock_bridge(bridge, cfg, 50)
+    assert got == [] and len(frames) >= 50  # several drones: frames only, on its own key
+    assert len(frames) == bridge.frames  # one StateFrame per motion-capture frame read
+    assert {f.worker for f in frames} == {"mocap"}
+    assert all(f.drones == ("cf2", "cf3") for f in frames)  # cf1's body is not in the system
+    assert [f.seq for f in frames] == list(range(1, len(frames) + 1))
     assert bridge.lost == {"cf1"}
-    last = got[-1][1]
-    np.testing.assert_allclose(last.pos_m, (1.0, 0.0, 0.0))
-    assert last.vel_mps == (0.0, 0.0, 0.0) and last.yaw_rad == 0.0
-    assert len(got) == bridge.frames  # one State per frame read (cf2's; cf1 has no body)
+    cf2, cf3 = frames[-1].states()
+    np.testing.assert_allclose(cf2.pos_m, (1.0, 0.0, 0.0))
+    np.testing.assert_allclose(cf3.pos_m, (2.0, 1.0, 0.5))
+    assert cf2.vel_mps == (0.0, 0.0, 0.0) and cf2.yaw_rad == 0.0
     assert alive[0] == ("swarm/lab/@alive/mocap", True) and alive[-1][1] is False
+
+
+def test_a_bridge_of_one_drone_keeps_its_per_drone_state_key():
+    fleet = parse_fleet(fleet_doc(rate_hz=100))
+    _, cfg = connect_config(fleet)
+    bridge = MocapBridge([BridgeDrone("cf2", "cf2.body")])
+    got, frames, _ = _run_mock_bridge(bridge, cfg, 50)
+    assert frames == [] and len(got) >= 50
+    assert {s.drone for s in got} == {"cf2"} and len(got) == bridge.frames
+    np.testing.assert_allclose(got[-1].pos_m, (1.0, 0.0, 0.0))
+
+
+def test_a_frame_of_many_bodies_is_chunked_into_frames_of_at_most_max_frame_drones():
+    n = MAX_FRAME_DRONES + 3
+    bridge = MocapBridge([BridgeDrone(f"d{k}", f"b{k}") for k in range(n)], sender="bc")
+    bodies = {f"b{k}": ((0.01 * k, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0)) for k in range(n)}
+    del bodies["b7"]  # occluded: left out of its frame
+    states, _, _ = bridge.on_frame(1_000 * MS, bodies, wall_ns=5)
+    first, second = bridge.state_frames(states, "mocap")
+    assert len(first.drones) == MAX_FRAME_DRONES and len(second.drones) == n - 1 - MAX_FRAME_DRONES
+    assert (first.seq, second.seq) == (1, 2) and first.stamp_ns == second.stamp_ns == 5
+    assert "d7" not in first.drones + second.drones
+    assert [s.model_dump() for s in first.states() + second.states()] == [
+        s.model_dump() | {"seq": 1 if k < MAX_FRAME_DRONES else 2} for k, s in enumerate(states)
+    ]  # the same states, row for row (the frame's seq replaces the States')
+    assert len(encode(first)) <= MAX_PAYLOAD_BYTES
 
 
 def test_unknown_system_fails_naming_it():
@@ -227,8 +280,9 @@ def free_port() -> int:
 @pytest.mark.integration
 def test_bridge_process_publishes_through_the_acl_and_may_put_nothing_else(tmp_path):
     """``python -m drones.mocap`` as ``station up`` starts it (its spec, argv and credentials),
-    on the mock system: the station's router receives both drones' states; the radio worker
-    (user radio0) receives them too; the bridge's user cannot put a setpoint."""
+    on the mock system: the station's router receives both drones' states (one frame per
+    motion-capture frame: it serves two); the radio worker (user radio0) receives them too;
+    the bridge's user cannot put a setpoint."""
     doc = fleet_doc(rate_hz=50)
     doc["zenoh"] = {"mode": "router", "listen": [f"tcp/127.0.0.1:{free_port()}"],
                     "lease_ms": 1000}  # fmt: skip
@@ -246,17 +300,21 @@ def test_bridge_process_publishes_through_the_acl_and_may_put_nothing_else(tmp_p
 
         def on_state(key: str, payload: bytes) -> None:
             st = decode(State, payload)
-            states[drone_of_key(key)] = st
             if st.sender == "ee":
                 heard_marked.append(st)
 
+        def on_frame(key: str, payload: bytes) -> None:
+            states.update({s.drone: s for s in decode(StateFrame, payload).states()})
+
         heard_marked: list[State] = []
         station.subscribe(state_key("lab", "*"), on_state)
+        station.subscribe(worker_states_key("lab", "*"), on_frame)
         station.subscribe(setpoint_key("lab", "*"), lambda k, p: setpoints.append(p))
         with ZenohBus(
             fleet.zenoh.client_of(), worker_security(fleet, "radio0", creds.files["radio0"])
         ) as radio:
-            radio.subscribe(state_key("lab", "cf1"), lambda k, p: worker_states.append(k))
+            radio.subscribe(worker_states_key("lab", "mocap"),
+                            lambda k, p: worker_states.append(k))  # fmt: skip
             proc = subprocess.Popen(worker_argv(specs[0], str(path), creds.files["mocap"]),
                                     stdout=log, stderr=subprocess.STDOUT, cwd=REPO)  # fmt: skip
             try:
@@ -269,7 +327,7 @@ def test_bridge_process_publishes_through_the_acl_and_may_put_nothing_else(tmp_p
                 assert {"cf1", "cf2"} <= states.keys(), (tmp_path / "mocap.log").read_text()
                 np.testing.assert_allclose(states["cf1"].pos_m, (0.25, -0.5, 0.0))
                 np.testing.assert_allclose(states["cf2"].pos_m, (1.0, 0.0, 0.0))
-                assert worker_states  # the radio worker hears its drone's bridge states
+                assert worker_states  # the radio worker hears its drones' bridge frames
                 # the bridge's user: its drones' states go through, a setpoint does not
                 marked = State(seq=1, sender="ee", stamp_ns=1, drone="cf1", pos_m=(0, 0, 9),
                                vel_mps=(0, 0, 0), yaw_rad=0.0)  # fmt: skip

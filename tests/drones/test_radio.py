@@ -37,6 +37,7 @@ from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
     Setpoint,
     State,
+    StateFrame,
     Status,
     decode,
     encode,
@@ -45,6 +46,7 @@ from station.messages import (
     station_alive_key,
     status_key,
     worker_alive_key,
+    worker_states_key,
 )
 from station.topology import radio_index
 
@@ -417,6 +419,9 @@ def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
 
     status = bus.subscribe_latest(status_key("lab", "*"))
     states = bus.subscribe_latest(state_key("lab", "*"))
+    frames: list[StateFrame] = []  # two drones: the onboard states come as frames
+    bus.subscribe(worker_states_key("lab", "radio0"), lambda k, p: frames.append(
+        decode(StateFrame, p)))  # fmt: skip
     alive: list[tuple[str, bool]] = []
     bus.watch_liveliness(worker_alive_key("lab", "*"), lambda k, a: alive.append((k, a)))
     bus.declare_token(station_alive_key("lab", "5a"))  # the station the setpoints come from
@@ -427,11 +432,12 @@ def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
     try:
         assert wait_for(lambda: len(conns) == 2 and all(c.opened.is_set() for c in conns.values()))
         assert wait_for(lambda: "cf1" in worker.links and "cf2" in worker.links)
-        got = states.take()
-        assert wait_for(lambda: got.update(states.take()) or state_key("lab", "cf1") in got)
-        st = decode(State, got[state_key("lab", "cf1")])
+        assert wait_for(lambda: bool(frames))
+        (st,) = frames[0].states()  # cf2 is a mocap drone: the station has its pose
+        assert frames[0].worker == "radio0" and st.drone == "cf1"
         assert st.pos_m == (1.0, 2.0, 0.5) and st.yaw_rad == pytest.approx(math.pi / 2)
-        assert state_key("lab", "cf2") not in got  # mocap drone: the station has its pose
+        assert st.vel_mps == (0.1, 0.0, 0.0)
+        assert states.take() == {}  # and no per-drone State
 
         bus.publish(setpoint_key("lab", "cf1"), encode(sp(seq=1, thrust=G_MPS2)))
         bus.publish(setpoint_key("lab", "cf2"), b"garbage")

@@ -178,7 +178,10 @@ def test_bridge_acl_puts_only_its_drones_states_and_its_frames():
     assert "worker-radio1-bridged" not in rules  # cf3 is not bridged: its worker gets none
     # the radio worker no longer puts its bridged drones' states: only the bridge does
     assert rules["worker-radio0-put"]["key_exprs"] == [
-        "swarm/lab/cf1/status", "swarm/lab/cf2/status", "swarm/lab/@worker/radio0/states"]
+        "swarm/lab/cf1/status",
+        "swarm/lab/cf2/status",
+        "swarm/lab/@worker/radio0/states",
+    ]
     assert "swarm/lab/cf3/state" in rules["worker-radio1-put"]["key_exprs"]
     with pytest.raises(ValueError, match="both bridges"):
         acl_rules("lab", {"radio0": ["cf1"]}, bridges={"m1": ["cf1"], "m2": ["cf1"]})

@@ -36,7 +36,6 @@ from station.errors import ConfigError
 from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
     Setpoint,
-    State,
     StateFrame,
     Status,
     decode,

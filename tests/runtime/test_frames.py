@@ -37,6 +37,7 @@ from station.messages import (
     pack_rows,
     setpoint_key,
     station_alive_key,
+    worker_alive_key,
     worker_setpoints_key,
     worker_states_key,
 )
@@ -227,6 +228,47 @@ def test_batches_a_worker_must_refuse():
     assert sim.accept(setpoint_key(FLEET, "a"), encode(sp), 0)
     cmds = sorted((i, c) for _, _, i, c in sim._pending)
     assert cmds[0][1] == cmds[1][1]  # a from the batch, a from its own setpoint
+
+
+def test_a_bridges_frames_feed_the_station_but_its_drones_setpoints_go_to_their_radio():
+    """The motion-capture bridge sends frames and reads no batch: its drones' setpoints go
+    to their radio worker, per drone until that worker's token says it reads its batch key
+    (a radio worker of several drones: ``topology.reads_batches``), then as one batch."""
+    h = Harness(workers=[WorkerSpec("mocap", "mocap", ("a", "b")),
+                         WorkerSpec("radio0", "radio", ("a", "b"))])  # fmt: skip
+    mocap = worker_states_key(FLEET, "mocap")
+    h.bus.publish(mocap, frame("mocap", ("a", "b"), 1, h.clock.wall(), z=0.2))
+    # the radio worker may not feed its bridged drones' states: only the bridge does
+    h.bus.publish(worker_states_key(FLEET, "radio0"), frame("radio0", ("a",), 1, h.clock.wall(),
+                                                           z=9.0))  # fmt: skip
+    h.runner.tick(h.clock.ns)
+    np.testing.assert_array_equal(h.runner.intake.states.pos_m[:, 2], [0.2, 0.2])
+    assert h.drops == {"frame": 1}
+    assert h.runner.intake.states.routes == {}  # the bridge's frames route nothing
+    assert [s.drone for s in h.singles] == ["a", "b"] and h.batches == []
+    token = h.bus.declare_token(worker_alive_key(FLEET, "radio0"))
+    h.clock.sleep(0.1)
+    h.bus.publish(mocap, frame("mocap", ("a", "b"), 2, h.clock.wall(), z=0.3))
+    h.runner.tick(h.clock.ns)
+    assert len(h.singles) == 2  # none more
+    (b,) = h.batches
+    assert (b.worker, b.drones, b.seq) == ("radio0", ("a", "b"), 2)
+    token.undeclare()
+
+
+def test_a_radio_worker_of_one_drone_keeps_the_per_drone_setpoints():
+    h = Harness(workers=[WorkerSpec("mocap", "mocap", ("a", "b")),
+                         WorkerSpec("radio0", "radio", ("a",)),
+                         WorkerSpec("radio1", "radio", ("b",))])  # fmt: skip
+    tokens = [h.bus.declare_token(worker_alive_key(FLEET, w)) for w in ("radio0", "radio1")]
+    h.bus.publish(worker_states_key(FLEET, "mocap"), frame("mocap", ("a", "b"), 1, h.clock.wall()))
+    h.runner.tick(h.clock.ns)
+    h.clock.sleep(0.1)
+    h.runner.tick(h.clock.ns)
+    assert [s.drone for s in h.singles] == ["a", "b", "a", "b"] and h.batches == []
+    assert h.runner.intake.states.routes == {}
+    for t in tokens:
+        t.undeclare()
 
 
 def test_a_large_fleet_is_chunked_into_frames_of_at_most_max_frame_drones():

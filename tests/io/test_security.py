@@ -641,6 +641,185 @@ def test_a_real_sim_worker_runs_under_the_rules(net: Net) -> None:
     assert alive.wait(lambda items: (token, False) in items)
 
 
+# --- integration: a motion-capture bridge, its drones' radio workers ---------------------------
+
+
+def mocap_fleet_doc(listen: str) -> dict[str, Any]:
+    """cf1, cf2 on radio 0 and cf3 on radio 1 with their poses from the bridge; cf4 on radio 2
+    with an onboard estimate (no bridge)."""
+
+    def cf(i: int, radio: int, pose: str) -> dict[str, Any]:
+        return {"kind": "crazyflie", "id": f"cf{i}", "pose_source": pose,
+                "radio_uri": f"radio://{radio}/80/2M/E7E7E7E70{i}",
+                "initial_pos_m": [0.5 * i, 0.0, 0.0]}  # fmt: skip
+
+    return {
+        "name": FLEET,
+        "zenoh": {"mode": "router", "listen": [listen], "connect_timeout_ms": 1000},
+        "mission": {"trajectory": {"shape": "setpoint",
+                                   "targets_m": {f"cf{i}": [0.5 * i, 0, 1] for i in (1, 2, 3, 4)}}},
+        "mocap": {"system": "mock"},
+        "drones": [cf(1, 0, "mocap"), cf(2, 0, "mocap"), cf(3, 1, "mocap"), cf(4, 2, "onboard")],
+    }  # fmt: skip
+
+
+@pytest.fixture
+def mocap_net(tmp_path: Path) -> Iterator[Net]:
+    from station.topology import plan_workers
+
+    fleet = Fleet.model_validate(mocap_fleet_doc(f"tcp/127.0.0.1:{free_port()}"))
+    workers = {w.name: w.drone_ids for w in plan_workers(fleet)}
+    assert workers == {"mocap": ("cf1", "cf2", "cf3"), "radio0": ("cf1", "cf2"),
+                       "radio1": ("cf3",), "radio2": ("cf4",)}  # fmt: skip
+    creds = fleet_credentials(fleet, workers, tmp_path / "run")
+    with ZenohBus(fleet.zenoh, station_security(fleet, workers, creds)) as station:
+        yield Net(fleet, creds, station)
+
+
+def posed_frame(worker: str, drones: tuple[str, ...], seq: int, z: float,
+                sender: str = "bc") -> bytes:  # fmt: skip
+    rows = np.zeros((len(drones), 7))
+    rows[:, 2] = z
+    return m.encode(m.StateFrame(seq=seq, stamp_ns=time.time_ns(), sender=sender,
+                                 worker=worker, drones=drones, data=m.pack_rows(rows)))  # fmt: skip
+
+
+@pytest.mark.integration
+def test_the_bridge_puts_its_own_frames_only(mocap_net: Net) -> None:
+    net, station = mocap_net, Inbox()
+    for ke in ("swarm/t/**", m.command_key(FLEET), "swarm/t/@worker/**"):
+        net.station.subscribe(ke, station)
+    with net.join("mocap") as bridge:
+        own = m.worker_states_key(FLEET, "mocap")
+        keep_sending(lambda: bridge.publish(own, posed_frame("mocap", ("cf1", "cf2", "cf3"), 0,
+                                                            1.0)),
+                     lambda: station.wait_key(own, RETRY_S))  # fmt: skip
+        forbidden = [
+            (m.worker_states_key(FLEET, "radio2"), posed_frame("radio2", ("cf4",), 1, 9.0)),
+            (m.worker_states_key(FLEET, "radio0"), posed_frame("radio0", ("cf1",), 1, 9.0)),
+            (m.worker_setpoints_key(FLEET, "radio0"), batch("radio0", ("cf1", "cf2"), 1)),
+            (m.state_key(FLEET, "cf4"), state("cf4", 1)),  # a drone it does not track
+            (m.setpoint_key(FLEET, "cf1"), setpoint("cf1", 1)),
+            (m.status_key(FLEET, "cf1"), b"{}"),
+            (m.command_key(FLEET), command("stop")),
+        ]
+        for key, payload in forbidden:
+            bridge.publish(key, payload)
+        sentinel = m.state_key(FLEET, "cf1")  # its drones' per-drone states: allowed
+        bridge.publish(sentinel, state("cf1", 2))
+        assert station.wait_key(sentinel)
+        for key, _ in forbidden:
+            assert key not in station.keys(), key
+
+
+@pytest.mark.integration
+def test_radio_workers_read_their_own_batches_and_only_a_bridge_of_their_drones(
+    mocap_net: Net,
+) -> None:
+    """radio0 (cf1, cf2 bridged) and radio1 (cf3 bridged) read the bridge's frames: the
+    rules cannot narrow a frame to some drones, so radio1 gets cf1's and cf2's poses too
+    (it keeps its own: drones.radio); radio2 (cf4, onboard) gets none of them."""
+    net = mocap_net
+    inboxes = {w: Inbox() for w in ("radio0", "radio1", "radio2")}
+    bridge_key = m.worker_states_key(FLEET, "mocap")
+    batch_keys = {w: m.worker_setpoints_key(FLEET, w) for w in inboxes}
+    # radio2 publishes on a session of its own: a session hears its own puts locally
+    with net.join("mocap") as bridge, net.join("radio0") as r0, net.join("radio1") as r1, \
+            net.join("radio2") as r2, net.join("radio2") as r2_out:  # fmt: skip
+        sessions = {"radio0": r0, "radio1": r1, "radio2": r2}
+        for w, bus in sessions.items():
+            # allowed: its own batches; the bridge's frames to radio0 and radio1 only
+            for key in [bridge_key, *batch_keys.values()]:
+                bus.subscribe(key, inboxes[w])
+            for key in (
+                m.worker_setpoints_key(FLEET, "*"),
+                m.worker_states_key(FLEET, "*"),
+                m.worker_states_key(FLEET, "radio2"),
+                m.state_key(FLEET, "cf4"),
+            ):
+                bus.subscribe(key, inboxes[w])  # refused  # fmt: skip
+        seq = iter(range(10**6))
+
+        def send() -> None:
+            n = next(seq)
+            bridge.publish(bridge_key, posed_frame("mocap", ("cf1", "cf2", "cf3"), n, 1.0))
+            r2_out.publish(m.worker_states_key(FLEET, "radio2"),
+                           posed_frame("radio2", ("cf4",), n, 0.5))  # fmt: skip
+            r2_out.publish(m.state_key(FLEET, "cf4"), state("cf4", n))
+            for w, key in batch_keys.items():
+                net.station.publish(key, batch(w, ("cf1",), n))
+
+        keep_sending(send, lambda: all(
+            inboxes[w].wait_key(k, RETRY_S) for w, k in [
+                ("radio0", bridge_key), ("radio1", bridge_key), *batch_keys.items()]))  # fmt: skip
+        assert set(inboxes["radio0"].keys()) == {batch_keys["radio0"], bridge_key}
+        assert set(inboxes["radio1"].keys()) == {batch_keys["radio1"], bridge_key}
+        assert set(inboxes["radio2"].keys()) == {batch_keys["radio2"]}
+
+
+@pytest.mark.integration
+def test_only_the_bridge_feeds_the_station_its_drones_states(mocap_net: Net) -> None:
+    """The station's real intake behind the rules: a radio worker cannot put a bridged
+    drone's State (the rules), its frame of one is refused (the intake knows whose states
+    come from the bridge), another radio's frame of it too; the bridge's frame is the state.
+    And the routes: cf1, cf2 go to radio0's batch once its token is up, nothing to the
+    bridge."""
+    import io
+
+    from station.io.console import Console
+    from station.runtime.intake import Intake
+    from station.topology import plan_workers
+
+    net = mocap_net
+    specs = plan_workers(net.fleet)
+    ids = [d.id for d in net.fleet.drones]
+    heard = Inbox()
+    net.station.subscribe(m.state_key(FLEET, "cf1"), heard)
+    net.station.subscribe(m.status_key(FLEET, "cf1"), heard)
+    intake = Intake(net.station, FLEET, ids, specs, Console(io.StringIO(), live=False),
+                    stale_s=5.0, station_id="5a")  # fmt: skip
+    try:
+        with net.join("mocap") as bridge, net.join("radio0") as r0, net.join("radio2") as r2:
+            r0.declare_token(m.worker_alive_key(FLEET, "radio0"))
+            seq = iter(range(1, 10**6))
+
+            def send() -> None:
+                n = next(seq)
+                r0.publish(m.state_key(FLEET, "cf1"), state("cf1", n))  # refused by the rules
+                r0.publish(m.worker_states_key(FLEET, "radio0"),
+                           posed_frame("radio0", ("cf1",), n, 9.0))  # fmt: skip
+                r2.publish(
+                    m.worker_states_key(FLEET, "radio2"),  # a sender of its own: the
+                    posed_frame("radio2", ("cf1",), n, 9.0, sender="b1"),
+                )  # seq passes
+                r2.publish(m.worker_states_key(FLEET, "radio2"),
+                           posed_frame("radio2", ("cf4",), n, 0.4))  # fmt: skip
+                bridge.publish(m.worker_states_key(FLEET, "mocap"),
+                               posed_frame("mocap", ("cf1", "cf2", "cf3"), n, 0.2))  # fmt: skip
+                r0.publish(m.status_key(FLEET, "cf1"), b"sentinel")  # after its state: allowed
+
+            def arrived() -> bool:
+                drops = intake.drops.counts["frame"]
+                return (drops >= 2 and intake.states.frames_received >= 2
+                        and heard.wait_key(m.status_key(FLEET, "cf1"), RETRY_S))  # fmt: skip
+
+            keep_sending(send, arrived)
+            assert m.state_key(FLEET, "cf1") not in heard.keys()
+            intake.states.take(0)
+            z = intake.states.pos_m[:, 2]
+            np.testing.assert_array_equal(z, [0.2, 0.2, 0.2, 0.4])  # never the radios' 9 m
+            assert wait_routes(intake, {"radio0": {"cf1": 0, "cf2": 1}, "radio2": {"cf4": 3}})
+    finally:
+        intake.close()
+
+
+def wait_routes(intake: Any, want: dict[str, dict[str, int]]) -> bool:
+    deadline = time.monotonic() + TIMEOUT_S
+    while intake.states.routes != want and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return bool(intake.states.routes == want)
+
+
 # --- integration: TLS ---------------------------------------------------------------------------
 
 

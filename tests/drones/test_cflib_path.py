@@ -14,6 +14,8 @@ import struct
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 import pytest
@@ -22,19 +24,28 @@ from drones.cflib_link import CrazyflieConnection
 from drones.firmware import RpytDecoder
 from drones.radio import DroneLink, RadioDrone, RadioWorker
 from drones.thrust import ThrustModel
+from station.config import Fleet
 from station.control.flat import G_MPS2
-from station.io.bus import MemoryBus
+from station.io.bus import MemoryBus, ZenohBus
+from station.io.security import fleet_credentials, station_security, worker_security
 from station.messages import (
+    MODES,
     Setpoint,
+    SetpointBatch,
     State,
+    StateFrame,
     Status,
     decode,
     encode,
+    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
     status_key,
+    worker_setpoints_key,
+    worker_states_key,
 )
+from station.topology import plan_workers
 from tests.drones.fakecf import FakeFirmware, register, unregister
 from tests.drones.test_firmware import firmware  # the marker, skipped without the bindings
 
@@ -514,3 +525,174 @@ def test_arming_is_repeated_in_flight_and_dropped_at_the_workers_touchdown(fw, c
     assert link.phase == "landed" and not link.armed
     assert wait_for(lambda: fw.arming_requests()[-1][1] is False)
     assert decoded(fw)[-1].thrust == 0.0
+
+
+# --- one radio, several drones: batches in, frames out, over Zenoh and the fleet's rules -----
+
+
+@contextmanager
+def secured_radio(tmp_path, doc: dict, uris: dict[str, str]) -> Iterator[tuple[Any, ...]]:
+    """The station's router with the fleet's rules, and a RadioWorker ``radio0`` (its drones
+    on fake links ``uris``) on a session authenticated as ``radio0``: (router session,
+    worker, fleet, credentials)."""
+    from tests.io.test_security import free_port
+
+    doc["zenoh"] = {"mode": "router", "listen": [f"tcp/127.0.0.1:{free_port()}"],
+                    "connect_timeout_ms": 1000}  # fmt: skip
+    fleet = Fleet.model_validate(doc)
+    workers = {w.name: w.drone_ids for w in plan_workers(fleet)}
+    creds = fleet_credentials(fleet, workers, tmp_path / "run")
+    bridged = {d.id for d in fleet.mocap_drones}
+    drones = [RadioDrone(d, uris[d], 0.033, 44200, pose_source=fleet.drone(d).pose_source,
+                         mocap_bridge=d in bridged) for d in workers["radio0"]]  # fmt: skip
+    with ZenohBus(fleet.zenoh, station_security(fleet, workers, creds)) as station:
+        station.declare_token(station_alive_key("t", "5a"))  # whose setpoints it follows
+        security = worker_security(fleet, "radio0", creds.files["radio0"])
+        with ZenohBus(fleet.zenoh.client_of(), security) as bus:
+
+            def connect(d: RadioDrone) -> CrazyflieConnection:
+                return CrazyflieConnection(d.radio_uri, log_estimate=d.pose_source == "onboard")
+
+            worker = RadioWorker(
+                "t",
+                "radio0",
+                drones,
+                bus,
+                connect_timeout_s=0.2,
+                retry_s=0.05,
+                status_hz=20.0,
+                connection_factory=connect,
+            )
+            stop = threading.Event()
+            thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+            thread.start()
+            try:
+                yield station, worker, fleet, creds
+            finally:
+                stop.set()
+                thread.join(5.0)
+                assert not thread.is_alive()
+
+
+def batch_of(seq: int, drones: tuple[str, ...], thrust: float, mode: str) -> bytes:
+    rows = np.zeros((len(drones), 7))
+    rows[:, 0] = thrust
+    return encode(SetpointBatch(seq=seq, stamp_ns=time.time_ns(), sender="5a", worker="radio0",
+                                drones=drones, data=pack_rows(rows),
+                                modes=str(MODES.index(mode)) * len(drones)))  # fmt: skip
+
+
+def test_two_bridged_drones_fly_on_batches_and_land_on_their_own_bridge_frames(tmp_path):
+    """The station's batches (one per tick for cf1 and cf2) reach each firmware as RPYT
+    setpoints; the bridge's frames (cf1, cf2 and radio1's cf3) reach each estimator with its
+    own drone's position only; when the station goes silent each drone is landed closed loop
+    on its own altitude from the frames, as with per-drone keys."""
+    from tests.io.test_security import mocap_fleet_doc
+
+    fws = {d: register(FakeFirmware(f"fakecf://batches-{d}")) for d in ("cf1", "cf2")}
+    z = {"cf1": 0.8, "cf2": 0.5, "cf3": 3.0}
+    uris = {d: f.uri for d, f in fws.items()}
+    try:
+        with secured_radio(tmp_path, mocap_fleet_doc("x"), uris) as (station, worker, fleet,
+                                                                    creds):  # fmt: skip
+            singles: list[str] = []
+            station.subscribe(setpoint_key("t", "*"), lambda k, p: singles.append(k))
+            done = threading.Event()
+            flying = [True]
+            bridge_sec = worker_security(fleet, "mocap", creds.files["mocap"])
+
+            def bridge(bus: ZenohBus) -> None:  # 100 Hz frames, as drones.mocap sends them
+                seq = 0
+                while not done.wait(0.01):
+                    seq += 1
+                    vz = dict.fromkeys(z, 0.0)
+                    for d in ("cf1", "cf2"):
+                        link = worker.links.get(d)
+                        if link is not None and link.phase == "landing" and z[d] > 0.0:
+                            z[d], vz[d] = max(0.0, z[d] - 0.003), -0.3
+                    ids = ("cf1", "cf2", "cf3")
+                    rows = [[0.5 * (k + 1), 0.0, z[d], 0.0, 0.0, vz[d], 0.0]
+                            for k, d in enumerate(ids)]  # fmt: skip
+                    bus.publish(worker_states_key("t", "mocap"), encode(StateFrame(
+                        seq=seq, stamp_ns=time.time_ns(), sender="bc", worker="mocap",
+                        drones=ids, data=pack_rows(rows))))  # fmt: skip
+
+            def ticks() -> None:  # the station at 10 Hz: one batch per tick
+                seq = 0
+                while flying[0] and not done.wait(0.1):
+                    seq += 1
+                    station.publish(
+                        worker_setpoints_key("t", "radio0"),
+                        batch_of(seq, ("cf1", "cf2"), 1.05 * G_MPS2, "tracking"),
+                    )
+
+            with ZenohBus(fleet.zenoh.client_of(), bridge_sec) as bridge_bus:
+                threads = [threading.Thread(target=bridge, args=(bridge_bus,), daemon=True),
+                           threading.Thread(target=ticks, daemon=True)]  # fmt: skip
+                for t in threads:
+                    t.start()
+                try:
+                    pwm = MODEL.pwm_from_thrust(1.05 * G_MPS2)
+                    for f in fws.values():
+                        assert wait_for(lambda f=f: any(s.thrust == pwm for s in decoded(f)))
+                        assert wait_for(lambda f=f: len(f.extpos()) >= 10)
+                    for k, f in enumerate(fws.values()):
+                        poses = np.array([p for _, p in f.extpos()])
+                        np.testing.assert_allclose(poses[:, 0], 0.5 * (k + 1), rtol=1e-6)  # f32
+                        assert np.all(poses[:, 2] < 1.0)  # never cf3's 3 m: not its drone
+                    assert set(worker.poses) == {"cf1", "cf2"}  # cf3's rows are not kept
+                    flying[0] = False  # the station dies: the worker lands both on the frames
+                    for d in fws:
+                        assert wait_for(lambda d=d: worker.links[d].phase == "landed", 20.0)
+                        assert z[d] <= 0.06  # touchdown judged on the bridge's altitude
+                        assert worker.links[d].policy._closed_loop  # noqa: SLF001
+                        assert worker.links[d].dropped == 0 and worker.links[d].stops == 1
+                    assert singles == [] and worker.batch_drops == 0
+                    for f in fws.values():  # never a stop setpoint in the air
+                        assert decoded(f)[-1].thrust == 0.0
+                finally:
+                    done.set()
+                    for t in threads:
+                        t.join(2.0)
+    finally:
+        for f in fws.values():
+            unregister(f)
+
+
+def test_two_onboard_drones_come_as_one_frame_per_period_and_a_lost_link_leaves_it(tmp_path):
+    """Onboard estimates of two drones on one radio: one StateFrame per loop period on the
+    worker's key, none per drone; while cf1's link is down the frames carry cf2 only (the
+    station's stale-state rule then holds cf1), after the reconnect both again."""
+    from tests.io.test_security import mocap_fleet_doc
+
+    doc = mocap_fleet_doc("x")
+    del doc["mocap"]
+    for d in doc["drones"]:
+        d["pose_source"] = "onboard"
+    fws = {d: register(FakeFirmware(f"fakecf://frames-{d}")) for d in ("cf1", "cf2")}
+    fws["cf1"].values.update({"stateEstimate.z": 0.25})
+    fws["cf2"].values.update({"stateEstimate.z": 0.75})
+    frames: list[StateFrame] = []
+    singles: list[str] = []
+    try:
+        with secured_radio(tmp_path, doc, {d: f.uri for d, f in fws.items()}) as (station, *_):
+            station.subscribe(worker_states_key("t", "radio0"),
+                              lambda k, p: frames.append(decode(StateFrame, p)))  # fmt: skip
+            station.subscribe(state_key("t", "*"), lambda k, p: singles.append(k))
+            assert wait_for(lambda: {d for f in frames for d in f.drones} == {"cf1", "cf2"})
+            assert wait_for(lambda: len(frames) > 20)
+            last = {s.drone: s for f in frames for s in f.states()}
+            assert last["cf1"].pos_m[2] == pytest.approx(0.25) and last["cf2"].pos_m[2] == 0.75
+            seqs = [f.seq for f in frames]
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # every frame arrived
+            fws["cf1"].go_silent(report=True)
+            assert wait_for(lambda: frames and frames[-1].drones == ("cf2",))
+            n = len(frames)
+            assert wait_for(lambda: len(frames) > n + 20)
+            assert all(f.drones == ("cf2",) for f in frames[n:])  # cf1's states stop
+            fws["cf1"].come_back()
+            assert wait_for(lambda: "cf1" in frames[-1].drones)
+            assert singles == []  # two drones: frames only
+    finally:
+        for f in fws.values():
+            unregister(f)

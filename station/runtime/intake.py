@@ -138,7 +138,7 @@ class StateIntake:
     Routes (``routes``: which drones' setpoints go to which worker as ``SetpointBatch``):
     a worker gets the drones it sends valid frames of, unless it is in ``states_only`` (a
     motion-capture bridge: its drones' setpoints go to their radio worker), and the drones
-    :meth:`reads_batches` names (a multi-drone radio worker, when its token appears). The
+    :meth:`route_to` names (a multi-drone radio worker, when its token appears). The
     rule per worker kind is ``station.topology.reads_batches``.
     """
 
@@ -300,7 +300,7 @@ class StateIntake:
         sources = [e for e in (p.estimate() for p in list(self.phases.values())) if e]
         return phase_shift_ns(next_ns, sources, tick_ns)
 
-    def reads_batches(self, worker: str, drones: Sequence[str]) -> None:
+    def route_to(self, worker: str, drones: Sequence[str]) -> None:
         """``worker`` reads its batch key for ``drones`` (those of this station's): route
         them to it (a bus thread: the liveliness callback of a multi-drone radio worker)."""
         ours = [d for d in drones if d in self._drone_index]
@@ -645,7 +645,7 @@ class Intake:
         self.workers.put(key, alive)
         name = key.rsplit("/", 1)[-1]
         if alive and name in self._batch_readers:
-            self.states.reads_batches(name, self._batch_readers[name])
+            self.states.route_to(name, self._batch_readers[name])
 
     def _on_station(self, key: str, alive: bool) -> None:
         station = key.rsplit("/", 1)[-1]

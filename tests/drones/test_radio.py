@@ -35,16 +35,20 @@ from station.control.flat import G_MPS2, inverse_map
 from station.errors import ConfigError
 from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
+    MODES,
     Setpoint,
+    SetpointBatch,
     StateFrame,
     Status,
     decode,
     encode,
+    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
     status_key,
     worker_alive_key,
+    worker_setpoints_key,
     worker_states_key,
 )
 from station.topology import radio_index
@@ -467,6 +471,60 @@ def test_worker_forwards_bus_setpoints_and_reports_status_and_onboard_state():
     final = decode(Status, status.take()[status_key("lab", "cf2")])
     assert final.link == "closed"
     assert conns["cf2"].cf.commander.calls[-1] == ("stop",)
+
+
+def batch(seq: int, drones: tuple[str, ...], thrust: float, worker: str = "radio0",
+          sender: str = "5a") -> bytes:  # fmt: skip
+    rows = np.zeros((len(drones), 7))
+    rows[:, 0] = thrust
+    return encode(SetpointBatch(seq=seq, stamp_ns=seq, sender=sender, worker=worker,
+                                drones=drones, data=pack_rows(rows),
+                                modes=str(MODES.index("tracking")) * len(drones)))  # fmt: skip
+
+
+def test_a_worker_takes_its_drones_from_a_batch_and_refuses_what_it_must():
+    """One drone served (the fleet file puts two on this radio): the station's batch for
+    both still reaches it, the other drone's row is not its business; a malformed batch, one
+    for another worker, one from a station it does not follow, or a replayed tick, is not
+    flown; the per-drone key keeps working (one drone: its keys as ever)."""
+    bus = MemoryBus()
+    conns: dict[str, FakeConnection] = {}
+
+    def factory(d: RadioDrone) -> FakeConnection:
+        conns[d.id] = FakeConnection(d)
+        conns[d.id].estimates = []
+        return conns[d.id]
+
+    bus.declare_token(station_alive_key("lab", "5a"))
+    bus.declare_token(station_alive_key("lab", "66"))
+    drone = RadioDrone("cf1", "radio://0/80/2M/E7E7E7E701", 0.032, 42000)
+    worker = RadioWorker("lab", "radio0", [drone], bus, connection_factory=factory)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, args=(stop,))
+    thread.start()
+    key = worker_setpoints_key("lab", "radio0")
+    pwm = {t: int(ThrustModel(0.032, 42000).pwm_from_thrust(t)) for t in (9.0, 10.0, 11.0, 12.0)}
+    try:
+        assert wait_for(lambda: "cf1" in worker.links)
+        cf1 = conns["cf1"].cf.commander
+        bus.publish(key, batch(1, ("cf1", "cf2"), 9.0))
+        assert wait_for(lambda: any(c[0] == "setpoint" and c[4] == pwm[9.0] for c in cf1.calls))
+        assert worker.foreign == 1  # cf2's row
+        bus.publish(key, b"junk")
+        bus.publish(key, batch(2, ("cf1",), 10.0, worker="radio1"))  # another worker's
+        assert wait_for(lambda: worker.batch_drops == 2)
+        bus.publish(key, batch(3, ("cf1",), 11.0, sender="66"))  # not the station it follows
+        assert wait_for(lambda: worker.links["cf1"].dropped == 1)
+        bus.publish(key, batch(1, ("cf1",), 12.0))  # tick 1 again: a replay
+        assert wait_for(lambda: worker.links["cf1"].dropped == 2)
+        flown = {c[4] for c in cf1.calls if c[0] == "setpoint"}
+        assert pwm[10.0] not in flown and pwm[11.0] not in flown and pwm[12.0] not in flown
+        bus.publish(setpoint_key("lab", "cf1"), encode(sp(seq=4, thrust=10.0, sender="5a")))
+        assert wait_for(lambda: any(c[0] == "setpoint" and c[4] == pwm[10.0] for c in cf1.calls))
+    finally:
+        stop.set()
+        thread.join(5.0)
+    assert not thread.is_alive()
 
 
 # --- hardware -------------------------------------------------------------------------------

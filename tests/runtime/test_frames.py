@@ -256,6 +256,44 @@ def test_a_bridges_frames_feed_the_station_but_its_drones_setpoints_go_to_their_
     token.undeclare()
 
 
+def test_the_station_sends_a_real_radio_worker_of_two_drones_one_batch_per_tick():
+    """The runner and a RadioWorker (fake links) on one bus: per-drone setpoints before the
+    worker is up, then, its token seen, one batch per tick, which each link flies."""
+    import threading
+
+    from drones.radio import RadioDrone, RadioWorker
+    from tests.drones.test_radio import FakeConnection, wait_for
+
+    h = Harness(real_wall=True, workers=[WorkerSpec("mocap", "mocap", ("a", "b")),
+                                         WorkerSpec("radio0", "radio", ("a", "b"))])  # fmt: skip
+    h.runner.tick(h.clock.ns)
+    assert [s.drone for s in h.singles] == ["a", "b"] and h.batches == []
+    drones = [RadioDrone(d, f"radio://0/80/2M/E7E7E7E70{k}", 0.032, 42000, mocap_bridge=True)
+              for k, d in enumerate(("a", "b"))]  # fmt: skip
+    worker = RadioWorker(FLEET, "radio0", drones, h.bus, connection_factory=FakeConnection)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        assert wait_for(lambda: {"a", "b"} <= worker.links.keys())
+        assert wait_for(lambda: "radio0" in h.runner.intake.states.routes)
+        for _ in range(3):
+            h.clock.sleep(0.1)
+            h.runner.tick(h.clock.ns)
+        assert len(h.singles) == 2  # none since the worker's token
+        assert [(b.worker, b.drones, b.seq) for b in h.batches] == [
+            ("radio0", ("a", "b"), seq) for seq in (2, 3, 4)]  # fmt: skip
+        links = [worker.links[d] for d in ("a", "b")]
+        assert wait_for(lambda: all(k.last_setpoint is not None and k.last_setpoint.seq == 4
+                                    for k in links))  # fmt: skip
+        assert all(k.dropped == 0 and k.phase == "station" for k in links)
+        assert worker.batch_drops == 0 and worker.foreign == 0
+    finally:
+        stop.set()
+        thread.join(5.0)
+    assert not thread.is_alive()
+
+
 def test_a_radio_worker_of_one_drone_keeps_the_per_drone_setpoints():
     h = Harness(workers=[WorkerSpec("mocap", "mocap", ("a", "b")),
                          WorkerSpec("radio0", "radio", ("a",)),

@@ -115,11 +115,13 @@ class Sent:
 
 
 class SetpointSender:
-    """The setpoints of one tick: one ``SetpointBatch`` per worker that sends frames (on
+    """The setpoints of one tick: one ``SetpointBatch`` per worker that reads batches (on
     ``swarm/<fleet>/@worker/<worker>/setpoints``, at most ``MAX_FRAME_DRONES`` drones each),
     one ``Setpoint`` on ``swarm/<fleet>/<drone>/setpoint`` for every other drone.
 
-    ``routes`` (``StateIntake.routes``) says which worker sent frames for which drones. The
+    ``routes`` (``StateIntake.routes``) says which worker reads batches for which drones (a
+    simulator that sent frames for them, a radio worker of several drones once its token is
+    up; never the motion-capture bridge: ``station.topology.reads_batches``). The
     tick number is the ``seq`` of every setpoint and batch (one per drone or chunk per tick).
     """
 

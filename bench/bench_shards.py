@@ -802,6 +802,8 @@ def main() -> int:
         return monitor_main(args)
 
     def interrupted(sig: int, _frame: object) -> None:
+        for other in (signal.SIGINT, signal.SIGTERM):  # once: the clean-up must not be cut
+            signal.signal(other, signal.SIG_IGN)
         raise KeyboardInterrupt(f"signal {sig}")
 
     for sig in (signal.SIGINT, signal.SIGTERM):  # (SIGINT too: a background job ignores it)

@@ -15,8 +15,9 @@ period 1 / ``sim.state_rate_hz``):
 3. publishes the states of all its drones as one ``StateFrame`` on
    ``swarm/<fleet>/@worker/<worker>/states`` (one frame per ``MAX_FRAME_DRONES`` drones;
    position noise and ``latency_s`` applied by the SimFleet; ``frames=False``: one ``State``
-   per drone on its own key instead) and a ``Status`` per drone every 0.5 s, a few drones per
-   period (never all at once; link ``up``;
+   per drone on its own key instead) and a ``Status`` per drone when its watchdog or failsafe
+   phase changes and as a heartbeat every 0.5 s (slower above 100 drones:
+   ``status_heartbeat_s``), a few drones per period, never all at once (link ``up``;
    ``detail`` names the watchdog state).
 
 What a simulated drone receives is what the radio worker would send: the thrust goes through
@@ -94,6 +95,24 @@ from station.topology import sim_worker_name
 logger = logging.getLogger(__name__)
 
 STATUS_PERIOD_S = 0.5
+"""A drone's Status heartbeat (s), in a process of up to ``STATUS_HEARTBEATS_PER_S / 2``
+drones; on a change of its watchdog or failsafe phase it goes out at once."""
+STATUS_HEARTBEATS_PER_S = 200
+"""Heartbeat Status messages per second a simulator process sends at most: above 100 drones
+each drone's heartbeat slows (1,000 drones: every 5 s; 10,000 drones at 2 Hz each were 20,000
+messages per second for the stations and routers to decode)."""
+
+
+STATUS_CHANGES_PER_PERIOD = 50
+"""Status messages of changed drones sent per loop period at most (a fleet taking off changes
+every drone's failsafe phase at once: they go out over a few periods)."""
+
+
+def status_heartbeat_s(n: int) -> float:
+    """The heartbeat period (s) of each of ``n`` drones' Status in one simulator process."""
+    return max(STATUS_PERIOD_S, n / STATUS_HEARTBEATS_PER_S)
+
+
 KEEPALIVE_S = 0.1
 """Longest interval between two setpoints to a drone the worker flies itself (as the radio's)."""
 
@@ -383,8 +402,13 @@ class SimWorker:
         cut, level = self.sim.cut, self.sim.leveling
         return ["cut" if c else "level" if lv else "ok" for c, lv in zip(cut, level, strict=True)]
 
+    def _status_shown(self) -> list[tuple[bool, bool, str]]:
+        """Per drone, what its Status shows that can change: (cut, levelling, failsafe)."""
+        cut, level = self.sim.cut.tolist(), self.sim.leveling.tolist()
+        return [(c, lv, p.phase) for c, lv, p in zip(cut, level, self.policies, strict=True)]
+
     def publish_status(
-        self, link: Literal["up", "closed"] = "up", drones: range | None = None
+        self, link: Literal["up", "closed"] = "up", drones: Sequence[int] | None = None
     ) -> None:
         """One Status per drone (of ``drones``, indices; default all); detail: watchdog state,
         dropped setpoints, overruns."""
@@ -415,11 +439,14 @@ class SimWorker:
         stations = self.bus.watch_liveliness(self.stations_key, self.follower.on_token)
         deadlines = Deadlines(self.period_ns)
         t0 = deadlines.start_ns
-        # the Status of drone i is due at t0 + (i / n + k) STATUS_PERIOD_S: each period sends
-        # those that came due, never all at once (1,000 in a burst stalled this loop)
+        # a drone's Status goes out when its watchdog or failsafe phase changes, and as a
+        # heartbeat: drone i's at t0 + (i / n + k) * heartbeat, a few per period, never all at
+        # once (1,000 in a burst stalled this loop); the heartbeat slows with the fleet so that
+        # a process sends at most ~STATUS_HEARTBEATS_PER_S of them
         n = self.sim.n
-        status_ns = round(STATUS_PERIOD_S * 1e9)
+        status_ns = round(status_heartbeat_s(n) * 1e9)
         sent_status, status_round = 0, 0  # drones whose Status went out in this round
+        shown = self._status_shown()
         try:
             while not stop.is_set():
                 now = time.monotonic_ns()
@@ -434,6 +461,14 @@ class SimWorker:
                 if dt_s > 0.0:
                     self.sim.step(dt_s)
                 self.publish_states()
+                now_shown = self._status_shown()
+                changed = [
+                    i for i, (a, b) in enumerate(zip(shown, now_shown, strict=True)) if a != b
+                ][:STATUS_CHANGES_PER_PERIOD]  # the rest: next period
+                if changed:
+                    self.publish_status(drones=changed)
+                    for i in changed:
+                        shown[i] = now_shown[i]
                 due, sent_status, status_round = status_due(
                     now - t0, n, status_ns, sent_status, status_round
                 )

@@ -264,7 +264,8 @@ def test_simproc_flies_lands_on_silence_and_its_token_dies_with_it(router_and_pr
     # touchdown; the firmware watchdog never fires (no level-out, no cut)
     watch.wait(lambda: "landing" in watch.failsafe_seen["a"], 2.0, "the worker's landing")
     watch.wait(lambda: watch.failsafe_seen["a"][-1] == "landed", 20.0, "touchdown")
-    assert watch.states["a"].pos_m[2] == 0.0
+    # the Status says landed as the motors go off (a few mm up): on the floor just after
+    watch.wait(lambda: watch.states["a"].pos_m[2] == 0.0, 2.0, "drone a on the floor")
     seen = watch.watchdog_seen["a"]  # "cut" before the first setpoint: the boot thrust lock
     assert seen[seen.index("ok") :] == ["ok"]
     assert "dropped=1" in watch.status["a"].detail
@@ -312,3 +313,41 @@ def test_status_goes_out_a_few_drones_per_period_every_drone_every_half_second(n
         assert len(times) == len(range(first, 300 * period_ns, status_ns))
     # never a burst: at most the drones of one period (+1 for the rounding)
     assert most <= -(-n * period_ns // status_ns) + 1
+
+
+def test_a_large_simulator_sends_slow_heartbeats_and_a_status_on_every_change():
+    from drones.simproc import STATUS_HEARTBEATS_PER_S, status_heartbeat_s
+
+    assert status_heartbeat_s(4) == 0.5 and status_heartbeat_s(1000) == 5.0
+    doc = fleet_doc(7447)
+    doc["workspace"] = {"lo_m": [-5.0, -5.0, 0.0], "hi_m": [5.0, 5.0, 2.5]}
+    doc["drones"] = [{"kind": "sim", "id": f"s{k}", "initial_pos_m": [-4.0 + 0.3 * (k % 20),
+                      -4.0 + 0.3 * (k // 20), 0.0]} for k in range(400)]  # fmt: skip
+    doc["mission"]["trajectory"]["targets_m"] = {
+        d["id"]: [*d["initial_pos_m"][:2], 1.0] for d in doc["drones"]
+    }
+    fleet = parse_fleet(doc)
+    bus = MemoryBus()
+    seen: list[str] = []
+    bus.subscribe(status_key("simtest", "*"), lambda k, p: seen.append(k))
+    w = SimWorker("simtest", "sim", fleet.drones, bus, state_rate_hz=100)
+    stop = threading.Event()
+    t = threading.Thread(target=w.run, args=(stop,), daemon=True)
+    t0 = time.monotonic()
+    t.start()
+    deadline = time.monotonic() + 10.0
+    while len(seen) < 100 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    w.policies[7].phase = "landing"  # a change: its Status goes out within a period or so
+    mark = len(seen)
+    soon = time.monotonic() + 0.5  # its next heartbeat is ~1.5 s away
+    while status_key("simtest", "s7") not in seen[mark:] and time.monotonic() < soon:
+        time.sleep(0.005)
+    stop.set()
+    t.join(5.0)
+    elapsed = time.monotonic() - t0
+    assert status_key("simtest", "s7") in seen[mark:]
+    heartbeats = len(seen) - 1 - 400  # less the change and the final "closed" of each
+    # 400 drones: one heartbeat each per 2 s, i.e. STATUS_HEARTBEATS_PER_S per second
+    # (+ the first period's and a loop period's worth of rounding)
+    assert heartbeats <= STATUS_HEARTBEATS_PER_S * elapsed + 10, (heartbeats, elapsed)

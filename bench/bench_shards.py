@@ -119,6 +119,15 @@ def local_fleet(n: int, k: int, port: int, state_rate_hz: float, decimation: int
     return text, parts
 
 
+def with_stale(text: str, stale_s: float | None) -> str:
+    """``controller.stale_state_s`` set (None: the default): a fleet larger than the machine
+    delivers its states late, and a state older than the limit is a fault."""
+    if stale_s is None:
+        return text
+    return text.replace("controller: {horizon: 10}",
+                        f"controller: {{horizon: 10, stale_state_s: {stale_s:g}}}", 1)  # fmt: skip
+
+
 def shard_addr(j: int) -> str:
     return f"{SUBNET}.{j + 1}"
 
@@ -497,6 +506,7 @@ def run_local(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
     fleet_path = tmp / "fleet.yaml"
     text, parts = local_fleet(n, k, free_ports(k), args.state_rate, args.decimation,
                               args.duration + 60)  # fmt: skip
+    text = with_stale(text, args.stale_state_s)
     fleet_path.write_text(text)
     fleet = load_fleet(fleet_path)
     creds = tmp / "creds"
@@ -633,6 +643,7 @@ def run_netns(n: int, k: int, args: argparse.Namespace, tmp: Path) -> dict[str, 
     tls = make_tls(tmp, list(hosts.addr.values()))
     fleet_path = tmp / "fleet.yaml"
     text, parts = netns_fleet(n, k, args.state_rate, args.decimation, args.duration + 60, tls)
+    text = with_stale(text, args.stale_state_s)
     workers = {s: worker_of(d) for s, d in parts.items()}
     creds = tmp / "credentials.txt"
     users = ["station", *workers.values(), "operator", "monitor"]
@@ -790,6 +801,8 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=60.0, help="seconds of flight per run")
     p.add_argument("--state-rate", type=float, default=100.0, help="sim states per s per drone")
     p.add_argument("--decimation", type=int, default=1, help="recording.state_decimation")
+    p.add_argument("--stale-state-s", type=float, default=None,
+                   help="controller.stale_state_s (default: the fleet default, 0.3 s)")  # fmt: skip
     p.add_argument("--keep", action="store_true", help="keep each run's directory (logs)")
     p.add_argument("--start-timeout", type=float, default=START_TIMEOUT_S, metavar="S",
                    help="how long a run may take to plan and hear every drone (s)")  # fmt: skip

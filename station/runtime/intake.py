@@ -153,6 +153,7 @@ class StateIntake:
         self.states_only = frozenset(states_only)
         self._route_lock = threading.Lock()  # frames and liveliness arrive on two threads
         self.clock_ns = clock_ns
+        self._foreign_until: dict[str, int] = {}  # frame key -> skipped until (clock ns)
         self.phases: dict[str, ArrivalPhase] = {}
         """Per frame key (and ``@states`` for the per-drone states together): when its
         messages arrive (``phase_shift``)."""
@@ -234,7 +235,15 @@ class StateIntake:
         return out
 
     def _on_frame(self, key: str, payload: bytes) -> None:
-        """Subscriber thread: validate one StateFrame, stage its rows (see the class doc)."""
+        """Subscriber thread: validate one StateFrame, stage its rows (see the class doc).
+
+        A frame of a worker this station does not know (another shard's) that carried none
+        of its drones makes it skip that key's frames, undecoded, for ``FOREIGN_SKIP_S``: a
+        shard hears every shard's frames (the key expression is the fleet's) and decoding
+        them all doubled a 2-shard fleet's intake."""
+        skip_until = self._foreign_until.get(key)
+        if skip_until is not None and self.clock_ns() < skip_until:
+            return
         try:
             why = self._stage_frame(key, payload)
         except Exception as exc:  # one frame costs itself, never the subscriber
@@ -260,8 +269,11 @@ class StateIntake:
         idx = self._frame_index.get((worker, msg.drones))
         if idx is None:
             ours = [d for d in msg.drones if d in self._drone_index]
-            if not ours:
-                return ""  # another station's drones (a shard hears the other shards' workers)
+            if not ours:  # another station's drones (a shard hears the other shards' workers)
+                if self.workers is not None and worker not in self.workers:
+                    if len(self._foreign_until) < MAX_PHASE_SOURCES:
+                        self._foreign_until[key] = self.clock_ns() + round(FOREIGN_SKIP_S * 1e9)
+                return ""
             allowed = None if self.workers is None else self.workers.get(worker)
             foreign = [d for d in msg.drones if d not in self._drone_index
                        or (allowed is not None and d not in allowed)]  # fmt: skip
@@ -398,6 +410,8 @@ MAX_QUEUED_COMMANDS = 64
 """Commands from the bus queued between two ticks at most (the oldest are dropped)."""
 MAX_QUEUED_LIVELINESS = 10_000
 """Liveliness changes queued between two ticks at most (needs liveliness rights to flood)."""
+FOREIGN_SKIP_S = 1.0
+"""A frame key of another station's worker is skipped, undecoded, this long at a time."""
 MAX_PHASE_SOURCES = 64
 """Frame keys whose arrival phase is followed at most (a fleet has a few frame workers)."""
 MAX_QUEUED_STATUS_PER_DRONE = 4

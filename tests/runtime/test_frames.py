@@ -516,3 +516,24 @@ def test_sent_setpoints_are_the_setpoints_encoded_and_travel_to_the_recorder_as_
     )
     assert list(sent) == want and list(back) == want  # byte for byte, as encode writes them
     assert [sent[k] for k in range(3)] == want and sent[-1] == own and len(sent) == 3
+
+
+def test_a_shard_skips_the_frames_of_another_shards_worker_undecoded_for_a_second():
+    from station.runtime.intake import FOREIGN_SKIP_S, Drops, StateIntake
+
+    bus, now = MemoryBus(), [0]
+    drops = Drops()
+    intake = StateIntake(bus, FLEET, ("a", "b"), drops, stale_s=0.3, wall_ns=time.time_ns,
+                         workers={"sim": ("a", "b")}, clock_ns=lambda: now[0])  # fmt: skip
+    other = worker_states_key(FLEET, "sim-z")
+    bus.publish(other, frame("sim-z", ("z1", "z2"), 1, time.time_ns()))  # none of ours
+    assert drops.total() == 0
+    bus.publish(other, b"not even json")  # skipped, not decoded: nothing counted
+    assert drops.total() == 0
+    now[0] += round(FOREIGN_SKIP_S * 1e9) + 1  # a second later it is looked at again
+    bus.publish(other, b"not even json")
+    assert drops.total() == 1
+    # our own worker's frames are never skipped
+    bus.publish(worker_states_key(FLEET, "sim"), frame("sim", ("a", "b"), 1, time.time_ns()))
+    intake.take(now[0])
+    assert intake.frame_fresh.tolist() == [0, 1]

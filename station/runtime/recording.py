@@ -322,6 +322,20 @@ _INPUT = (
 )
 
 
+class _Pickled:
+    """Pickles the ``__slots__`` of a subclass as one tuple (what goes down the recorder's
+    pipe every tick)."""
+
+    __slots__: tuple[str, ...] = ()
+
+    def __getstate__(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, k) for k in self.__slots__)
+
+    def __setstate__(self, state: tuple[Any, ...]) -> None:
+        for k, v in zip(self.__slots__, state, strict=True):
+            setattr(self, k, v)
+
+
 _SETPOINT = (
     '{"v":1,"seq":%d,"stamp_ns":%d,"sender":"%s","drone":"%s","thrust_mps2":%r,"roll_rad":%r,'
     '"pitch_rad":%r,"yawrate_rad_s":%r,"v_mps2":[%r,%r,%r],"mode":"%s"}'
@@ -329,7 +343,7 @@ _SETPOINT = (
 """``encode(Setpoint(...))``: the same fields in the same order (finite values only)."""
 
 
-class SentSetpoints(Sequence[bytes]):
+class SentSetpoints(_Pickled, Sequence[bytes]):
     """The ``Setpoint`` payloads of one tick in drone order, as the log keeps them: the
     payload published for a drone on its own key, and for a drone served by a batch the
     Setpoint the batch carried (same seq, stamp, sender and values), built only when read.
@@ -352,13 +366,6 @@ class SentSetpoints(Sequence[bytes]):
         self.seq, self.stamp_ns, self.sender = int(seq), int(stamp_ns), sender
         self.ids, self.rows, self.modes = tuple(ids), rows, list(modes)
         self.published = dict(published)
-
-    def __getstate__(self) -> tuple[Any, ...]:
-        return tuple(getattr(self, k) for k in self.__slots__)
-
-    def __setstate__(self, state: tuple[Any, ...]) -> None:
-        for k, v in zip(self.__slots__, state, strict=True):
-            setattr(self, k, v)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -403,7 +410,7 @@ def reference_json(
     return (_REFERENCE % (int(stamp_ns), *(float(v) for v in vals))).encode()
 
 
-class StepRows:
+class StepRows(_Pickled):
     """One step's per-drone records as arrays (``TickRecorder.step``): ``records()`` builds the
     ``/<drone>/reference | setpoint | input`` records, in drone order.
 
@@ -423,13 +430,6 @@ class StepRows:
         self.refs, self.ins, self.dead = refs, ins, dead
         self.sent = sent if isinstance(sent, SentSetpoints) else list(sent)
         self.stamp_ns, self.state_stamp_ns, self.wall_ns = int(stamp_ns), state_stamp_ns, wall_ns
-
-    def __getstate__(self) -> tuple[Any, ...]:
-        return tuple(getattr(self, k) for k in self.__slots__)
-
-    def __setstate__(self, state: tuple[Any, ...]) -> None:
-        for k, v in zip(self.__slots__, state, strict=True):
-            setattr(self, k, v)
 
     def records(self) -> list[Record]:
         """The records, as ``TickRecorder.step`` wrote them before rows existed."""
@@ -463,7 +463,7 @@ class StepRows:
         return out
 
 
-class PoseRows:
+class PoseRows(_Pickled):
     """The ``/<drone>/pose`` records of one tick as arrays (``TickRecorder.poses``), built by
     ``records()`` where the sink wants them (as ``StepRows``). Picklable."""
 
@@ -473,13 +473,6 @@ class PoseRows:
                  wall_ns: int) -> None:  # fmt: skip
         self.topics, self.stamp_ns, self.pos_m = list(topics), stamp_ns, pos_m
         self.yaw_rad, self.wall_ns = yaw_rad, int(wall_ns)
-
-    def __getstate__(self) -> tuple[Any, ...]:
-        return tuple(getattr(self, k) for k in self.__slots__)
-
-    def __setstate__(self, state: tuple[Any, ...]) -> None:
-        for k, v in zip(self.__slots__, state, strict=True):
-            setattr(self, k, v)
 
     def records(self) -> list[Record]:
         half = 0.5 * np.asarray(self.yaw_rad, dtype=float)

@@ -127,6 +127,15 @@ class ArrivalPhase:
         return last, period
 
 
+def locks_to(period_ns: int, tick_ns: int) -> bool:
+    """Whether a source of this period can set the ticks' phase: at least 4 times as fast as
+    the ticks, and its period divides theirs (within 2 %)."""
+    if period_ns <= 0:
+        return False
+    ratio = tick_ns / period_ns
+    return ratio >= 4.0 and abs(ratio - round(ratio)) <= 0.02 * ratio
+
+
 def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
                    margin_ns: int = 1_000_000, min_gain_ns: int = 1_000_000) -> int:  # fmt: skip
     """How far to move the next deadline ``next_ns`` so that it falls just after the sources'
@@ -137,11 +146,7 @@ def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
     the ticks (``tick_ns``) whose period divides it (within 2 %) count: their phase against
     the ticks stays put, so one shift holds. 0 when no shift gains ``min_gain_ns`` of age.
     """
-    useful = []
-    for last, period in sources:
-        ratio = tick_ns / period
-        if period > 0 and ratio >= 4.0 and abs(ratio - round(ratio)) <= 0.02 * ratio:
-            useful.append((last, period))
+    useful = [(last, period) for last, period in sources if locks_to(period, tick_ns)]
     if not useful:
         return 0
 

@@ -153,6 +153,13 @@ def scene_of(fleet: Fleet) -> SceneSpec:
     return scene_spec(fleet, limits.tmax_mps2, limits.eps_max_rad)
 
 
+SWITCH_INTERVAL_S = 0.001
+"""The interpreter's thread switch interval in ``station up`` (Python's default: 5 ms). Zenoh's
+callbacks (frames, commands) wait for the GIL while the tick computes; at 1 ms they get it
+sooner. 1,000 drones, 30 s runs: pose-to-setpoint p99 26-33 ms (4 runs) against 29-39 ms at
+5 ms (3 runs), station CPU unchanged."""
+
+
 def run_station(
     fleet: Fleet, options: UpOptions, console: Console | None = None
 ) -> tuple[RunSummary, StationRunner]:
@@ -162,7 +169,7 @@ def run_station(
     state timeout) for a failed start.
     """
     console = console or Console()
-    sys.setswitchinterval(float(os.environ.get("STATION_SWITCH_S", "0.005")))
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     plan = build_mission(fleet)
     console.line(separation_note(plan))
     controller = build_controller(fleet, plan, console.synthesizing)

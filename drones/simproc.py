@@ -402,20 +402,22 @@ class SimWorker:
         cut, level = self.sim.cut, self.sim.leveling
         return ["cut" if c else "level" if lv else "ok" for c, lv in zip(cut, level, strict=True)]
 
-    def _status_shown(self) -> list[tuple[bool, bool, str]]:
-        """Per drone, what its Status shows that can change: (cut, levelling, failsafe)."""
-        cut, level = self.sim.cut.tolist(), self.sim.leveling.tolist()
-        return [(c, lv, p.phase) for c, lv, p in zip(cut, level, self.policies, strict=True)]
+    def status_shown(self) -> list[tuple[str, str]]:
+        """Per drone, what its Status shows that can change: (watchdog state, failsafe
+        phase), as ``watchdog_states`` and ``failsafe_phases`` name them."""
+        return list(zip(self.watchdog_states(), self.failsafe_phases(), strict=True))
 
     def publish_status(
-        self, link: Literal["up", "closed"] = "up", drones: Sequence[int] | None = None
-    ) -> None:
-        """One Status per drone (of ``drones``, indices; default all); detail: watchdog state,
+        self, link: Literal["up", "closed"] = "up", drones: Sequence[int] | None = None,
+        shown: Sequence[tuple[str, str]] | None = None,
+    ) -> None:  # fmt: skip
+        """One Status per drone (of ``drones``, indices; default all); detail: watchdog state
+        and failsafe phase (``shown``: ``status_shown()`` of this period, taken if None),
         dropped setpoints, overruns."""
         stamp = time.time_ns()
-        cut, level = self.sim.cut, self.sim.leveling
+        shown = self.status_shown() if shown is None else shown
         for i in range(self.sim.n) if drones is None else drones:
-            wd = "cut" if cut[i] else "level" if level[i] else "ok"
+            wd, phase = shown[i]
             self._seq += 1
             msg = Status(
                 seq=self._seq,
@@ -424,7 +426,7 @@ class SimWorker:
                 drone=self.ids[i],
                 link=link,
                 battery_v=None,
-                detail=f"sim watchdog={wd} failsafe={self.policies[i].phase} "
+                detail=f"sim watchdog={wd} failsafe={phase} "
                 f"dropped={self.dropped} overruns={self.overruns}",
             )
             self.bus.publish(self._status_keys[i], encode(msg))
@@ -446,7 +448,7 @@ class SimWorker:
         n = self.sim.n
         status_ns = round(status_heartbeat_s(n) * 1e9)
         sent_status, status_round = 0, 0  # drones whose Status went out in this round
-        shown = self._status_shown()
+        shown = self.status_shown()
         try:
             while not stop.is_set():
                 now = time.monotonic_ns()
@@ -461,19 +463,19 @@ class SimWorker:
                 if dt_s > 0.0:
                     self.sim.step(dt_s)
                 self.publish_states()
-                now_shown = self._status_shown()
+                now_shown = self.status_shown()
                 changed = [
                     i for i, (a, b) in enumerate(zip(shown, now_shown, strict=True)) if a != b
                 ][:STATUS_CHANGES_PER_PERIOD]  # the rest: next period
                 if changed:
-                    self.publish_status(drones=changed)
+                    self.publish_status(drones=changed, shown=now_shown)
                     for i in changed:
                         shown[i] = now_shown[i]
                 due, sent_status, status_round = status_due(
                     now - t0, n, status_ns, sent_status, status_round
                 )
                 for drones in due:
-                    self.publish_status(drones=drones)
+                    self.publish_status(drones=drones, shown=now_shown)
                 self.ticks += 1
                 if deadlines.advance():
                     self.overruns += 1

@@ -271,7 +271,7 @@ class StateIntake:
             ours = [d for d in msg.drones if d in self._drone_index]
             if not ours:  # another station's drones (a shard hears the other shards' workers)
                 if self.workers is not None and worker not in self.workers:
-                    if len(self._foreign_until) < MAX_PHASE_SOURCES:
+                    if len(self._foreign_until) < MAX_FRAME_KEYS:
                         self._foreign_until[key] = self.clock_ns() + round(FOREIGN_SKIP_S * 1e9)
                 return ""
             allowed = None if self.workers is None else self.workers.get(worker)
@@ -300,7 +300,7 @@ class StateIntake:
     def _note_arrival(self, key: str) -> None:
         phase = self.phases.get(key)
         if phase is None:
-            if len(self.phases) >= MAX_PHASE_SOURCES:
+            if len(self.phases) >= MAX_FRAME_KEYS:
                 return
             phase = self.phases[key] = ArrivalPhase()
         phase.note(self.clock_ns())
@@ -412,8 +412,9 @@ MAX_QUEUED_LIVELINESS = 10_000
 """Liveliness changes queued between two ticks at most (needs liveliness rights to flood)."""
 FOREIGN_SKIP_S = 1.0
 """A frame key of another station's worker is skipped, undecoded, this long at a time."""
-MAX_PHASE_SOURCES = 64
-"""Frame keys whose arrival phase is followed at most (a fleet has a few frame workers)."""
+MAX_FRAME_KEYS = 64
+"""Frame keys followed at most, for their arrival phase and as another shard's keys skipped (a
+fleet has a few frame workers)."""
 MAX_QUEUED_STATUS_PER_DRONE = 4
 """Status messages queued per drone between two ticks at most (the oldest are dropped)."""
 

@@ -50,7 +50,6 @@ from station.messages import (
     StateFrame,
     encode,
     new_sender_id,
-    pack_rows,
     state_key,
     worker_alive_key,
     worker_states_key,
@@ -194,10 +193,9 @@ class MocapBridge:
             chunk = states[k : k + MAX_FRAME_DRONES]
             rows = [(*s.pos_m, *s.vel_mps, s.yaw_rad) for s in chunk]
             self._frame_seq += 1
-            out.append(StateFrame(seq=self._frame_seq, stamp_ns=chunk[0].stamp_ns,
-                                  sender=self.sender, worker=worker,
-                                  drones=tuple(s.drone for s in chunk),
-                                  data=pack_rows(rows)))  # fmt: skip
+            out.append(StateFrame.of_rows(rows, seq=self._frame_seq, stamp_ns=chunk[0].stamp_ns,
+                                          sender=self.sender, worker=worker,
+                                          drones=tuple(s.drone for s in chunk)))  # fmt: skip
         return out
 
 

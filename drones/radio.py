@@ -117,7 +117,6 @@ from station.messages import (
     drone_of_key,
     encode,
     new_sender_id,
-    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
@@ -771,9 +770,9 @@ class RadioWorker:
         for k in range(0, len(rows), MAX_FRAME_DRONES):
             chunk = rows[k : k + MAX_FRAME_DRONES]
             self._frame_seq += 1
-            frame = StateFrame(seq=self._frame_seq, stamp_ns=stamp, sender=self.sender,
-                               worker=self.worker, drones=tuple(d for d, _ in chunk),
-                               data=pack_rows([r for _, r in chunk]))  # fmt: skip
+            frame = StateFrame.of_rows([r for _, r in chunk], seq=self._frame_seq,
+                                       stamp_ns=stamp, sender=self.sender, worker=self.worker,
+                                       drones=tuple(d for d, _ in chunk))  # fmt: skip
             self.bus.publish(self.frame_key, encode(frame))
 
     def _publish_status(self) -> None:

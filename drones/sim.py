@@ -52,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from station.control.flat import G_MPS2, input_map
+from station.control.flat import G_MPS2, input_map_columns
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -303,47 +303,51 @@ class SimFleet:
         self.locked[fresh & (new[:, 0] == 0.0)] = False
 
     def _substep(self, h: float, a_att: Array, a_thr: Array) -> None:
-        self.setpoint_age_s += h
+        # the whole fleet per numpy call, as few calls as the model allows: at 1,000 drones a
+        # call costs about as much as its arithmetic, and a period runs 10 of these
+        age = self.setpoint_age_s
+        age += h
         flying = self.motors_off_s < FLYING_HYSTERESIS_S
         watched = flying | self.level_out  # Flying and WarningLevelOut
-        self.level_out |= flying & (self.setpoint_age_s > LEVEL_AFTER_S)
-        # tumble check on the accelerometer's body z: the thrust in the air, 1 g at rest
-        on_ground = (self.pos_m[:, 2] <= 0.0) & (self.vel_mps[:, 2] == 0.0)
+        self.level_out |= flying & (age > LEVEL_AFTER_S)
+        # tumble check on the accelerometer's body z: the thrust in the air, 1 g at rest (never
+        # low, as CRASH_ACC_G < 1); under FREE_FALL_G it is a free fall, not a tumble
+        pos, vel = self.pos_m, self.vel_mps
+        z = pos[:, 2]  # a view: follows pos
+        on_ground = (z <= 0.0) & (vel[:, 2] == 0.0)
         acc_z_g = np.where(on_ground, 1.0, self.thrust_mps2 / G_MPS2)
-        low = acc_z_g < CRASH_ACC_G
-        self.low_acc_s = np.where(low & ~(~on_ground & (acc_z_g < FREE_FALL_G)),
-                                  self.low_acc_s + h, 0.0)  # fmt: skip
+        tumbling = (acc_z_g < CRASH_ACC_G) & (acc_z_g >= FREE_FALL_G)
+        self.low_acc_s = np.where(tumbling, self.low_acc_s + h, 0.0)
         self.crashed |= watched & (self.low_acc_s > CRASH_AFTER_S)
-        self.supervisor_locked |= self.crashed | (watched & (self.setpoint_age_s > CUT_AFTER_S))
-        level = self.level_out
+        self.supervisor_locked |= self.crashed | (watched & (age > CUT_AFTER_S))
 
-        roll_c = np.where(level, 0.0, self.cmd[:, 1])
-        pitch_c = np.where(level, 0.0, self.cmd[:, 2])
-        yawrate_c = np.where(level, 0.0, self.cmd[:, 3])
+        # roll, pitch, yaw rate commanded; level flight while levelled out
+        rpy_c = np.where(self.level_out[:, None], 0.0, self.cmd[:, 1:4])
         off = self.locked | self.supervisor_locked
-        thrust_c = np.where(off, 0.0, np.clip(self.cmd[:, 0], 0.0, self.thrust_max_mps2))
+        clipped = np.minimum(np.maximum(self.cmd[:, 0], 0.0), self.thrust_max_mps2)
+        thrust_c = np.where(off, 0.0, clipped)
         self.motors_off_s = np.where(thrust_c > 0.0, 0.0, self.motors_off_s + h)
 
         att = self.att_rad
-        att[:, 0] += (roll_c - att[:, 0]) * a_att
-        att[:, 1] += (pitch_c - att[:, 1]) * a_att
-        att[:, 2] = _wrap(att[:, 2] + yawrate_c * h)
+        att[:, :2] += (rpy_c[:, :2] - att[:, :2]) * a_att[:, None]
+        att[:, 2] = _wrap(att[:, 2] + rpy_c[:, 2] * h)
         self.thrust_mps2 += (thrust_c - self.thrust_mps2) * a_thr
 
-        u = np.column_stack([self.thrust_mps2, att[:, 0], att[:, 1]])
-        acc = input_map(u, att[:, 2])
+        acc = input_map_columns(self.thrust_mps2, att[:, 0], att[:, 1], att[:, 2])
         acc += self.wind_mps2
-        acc -= self.drag_per_s[:, None] * self.vel_mps
+        acc -= self.drag_per_s[:, None] * vel
 
-        resting = (self.pos_m[:, 2] <= 0.0) & (acc[:, 2] <= 0.0)
-        acc[resting] = 0.0
-        self.vel_mps[resting] = 0.0
+        resting = (z <= 0.0) & (acc[:, 2] <= 0.0)
+        if resting.any():
+            acc[resting] = 0.0
+            vel[resting] = 0.0
 
-        self.pos_m += self.vel_mps * h + 0.5 * h * h * acc
-        self.vel_mps += acc * h
-        below = self.pos_m[:, 2] < 0.0
-        self.pos_m[below, 2] = 0.0
-        self.vel_mps[below] = 0.0
+        pos += vel * h + 0.5 * h * h * acc
+        vel += acc * h
+        below = z < 0.0
+        if below.any():
+            pos[below, 2] = 0.0
+            vel[below] = 0.0
 
         self.t_s += h
         if self._hist is not None and self.t_s >= self._next_record_t - 1e-12:

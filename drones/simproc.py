@@ -50,7 +50,6 @@ close the session cleanly (token withdrawn, final Status ``closed``).
 from __future__ import annotations
 
 import argparse
-import heapq
 import logging
 import signal
 import sys
@@ -61,6 +60,7 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
+import numpy.typing as npt
 
 from drones.failsafe import LEVEL_AFTER_S, SilencePolicy
 from drones.sim import Commands, SimFleet
@@ -81,7 +81,6 @@ from station.messages import (
     drone_of_key,
     encode,
     new_sender_id,
-    pack_rows,
     setpoint_key,
     state_key,
     station_alive_key,
@@ -93,6 +92,9 @@ from station.messages import (
 from station.topology import sim_worker_name
 
 logger = logging.getLogger(__name__)
+
+IntArray = npt.NDArray[np.int64]
+FloatArray = npt.NDArray[np.float64]
 
 STATUS_PERIOD_S = 0.5
 """A drone's Status heartbeat (s), in a process of up to ``STATUS_HEARTBEATS_PER_S / 2``
@@ -159,6 +161,40 @@ def plant_from_config(drones: Sequence[Any], *, max_substep_s: float, seed: int)
     return sim_fleet_from_config(drones, max_substep_s=max_substep_s, seed=seed)
 
 
+WATCHDOG_STATES = ("ok", "level", "cut")
+"""A simulated drone's watchdog as its Status names it: ``ok``, ``level`` (no setpoint for
+0.5 s: the attitude is levelled) or ``cut`` (motors off)."""
+
+
+class StatusShown:
+    """What the Status of each of n drones shows that can change: its watchdog state (index in
+    ``WATCHDOG_STATES``, (n,) int8) and its silence policy's phase (idle, station, riding,
+    landing, landed). Compared every period, so kept as an array and a list."""
+
+    __slots__ = ("watchdog", "phases")
+
+    def __init__(self, watchdog: npt.NDArray[np.int8], phases: list[str]) -> None:
+        self.watchdog, self.phases = watchdog, phases
+
+    def __getitem__(self, i: int) -> tuple[str, str]:
+        """Drone ``i``'s (watchdog state, failsafe phase)."""
+        return WATCHDOG_STATES[self.watchdog[i]], self.phases[i]
+
+    def changed(self, now: StatusShown) -> list[int]:
+        """The drones whose shown state is another in ``now``, in index order."""
+        out: list[int] = np.flatnonzero(self.watchdog != now.watchdog).tolist()
+        if self.phases != now.phases:  # rare: the phases list compares in C
+            moved = [i for i, (a, b) in enumerate(zip(self.phases, now.phases, strict=True))
+                     if a != b]  # fmt: skip
+            out = sorted(set(out).union(moved))
+        return out
+
+    def update(self, now: StatusShown, drones: Sequence[int]) -> None:
+        """Take the state of ``drones`` from ``now`` (their Status went out)."""
+        for i in drones:
+            self.watchdog[i], self.phases[i] = now.watchdog[i], now.phases[i]
+
+
 class SimWorker:
     """Serve simulated drones over a bus in real time (see the module docstring).
 
@@ -204,8 +240,9 @@ class SimWorker:
             hover_pwm=np.array([d.hover_pwm for d in drones], dtype=float),
         )
         self.latency_ns = np.array([round(d.latency_s * 1e9) for d in drones], dtype=np.int64)
-        self._pending: list[tuple[int, int, int, tuple[float, float, float, float]]] = []
-        self._pending_n = 0  # tie-breaker: equal due times keep arrival order
+        # setpoints received, not yet due: (due ns (m,), drone index (m,), commands (m, 4))
+        # per setpoint or batch, in arrival order (a drone's latency is fixed: its due order)
+        self._pending: deque[tuple[IntArray, IntArray, FloatArray]] = deque()
         self._keys = [state_key(fleet, i) for i in self.ids]
         self.frames = frames
         self.frame_key = worker_states_key(fleet, worker)
@@ -233,6 +270,8 @@ class SimWorker:
         never = np.iinfo(np.int64).min // 2
         self._last_rx_ns = np.full(n, never, dtype=np.int64)  # station setpoint delivered
         self._last_sent_ns = np.full(n, never, dtype=np.int64)  # any setpoint delivered
+        self._due_vals = np.zeros((n, 4))  # _take_due's work arrays
+        self._due_has = np.zeros(n, dtype=bool)
 
     # -- inputs --------------------------------------------------------------------------
 
@@ -262,8 +301,8 @@ class SimWorker:
                 self.thrust.thrust_from_pwm(self.thrust.pwm_from_thrust(sp.thrust_mps2))[i]
             )
             cmd = (thrust, sp.roll_rad, sp.pitch_rad, sp.yawrate_rad_s)
-        self._pending_n += 1
-        heapq.heappush(self._pending, (now_ns + int(self.latency_ns[i]), self._pending_n, i, cmd))
+        self._pending.append((np.array([now_ns + self.latency_ns[i]]), np.array([i]),
+                              np.array([cmd], dtype=float)))  # fmt: skip
         return True
 
     def accept_batch(self, payload: bytes, now_ns: int) -> bool:
@@ -292,11 +331,17 @@ class SimWorker:
         thrust[off] = 0.0
         cmds = np.column_stack([thrust, rows[:, 1], rows[:, 2], rows[:, 3]])
         cmds[off] = 0.0
-        due = now_ns + self.latency_ns[idx]
-        for i, t, cmd in zip(idx, due.tolist(), cmds.tolist(), strict=True):
-            self._pending_n += 1
-            heapq.heappush(self._pending, (t, self._pending_n, i, tuple(cmd)))  # type: ignore[arg-type]
+        ix = np.asarray(idx, dtype=np.int64)
+        self._pending.append((now_ns + self.latency_ns[ix], ix, cmds))
         return True
+
+    def pending(self) -> list[tuple[int, int, tuple[float, ...]]]:
+        """The setpoints received and not yet delivered, in arrival order: (due monotonic ns,
+        drone index, (thrust, roll, pitch, yaw rate))."""
+        out: list[tuple[int, int, tuple[float, ...]]] = []
+        for due, idx, cmds in self._pending:
+            out += zip(due.tolist(), idx.tolist(), map(tuple, cmds.tolist()), strict=True)
+        return out
 
     def _drop(self, why: str) -> bool:
         self.dropped += 1
@@ -308,18 +353,16 @@ class SimWorker:
         """Deliveries due by now: unlocks first, then the station's setpoints (those the
         silence policy forwards), then the policy's own setpoints (keep-alive, landing)."""
         n = self.sim.n
-        due: dict[int, tuple[float, float, float, float]] = {}
-        while self._pending and self._pending[0][0] <= now_ns:
-            _, _, i, cmd = heapq.heappop(self._pending)
-            due[i] = cmd  # several due at once: the newest wins, as on a real link
-        for i in list(due):
-            if not self.policies[i].on_station(*due[i], now_ns):
-                del due[i]  # the worker is landing this drone: the station waits
-                self.ignored += 1
         out = []
-        if due:
-            idx = np.fromiter(due, dtype=np.int64, count=len(due))
-            vals = np.array([due[i] for i in due], dtype=float)
+        idx = self._take_due(now_ns)
+        if idx.size:
+            vals = self._due_vals[idx]
+            forward = [self.policies[i].on_station(*c, now_ns)
+                       for i, c in zip(idx.tolist(), vals.tolist(), strict=True)]  # fmt: skip
+            if not all(forward):  # the worker is landing these drones: the station waits
+                self.ignored += forward.count(False)
+                idx, vals = idx[forward], vals[forward]
+        if idx.size:
             self._last_rx_ns[idx] = now_ns
             self._last_sent_ns[idx] = now_ns
             relock = idx[self.sim.locked[idx]]
@@ -335,6 +378,26 @@ class SimWorker:
         if own is not None:
             out.append(own)
         return out
+
+    def _take_due(self, now_ns: int) -> IntArray:
+        """Drones with a setpoint due by now (their newest in ``_due_vals``: several due at
+        once, the newest wins, as on a real link), removed from the pending ones."""
+        has = self._due_has
+        has[:] = False
+        kept: deque[tuple[IntArray, IntArray, FloatArray]] = deque()
+        for due, idx, cmds in self._pending:  # arrival order: a later one overwrites
+            ready = due <= now_ns
+            if ready.all():
+                self._due_vals[idx] = cmds
+                has[idx] = True
+            elif ready.any():
+                self._due_vals[idx[ready]] = cmds[ready]
+                has[idx[ready]] = True
+                kept.append((due[~ready], idx[~ready], cmds[~ready]))
+            else:
+                kept.append((due, idx, cmds))
+        self._pending = kept
+        return np.flatnonzero(has)
 
     def failsafe_commands(self, now_ns: int) -> Commands | None:
         """The silence policy's setpoints for the drones the station has not fed for
@@ -373,9 +436,9 @@ class SimWorker:
             rows = np.column_stack([m.pos_m, m.vel_mps, m.yaw_rad])
             for start, ids in self._chunks:
                 self._frame_seq += 1
-                frame = StateFrame(
-                    seq=self._frame_seq, stamp_ns=stamp, sender=self.sender, worker=self.worker,
-                    drones=ids, data=pack_rows(rows[start : start + len(ids)]),
+                frame = StateFrame.of_rows(
+                    rows[start : start + len(ids)], seq=self._frame_seq, stamp_ns=stamp,
+                    sender=self.sender, worker=self.worker, drones=ids,
                 )  # fmt: skip
                 self.bus.publish(self.frame_key, encode(frame))
             return
@@ -393,23 +456,15 @@ class SimWorker:
             )
             self.bus.publish(self._keys[i], encode(msg))
 
-    def failsafe_phases(self) -> list[str]:
-        """Per drone, the silence policy's phase (idle, station, riding, landing, landed)."""
-        return [p.phase for p in self.policies]
-
-    def watchdog_states(self) -> list[str]:
-        """Per drone: ``ok``, ``level`` (no setpoint for 0.5 s) or ``cut`` (motors off)."""
+    def status_shown(self) -> StatusShown:
+        """What each drone's Status shows that can change, now."""
         cut, level = self.sim.cut, self.sim.leveling
-        return ["cut" if c else "level" if lv else "ok" for c, lv in zip(cut, level, strict=True)]
-
-    def status_shown(self) -> list[tuple[str, str]]:
-        """Per drone, what its Status shows that can change: (watchdog state, failsafe
-        phase), as ``watchdog_states`` and ``failsafe_phases`` name them."""
-        return list(zip(self.watchdog_states(), self.failsafe_phases(), strict=True))
+        return StatusShown(np.where(cut, 2, np.where(level, 1, 0)).astype(np.int8),
+                           [p.phase for p in self.policies])  # fmt: skip
 
     def publish_status(
         self, link: Literal["up", "closed"] = "up", drones: Sequence[int] | None = None,
-        shown: Sequence[tuple[str, str]] | None = None,
+        shown: StatusShown | None = None,
     ) -> None:  # fmt: skip
         """One Status per drone (of ``drones``, indices; default all); detail: watchdog state
         and failsafe phase (``shown``: ``status_shown()`` of this period, taken if None),
@@ -464,13 +519,10 @@ class SimWorker:
                     self.sim.step(dt_s)
                 self.publish_states()
                 now_shown = self.status_shown()
-                changed = [
-                    i for i, (a, b) in enumerate(zip(shown, now_shown, strict=True)) if a != b
-                ][:STATUS_CHANGES_PER_PERIOD]  # the rest: next period
+                changed = shown.changed(now_shown)[:STATUS_CHANGES_PER_PERIOD]  # rest: next period
                 if changed:
                     self.publish_status(drones=changed, shown=now_shown)
-                    for i in changed:
-                        shown[i] = now_shown[i]
+                    shown.update(now_shown, changed)
                 due, sent_status, status_round = status_due(
                     now - t0, n, status_ns, sent_status, status_round
                 )

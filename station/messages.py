@@ -61,12 +61,12 @@ import binascii
 import json
 import re
 import secrets
-from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_args
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, get_args
 
 import numpy as np
 import numpy.typing as npt
 import pydantic
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationInfo, model_validator
 
 from station.errors import MessageError
 
@@ -209,23 +209,68 @@ def unpack_rows(data: str, n: int, k: int) -> FloatRows:
     return a
 
 
+class _Decoded:
+    """The rows of a frame's ``data``, kept from its validation. They follow from the fields,
+    so two frames with equal fields hold equal rows: this never decides equality."""
+
+    __slots__ = ("rows",)
+
+    def __init__(self, rows: FloatRows | None = None) -> None:
+        self.rows = rows
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Decoded)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+_ROWS_CONTEXT = "rows"
+"""Validation context key of ``_Frame.of_rows``: the array ``data`` was packed from."""
+
+
 class _Frame(_Message):
     worker: Name
     drones: tuple[Name, ...] = Field(min_length=1, max_length=MAX_FRAME_DRONES)
     data: str = Field(max_length=MAX_PAYLOAD_BYTES)
 
     COLUMNS: ClassVar[tuple[str, ...]] = ()
+    _decoded: _Decoded = PrivateAttr(default_factory=_Decoded)
 
     @model_validator(mode="after")
-    def _check_rows(self) -> _Frame:
+    def _check_rows(self, info: ValidationInfo) -> _Frame:
         if len(set(self.drones)) != len(self.drones):
             raise ValueError("a drone appears twice in drones")
-        unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
+        shape = (len(self.drones), len(self.COLUMNS))
+        given = info.context.get(_ROWS_CONTEXT) if isinstance(info.context, dict) else None
+        if given is None:  # received: decode (and check) the text once, keep the rows
+            rows = unpack_rows(self.data, *shape)
+        else:  # built by of_rows from these very rows: check them, not their text
+            rows = given
+            if rows.shape != shape:
+                raise ValueError(f"rows of shape {rows.shape} for {shape[0]} drones of "
+                                 f"{shape[1]} columns")  # fmt: skip
+            if not np.all(np.isfinite(rows)):
+                raise ValueError("data holds a NaN or an infinity")
+        rows.setflags(write=False)
+        self._decoded = _Decoded(rows)
         return self
 
+    @classmethod
+    def of_rows(cls, rows: npt.ArrayLike, **fields: Any) -> Self:
+        """The message of ``fields`` with ``data = pack_rows(rows)``, validated like a received
+        one (ValidationError likewise) but without decoding the text it just packed (at 400
+        drones that decode is most of the validation)."""
+        a = np.array(rows, dtype=np.float64)  # a copy: the message keeps it
+        return cls.model_validate({**fields, "data": pack_rows(a)}, context={_ROWS_CONTEXT: a})
+
     def rows(self) -> FloatRows:
-        """(n, k) the numbers, one row per drone of ``drones`` (columns: ``*_COLUMNS``)."""
-        return unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
+        """(n, k) the numbers, one row per drone of ``drones`` (columns: ``*_COLUMNS``);
+        read-only (decoded once, at validation)."""
+        rows = self._decoded.rows
+        if rows is None:  # a message made without validation (model_construct)
+            rows = unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
+            rows.setflags(write=False)
+        return rows
 
 
 class StateFrame(_Frame):

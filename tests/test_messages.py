@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pydantic
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -439,6 +440,31 @@ def test_frame_round_trip_is_exact() -> None:
     c = m.decode(m.SetpointBatch, m.encode(b))
     assert c.mode_names() == ["tracking", "stopped"]
     np.testing.assert_array_equal(c.rows(), rows[:2])
+
+
+def test_a_frame_built_from_its_rows_is_the_frame_of_their_text() -> None:
+    rows = np.random.default_rng(1).normal(size=(3, 7))
+    kw = {"seq": 2, "stamp_ns": 9, "worker": "sim", "drones": ("a", "b", "c")}
+    f = m.StateFrame.of_rows(rows, **kw)
+    assert f == m.StateFrame(data=m.pack_rows(rows), **kw)
+    assert m.encode(f) == m.encode(m.StateFrame(data=m.pack_rows(rows), **kw))
+    rows[0, 0] = 1e9  # the message keeps its own copy
+    assert f.rows()[0, 0] != 1e9
+    g = m.decode(m.StateFrame, m.encode(f))
+    for msg in (f, g):  # decoded once: the rows a message hands out are read-only
+        with pytest.raises(ValueError, match="read-only"):
+            msg.rows()[0, 0] = 0.0
+    bad = rows.copy()
+    bad[1, 3] = np.nan
+    with pytest.raises(pydantic.ValidationError, match="NaN"):
+        m.StateFrame.of_rows(bad, **kw)
+    with pytest.raises(pydantic.ValidationError, match=r"rows of shape \(2, 7\) for 3 drones"):
+        m.StateFrame.of_rows(rows[:2], **kw)
+    with pytest.raises(pydantic.ValidationError, match="twice"):
+        m.StateFrame.of_rows(rows, **{**kw, "drones": ("a", "a", "c")})
+    b = m.SetpointBatch.of_rows(rows[:2], seq=1, stamp_ns=1, worker="w", drones=("a", "b"),
+                                modes="23")  # fmt: skip
+    assert m.decode(m.SetpointBatch, m.encode(b)) == b
 
 
 def test_largest_frame_fits_the_payload_limit() -> None:

@@ -64,11 +64,20 @@ def input_map(u: npt.ArrayLike, yaw_rad: npt.ArrayLike) -> Array:
     """
     u = np.atleast_2d(np.asarray(u, dtype=float))
     psi = np.broadcast_to(np.asarray(yaw_rad, dtype=float), u.shape[:1])
-    t, phi, theta = u[:, 0], u[:, 1], u[:, 2]
-    v = np.empty_like(u)
-    v[:, 0] = t * (np.cos(phi) * np.sin(theta) * np.cos(psi) + np.sin(phi) * np.sin(psi))
-    v[:, 1] = t * (np.cos(phi) * np.sin(theta) * np.sin(psi) - np.sin(phi) * np.cos(psi))
-    v[:, 2] = -G_MPS2 + t * np.cos(phi) * np.cos(theta)
+    return input_map_columns(u[:, 0], u[:, 1], u[:, 2], psi)
+
+
+def input_map_columns(thrust_mps2: Array, roll_rad: Array, pitch_rad: Array,
+                      yaw_rad: Array) -> Array:  # fmt: skip
+    """``input_map`` of (n,) float arrays, unchecked (a simulator's physics substep)."""
+    t, phi, theta, psi = thrust_mps2, roll_rad, pitch_rad, yaw_rad
+    # each factor once (a simulator evaluates this every physics substep for the whole fleet)
+    c_phi, s_phi, s_psi, c_psi = np.cos(phi), np.sin(phi), np.sin(psi), np.cos(psi)
+    c_phi_s_theta = c_phi * np.sin(theta)
+    v = np.empty((t.shape[0], 3))
+    v[:, 0] = t * (c_phi_s_theta * c_psi + s_phi * s_psi)
+    v[:, 1] = t * (c_phi_s_theta * s_psi - s_phi * c_psi)
+    v[:, 2] = -G_MPS2 + t * c_phi * np.cos(theta)
     return v
 
 

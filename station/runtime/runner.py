@@ -59,7 +59,6 @@ from station.messages import (
     SetpointBatch,
     encode,
     new_sender_id,
-    pack_rows,
     setpoint_key,
     worker_setpoints_key,
 )
@@ -160,9 +159,9 @@ class SetpointSender:
         if self._batches:
             codes = (np.asarray(r.mode, dtype=np.uint8) + ord("0")).tobytes().decode("ascii")
             for key, worker, chunk, idx in self._batches:
-                batch = SetpointBatch(
-                    seq=seq, stamp_ns=stamp, sender=self.sender_id, worker=worker, drones=chunk,
-                    data=pack_rows(rows[idx]), modes="".join(codes[i] for i in idx.tolist()),
+                batch = SetpointBatch.of_rows(
+                    rows[idx], seq=seq, stamp_ns=stamp, sender=self.sender_id, worker=worker,
+                    drones=chunk, modes="".join(codes[i] for i in idx.tolist()),
                 )  # fmt: skip
                 self.bus.publish(key, encode(batch))
         published: dict[int, bytes] = {}

@@ -125,6 +125,31 @@ def test_setpoint_latency_delays_delivery():
     assert len(w.due_commands(50 * MS)) == 2
 
 
+def test_setpoints_queue_in_arrival_order_and_the_newest_due_wins():
+    w = worker()
+    w.accept(setpoint_key("simtest", "a"), setpoint("a", 1, 9.0), 0)
+    w.accept(setpoint_key("simtest", "a"), setpoint("a", 2, 10.0), 0)
+    w.accept(setpoint_key("simtest", "b"), setpoint("b", 1, 11.0), 0)
+    assert [(i, round(c[0], 1)) for _, i, c in w.pending()] == [(0, 9.0), (0, 10.0), (1, 11.0)]
+    deliveries = w.due_commands(0)
+    sent = deliveries[-1]
+    assert sent.fresh.tolist() == [True, True] and w.pending() == []
+    assert sent.thrust_mps2.tolist() == pytest.approx([10.0, 11.0], abs=G_MPS2 / 42000)
+
+
+def test_a_change_of_watchdog_or_failsafe_phase_is_seen():
+    w = worker()
+    before = w.status_shown()
+    assert before[0] == ("cut", "idle")  # boot-locked, never flown
+    w.sim.locked[1] = False
+    w.policies[0].phase = "landing"
+    now = w.status_shown()
+    assert now[1] == ("ok", "idle") and now[0] == ("cut", "landing")
+    assert before.changed(now) == [0, 1]
+    before.update(now, [1])
+    assert before.changed(now) == [0]
+
+
 def test_selecting_drones():
     fleet = parse_fleet(fleet_doc(7447))
     assert [d.id for d in select_sim_drones(fleet, ["b"])] == ["b"]

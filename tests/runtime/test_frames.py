@@ -105,7 +105,7 @@ def test_frames_feed_the_station_and_its_setpoints_come_back_as_one_batch():
     assert b.mode_names() == ["waiting", "waiting"] and np.all(rows[:, 0] == 0.0)
     # and the worker takes it (through the station follower and the seq guard)
     assert sim.accept_batch(encode(b), 0)
-    assert len(sim._pending) == 2
+    assert len(sim.pending()) == 2
     assert not sim.accept_batch(encode(b), 0)  # the same batch again: a replay
     assert sim.dropped == 1
 
@@ -226,7 +226,7 @@ def test_batches_a_worker_must_refuse():
     sp = Setpoint(seq=1, stamp_ns=1, sender=station, drone="a", thrust_mps2=9.81, roll_rad=0.0,
                   pitch_rad=0.0, yawrate_rad_s=0.0, v_mps2=(0, 0, 0), mode="tracking")  # fmt: skip
     assert sim.accept(setpoint_key(FLEET, "a"), encode(sp), 0)
-    cmds = sorted((i, c) for _, _, i, c in sim._pending)
+    cmds = sorted((i, c) for _, i, c in sim.pending())
     assert cmds[0][1] == cmds[1][1]  # a from the batch, a from its own setpoint
 
 

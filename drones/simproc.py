@@ -65,7 +65,7 @@ import numpy.typing as npt
 from drones.failsafe import LEVEL_AFTER_S, SilencePolicy
 from drones.sim import Commands, SimFleet
 from drones.thrust import ThrustModel
-from station.errors import ConfigError, MessageError, StationError
+from station.errors import ConfigError, MessageError, StationError, names
 from station.identity import SeqGuard, StationFollower
 from station.io.clock import Deadlines
 from station.messages import (
@@ -654,7 +654,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         fleet = load_fleet(args.fleet)
         ids = args.drones.split(",") if args.drones else None
-        print(f"simproc: fleet {fleet.name}, drones {ids or 'all sim'}", flush=True)
+        print(f"simproc: fleet {fleet.name}, drones {names(ids) if ids else 'all sim'}",
+              flush=True)  # fmt: skip
         run(fleet, ids, stop, worker=args.worker, credentials=args.credentials, router=args.router)
     except StationError as exc:
         print(f"simproc: {exc}", file=sys.stderr)

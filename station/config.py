@@ -55,7 +55,7 @@ from pydantic import (
     model_validator,
 )
 
-from station.errors import ConfigError
+from station.errors import ConfigError, names
 from station.messages import Name
 from station.netconfig import (  # re-exported: part of the fleet file's model
     ENDPOINT_PROTOCOLS as ENDPOINT_PROTOCOLS,
@@ -789,8 +789,8 @@ class Fleet(_Strict):
                 missing, extra = sorted(ids - keys), sorted(keys - ids)
                 raise ValueError(
                     f"{path}.{field}: needs exactly one entry per drone id"
-                    + (f"; missing {missing}" if missing else "")
-                    + (f"; unknown {extra}" if extra else "")
+                    + (f"; missing {names(missing)}" if missing else "")
+                    + (f"; unknown {names(extra)}" if extra else "")
                 )
 
         def single_drone(field: str) -> None:

@@ -7,6 +7,10 @@ StationError
 └── MessageError         a wire message is malformed (dropped and counted, never fatal)
 """
 
+from __future__ import annotations
+
+from collections.abc import Sequence
+
 
 class StationError(Exception):
     """Root of every error raised on purpose by this project."""
@@ -26,3 +30,11 @@ class SynthesisError(StationError):
 
 class MessageError(StationError):
     """A malformed or unsupported wire message."""
+
+
+def names(ids: Sequence[str], most: int = 6) -> str:
+    """``a, b, c`` or ``a, b, ... and 4 more``: a list of drones or workers for one line of a
+    message (an error about 1,000 drones names a few and counts the rest)."""
+    if len(ids) <= most:
+        return ", ".join(ids)
+    return ", ".join(ids[:most]) + f" and {len(ids) - most} more"

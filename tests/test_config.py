@@ -306,7 +306,14 @@ def test_setpoint_forms(tmp_path: Path) -> None:
     message = error_of(tmp_path, _setpoint_doc({"target_m": [0.6, 0.6, 0.8]}, 2))
     assert "mission.trajectory.target_m" in message and "collide" in message
     message = error_of(tmp_path, _setpoint_doc({"targets_m": {"cf1": [0, 0, 1]}}, 2))
-    assert "mission.trajectory.targets_m" in message and "missing ['cf2']" in message
+    assert "mission.trajectory.targets_m" in message and "missing cf2" in message
+    many = _setpoint_doc({"targets_m": {"cf1": [0, 0, 1]}}, 1)
+    one = many["drones"][0]
+    many["drones"] = [
+        {**one, "id": f"cf{k}", "initial_pos_m": [-1.9 + 0.35 * k, 0.0, 0.0]} for k in range(1, 11)
+    ]
+    message = error_of(tmp_path, many)
+    assert "missing cf10, cf2, cf3, cf4, cf5, cf6 and 3 more" in message  # one line, not 9 ids
     message = error_of(tmp_path, _setpoint_doc({}))
     assert "exactly one of target_m" in message
     message = error_of(tmp_path, _setpoint_doc({"target_m": [0, 0, 9]}))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
 from typing import IO, Protocol
 
 
@@ -46,10 +45,3 @@ class Console:
             self.out.write("\n")
             self.out.flush()
             self._status_shown = False
-
-
-def names(ids: Sequence[str], most: int = 6) -> str:
-    """``a, b, c`` or ``a, b, ... and 4 more``: a list of drones or workers for one line."""
-    if len(ids) <= most:
-        return ", ".join(ids)
-    return ", ".join(ids[:most]) + f" and {len(ids) - most} more"

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from station.errors import MessageError, StationError
+from station.errors import MessageError, StationError, names
 from station.identity import SeqGuard, freshness
 from station.io.bus import Bus, Handle, Latest
 from station.io.clock import ArrivalPhase, phase_shift_ns
-from station.io.console import Console, names
+from station.io.console import Console
 from station.messages import (
     Command,
     State,

@@ -48,10 +48,10 @@ from typing import IO, Any, Protocol
 import numpy as np
 
 from station.config import Fleet
-from station.errors import StationError
+from station.errors import StationError, names
 from station.io.bus import Bus
 from station.io.clock import Deadlines
-from station.io.console import Console, names
+from station.io.console import Console
 from station.messages import (
     MAX_FRAME_DRONES,
     MODES,

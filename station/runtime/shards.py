@@ -44,10 +44,10 @@ from pathlib import Path
 from typing import IO, Any
 
 from station.config import Fleet
-from station.errors import ConfigError, MessageError, StationError
+from station.errors import ConfigError, MessageError, StationError, names
 from station.identity import shard_alive_key
 from station.io.bus import Latest
-from station.io.console import Console, names
+from station.io.console import Console
 from station.messages import (
     Command,
     SetpointBatch,

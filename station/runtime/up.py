@@ -43,10 +43,10 @@ from typing import IO
 
 from station.config import Fleet
 from station.control.tracking import TrackingController
-from station.errors import ConfigError, StationError
+from station.errors import ConfigError, StationError, names
 from station.io import recorder as rec
 from station.io.bus import BusError, ZenohBus
-from station.io.console import Console, names
+from station.io.console import Console
 from station.io.live import LiveSettings, LiveView, SceneSpec, scene_spec, topics_for
 from station.io.security import (
     RunCredentials,

@@ -11,7 +11,6 @@ process), tests may pass a ``Recorder`` itself.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import queue
 import signal
@@ -389,27 +388,6 @@ class SentSetpoints(_Pickled, Sequence[bytes]):
             yield self._one(i, rows[i])
 
 
-def pose_json(stamp_ns: int, pos_m: Sequence[float], yaw_rad: float) -> bytes | dict[str, Any]:
-    """``station.io.recorder.pose_record`` as JSON bytes (frame "world")."""
-    x, y, z = (float(c) for c in pos_m)
-    half = 0.5 * float(yaw_rad)
-    vals = (x, y, z, math.sin(half), math.cos(half))
-    if not all(math.isfinite(v) for v in vals):
-        return rec.pose_record(stamp_ns, pos_m, yaw_rad)
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return (_POSE % (sec, nsec, *vals)).encode()
-
-
-def reference_json(
-    stamp_ns: int, pos_m: Sequence[float], vel_mps: Sequence[float], acc_mps2: Sequence[float]
-) -> bytes | dict[str, Any]:
-    """``station.io.recorder.reference_record`` as JSON bytes."""
-    vals = (*pos_m, *vel_mps, *acc_mps2)
-    if not all(math.isfinite(v) for v in vals):
-        return rec.reference_record(stamp_ns, pos_m, vel_mps, acc_mps2)
-    return (_REFERENCE % (int(stamp_ns), *(float(v) for v in vals))).encode()
-
-
 class StepRows(_Pickled):
     """One step's per-drone records as arrays (``TickRecorder.step``): ``records()`` builds the
     ``/<drone>/reference | setpoint | input`` records, in drone order.
@@ -573,15 +551,6 @@ class TickRecorder:
             self._batch.append((ROWS_TOPIC, rows, wall_ns, "", None))
         else:
             self._batch.extend(rows.records())
-
-    def states(self, fresh: Sequence[tuple[int, bytes, Any]], wall_ns: int) -> None:
-        """States as received (verbatim payloads) and their poses, ``(index, payload, State)``."""
-        b = self._batch.append
-        topics_s, topics_p = self.topics["state"], self.topics["pose"]
-        for i, payload, msg in fresh:
-            b((topics_s[i], payload, wall_ns, "State", msg.stamp_ns))
-            b((topics_p[i], pose_json(msg.stamp_ns, msg.pos_m, msg.yaw_rad), wall_ns,
-               "foxglove.PoseInFrame", msg.stamp_ns))  # fmt: skip
 
     def step(
         self, r: StepResult, sent: Sequence[bytes], stamp_ns: int, state_stamp_ns: Sequence[int],

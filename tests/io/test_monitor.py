@@ -77,8 +77,8 @@ def test_echo_frames_of_a_large_fleet_reach_the_monitor_in_a_few_puts() -> None:
     """``station up``'s echo puts the references and inputs of a tick as echo frames (each
     under the bus's 64 KiB bound), and the monitor pairs them per drone as it does the
     per-drone records of ``station replay --publish``."""
+    from station.io.recorder import reference_record
     from station.runtime.echo import BusEcho
-    from station.runtime.recording import reference_json
 
     n = 1000
     ids = [f"d{k}" for k in range(n)]
@@ -87,7 +87,7 @@ def test_echo_frames_of_a_large_fleet_reach_the_monitor_in_a_few_puts() -> None:
     echo = BusEcho(bus, "f", ids)
     batch = []
     for k, d in enumerate(ids):
-        ref = reference_json(7, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        ref = json.dumps(reference_record(7, (0.0, 0.0, 1.0), (0.0,) * 3, (0.0,) * 3)).encode()
         inp = json.dumps({"stamp_ns": 7, "pos_m": [0.001 * k, 0.0, 1.0]}).encode()
         batch += [(f"/{d}/reference", ref, 1, "Reference", None),
                   (f"/{d}/input", inp, 1, "ControlInput", None),

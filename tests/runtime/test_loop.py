@@ -525,17 +525,28 @@ def test_worker_plan(tmp_path):
 
 
 def test_record_payloads_are_the_recorder_builders_json():
+    """The per-tick rows format the same JSON as the recorder's dict builders."""
     from station.io import recorder as rec
-    from station.runtime.recording import pose_json, reference_json
+    from station.runtime.recording import PoseRows, SentSetpoints, StepRows
 
     stamp = 1_700_000_000_123_456_789
     pos, yaw = (0.1, -2.5e-7, 1.0000000000000002), 2.9
     # the same numbers: %r is the shortest repr that reads back to the same double
-    assert json.loads(pose_json(stamp, pos, yaw)) == rec.pose_record(stamp, pos, yaw)
+    ((_, pose, _, _, _),) = PoseRows(["/a/pose"], [stamp], [pos], [yaw], 3).records()
+    assert json.loads(pose) == rec.pose_record(stamp, pos, yaw)
     p, v, a = (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (-1e-300, 0.0, 9.81)
-    assert json.loads(reference_json(stamp, p, v, a)) == rec.reference_record(stamp, p, v, a)
+    x = (*pos, 0.25, -0.5, 0.0, yaw, 0.01, 0.0, -0.02)
+    sent = SentSetpoints(4, stamp, "ab", ["a", "b"], np.ones((2, 7)), ["tracking"] * 2, {})
+    refs = np.array([[*p, *v, *a], [np.nan, 0.0, 0.0, *v, *a]])
+    topics = (["/a/reference", "/b/reference"], ["/a/setpoint", "/b/setpoint"],
+              ["/a/input", "/b/input"])  # fmt: skip
+    rows = StepRows(topics, refs, np.array([x, x]), [False, True], sent, stamp, [5, 6], 3)
+    out = rows.records()
+    assert json.loads(out[0][1]) == rec.reference_record(stamp, p, v, a)
+    assert json.loads(out[2][1]) == rec.input_record(stamp, x[:3], x[3:6], yaw, False, 5, x[7:])
+    assert json.loads(out[5][1]) == rec.input_record(stamp, x[:3], x[3:6], yaw, True, 6, x[7:])
     # non-finite: the recorder's dicts, which it stores with null
-    assert isinstance(reference_json(stamp, (float("nan"), 0.0, 0.0), v, a), dict)
+    assert isinstance(out[3][1], dict)
 
 
 _DYING_STATION = """

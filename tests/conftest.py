@@ -5,6 +5,8 @@
   a test that needs an empty cache sets ``STATION_CACHE_DIR`` itself. The firmware bindings
   stay where ``station firmware build`` put them (``STATION_FIRMWARE_DIR``).
 - Tests marked ``hardware`` run only with ``--hardware``.
+- ``cache``: a law cache of the test module's own (its laws are synthesized once per module,
+  whatever other modules left in the session's cache).
 """
 
 from __future__ import annotations
@@ -31,6 +33,15 @@ def pytest_configure(config: pytest.Config) -> None:
 def pytest_unconfigure(config: pytest.Config) -> None:
     if _SESSION_CACHE is not None:
         shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """``STATION_CACHE_DIR`` set to a new directory for the module (yields its path)."""
+    with pytest.MonkeyPatch.context() as mp:
+        path = tmp_path_factory.mktemp("law-cache")
+        mp.setenv("STATION_CACHE_DIR", str(path))
+        yield path
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

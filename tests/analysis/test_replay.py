@@ -60,18 +60,6 @@ TARGET = np.array([[0.4, 0.3, 1.2], [-0.3, 0.5, 0.9]])
 OFFSET = np.array([0.12, -0.05, 0.08])  # the drones start off their reference
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("law-cache")
-    old = os.environ.get("STATION_CACHE_DIR")
-    os.environ["STATION_CACHE_DIR"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("STATION_CACHE_DIR", None)
-    else:
-        os.environ["STATION_CACHE_DIR"] = old
-
-
 def reference():
     from trajectories import setpoint
 

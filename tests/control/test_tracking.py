@@ -19,15 +19,6 @@ TOL_SET = 1e-12
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    """One law cache for the module: each scenario's laws are synthesized once."""
-    with pytest.MonkeyPatch.context() as mp:
-        path = tmp_path_factory.mktemp("cache")
-        mp.setenv("STATION_CACHE_DIR", str(path))
-        yield path
-
-
-@pytest.fixture(scope="module")
 def ctrls(cache) -> dict[str, TrackingController]:  # type: ignore[no-untyped-def]
     return {
         s: TrackingController.from_reference(scenario_reference(s), horizon=HORIZON)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
 import socket
 import subprocess
@@ -352,18 +351,6 @@ drones:
 sim:
   state_rate_hz: 100
 """
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("law-cache")
-    old = os.environ.get("STATION_CACHE_DIR")
-    os.environ["STATION_CACHE_DIR"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("STATION_CACHE_DIR", None)
-    else:
-        os.environ["STATION_CACHE_DIR"] = old
 
 
 def fly(tmp: Path, decimation: int) -> tuple[Path, int]:

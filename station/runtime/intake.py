@@ -210,7 +210,7 @@ class StateIntake:
             and not self.seqs.is_old(key, msg.sender, msg.seq)  # a replay hides nothing either
         )
         if ok:
-            self._note_arrival("@states")
+            self._note_arrival("@states", self.clock_ns())
         if ok and self.record:
             self._kept[i] += 1
             if (self._kept[i] - 1) % self.decimation == 0:
@@ -241,18 +241,19 @@ class StateIntake:
         of its drones makes it skip that key's frames, undecoded, for ``FOREIGN_SKIP_S``: a
         shard hears every shard's frames (the key expression is the fleet's) and decoding
         them all doubled a 2-shard fleet's intake."""
+        now = self.clock_ns()  # the arrival, before the decode (ArrivalPhase)
         skip_until = self._foreign_until.get(key)
-        if skip_until is not None and self.clock_ns() < skip_until:
+        if skip_until is not None and now < skip_until:
             return
         try:
-            why = self._stage_frame(key, payload)
+            why = self._stage_frame(key, payload, now)
         except Exception as exc:  # one frame costs itself, never the subscriber
             logger.exception("frame on %s not taken", key)
             why = f"{type(exc).__name__}: {exc}"
         if why:
             self.drops.add("frame", f"{key}: {why}")
 
-    def _stage_frame(self, key: str, payload: bytes) -> str:
+    def _stage_frame(self, key: str, payload: bytes, now_ns: int) -> str:
         worker = worker_of_key(key)
         try:
             msg = decode(StateFrame, payload)
@@ -272,7 +273,7 @@ class StateIntake:
             if not ours:  # another station's drones (a shard hears the other shards' workers)
                 if self.workers is not None and worker not in self.workers:
                     if len(self._foreign_until) < MAX_FRAME_KEYS:
-                        self._foreign_until[key] = self.clock_ns() + round(FOREIGN_SKIP_S * 1e9)
+                        self._foreign_until[key] = now_ns + round(FOREIGN_SKIP_S * 1e9)
                 return ""
             allowed = None if self.workers is None else self.workers.get(worker)
             foreign = [d for d in msg.drones if d not in self._drone_index
@@ -290,20 +291,20 @@ class StateIntake:
             self._st_stamp[idx] = msg.stamp_ns
             self._st_new[idx] = True
             self.frames_received += 1
-        self._note_arrival(key)
+        self._note_arrival(key, now_ns)
         if self.record:
             self._frames_kept[key] += 1
             if (self._frames_kept[key] - 1) % self.decimation == 0:
                 self._keep((key, payload, wall, msg.stamp_ns))
         return ""
 
-    def _note_arrival(self, key: str) -> None:
+    def _note_arrival(self, key: str, now_ns: int) -> None:
         phase = self.phases.get(key)
         if phase is None:
             if len(self.phases) >= MAX_FRAME_KEYS:
                 return
             phase = self.phases[key] = ArrivalPhase()
-        phase.note(self.clock_ns())
+        phase.note(now_ns)
 
     def phase_shift(self, next_ns: int, tick_ns: int) -> int:
         """How far to move the next tick (ns) so that it starts just after the periodic

@@ -7,7 +7,8 @@ the liveliness token ``swarm/<fleet>/@alive/<worker>``, subscribes to its setpoi
 ``swarm/<fleet>/@worker/<worker>/setpoints`` (``SetpointBatch``: the station's setpoints of
 all its drones, one message per tick) and to ``swarm/<fleet>/*/setpoint`` (per-drone
 setpoints, keeping its own drones' newest), and on absolute deadlines (``time.monotonic_ns``,
-period 1 / ``sim.state_rate_hz``):
+period 1 / ``sim.state_rate_hz``; a period that ends late is followed at once by the next,
+for the latest deadline passed, so a late frame is delayed, not dropped):
 
 1. delivers the setpoints that arrived (after the drone's ``latency_s``: the fleet file's
    latency delays setpoints as well as states) to the :class:`drones.sim.SimFleet`;
@@ -67,7 +68,6 @@ from drones.sim import Commands, SimFleet
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError, names
 from station.identity import SeqGuard, StationFollower
-from station.io.clock import Deadlines
 from station.messages import (
     MAX_FRAME_DRONES,
     MODES,
@@ -494,8 +494,8 @@ class SimWorker:
         latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
         batches = self.bus.subscribe(self.batch_key, lambda _k, p: self._batches.append(p))
         stations = self.bus.watch_liveliness(self.stations_key, self.follower.on_token)
-        deadlines = Deadlines(self.period_ns)
-        t0 = deadlines.start_ns
+        period = self.period_ns
+        t0 = due_ns = time.monotonic_ns()  # due_ns: the deadline this period is for
         # a drone's Status goes out when its watchdog or failsafe phase changes, and as a
         # heartbeat: drone i's at t0 + (i / n + k) * heartbeat, a few per period, never all at
         # once (1,000 in a burst stalled this loop); the heartbeat slows with the fleet so that
@@ -513,8 +513,11 @@ class SimWorker:
                     self.accept_batch(self._batches.popleft(), now)
                 for c in self.due_commands(now):
                     self.sim.deliver(c)
-                # simulated time follows the deadline grid, i.e. the wall clock
-                dt_s = (deadlines.next_ns - t0) / 1e9 - self.sim.t_s
+                # simulated time follows the deadline grid, i.e. the wall clock: the period
+                # is for the deadline slept to or, run at once after a late one, for the
+                # latest deadline passed
+                due_ns = max(due_ns, now - (now - t0) % period)
+                dt_s = (due_ns - t0) / 1e9 - self.sim.t_s
                 if dt_s > 0.0:
                     self.sim.step(dt_s)
                 self.publish_states()
@@ -529,9 +532,12 @@ class SimWorker:
                 for drones in due:
                     self.publish_status(drones=drones, shown=now_shown)
                 self.ticks += 1
-                if deadlines.advance():
-                    self.overruns += 1
-                deadlines.sleep(stop)
+                due_ns += period
+                wait_ns = due_ns - time.monotonic_ns()
+                if wait_ns < 0:
+                    self.overruns += 1  # late: the next period starts now
+                else:
+                    stop.wait(wait_ns / 1e9)
         finally:
             latest.undeclare()
             batches.undeclare()

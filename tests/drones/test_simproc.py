@@ -316,6 +316,37 @@ def test_simproc_closes_cleanly_on_sigterm(router_and_process):
     )
 
 
+def test_a_late_period_delays_the_next_frame_and_drops_none():
+    """A period that ends 1.5 periods late is followed at once by the next, for the deadline
+    it missed: every deadline gets its frame and the physics stays on the 10 ms grid."""
+    w = worker()
+    frames: list[int] = []
+    w.bus.subscribe(worker_states_key("simtest", "sim"), lambda k, p: frames.append(w.sim.t_s))
+    step, slow = w.sim.step, [0]
+
+    def step_slowly(dt_s: float) -> None:
+        step(dt_s)
+        if len(frames) % 10 == 5 and slow[0] < 8:  # 8 late periods of 15 ms
+            slow[0] += 1
+            time.sleep(0.015)
+
+    w.sim.step = step_slowly  # type: ignore[method-assign]
+    stop = threading.Event()
+    t = threading.Thread(target=w.run, args=(stop,), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 20.0
+    while len(frames) < 100 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    t.join(5.0)
+    assert slow[0] == 8 and w.overruns >= 8
+    steps_ms = np.diff(np.round(np.array(frames) * 1e3)).tolist()
+    assert all(ms > 0 and ms % 10 == 0 for ms in steps_ms), steps_ms  # on the grid
+    # a dropped period is a 20 ms step: 8 of them if late periods dropped the next one (a few
+    # allowed for a machine that stalls the test's thread for over a period on its own)
+    assert steps_ms.count(20) <= 3, steps_ms
+
+
 @pytest.mark.parametrize("n", [1, 3, 1000])
 def test_status_goes_out_a_few_drones_per_period_every_drone_every_half_second(n):
     from drones.simproc import STATUS_PERIOD_S, status_due

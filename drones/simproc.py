@@ -68,6 +68,7 @@ from drones.sim import Commands, SimFleet
 from drones.thrust import ThrustModel
 from station.errors import ConfigError, MessageError, StationError, names
 from station.identity import SeqGuard, StationFollower
+from station.io.heap import settle_heap
 from station.messages import (
     MAX_FRAME_DRONES,
     MODES,
@@ -623,7 +624,7 @@ def run(
         session = fleet.zenoh.client_of()
     stations = shard_alive_key(fleet.name, shard) if shard else None
     with ZenohBus(session, security) as bus:
-        SimWorker(
+        sim = SimWorker(
             fleet.name,
             name,
             drones,
@@ -632,7 +633,9 @@ def run(
             physics_substeps=fleet.sim.physics_substeps,
             seed=fleet.sim.seed,
             stations_key=stations,
-        ).run(stop_event)
+        )
+        settle_heap()  # the set-up is done: no full collection re-scans it mid-flight
+        sim.run(stop_event)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

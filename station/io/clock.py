@@ -1,6 +1,6 @@
 """The clock seam: periodic work on absolute deadlines, with one stated catch-up policy.
 
-Used by the station's 10 Hz loop, the simulator process and the radio worker::
+Used by the station's 10 Hz loop and the radio worker::
 
     deadlines = Deadlines(period_ns)
     while not stop.is_set():
@@ -14,8 +14,12 @@ one period ends after the next deadline, that period is an overrun; every deadli
 past is skipped and the next one is the first in the future on the same grid. Late periods
 are never run back to back to make up for lost time: the station would send stale setpoints
 in a burst and the simulator would step the physics in a hurry; instead the next period
-starts on time and covers the whole elapsed time (the simulator's physics step follows the
-grid, so simulated time stays equal to the wall clock).
+starts on time and covers the whole elapsed time.
+
+The simulator process (``drones.simproc``) keeps the same grid with one difference: the
+period after a late one starts at once, for the latest deadline passed (its physics steps to
+that deadline), so a frame is late rather than missing; deadlines further back are still
+skipped, never run in a burst.
 """
 
 from __future__ import annotations

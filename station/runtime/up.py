@@ -47,6 +47,7 @@ from station.errors import ConfigError, StationError, names
 from station.io import recorder as rec
 from station.io.bus import BusError, ZenohBus
 from station.io.console import Console
+from station.io.heap import settle_heap
 from station.io.live import LiveSettings, LiveView, SceneSpec, scene_spec, topics_for
 from station.io.security import (
     RunCredentials,
@@ -339,6 +340,7 @@ def _fly(
                 forward_stdin(options.stdin, FleetCommands(bus, fleet, watch=False), console)  # type: ignore[arg-type]
             elif stdin_usable(options.stdin):
                 runner.read_commands(options.stdin)  # type: ignore[arg-type]
+            settle_heap()  # the set-up (mission, laws) is done: no full collection re-scans it
             summary = runner.run(duration_s=options.duration_s, wait_start=wait_start)
             if shard is not None:
                 shard_token.undeclare()

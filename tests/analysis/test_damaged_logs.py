@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import random
 
-from test_replay import cache, write_log  # noqa: F401  (the module fixture is reused)
+from test_replay import write_log
 
 from station.analysis import logs
 from station.cli.main import main

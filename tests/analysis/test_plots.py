@@ -13,7 +13,7 @@ from station.analysis import plots
 from station.cli.main import main
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_replay import cache, write_log  # noqa: E402,F401  (the module fixture is reused)
+from test_replay import write_log  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

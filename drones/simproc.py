@@ -8,7 +8,8 @@ the liveliness token ``swarm/<fleet>/@alive/<worker>``, subscribes to its setpoi
 all its drones, one message per tick) and to ``swarm/<fleet>/*/setpoint`` (per-drone
 setpoints, keeping its own drones' newest), and on absolute deadlines (``time.monotonic_ns``,
 period 1 / ``sim.state_rate_hz``; a period that ends late is followed at once by the next,
-for the latest deadline passed, so a late frame is delayed, not dropped):
+so its frame comes late rather than not at all; late twice in a row, the simulator skips to
+the next deadline ahead, counted in ``skipped``):
 
 1. delivers the setpoints that arrived (after the drone's ``latency_s``: the fleet file's
    latency delays setpoints as well as states) to the :class:`drones.sim.SimFleet`;
@@ -263,7 +264,8 @@ class SimWorker:
         """The tokens of the stations this worker may follow: the fleet's, or its shard's."""
         self._seqs = SeqGuard()
         self.dropped = 0
-        self.overruns = 0
+        self.overruns = 0  # periods that ended after the next deadline
+        self.skipped = 0  # deadlines that got no frame (late twice in a row, or overslept)
         self.ticks = 0
         n = len(self.ids)
         self.policies = [SilencePolicy() for _ in range(n)]
@@ -483,7 +485,7 @@ class SimWorker:
                 link=link,
                 battery_v=None,
                 detail=f"sim watchdog={wd} failsafe={phase} "
-                f"dropped={self.dropped} overruns={self.overruns}",
+                f"dropped={self.dropped} overruns={self.overruns} skipped={self.skipped}",
             )
             self.bus.publish(self._status_keys[i], encode(msg))
 
@@ -497,6 +499,7 @@ class SimWorker:
         stations = self.bus.watch_liveliness(self.stations_key, self.follower.on_token)
         period = self.period_ns
         t0 = due_ns = time.monotonic_ns()  # due_ns: the deadline this period is for
+        catching_up = False  # this period started at once, after a late one
         # a drone's Status goes out when its watchdog or failsafe phase changes, and as a
         # heartbeat: drone i's at t0 + (i / n + k) * heartbeat, a few per period, never all at
         # once (1,000 in a burst stalled this loop); the heartbeat slows with the fleet so that
@@ -514,11 +517,15 @@ class SimWorker:
                     self.accept_batch(self._batches.popleft(), now)
                 for c in self.due_commands(now):
                     self.sim.deliver(c)
-                # simulated time follows the deadline grid, i.e. the wall clock: the period
-                # is for the deadline slept to or, run at once after a late one, for the
-                # latest deadline passed
-                due_ns = max(due_ns, now - (now - t0) % period)
-                dt_s = (due_ns - t0) / 1e9 - self.sim.t_s
+                # simulated time follows the wall clock: the physics steps to the deadline
+                # slept to (to the latest one passed if the sleep overran: the ones between
+                # get no frame, counted), or, in a period started at once after a late one,
+                # to now (its frame is late, and its stamp says so)
+                passed = now - (now - t0) % period
+                if passed > due_ns:
+                    self.skipped += (passed - due_ns) // period
+                    due_ns = passed
+                dt_s = ((now if catching_up else due_ns) - t0) / 1e9 - self.sim.t_s
                 if dt_s > 0.0:
                     self.sim.step(dt_s)
                 self.publish_states()
@@ -533,11 +540,17 @@ class SimWorker:
                 for drones in due:
                     self.publish_status(drones=drones, shown=now_shown)
                 self.ticks += 1
-                due_ns += period
+                due_ns = passed + period  # the first deadline after this period's start
                 wait_ns = due_ns - time.monotonic_ns()
+                catching_up = wait_ns < 0 and not catching_up
                 if wait_ns < 0:
-                    self.overruns += 1  # late: the next period starts now
-                else:
+                    self.overruns += 1
+                if not catching_up:  # on time, or late twice in a row: sleep to a deadline
+                    if wait_ns < 0:  # an overloaded simulator skips, it never runs flat out
+                        missed = -wait_ns // period + 1
+                        self.skipped += missed
+                        due_ns += missed * period
+                        wait_ns += missed * period
                     stop.wait(wait_ns / 1e9)
         finally:
             latest.undeclare()

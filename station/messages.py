@@ -210,22 +210,28 @@ def unpack_rows(data: str, n: int, k: int) -> FloatRows:
 
 
 class _Decoded:
-    """The rows of a frame's ``data``, kept from its validation. They follow from the fields,
-    so two frames with equal fields hold equal rows: this never decides equality."""
+    """The rows of a frame's ``data``, kept from its validation, with the text they came from
+    (a copy with another ``data``, ``model_copy(update=...)``, decodes its own). They follow
+    from the fields, so two frames with equal fields hold equal rows: this never decides
+    equality. Not pickled (nor deep-copied): a copy decodes its text when asked."""
 
-    __slots__ = ("rows",)
+    __slots__ = ("rows", "src")
 
-    def __init__(self, rows: FloatRows | None = None) -> None:
-        self.rows = rows
+    def __init__(self, rows: FloatRows | None = None, src: str | None = None) -> None:
+        self.rows, self.src = rows, src
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, _Decoded)
 
     __hash__ = None  # type: ignore[assignment]
 
+    def __reduce__(self) -> tuple[type[_Decoded], tuple[()]]:
+        return (_Decoded, ())
 
-_ROWS_CONTEXT = "rows"
-"""Validation context key of ``_Frame.of_rows``: the array ``data`` was packed from."""
+
+_ROWS_CONTEXT = object()
+"""Validation context key of ``_Frame.of_rows`` (private: no caller's context has it): the
+array ``data`` was packed from."""
 
 
 class _Frame(_Message):
@@ -252,7 +258,7 @@ class _Frame(_Message):
             if not np.all(np.isfinite(rows)):
                 raise ValueError("data holds a NaN or an infinity")
         rows.setflags(write=False)
-        self._decoded = _Decoded(rows)
+        self._decoded = _Decoded(rows, self.data)
         return self
 
     @classmethod
@@ -266,10 +272,13 @@ class _Frame(_Message):
     def rows(self) -> FloatRows:
         """(n, k) the numbers, one row per drone of ``drones`` (columns: ``*_COLUMNS``);
         read-only (decoded once, at validation)."""
-        rows = self._decoded.rows
-        if rows is None:  # a message made without validation (model_construct)
-            rows = unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
-            rows.setflags(write=False)
+        kept = self._decoded
+        if kept.rows is not None and kept.src is self.data:
+            return kept.rows
+        # made without validation (model_construct), a copy (pickle), or copied with other
+        # data (model_copy): decode this text
+        rows = unpack_rows(self.data, len(self.drones), len(self.COLUMNS))
+        rows.setflags(write=False)
         return rows
 
 

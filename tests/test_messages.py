@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
+import pickle
 
 import numpy as np
 import pydantic
@@ -465,6 +467,23 @@ def test_a_frame_built_from_its_rows_is_the_frame_of_their_text() -> None:
     b = m.SetpointBatch.of_rows(rows[:2], seq=1, stamp_ns=1, worker="w", drones=("a", "b"),
                                 modes="23")  # fmt: skip
     assert m.decode(m.SetpointBatch, m.encode(b)) == b
+
+
+def test_a_frames_rows_follow_its_text_through_copies() -> None:
+    rows = np.random.default_rng(2).normal(size=(3, 7))
+    kw = {"seq": 2, "stamp_ns": 9, "worker": "sim", "drones": ("a", "b", "c")}
+    f = m.StateFrame.of_rows(rows, **kw)
+    assert f.rows().tobytes() == rows.tobytes()  # bit for bit
+    other = np.random.default_rng(3).normal(size=(3, 7))
+    g = f.model_copy(update={"data": m.pack_rows(other)})  # frozen: "edited" by a copy
+    assert g.rows().tobytes() == other.tobytes()
+    for h in (pickle.loads(pickle.dumps(f)), copy.deepcopy(f)):
+        assert h == f and h.rows().tobytes() == rows.tobytes()
+        assert not h.rows().flags.writeable
+    # a caller's own validation context cannot pass rows off as the text's
+    doc = {**kw, "data": m.pack_rows(rows)}
+    fake = m.StateFrame.model_validate(doc, context={"rows": np.zeros((3, 7))})
+    assert fake.rows().tobytes() == rows.tobytes()
 
 
 def test_largest_frame_fits_the_payload_limit() -> None:

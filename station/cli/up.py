@@ -198,6 +198,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         run_credentials=args.run_credentials,
         interactive=args.interactive,
         operator_timeout_s=args.operator_timeout,
+        settle_heap=True,  # this process is the run's
     )
     if args.shard is not None:
         from station.runtime.shards import check_shard

@@ -17,9 +17,9 @@ in a burst and the simulator would step the physics in a hurry; instead the next
 starts on time and covers the whole elapsed time.
 
 The simulator process (``drones.simproc``) keeps the same grid with one difference: the
-period after a late one starts at once, for the latest deadline passed (its physics steps to
-that deadline), so a frame is late rather than missing; deadlines further back are still
-skipped, never run in a burst.
+period after a late one starts at once (its physics steps to the wall clock), so a frame is
+late rather than missing. Late twice in a row, it skips to the next deadline ahead like this
+class; deadlines further back are never run in a burst.
 """
 
 from __future__ import annotations

@@ -17,8 +17,9 @@ import gc
 def settle_heap() -> int:
     """Collect, then freeze every object alive (``gc.freeze``). Returns how many are frozen.
 
-    Call once per process, where its set-up ends and its loop begins (``station up``, the
-    simulator process); not in a test process, which would keep its tests' objects."""
+    Call once per process, where its set-up ends and its loop begins (the ``station up``
+    command: ``UpOptions.settle_heap``; the simulator process); not in a process that goes
+    on after the loop (a test process would keep its tests' objects)."""
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()

@@ -119,6 +119,10 @@ class UpOptions:
     ``station.runtime.interactive``) instead of the fleet file's mission."""
     operator_timeout_s: float = 5.0
     """Interactive: how long the fleet holds after its operator is lost before it lands (s)."""
+    settle_heap: bool = False
+    """Freeze the set-up's objects before the loop (``station.io.heap.settle_heap``): set by
+    the ``station up`` command, whose process is the run's; not by a caller that goes on
+    after ``up`` returns (a test process would keep its objects)."""
 
 
 def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:
@@ -340,7 +344,8 @@ def _fly(
                 forward_stdin(options.stdin, FleetCommands(bus, fleet, watch=False), console)  # type: ignore[arg-type]
             elif stdin_usable(options.stdin):
                 runner.read_commands(options.stdin)  # type: ignore[arg-type]
-            settle_heap()  # the set-up (mission, laws) is done: no full collection re-scans it
+            if options.settle_heap:  # the set-up (mission, laws) is done: no full
+                settle_heap()  # collection re-scans it mid-flight
             summary = runner.run(duration_s=options.duration_s, wait_start=wait_start)
             if shard is not None:
                 shard_token.undeclare()

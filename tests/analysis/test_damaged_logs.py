@@ -12,7 +12,7 @@ from station.cli.main import main
 from station.io import mcap_read
 
 
-def test_bit_flips_give_a_summary_of_the_sound_part_or_a_clear_error(tmp_path, capsys, cache):  # noqa: F811
+def test_bit_flips_give_a_summary_of_the_sound_part_or_a_clear_error(tmp_path, capsys, cache):
     path = tmp_path / "run.mcap"
     write_log(path, duration_s=2.0, chunk_size=4096)  # many small chunks: damage is local
     data = path.read_bytes()
@@ -42,7 +42,7 @@ def test_bit_flips_give_a_summary_of_the_sound_part_or_a_clear_error(tmp_path, c
     assert answers["summary"] >= 20  # most flips leave most of the log readable
 
 
-def test_a_bad_chunk_crc_is_found_and_the_rest_read(tmp_path, cache):  # noqa: F811
+def test_a_bad_chunk_crc_is_found_and_the_rest_read(tmp_path, cache):
     path = tmp_path / "run.mcap"
     write_log(path, duration_s=2.0, chunk_size=4096)
     data = path.read_bytes()

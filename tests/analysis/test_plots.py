@@ -27,7 +27,7 @@ def png_size(path: Path) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
-def test_run_plot_is_a_png(cache, tmp_path):  # noqa: F811
+def test_run_plot_is_a_png(cache, tmp_path):
     log_path = tmp_path / "run.mcap"
     write_log(log_path, 1.5)
     out = tmp_path / "run.png"
@@ -36,7 +36,7 @@ def test_run_plot_is_a_png(cache, tmp_path):  # noqa: F811
     assert w > 500 and h > 800
 
 
-def test_replay_cli_plot(cache, tmp_path, capsys):  # noqa: F811
+def test_replay_cli_plot(cache, tmp_path, capsys):
     log_path = tmp_path / "run.mcap"
     write_log(log_path, 1.0)
     out = tmp_path / "cli.png"
@@ -45,7 +45,7 @@ def test_replay_cli_plot(cache, tmp_path, capsys):  # noqa: F811
     png_size(out)
 
 
-def test_regions_plot(cache, tmp_path, capsys):  # noqa: F811
+def test_regions_plot(cache, tmp_path, capsys):
     out = tmp_path / "regions.png"
     assert main(["regions", "--horizon", "5", "--plot", str(out), "--json"]) == 0
     import json
@@ -57,7 +57,7 @@ def test_regions_plot(cache, tmp_path, capsys):  # noqa: F811
     assert w > 3 * h / 2  # three panels side by side
 
 
-def test_regions_plot_without_a_feasible_outline(cache, tmp_path):  # noqa: F811
+def test_regions_plot_without_a_feasible_outline(cache, tmp_path):
     from station.control import AxisProblem, cached_law
 
     law, _ = cached_law(AxisProblem.paper("z", 5))

@@ -22,6 +22,7 @@ from station.errors import ConfigError
 from station.io.bus import MemoryBus, ZenohBus
 from station.messages import (
     Setpoint,
+    SetpointBatch,
     State,
     StateFrame,
     Status,
@@ -135,6 +136,20 @@ def test_setpoints_queue_in_arrival_order_and_the_newest_due_wins():
     sent = deliveries[-1]
     assert sent.fresh.tolist() == [True, True] and w.pending() == []
     assert sent.thrust_mps2.tolist() == pytest.approx([10.0, 11.0], abs=G_MPS2 / 42000)
+
+
+def test_a_batch_reaches_each_drone_after_its_own_latency():
+    w = worker()
+    w.latency_ns[1] = 50 * MS  # b's link is slower
+    rows = np.tile([11.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], (2, 1))
+    b = SetpointBatch.of_rows(rows, seq=1, stamp_ns=time.time_ns(), sender=STATION,
+                              worker="sim", drones=("a", "b"), modes="22")  # fmt: skip
+    assert w.accept_batch(encode(b), 0)
+    assert w.due_commands(0)[-1].fresh.tolist() == [True, False]
+    assert [i for _, i, _ in w.pending()] == [1]  # b's part of the batch waits
+    assert w.due_commands(49 * MS) == []
+    assert w.due_commands(50 * MS)[-1].fresh.tolist() == [False, True]
+    assert w.pending() == []
 
 
 def test_a_change_of_watchdog_or_failsafe_phase_is_seen():
@@ -316,35 +331,56 @@ def test_simproc_closes_cleanly_on_sigterm(router_and_process):
     )
 
 
-def test_a_late_period_delays_the_next_frame_and_drops_none():
-    """A period that ends 1.5 periods late is followed at once by the next, for the deadline
-    it missed: every deadline gets its frame and the physics stays on the 10 ms grid."""
-    w = worker()
-    frames: list[int] = []
+def _run_with_slow_steps(w: SimWorker, slow_s: float, late_periods: int, frames_wanted: int):
+    """Run ``w`` in a thread until ``frames_wanted`` frames, the physics step of
+    ``late_periods`` periods (one in 10, or all with ``late_periods < 0``) taking ``slow_s``
+    longer. Returns the simulated time of each frame."""
+    frames: list[float] = []
     w.bus.subscribe(worker_states_key("simtest", "sim"), lambda k, p: frames.append(w.sim.t_s))
     step, slow = w.sim.step, [0]
 
     def step_slowly(dt_s: float) -> None:
         step(dt_s)
-        if len(frames) % 10 == 5 and slow[0] < 8:  # 8 late periods of 15 ms
+        if late_periods < 0 or (len(frames) % 10 == 5 and slow[0] < late_periods):
             slow[0] += 1
-            time.sleep(0.015)
+            time.sleep(slow_s)
 
     w.sim.step = step_slowly  # type: ignore[method-assign]
     stop = threading.Event()
     t = threading.Thread(target=w.run, args=(stop,), daemon=True)
     t.start()
     deadline = time.monotonic() + 20.0
-    while len(frames) < 100 and time.monotonic() < deadline:
+    while len(frames) < frames_wanted and time.monotonic() < deadline:
         time.sleep(0.01)
     stop.set()
     t.join(5.0)
-    assert slow[0] == 8 and w.overruns >= 8
-    steps_ms = np.diff(np.round(np.array(frames) * 1e3)).tolist()
-    assert all(ms > 0 and ms % 10 == 0 for ms in steps_ms), steps_ms  # on the grid
-    # a dropped period is a 20 ms step: 8 of them if late periods dropped the next one (a few
-    # allowed for a machine that stalls the test's thread for over a period on its own)
-    assert steps_ms.count(20) <= 3, steps_ms
+    assert late_periods < 0 or slow[0] == late_periods
+    return frames
+
+
+def test_a_late_period_delays_the_next_frame_and_drops_none():
+    """A period that ends late (here 1.5 periods) is followed at once by the next: its
+    frame is late, no deadline goes without one (before: the next deadline was skipped)."""
+    w = worker()
+    frames = _run_with_slow_steps(w, 0.015, 8, 100)
+    assert w.overruns >= 8
+    assert all(b > a for a, b in zip(frames, frames[1:], strict=False))  # time moves on
+    # 8 if a late period dropped the next deadline (a few allowed for a machine that stalls
+    # the test's thread for over a period on its own)
+    assert w.skipped <= 3, w.skipped
+
+
+def test_an_overloaded_simulator_skips_deadlines_and_still_sleeps():
+    """Every period 1.5 periods late: one catch-up, then a skip to the next deadline ahead
+    (never back-to-back periods flat out), each skipped deadline counted."""
+    w = worker()
+    status: list[bytes] = []
+    w.bus.subscribe(status_key("simtest", "a"), lambda k, p: status.append(p))
+    _run_with_slow_steps(w, 0.015, -1, 20)
+    assert w.overruns >= 15
+    assert w.skipped >= 5, (w.skipped, w.ticks)  # about one per two periods
+    closed = decode(Status, status[-1])  # the last Status says how many
+    assert closed.link == "closed" and f"skipped={w.skipped}" in closed.detail
 
 
 @pytest.mark.parametrize("n", [1, 3, 1000])

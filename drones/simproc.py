@@ -52,6 +52,7 @@ close the session cleanly (token withdrawn, final Status ``closed``).
 from __future__ import annotations
 
 import argparse
+import heapq
 import logging
 import signal
 import sys
@@ -242,9 +243,11 @@ class SimWorker:
             hover_pwm=np.array([d.hover_pwm for d in drones], dtype=float),
         )
         self.latency_ns = np.array([round(d.latency_s * 1e9) for d in drones], dtype=np.int64)
-        # setpoints received, not yet due: (due ns (m,), drone index (m,), commands (m, 4))
-        # per setpoint or batch, in arrival order (a drone's latency is fixed: its due order)
-        self._pending: deque[tuple[IntArray, IntArray, FloatArray]] = deque()
+        # setpoints received, not yet due, one entry per setpoint or batch: a heap of
+        # (first due ns, arrival number, due ns (m,), drone index (m,), commands (m, 4)):
+        # only the entries due are touched (a per-drone fleet queues 1,000 a tick)
+        self._pending: list[tuple[int, int, IntArray, IntArray, FloatArray]] = []
+        self._arrivals = 0
         self._keys = [state_key(fleet, i) for i in self.ids]
         self.frames = frames
         self.frame_key = worker_states_key(fleet, worker)
@@ -304,8 +307,8 @@ class SimWorker:
                 self.thrust.thrust_from_pwm(self.thrust.pwm_from_thrust(sp.thrust_mps2))[i]
             )
             cmd = (thrust, sp.roll_rad, sp.pitch_rad, sp.yawrate_rad_s)
-        self._pending.append((np.array([now_ns + self.latency_ns[i]]), np.array([i]),
-                              np.array([cmd], dtype=float)))  # fmt: skip
+        self._queue(np.array([now_ns + self.latency_ns[i]]), np.array([i]),
+                    np.array([cmd], dtype=float))  # fmt: skip
         return True
 
     def accept_batch(self, payload: bytes, now_ns: int) -> bool:
@@ -335,14 +338,18 @@ class SimWorker:
         cmds = np.column_stack([thrust, rows[:, 1], rows[:, 2], rows[:, 3]])
         cmds[off] = 0.0
         ix = np.asarray(idx, dtype=np.int64)
-        self._pending.append((now_ns + self.latency_ns[ix], ix, cmds))
+        self._queue(now_ns + self.latency_ns[ix], ix, cmds)
         return True
+
+    def _queue(self, due: IntArray, idx: IntArray, cmds: FloatArray) -> None:
+        self._arrivals += 1
+        heapq.heappush(self._pending, (int(due.min()), self._arrivals, due, idx, cmds))
 
     def pending(self) -> list[tuple[int, int, tuple[float, ...]]]:
         """The setpoints received and not yet delivered, in arrival order: (due monotonic ns,
         drone index, (thrust, roll, pitch, yaw rate))."""
         out: list[tuple[int, int, tuple[float, ...]]] = []
-        for due, idx, cmds in self._pending:
+        for _, _, due, idx, cmds in sorted(self._pending, key=lambda e: e[1]):
             out += zip(due.tolist(), idx.tolist(), map(tuple, cmds.tolist()), strict=True)
         return out
 
@@ -385,21 +392,23 @@ class SimWorker:
     def _take_due(self, now_ns: int) -> IntArray:
         """Drones with a setpoint due by now (their newest in ``_due_vals``: several due at
         once, the newest wins, as on a real link), removed from the pending ones."""
+        heap = self._pending
+        taken = []
+        while heap and heap[0][0] <= now_ns:
+            _, n, due, idx, cmds = heapq.heappop(heap)
+            ready = due <= now_ns
+            if not ready.all():  # the rest of a batch whose drones' latencies differ
+                rest = ~ready
+                heapq.heappush(heap, (int(due[rest].min()), n, due[rest], idx[rest], cmds[rest]))
+                idx, cmds = idx[ready], cmds[ready]
+            taken.append((n, idx, cmds))
         has = self._due_has
         has[:] = False
-        kept: deque[tuple[IntArray, IntArray, FloatArray]] = deque()
-        for due, idx, cmds in self._pending:  # arrival order: a later one overwrites
-            ready = due <= now_ns
-            if ready.all():
-                self._due_vals[idx] = cmds
-                has[idx] = True
-            elif ready.any():
-                self._due_vals[idx[ready]] = cmds[ready]
-                has[idx[ready]] = True
-                kept.append((due[~ready], idx[~ready], cmds[~ready]))
-            else:
-                kept.append((due, idx, cmds))
-        self._pending = kept
+        # in arrival order, a later one overwriting: a drone's latency is fixed, so its later
+        # setpoint is due later, and it is due now only if its earlier ones are too
+        for _, idx, cmds in sorted(taken, key=lambda t: t[0]):
+            self._due_vals[idx] = cmds
+            has[idx] = True
         return np.flatnonzero(has)
 
     def failsafe_commands(self, now_ns: int) -> Commands | None:

@@ -308,7 +308,10 @@ def test_oversized_payloads_are_dropped_and_counted(trio: tuple[Bus, Bus, Bus]) 
     a.publish(key, b"sentinel")  # after the big ones, on the same session and key
     assert wait_for(lambda: b"sentinel" in got)
     assert all(len(p) <= MAX_PAYLOAD_BYTES for p in got)
-    assert latest.take()[key] == b"sentinel"
+    # the Latest's own subscription gets the sentinel on its own callback, maybe a moment
+    # after the first one's (CI once read it in between): wait for it there too
+    newest: dict[str, bytes] = {}
+    assert wait_for(lambda: newest.update(latest.take()) or newest.get(key) == b"sentinel")
     dropped = station.oversized  # type: ignore[attr-defined]
     # one per subscription (callback and Latest) for the payload the transport let through;
     # Zenoh drops the one over MAX_MESSAGE_BYTES itself, the memory bus counts it too

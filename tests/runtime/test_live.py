@@ -136,7 +136,10 @@ def test_station_up_live_and_replay_live_serve_the_same_channels(run, tmp_path):
         again.wait(lambda: len(again.received(["/cf1/pose"])) >= 30, 30.0, "replayed poses")
         for d in DRONES:  # recorded at 10 Hz, replayed at rate 1: 10 Hz
             times = [t for t, *_ in again.received([f"/{d}/pose"])][-25:]
-            assert 8.0 <= rate_hz(times) <= 12.0, (d, rate_hz(times))
+            # the median gap, not the mean rate: a replay that fell behind on a busy machine
+            # catches up in a burst (CI once saw 12.03 Hz over these 24 gaps)
+            gap_s = float(np.median(np.diff(times)))
+            assert 0.08 <= gap_s <= 0.125, (d, gap_s, rate_hz(times))
         assert again.received(["/scene"])
         rp.proc.send_signal(signal.SIGINT)
         assert rp.wait(30.0) == 0, rp.text

@@ -277,7 +277,9 @@ def test_refused_and_time_scaled_requests_and_one_operator_at_a_time(station):
     assert st.proc.wait(60.0) == 0, st.proc.text
     answers = [Answer.model_validate_json(json.dumps(a)) for a in requests_of(st.log())]
     refused = [a for a in answers if not a.accepted]
-    assert len(refused) == 4  # the second operator, waiting, workspace, too fast
+    # the second operator, waiting, workspace, too fast (CI once logged a fifth: its reasons
+    # are in the message if it recurs)
+    assert len(refused) == 4, [(a.request.request, a.reason) for a in refused]
     assert any("one operator at a time" in a.reason for a in refused)
     scaled = [a for a in answers if a.time_scale > 1.0 and a.request.request == "go_to"]
     assert [a.request.targets_m for a in scaled] == [((0.4, 0.3, 0.6),)]

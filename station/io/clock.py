@@ -97,38 +97,120 @@ class Deadlines:
 BURST_NS = 1_500_000
 """Messages of one source arriving closer than this (ns) belong to one burst: the chunks of
 one frame period (a 1,000-drone simulator sends 3 back to back)."""
-PHASE_HISTORY = 16
-"""Bursts kept per source to estimate its period."""
+PHASE_HISTORY = 64
+"""Bursts kept per source to estimate its period and phase (0.64 s of a 100 Hz source)."""
+PHASE_MIN_BURSTS = 9
+"""Bursts seen before a source's period is estimated at all."""
 
 
 class ArrivalPhase:
     """When a periodic source's messages arrive: the end of its newest burst and its period.
 
     ``note`` is called on the subscriber thread at each arrival (monotonic ns, the clock of
-    the ``Deadlines``); ``estimate`` gives ``(last burst end, period)`` once the period is
-    steady (at least half of the last ``PHASE_HISTORY`` intervals within 20 % of their
-    median), else None. Thread-safe enough: one writer, and readers see whole tuples.
+    the ``Deadlines``, with the sender's stamp of the message); ``estimate`` gives
+    ``(typical end of the newest burst, period)`` once the period is steady, else None;
+    ``due_until`` says whether a tick should wait a moment for a burst that is late.
+    Thread-safe enough: one writer, and readers see whole tuples.
+
+    The period and the bursts' slots on the source's grid come from the sender's stamps, the
+    phase from the arrivals. Arrivals are noted late whenever the receiver is busy (its tick
+    holds the interpreter for a few ms), and at 1,000 drones 13 % of the estimates from
+    arrivals alone missed ``locks_to``; from the stamps, 1 %.
     """
 
     def __init__(self) -> None:
-        self._starts: list[int] = []
+        self._history: tuple[tuple[int, ...], tuple[int, ...]] = ((), ())
+        """(first stamp, last arrival) of the last ``PHASE_HISTORY`` bursts, oldest first."""
         self._last = -1
+        self._burst = (-1, -1, 0, 0)
+        """The newest burst: (first arrival, last arrival, messages, messages in the burst
+        before)."""
+        self._estimated: tuple[object, tuple[int, int] | None] = (None, None)
+        """(history, its estimate): estimated once per burst, asked every tick."""
 
-    def note(self, t_ns: int) -> None:
+    def note(self, t_ns: int, stamp_ns: int) -> None:
+        """A message arrived at ``t_ns`` (monotonic), stamped ``stamp_ns`` by its sender."""
+        t_ns = int(t_ns)
+        stamps, ends = self._history
         if self._last < 0 or t_ns - self._last >= BURST_NS:
-            starts = [*self._starts[-(PHASE_HISTORY - 1) :], int(t_ns)]
-            self._starts = starts
-        self._last = int(t_ns)
+            keep = PHASE_HISTORY - 1
+            self._history = ((*stamps[-keep:], int(stamp_ns)), (*ends[-keep:], t_ns))
+            self._burst = (t_ns, t_ns, 1, self._burst[2])
+        else:
+            self._history = (stamps, (*ends[:-1], t_ns))
+            start, _, count, size = self._burst
+            self._burst = (start, t_ns, count + 1, size)
+        self._last = t_ns
 
     def estimate(self) -> tuple[int, int] | None:
-        starts, last = self._starts, self._last
-        if len(starts) < PHASE_HISTORY // 2 + 1:
+        """``(end, period)`` (ns): ``end`` where the newest burst would have ended had it come
+        like the typical one (the median over the history of each burst's end, carried
+        forward by whole periods: a late burst does not move it), ``period`` the least-squares
+        slope of the bursts' stamps against their slots on the source's grid. None until
+        ``PHASE_MIN_BURSTS`` bursts, or while the stamps' intervals are not steady (fewer than
+        half of them within 20 % of their median).
+
+        Slots, not intervals: a source that is late now and then (by 4 ms, say) sends the next
+        burst early to catch up (a 14.7 ms interval, then 3.8 ms), and the median interval
+        comes out 2-3 % off. Slots are the nearest whole number of periods from the oldest
+        burst, refined twice; a skipped burst leaves an empty slot."""
+        history = self._history
+        cached = self._estimated
+        if cached[0] is history:
+            return cached[1]
+        out = _estimate(*history)
+        self._estimated = (history, out)
+        return out
+
+    def due_until(self, now_ns: int, tick_ns: int) -> int | None:
+        """Until when (clock ns) a tick that starts at ``now_ns`` should wait for this
+        source's next states, or None: it should not.
+
+        Only a steady source that ``locks_to`` the ticks is waited for, in two cases: the
+        burst of the next slot is late (``now_ns`` is one to two periods after the typical
+        end of the newest burst, ``estimate``): until two periods after that end; or the
+        newest burst is incomplete (fewer messages than the burst before, the last one less
+        than ``BURST_NS`` ago): until ``BURST_NS`` after that one. A source two periods late
+        has stalled: it is not waited for.
+        """
+        est = self.estimate()
+        if est is None or not locks_to(est[1], tick_ns):
             return None
-        gaps = sorted(b - a for a, b in zip(starts[:-1], starts[1:], strict=True))
-        period = gaps[len(gaps) // 2]
-        if period <= 0 or sum(abs(g - period) <= 0.2 * period for g in gaps) * 2 < len(gaps):
+        end, period = est
+        late = now_ns - end
+        if late >= period:
+            return end + 2 * period if late < 2 * period else None
+        _, last, count, size = self._burst
+        if count < size and now_ns - last < BURST_NS:
+            return last + BURST_NS
+        return None
+
+
+def _estimate(stamps: tuple[int, ...], ends: tuple[int, ...]) -> tuple[int, int] | None:
+    """``ArrivalPhase.estimate`` of the bursts' sender stamps and arrival ends (oldest first)."""
+    if len(stamps) < PHASE_MIN_BURSTS:
+        return None
+    gaps = [b - a for a, b in zip(stamps[:-1], stamps[1:], strict=True)]
+    rough = sorted(gaps)[len(gaps) // 2]
+    if rough <= 0 or sum(abs(g - rough) <= 0.2 * rough for g in gaps) * 2 < len(gaps):
+        return None
+    t0 = stamps[0]
+    y = [s - t0 for s in stamps]
+    period = float(rough)
+    for _ in range(2):
+        slots = [round(v / period) for v in y]
+        n = len(slots)
+        mk, my = sum(slots) / n, sum(y) / n
+        sxx = sum((k - mk) ** 2 for k in slots)
+        if sxx <= 0:
             return None
-        return last, period
+        period = sum((k - mk) * (v - my) for k, v in zip(slots, y, strict=True)) / sxx
+        if period <= 0:
+            return None
+    slots = [round(v / period) for v in y]
+    newest = slots[-1]
+    carried = sorted(e + (newest - k) * period for e, k in zip(ends, slots, strict=True))
+    return round(carried[len(carried) // 2]), round(period)
 
 
 def locks_to(period_ns: int, tick_ns: int) -> bool:

@@ -135,7 +135,8 @@ class TickRecord(_Record):
     n_drones: int
     sections_ms: dict[str, float] | None = None
     """Where the tick's work went (ms): intake, step, publish (the setpoints sent), record;
-    absent in logs written before it was added."""
+    and ``wait``: how long the tick waited for a late burst of states before it began (not
+    work). Absent in logs written before it was added."""
 
 
 class SeparationConflict(_Record):

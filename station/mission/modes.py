@@ -335,6 +335,26 @@ class _Builder:
             self.mode[i] = new
             self.events.append(ModeEvent(self.t_s, i, old, new, reason))
 
+    def set_many(
+        self, idx: npt.NDArray[np.intp], new: int | npt.ArrayLike, reason: str | Sequence[str]
+    ) -> None:
+        """``set`` for each drone of ``idx`` in turn (its events in that order): to ``new`` and
+        for ``reason``, each one for all or one per drone."""
+        idx = np.asarray(idx, dtype=np.intp)
+        to = np.broadcast_to(np.asarray(new, dtype=self.mode.dtype), idx.shape)
+        why = [reason] * idx.size if isinstance(reason, str) else list(reason)
+        changed = self.mode[idx] != to
+        olds = self.mode[idx].tolist()
+        self.mode[idx] = to
+        t = self.t_s
+        self.events.extend(
+            ModeEvent(t, i, o, n, w)
+            for i, o, n, w, c in zip(
+                idx.tolist(), olds, to.tolist(), why, changed.tolist(), strict=True
+            )  # fmt: skip
+            if c
+        )
+
     def own_segment(
         self, idx: npt.NDArray[np.intp], start: tuple[Array, Array, Array], p1: Array, T: Array
     ) -> None:
@@ -381,16 +401,23 @@ def _hold_own(
     b.own_segment(idx, start, to, T)
 
 
-def _start_refused(i: int, faults: Faults, pos: Array, init: Array, params: ModeParams) -> str:
-    """Why drone ``i`` may not take off now ("" when it may)."""
-    if faults.any[i]:
-        return faults.describe(i)
-    if not np.all(np.isfinite(pos[i])):
-        return "no state yet"
-    off = float(np.hypot(*(pos[i, :2] - init[i, :2])))
-    if off > params.start_tol_m:
-        return f"{off:.2f} m from its initial position (at most {params.start_tol_m:g} m)"
-    return ""
+def _start_refusals(
+    idx: npt.NDArray[np.intp], faults: Faults, pos: Array, init: Array, params: ModeParams
+) -> dict[int, str]:
+    """Why each drone of ``idx`` that may not take off now may not (the others: absent)."""
+    fault = faults.any[idx]
+    finite = np.asarray(np.isfinite(pos[idx]).all(axis=1))
+    off = np.hypot(pos[idx, 0] - init[idx, 0], pos[idx, 1] - init[idx, 1])
+    out: dict[int, str] = {}
+    for k in np.flatnonzero(fault | ~finite | (off > params.start_tol_m)).tolist():
+        i = int(idx[k])
+        if fault[k]:
+            out[i] = faults.describe(i)
+        elif not finite[k]:
+            out[i] = "no state yet"
+        else:
+            out[i] = f"{off[k]:.2f} m from its initial position (at most {params.start_tol_m:g} m)"
+    return out
 
 
 def _apply(
@@ -408,29 +435,25 @@ def _apply(
     label = f"{cmd.command} command ({cmd.source})"
     notices: list[str] = []
     if cmd.command == "stop":
-        for i in targets:
-            b.set(int(i), STOPPED, label)
+        b.set_many(targets, STOPPED, label)
     elif cmd.command == "land":
         m = b.mode[targets]
-        for i in targets[m == WAITING]:
-            b.set(int(i), LANDED, label + " before take-off")
+        b.set_many(targets[m == WAITING], LANDED, label + " before take-off")
         fly = targets[(m == TAKEOFF) | (m == TRACKING) | (m == HOLD)]
         _land_own(b, fly, start_of(fly), params)
-        for i in fly:
-            b.set(int(i), LANDING, label)
+        b.set_many(fly, LANDING, label)
     else:  # start
-        for i in (int(j) for j in targets):
-            if b.mode[i] != WAITING:
-                if cmd.drone is not None:
-                    notices.append(f"drone {i}: start ignored, it is {MODES[b.mode[i]]}")
-                continue
-            why = _start_refused(i, faults, pos, init, params)
-            if why:
-                notices.append(f"drone {i}: start refused: {why}")
-                continue
-            b.mission_t0_s[i] = t_s
-            b.own[i] = False
-            b.set(i, TAKEOFF, label)
+        waiting = b.mode[targets] == WAITING
+        if cmd.drone is not None and not waiting[0]:
+            i = int(targets[0])
+            notices.append(f"drone {i}: start ignored, it is {MODES[b.mode[i]]}")
+        idx = targets[waiting]
+        refused = _start_refusals(idx, faults, pos, init, params)
+        notices.extend(f"drone {i}: start refused: {why}" for i, why in refused.items())
+        go = idx[~np.isin(idx, list(refused))] if refused else idx
+        b.mission_t0_s[go] = t_s
+        b.own[go] = False
+        b.set_many(go, TAKEOFF, label)
     return notices
 
 
@@ -497,8 +520,8 @@ def advance(
     follow = ~b.own & ((b.mode == TAKEOFF) | (b.mode == TRACKING))
     if np.any(follow):
         sched = mission_mode(t_s - b.mission_t0_s, phases)
-        for i in np.flatnonzero(follow & (sched != b.mode)):
-            b.set(int(i), int(sched[i]), "mission schedule")
+        idx = np.flatnonzero(follow & (sched != b.mode))
+        b.set_many(idx, sched[idx], "mission schedule")
 
     # holds that are over: land from the hold point (at rest there)
     idx = np.flatnonzero((b.mode == HOLD) & (t_s >= b.t0 + b.T.max(axis=1)))
@@ -514,8 +537,9 @@ def advance(
         end = np.where(b.own, b.t0 + b.T.max(axis=1), b.mission_t0_s + phases.end_s)
         low = pos[:, 2] - params.ground_z_m <= params.landed_z_m
         over = landing & (t_s >= end) & (low | (t_s >= end + params.landed_timeout_s))
-        for i in np.flatnonzero(over):
-            b.set(int(i), LANDED, "on the ground" if low[i] else "landing timed out")
+        idx = np.flatnonzero(over)
+        why = ["on the ground" if g else "landing timed out" for g in low[idx].tolist()]
+        b.set_many(idx, LANDED, why)
     return b.build(), b.events, notices
 
 

@@ -28,7 +28,11 @@ down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still u
 Phase. The deadlines lie on one grid, but every ``ALIGN_EVERY_TICKS`` ticks the grid may move
 (by at most half a state period) so that a tick starts ~1 ms after the periodic state
 sources' newest frames arrive (``StateIntake.phase_shift``): a 100 Hz simulator's states are
-then ~1 ms old when taken instead of 0-10 ms; the period does not change.
+then ~1 ms old when taken instead of 0-10 ms; the period does not change. A tick whose
+source's burst is late (one to two source periods after the newest began) or still coming
+waits for it, at most a tenth of the tick period (``StateIntake.await_due``): its states would
+otherwise be a whole source period older. The wait is not tick work (``/station/tick``'s
+``sections_ms.wait``).
 
 Hooks (``TickHook``, in ``hooks``) run on the loop's thread just before the step (they may
 replace the plan and add mode commands to the step: ``station.runtime.interactive``) and
@@ -94,6 +98,9 @@ ALIGN_EVERY_TICKS = 10
 """Every this many ticks the loop moves its deadline grid (by at most half a state period)
 to start just after the periodic state sources' newest frames arrive
 (``StateIntake.phase_shift``): fresher states, the same period."""
+ARRIVAL_WAIT_DIVISOR = 10
+"""A tick waits for a periodic source's late burst at most a tenth of its period after its
+deadline (``StateIntake.await_due``; aligned ticks only)."""
 WAIT_POLL_S = 0.05
 """How often ``wait_for_states`` looks for the first states."""
 STEADY_S = 0.5
@@ -205,6 +212,8 @@ class TickTimes:
         """Tick start to the last setpoint published."""
         self.latency_ms: list[np.ndarray] = []
         """Per tick, per drone with a fresh state: state stamp to setpoint published."""
+        self.wait_ms: list[float] = []
+        """Per tick: the wait for a late burst before it (``StateIntake.await_due``)."""
         self.shifts_ms: list[float] = []
         """Each move of the deadline grid onto the states' arrivals (ms, ``ALIGN_EVERY_TICKS``)."""
 
@@ -576,6 +585,11 @@ class StationRunner:
         interrupted = False
         try:
             while True:
+                wait_ms = 0.0
+                if self.align_ticks:  # a late burst of a periodic source: a moment's wait
+                    limit = deadlines.next_ns + self.period_ns // ARRIVAL_WAIT_DIVISOR
+                    waited = self.intake.states.await_due(self.period_ns, limit, self.sleep)
+                    wait_ms = waited / 1e6
                 now = self.clock_ns()
                 interrupted |= self._handle_interrupts()
                 ending.before_tick(now)
@@ -598,9 +612,11 @@ class StationRunner:
                         deadlines.shift(shift)
                         self.times.shifts_ms.append(shift / 1e6)
                 self.times.tick_ms.append(tick_ms)
+                self.times.wait_ms.append(wait_ms)
                 self.overruns += missed > 0
                 if self.records is not None:
                     sections = {k: v[-1] for k, v in self.times.section_ms.items() if v}
+                    sections["wait"] = wait_ms
                     self.records.tick(self._stamp_ns, self.ticks, tick_ms, missed > 0,
                                       self.overruns, self.n, sections)  # fmt: skip
                 if ending.done(r):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from station.io.clock import ArrivalPhase, Deadlines, phase_shift_ns
+from station.io.clock import BURST_NS, ArrivalPhase, Deadlines, phase_shift_ns
 
 MS = 1_000_000
 
@@ -22,12 +22,52 @@ def test_arrival_phase_sees_bursts_and_their_period():
     assert p.estimate() is None
     for k in range(12):  # a burst of 3 chunks every 10 ms, 0.2 ms apart
         for c in range(3):
-            p.note(5 * MS + k * 10 * MS + c * MS // 5)
+            p.note(5 * MS + k * 10 * MS + c * MS // 5, k * 10 * MS)
     assert p.estimate() == (5 * MS + 11 * 10 * MS + 2 * MS // 5, 10 * MS)
     q = ArrivalPhase()  # no period to speak of
     for t in [0, 3, 17, 19, 40, 41, 66, 90, 91, 120, 150, 151]:
-        q.note(t * MS)
+        q.note(t * MS, t * MS)
     assert q.estimate() is None
+
+
+def test_arrival_phase_keeps_period_and_phase_through_late_bursts_and_catch_ups():
+    """A 100 Hz source late by 4.7 ms every 10th burst, its next burst early to catch up
+    (the simulator under load; stamps as sent, arrivals 1 ms later), and every 7th arrival
+    noted 3 ms late by a busy receiver: the period stays 10 ms (2 % would miss
+    ``locks_to``) and the phase is the typical burst's, not the late one's."""
+    p = ArrivalPhase()
+    for k in range(80):
+        stamp = k * 10 * MS + (47 * MS // 10 if k % 10 == 5 else 0)
+        arrival = stamp + MS + (3 * MS if k % 7 == 3 else 0)
+        p.note(arrival, stamp)
+        est = p.estimate()
+        if k >= 20:
+            # 0.5 %: a late newest burst tilts the least-squares fit (0.24 % at worst here),
+            # 4 times inside locks_to's 2 %
+            assert est is not None and abs(est[1] - 10 * MS) <= 10 * MS // 200, (k, est)
+            # the typical end, late bursts or not (0.5 ms: the same tilt carried over the
+            # history; the late burst is 4.7 ms off)
+            assert abs(est[0] - (k * 10 * MS + MS)) <= MS // 2, (k, est)
+
+
+def test_a_tick_waits_for_a_late_or_incomplete_burst_but_not_for_a_stalled_source():
+    tick = 100 * MS
+    p = ArrivalPhase()
+    for k in range(20):  # bursts of 3 chunks at k * 10 ms + 1 ms, 0.2 ms apart
+        for c in range(3):
+            p.note(k * 10 * MS + MS + c * MS // 5, k * 10 * MS)
+    end = 19 * 10 * MS + MS + 2 * MS // 5
+    assert p.estimate() == (end, 10 * MS)
+    assert p.due_until(end + MS, tick) is None  # the newest burst is complete: go
+    assert p.due_until(end + 10 * MS + MS, tick) == end + 20 * MS  # the next is late: wait
+    assert p.due_until(end + 20 * MS, tick) is None  # two periods late: stalled, go
+    p.note(end + 10 * MS - MS // 5, 200 * MS)  # the next burst begins: 1 chunk of 3
+    assert p.due_until(end + 10 * MS, tick) == end + 10 * MS - MS // 5 + BURST_NS
+    assert p.due_until(end + 10 * MS + 2 * MS, tick) is None  # the rest never came: go
+    slow = ArrivalPhase()  # a source as slow as the ticks is never waited for
+    for k in range(20):
+        slow.note(k * tick + MS, k * tick)
+    assert slow.estimate() is not None and slow.due_until(20 * tick + 2 * MS, tick) is None
 
 
 def test_phase_shift_lands_the_tick_just_after_every_source():

@@ -466,6 +466,71 @@ def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
     assert set(np.diff(starts[20:])) == {100_000_000}  # the period: unchanged
 
 
+def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before():
+    """Frames at 100 Hz, phase 3 ms; once the grid is aligned (ticks ~1 ms after a frame),
+    the frame just before every second tick comes 3 ms late. The tick waits for it (~2 ms,
+    recorded as its ``wait``) and takes it fresh; without the wait its state would be the
+    previous frame's, 10 ms older. The deadlines keep their 100 ms grid."""
+    fleet = parse_fleet(fleet_doc())
+    bus, clock = MemoryBus(), SteppingClock()
+    t0 = clock.ns
+    seq = [0]
+    starts: list[int] = []
+    late_at: list[int] = []  # clock times of frames held back
+    held: list[int] = []  # the ticks whose frame came late
+
+    def send() -> None:
+        seq[0] += 1
+        bus.publish(worker_states_key(FLEET, "sim"),
+                    frame("sim", ("a", "b"), seq[0], clock.wall()))  # fmt: skip
+
+    def on_ms() -> None:
+        if late_at and clock.ns >= late_at[0]:
+            late_at.pop(0)
+            send()
+        if (clock.ns - t0) % 10_000_000 == 3_000_000:
+            nxt = starts[-1] + 100_000_000 if len(starts) > 3 else None
+            if nxt is not None and 0 < nxt - clock.ns <= 2_000_000 and len(starts) % 2:
+                late_at.append(clock.ns + 3_000_000)  # this one comes 3 ms late
+                held.append(len(starts))
+            else:
+                send()
+
+    clock.on_ms = on_ms
+    out = io.StringIO()
+    runner = StationRunner(
+        fleet, build_mission(fleet), PD(), bus, workers=[WorkerSpec("sim", "sim", ("a", "b"))],
+        console=Console(out, live=False), clock_ns=clock.monotonic,
+        wall_ns=clock.wall, sleep=clock.sleep,
+    )  # fmt: skip
+    ages_ms: list[float] = []
+
+    class Watch:
+        def before_step(self, r, t_s, states, wall_ns):
+            ages_ms.append((wall_ns - int(r.intake.states.stamp_ns.max())) / 1e6)
+            starts.append(clock.ns)
+            return []
+
+        def after_step(self, r, result, wall_ns):
+            pass
+
+    runner.hooks.append(Watch())
+    clock.sleep(0.05)
+    runner.run(handle_signals=False, max_ticks=40)
+    assert len(starts) >= 20, out.getvalue()  # the two drones land after ~2 s
+    assert len(held) >= 4, held
+    waits = np.array(runner.times.wait_ms)
+    assert np.all((waits[held] > 1.0) & (waits[held] <= 3.0)), waits  # ~2 ms
+    assert max(np.array(ages_ms)[held]) <= 1.0, ages_ms  # not the frame before: 10 ms older
+    others = np.ones(len(waits), dtype=bool)
+    others[held] = False
+    others[: held[0]] = False
+    assert np.all(waits[others] == 0.0), waits  # the ticks whose frame was on time: no wait
+    grid = (np.array(starts) - waits * 1e6)[held[0] :]
+    # the deadlines' period: unchanged (0.1 ms: the float seconds of a sleep, rounded to ns)
+    assert np.all(np.abs(np.diff(grid) - 100_000_000) < 100_000), np.diff(grid)
+
+
 def test_sent_setpoints_are_the_setpoints_encoded_and_travel_to_the_recorder_as_arrays():
     import pickle
 

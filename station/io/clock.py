@@ -95,12 +95,15 @@ class Deadlines:
 
 
 BURST_NS = 1_500_000
-"""Messages of one source arriving closer than this (ns) belong to one burst: the chunks of
-one frame period (a 1,000-drone simulator sends 3 back to back)."""
+"""Messages of one source stamped closer than this (ns) belong to one burst: the chunks of
+one frame period (a 1,000-drone simulator sends 3, with one stamp)."""
 PHASE_HISTORY = 64
 """Bursts kept per source to estimate its period and phase (0.64 s of a 100 Hz source)."""
 PHASE_MIN_BURSTS = 9
 """Bursts seen before a source's period is estimated at all."""
+PHASE_RESET_NS = 1_000_000_000
+"""A sender's stamps going backwards, or jumping ahead by more than this, restart its
+history (a restarted sender, or its clock set)."""
 
 
 class ArrivalPhase:
@@ -109,38 +112,47 @@ class ArrivalPhase:
     ``note`` is called on the subscriber thread at each arrival (monotonic ns, the clock of
     the ``Deadlines``, with the sender's stamp of the message); ``estimate`` gives
     ``(typical end of the newest burst, period)`` once the period is steady, else None;
-    ``due_until`` says whether a tick should wait a moment for a burst that is late.
-    Thread-safe enough: one writer, and readers see whole tuples.
+    ``due_until`` says whether a tick should wait a moment for a burst that is late or still
+    coming. Thread-safe enough: one writer, and a reader that sees a burst half updated
+    at worst waits one poll more or less.
 
-    The period and the bursts' slots on the source's grid come from the sender's stamps, the
-    phase from the arrivals. Arrivals are noted late whenever the receiver is busy (its tick
-    holds the interpreter for a few ms), and at 1,000 drones 13 % of the estimates from
-    arrivals alone missed ``locks_to``; from the stamps, 1 %.
+    A burst is the messages of one sender stamp (a worker's chunks of one period). The period
+    and the bursts' slots on the source's grid come from the stamps, the phase from the
+    arrivals: arrivals are noted late whenever the receiver is busy (its tick holds the
+    interpreter for a few ms), and at 1,000 drones 13 % of the estimates from arrivals alone
+    missed ``locks_to``; from the stamps, 1 %. A source whose messages come from several
+    senders (the per-drone states together) is noted with its arrivals as stamps.
     """
 
     def __init__(self) -> None:
         self._history: tuple[tuple[int, ...], tuple[int, ...]] = ((), ())
-        """(first stamp, last arrival) of the last ``PHASE_HISTORY`` bursts, oldest first."""
-        self._last = -1
+        """(stamp, last arrival) of the last ``PHASE_HISTORY`` bursts, oldest first."""
         self._burst = (-1, -1, 0, 0)
         """The newest burst: (first arrival, last arrival, messages, messages in the burst
         before)."""
         self._estimated: tuple[object, tuple[int, int] | None] = (None, None)
-        """(history, its estimate): estimated once per burst, asked every tick."""
+        """(history, its estimate): the last estimate and what it was made of."""
 
     def note(self, t_ns: int, stamp_ns: int) -> None:
         """A message arrived at ``t_ns`` (monotonic), stamped ``stamp_ns`` by its sender."""
-        t_ns = int(t_ns)
+        t_ns, stamp_ns = int(t_ns), int(stamp_ns)
         stamps, ends = self._history
-        if self._last < 0 or t_ns - self._last >= BURST_NS:
-            keep = PHASE_HISTORY - 1
-            self._history = ((*stamps[-keep:], int(stamp_ns)), (*ends[-keep:], t_ns))
-            self._burst = (t_ns, t_ns, 1, self._burst[2])
-        else:
+        last = stamps[-1] if stamps else None
+        if last is not None and abs(stamp_ns - last) < BURST_NS:  # the same burst
             self._history = (stamps, (*ends[:-1], t_ns))
             start, _, count, size = self._burst
             self._burst = (start, t_ns, count + 1, size)
-        self._last = t_ns
+            return
+        if last is not None and not 0 < stamp_ns - last <= PHASE_RESET_NS:
+            stamps, ends = (), ()
+        keep = PHASE_HISTORY - 1
+        self._history = ((*stamps[-keep:], stamp_ns), (*ends[-keep:], t_ns))
+        self._burst = (t_ns, t_ns, 1, self._burst[2])
+
+    @property
+    def last_arrival_ns(self) -> int:
+        """The newest message's arrival (-1 before any)."""
+        return self._burst[1]
 
     def estimate(self) -> tuple[int, int] | None:
         """``(end, period)`` (ns): ``end`` where the newest burst would have ended had it come
@@ -169,9 +181,9 @@ class ArrivalPhase:
         Only a steady source that ``locks_to`` the ticks is waited for, in two cases: the
         burst of the next slot is late (``now_ns`` is one to two periods after the typical
         end of the newest burst, ``estimate``): until two periods after that end; or the
-        newest burst is incomplete (fewer messages than the burst before, the last one less
-        than ``BURST_NS`` ago): until ``BURST_NS`` after that one. A source two periods late
-        has stalled: it is not waited for.
+        newest burst is incomplete (fewer messages than the burst before): until half a
+        period after its first message. A source two periods late has stalled: it is not
+        waited for; a burst that stays short sets the size the next one is held to.
         """
         est = self.estimate()
         if est is None or not locks_to(est[1], tick_ns):
@@ -180,9 +192,9 @@ class ArrivalPhase:
         late = now_ns - end
         if late >= period:
             return end + 2 * period if late < 2 * period else None
-        _, last, count, size = self._burst
-        if count < size and now_ns - last < BURST_NS:
-            return last + BURST_NS
+        start, _, count, size = self._burst
+        if count < size and now_ns < start + period // 2:
+            return start + period // 2
         return None
 
 
@@ -228,9 +240,10 @@ def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
     bursts: ``margin_ns`` after the predicted end of a burst of every source at once as far
     as can be (the largest age over the sources, smallest), moving by at most half a period.
 
-    ``sources``: ``(last burst end, period)`` (ns). Only sources at least 4 times as fast as
-    the ticks (``tick_ns``) whose period divides it (within 2 %) count: their phase against
-    the ticks stays put, so one shift holds. 0 when no shift gains ``min_gain_ns`` of age.
+    ``sources``: ``(burst end, period)`` (ns, ``ArrivalPhase.estimate``). Only sources at
+    least 4 times as fast as the ticks (``tick_ns``) whose period divides it (within 2 %)
+    count: their phase against the ticks stays put, so one shift holds. 0 when no shift
+    gains ``min_gain_ns`` of age.
     """
     useful = [(last, period) for last, period in sources if locks_to(period, tick_ns)]
     if not useful:

@@ -341,6 +341,12 @@ class _Builder:
         """``set`` for each drone of ``idx`` in turn (its events in that order): to ``new`` and
         for ``reason``, each one for all or one per drone."""
         idx = np.asarray(idx, dtype=np.intp)
+        if idx.size == 0:
+            return
+        if idx.size == 1:  # one drone's command (an operator's, one per drone): the plain way
+            mode = new if isinstance(new, int) else int(np.asarray(new).reshape(-1)[0])
+            self.set(int(idx[0]), mode, reason if isinstance(reason, str) else reason[0])
+            return
         to = np.broadcast_to(np.asarray(new, dtype=self.mode.dtype), idx.shape)
         why = [reason] * idx.size if isinstance(reason, str) else list(reason)
         changed = self.mode[idx] != to
@@ -401,22 +407,32 @@ def _hold_own(
     b.own_segment(idx, start, to, T)
 
 
+def _start_refused(i: int, faults: Faults, pos: Array, init: Array, params: ModeParams) -> str:
+    """Why drone ``i`` may not take off now ("" when it may)."""
+    if faults.any[i]:
+        return faults.describe(i)
+    if not np.all(np.isfinite(pos[i])):
+        return "no state yet"
+    off = float(np.hypot(*(pos[i, :2] - init[i, :2])))
+    if off > params.start_tol_m:
+        return f"{off:.2f} m from its initial position (at most {params.start_tol_m:g} m)"
+    return ""
+
+
 def _start_refusals(
     idx: npt.NDArray[np.intp], faults: Faults, pos: Array, init: Array, params: ModeParams
 ) -> dict[int, str]:
-    """Why each drone of ``idx`` that may not take off now may not (the others: absent)."""
-    fault = faults.any[idx]
+    """``_start_refused`` of each drone of ``idx`` that may not take off (the others: absent),
+    the fleet at once: the drones that may are found with arrays."""
     finite = np.asarray(np.isfinite(pos[idx]).all(axis=1))
-    off = np.hypot(pos[idx, 0] - init[idx, 0], pos[idx, 1] - init[idx, 1])
+    with np.errstate(invalid="ignore"):  # not finite: refused as such, whatever its offset
+        off = np.hypot(pos[idx, 0] - init[idx, 0], pos[idx, 1] - init[idx, 1])
+    maybe = faults.any[idx] | ~finite | ~(off <= params.start_tol_m)
     out: dict[int, str] = {}
-    for k in np.flatnonzero(fault | ~finite | (off > params.start_tol_m)).tolist():
-        i = int(idx[k])
-        if fault[k]:
-            out[i] = faults.describe(i)
-        elif not finite[k]:
-            out[i] = "no state yet"
-        else:
-            out[i] = f"{off[k]:.2f} m from its initial position (at most {params.start_tol_m:g} m)"
+    for i in idx[maybe].tolist():
+        why = _start_refused(i, faults, pos, init, params)
+        if why:
+            out[i] = why
     return out
 
 
@@ -442,12 +458,19 @@ def _apply(
         fly = targets[(m == TAKEOFF) | (m == TRACKING) | (m == HOLD)]
         _land_own(b, fly, start_of(fly), params)
         b.set_many(fly, LANDING, label)
-    else:  # start
-        waiting = b.mode[targets] == WAITING
-        if cmd.drone is not None and not waiting[0]:
-            i = int(targets[0])
+    elif cmd.drone is not None:  # start one drone (an operator's take-off: one per drone)
+        i = int(cmd.drone)
+        why = "" if b.mode[i] != WAITING else _start_refused(i, faults, pos, init, params)
+        if b.mode[i] != WAITING:
             notices.append(f"drone {i}: start ignored, it is {MODES[b.mode[i]]}")
-        idx = targets[waiting]
+        elif why:
+            notices.append(f"drone {i}: start refused: {why}")
+        else:
+            b.mission_t0_s[i] = t_s
+            b.own[i] = False
+            b.set(i, TAKEOFF, label)
+    else:  # start the fleet: the drones that may are found with arrays
+        idx = targets[b.mode[targets] == WAITING]
         refused = _start_refusals(idx, faults, pos, init, params)
         notices.extend(f"drone {i}: start refused: {why}" for i, why in refused.items())
         go = idx[~np.isin(idx, list(refused))] if refused else idx

@@ -21,7 +21,7 @@ import numpy.typing as npt
 from station.errors import MessageError, StationError, names
 from station.identity import SeqGuard, freshness
 from station.io.bus import Bus, Handle, Latest
-from station.io.clock import ArrivalPhase, phase_shift_ns
+from station.io.clock import PHASE_RESET_NS, ArrivalPhase, phase_shift_ns
 from station.io.console import Console
 from station.messages import (
     Command,
@@ -154,10 +154,10 @@ class StateIntake:
         self._route_lock = threading.Lock()  # frames and liveliness arrive on two threads
         self.clock_ns = clock_ns
         self._foreign_until: dict[str, int] = {}  # frame key -> skipped until (clock ns)
-        self.phases: dict[object, ArrivalPhase] = {}
-        """Per chunk of a worker's frames (its drones: a chunk is one message per period,
-        and chunks of one period do not always arrive together) and ``@states`` for the
-        per-drone states together: when its messages arrive (``phase_shift``, ``await_due``)."""
+        self.phases: dict[str, ArrivalPhase] = {}
+        """Per frame key (a burst: the worker's chunks of one stamp) and ``@states`` for the
+        per-drone states together: when its messages arrive (``phase_shift``,
+        ``await_due``)."""
         self.drops = drops
         self.stale_s = stale_s
         self.wall_ns = wall_ns
@@ -211,7 +211,8 @@ class StateIntake:
             and not self.seqs.is_old(key, msg.sender, msg.seq)  # a replay hides nothing either
         )
         if ok:
-            self._note_arrival("@states", self.clock_ns(), msg.stamp_ns)
+            now = self.clock_ns()  # several senders: their arrivals are the stamps
+            self._note_arrival("@states", now, now)
         if ok and self.record:
             self._kept[i] += 1
             if (self._kept[i] - 1) % self.decimation == 0:
@@ -293,17 +294,17 @@ class StateIntake:
             self._st_stamp[idx] = msg.stamp_ns
             self._st_new[idx] = True
             self.frames_received += 1
-        self._note_arrival(chunk, now_ns, msg.stamp_ns)
+        self._note_arrival(key, now_ns, msg.stamp_ns)
         if self.record:
             self._frames_kept[key] += 1
             if (self._frames_kept[key] - 1) % self.decimation == 0:
                 self._keep((key, payload, wall, msg.stamp_ns))
         return ""
 
-    def _note_arrival(self, key: object, now_ns: int, stamp_ns: int) -> None:
+    def _note_arrival(self, key: str, now_ns: int, stamp_ns: int) -> None:
         phase = self.phases.get(key)
         if phase is None:
-            if len(self.phases) >= MAX_PHASES:
+            if len(self.phases) >= MAX_FRAME_KEYS:
                 return
             phase = self.phases[key] = ArrivalPhase()
         phase.note(now_ns, stamp_ns)
@@ -312,7 +313,9 @@ class StateIntake:
         """How far to move the next tick (ns) so that it starts just after the periodic
         sources' newest states arrive (``station.io.clock.phase_shift_ns``): a 100 Hz
         simulator's frames are then ~1 ms old when the tick takes them, not 0-10 ms."""
-        sources = [e for e in (p.estimate() for p in list(self.phases.values())) if e]
+        heard = self.clock_ns() - PHASE_RESET_NS  # a source silent for 1 s steers nothing
+        phases = [p for p in list(self.phases.values()) if p.last_arrival_ns >= heard]
+        sources = [e for e in (p.estimate() for p in phases) if e]
         return phase_shift_ns(next_ns, sources, tick_ns)
 
     def await_due(self, tick_ns: int, limit_ns: int, sleep: Callable[[float], None]) -> int:
@@ -322,7 +325,7 @@ class StateIntake:
 
         The tick grid sits ~1 ms after the sources' bursts (``phase_shift``): a burst a few
         ms late would otherwise be taken a whole source period (10 ms) later, at the next
-        tick. Measured at 1,000 drones: ~9 % of the ticks wait, 2.5 ms on average."""
+        tick. Measured at 1,000 drones: 2 % of the ticks waited, 2.2 ms on average."""
         start = now = self.clock_ns()
         while now < limit_ns:
             dues = [u for u in (p.due_until(now, tick_ns) for p in list(self.phases.values()))
@@ -435,8 +438,6 @@ FOREIGN_SKIP_S = 1.0
 """A frame key of another station's worker is skipped, undecoded, this long at a time."""
 ARRIVAL_POLL_S = 0.0005
 """How often ``StateIntake.await_due`` looks whether a late burst has come."""
-MAX_PHASES = 1024
-"""State sources (frame chunks) whose arrivals the intake follows at most."""
 MAX_FRAME_KEYS = 64
 """Frame keys followed at most, for their arrival phase and as another shard's keys skipped (a
 fleet has a few frame workers)."""

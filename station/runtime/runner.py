@@ -29,10 +29,10 @@ Phase. The deadlines lie on one grid, but every ``ALIGN_EVERY_TICKS`` ticks the 
 (by at most half a state period) so that a tick starts ~1 ms after the periodic state
 sources' newest frames arrive (``StateIntake.phase_shift``): a 100 Hz simulator's states are
 then ~1 ms old when taken instead of 0-10 ms; the period does not change. A tick whose
-source's burst is late (one to two source periods after the newest began) or still coming
-waits for it, at most a tenth of the tick period (``StateIntake.await_due``): its states would
-otherwise be a whole source period older. The wait is not tick work (``/station/tick``'s
-``sections_ms.wait``).
+source's burst is late (one to two source periods after the typical end of the one before)
+or still coming waits for it, at most a tenth of the tick period and never into the time its
+work needs (``StateIntake.await_due``, ``_wait_limit``): its states would otherwise be a whole
+source period older. The wait is not tick work (``/station/tick``'s ``sections_ms.wait``).
 
 Hooks (``TickHook``, in ``hooks``) run on the loop's thread just before the step (they may
 replace the plan and add mode commands to the step: ``station.runtime.interactive``) and
@@ -100,7 +100,10 @@ to start just after the periodic state sources' newest frames arrive
 (``StateIntake.phase_shift``): fresher states, the same period."""
 ARRIVAL_WAIT_DIVISOR = 10
 """A tick waits for a periodic source's late burst at most a tenth of its period after its
-deadline (``StateIntake.await_due``; aligned ticks only)."""
+deadline (``StateIntake.await_due``; aligned ticks only), and never into the time its work
+needs (``StationRunner._wait_limit``)."""
+ARRIVAL_WAIT_TICKS = 10
+"""The ticks whose work sets how long the next one may wait (``StationRunner._wait_limit``)."""
 WAIT_POLL_S = 0.05
 """How often ``wait_for_states`` looks for the first states."""
 STEADY_S = 0.5
@@ -542,6 +545,15 @@ class StationRunner:
                 return f"{self.ids[int(idx)]}:{rest}"
         return notice
 
+    def _wait_limit(self, deadline_ns: int) -> int:
+        """Until when a tick due at ``deadline_ns`` may wait for a late burst: a tenth of the
+        period after it at most, and never into the time its work needs (twice the longest
+        of the last ``ARRIVAL_WAIT_TICKS`` ticks' work before the next deadline)."""
+        base = min(deadline_ns, self.clock_ns())  # a first deadline may lie ahead
+        work_ns = round(2e6 * max(self.times.tick_ms[-ARRIVAL_WAIT_TICKS:], default=0.0))
+        room = min(self.period_ns // ARRIVAL_WAIT_DIVISOR, self.period_ns - work_ns)
+        return base + max(0, room)
+
     def _elapsed_s(self, t_s: float) -> float:
         return t_s - self.t0_s if self.t0_s is not None else 0.0
 
@@ -587,7 +599,7 @@ class StationRunner:
             while True:
                 wait_ms = 0.0
                 if self.align_ticks:  # a late burst of a periodic source: a moment's wait
-                    limit = deadlines.next_ns + self.period_ns // ARRIVAL_WAIT_DIVISOR
+                    limit = self._wait_limit(deadlines.next_ns)
                     waited = self.intake.states.await_due(self.period_ns, limit, self.sleep)
                     wait_ms = waited / 1e6
                 now = self.clock_ns()

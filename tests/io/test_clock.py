@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from station.io.clock import BURST_NS, ArrivalPhase, Deadlines, phase_shift_ns
+from station.io.clock import ArrivalPhase, Deadlines, phase_shift_ns
 
 MS = 1_000_000
 
@@ -61,13 +61,34 @@ def test_a_tick_waits_for_a_late_or_incomplete_burst_but_not_for_a_stalled_sourc
     assert p.due_until(end + MS, tick) is None  # the newest burst is complete: go
     assert p.due_until(end + 10 * MS + MS, tick) == end + 20 * MS  # the next is late: wait
     assert p.due_until(end + 20 * MS, tick) is None  # two periods late: stalled, go
-    p.note(end + 10 * MS - MS // 5, 200 * MS)  # the next burst begins: 1 chunk of 3
-    assert p.due_until(end + 10 * MS, tick) == end + 10 * MS - MS // 5 + BURST_NS
-    assert p.due_until(end + 10 * MS + 2 * MS, tick) is None  # the rest never came: go
+    first = end + 10 * MS - MS // 5
+    p.note(first, 200 * MS)  # the next burst begins: 1 chunk of 3, one stamp
+    assert p.due_until(first + MS // 5, tick) == first + 5 * MS  # half a period for the rest
+    p.note(first + 3 * MS, 200 * MS)  # a chunk of it, 3 ms late (a busy receiver)
+    assert p.due_until(first + 3 * MS, tick) == first + 5 * MS
+    assert p.due_until(first + 5 * MS, tick) is None  # the third never came: go
+    p.note(first + 10 * MS, 210 * MS)  # and the next burst is held to the short one's 2
+    p.note(first + 10 * MS + MS // 5, 210 * MS)
+    assert p.due_until(first + 11 * MS, tick) is None
     slow = ArrivalPhase()  # a source as slow as the ticks is never waited for
     for k in range(20):
         slow.note(k * tick + MS, k * tick)
     assert slow.estimate() is not None and slow.due_until(20 * tick + 2 * MS, tick) is None
+
+
+def test_a_sender_whose_stamps_jump_or_go_back_starts_a_new_history():
+    p = ArrivalPhase()
+    for k in range(20):
+        p.note(k * 10 * MS + MS, k * 10 * MS)
+    assert p.estimate() is not None
+    p.note(200 * MS + MS, 5_000 * MS)  # its clock set 4.8 s ahead
+    assert p.estimate() is None  # one burst of the new history
+    for k in range(1, 12):
+        p.note(200 * MS + k * 10 * MS + MS, 5_000 * MS + k * 10 * MS)
+    assert p.estimate() == (200 * MS + 11 * 10 * MS + MS, 10 * MS)
+    p.note(400 * MS, 0)  # restarted: stamps from the start again
+    assert p.estimate() is None
+    assert p.last_arrival_ns == 400 * MS
 
 
 def test_phase_shift_lands_the_tick_just_after_every_source():

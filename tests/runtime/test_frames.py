@@ -466,11 +466,13 @@ def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
     assert set(np.diff(starts[20:])) == {100_000_000}  # the period: unchanged
 
 
-def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before():
+@pytest.mark.parametrize("work_ms", [0, 98])
+def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before(work_ms):
     """Frames at 100 Hz, phase 3 ms; once the grid is aligned (ticks ~1 ms after a frame),
     the frame just before every second tick comes 3 ms late. The tick waits for it (~2 ms,
     recorded as its ``wait``) and takes it fresh; without the wait its state would be the
-    previous frame's, 10 ms older. The deadlines keep their 100 ms grid."""
+    previous frame's, 10 ms older. The deadlines keep their 100 ms grid. A tick whose work
+    takes 98 ms of its 100 does not wait: the wait would make it overrun."""
     fleet = parse_fleet(fleet_doc())
     bus, clock = MemoryBus(), SteppingClock()
     t0 = clock.ns
@@ -512,7 +514,7 @@ def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before
             return []
 
         def after_step(self, r, result, wall_ns):
-            pass
+            clock.sleep(work_ms / 1e3)  # the tick's work, frames coming meanwhile
 
     runner.hooks.append(Watch())
     clock.sleep(0.05)
@@ -520,6 +522,9 @@ def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before
     assert len(starts) >= 20, out.getvalue()  # the two drones land after ~2 s
     assert len(held) >= 4, held
     waits = np.array(runner.times.wait_ms)
+    if work_ms:
+        assert runner.overruns == 0 and not waits.any(), (runner.overruns, waits)
+        return
     assert np.all((waits[held] > 1.0) & (waits[held] <= 3.0)), waits  # ~2 ms
     assert max(np.array(ages_ms)[held]) <= 1.0, ages_ms  # not the frame before: 10 ms older
     others = np.ones(len(waits), dtype=bool)

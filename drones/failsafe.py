@@ -72,6 +72,9 @@ DESCENT_THRUST_MIN_MPS2 = 0.6 * G_MPS2
 DESCENT_THRUST_MAX_MPS2 = 1.4 * G_MPS2
 LANDING_TIMEOUT_MARGIN_S = 3.0
 """Closed loop: motors off at the latest this long after the nominal descent time."""
+ALTITUDE_FRESH_S = 0.2
+"""A landing is closed loop when an altitude came at most this long ago (the motion-capture
+samples and the worker's loop are not in step: a landing may start between two samples)."""
 ASSUMED_ALTITUDE_M = 2.0
 """Open loop without any known altitude: descend as if from this height."""
 OPEN_LOOP_START_S = 0.5
@@ -134,6 +137,7 @@ class SilencePolicy:
         self.last: Send = MOTORS_OFF
         self.last_rx_ns: int | None = None
         self.last_z_m: float | None = None
+        self._altitude_ns: int | None = None  # when the last altitude and vertical speed came
         self.landings = 0
         self._land_start_ns = 0
         self._land_z0_m = ASSUMED_ALTITUDE_M
@@ -175,6 +179,8 @@ class SilencePolicy:
         """
         if z_m is not None:
             self.last_z_m = z_m
+            if vz_mps is not None:
+                self._altitude_ns = now_ns
         if self.phase in ("idle", "landed") or self.last_rx_ns is None:
             return MOTORS_OFF
         if self.phase == "landing":
@@ -195,7 +201,10 @@ class SilencePolicy:
         self.landings += 1
         self._land_start_ns = self._prev_ns = now_ns
         self._land_z0_m = self.last_z_m if self.last_z_m is not None else ASSUMED_ALTITUDE_M
-        self._closed_loop = z_m is not None and vz_mps is not None
+        fresh = (
+            self._altitude_ns is not None and now_ns - self._altitude_ns <= ALTITUDE_FRESH_S * 1e9
+        )
+        self._closed_loop = fresh
         # the station's last thrust is its best hover estimate: start the integral there
         bias = self.last.thrust_mps2 - G_MPS2
         self._integral = min(DESCENT_I_MAX_MPS2, max(-DESCENT_I_MAX_MPS2, bias))

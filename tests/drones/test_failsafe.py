@@ -185,6 +185,35 @@ def test_policy_motors_off_silence_is_harmless() -> None:
     assert p.tick(10_000 * MS).motors_off and p.phase == "station" and p.landings == 0
 
 
+def test_policy_lands_closed_loop_when_it_starts_between_two_altitude_samples() -> None:
+    """Motion-capture altitudes every third worker period (30 ms): the landing that starts
+    on a period without one is still closed loop (it once went open loop then, now and then,
+    in test_cflib_path's mocap landing) and touches down at the nominal descent speed."""
+    p = SilencePolicy()
+    p.on_station(G_MPS2, 0.0, 0.0, 0.0, 0)
+    fleet = SimFleet([[0.0, 0.0, 1.0]], initial_thrust_mps2=G_MPS2, thrust_tau_s=0.0)
+    fleet.deliver(Commands.every(1, 0.0))  # the boot unlock
+    fleet.deliver(Commands.every(1, G_MPS2))
+    now, started, off_at = 0, None, None
+    while now < 10_000 * MS and off_at is None:
+        now += PERIOD_NS
+        sample = (now // PERIOD_NS) % 3 == 1
+        z, vz = float(fleet.pos_m[0, 2]), float(fleet.vel_mps[0, 2])
+        s = p.tick(now, z if sample else None, vz if sample else None)
+        if p.phase == "landing" and started is None:
+            started = (now, sample)
+        if s.motors_off and p.phase == "landed":
+            off_at = now
+        fleet.deliver(Commands.every(1, s.thrust_mps2))
+        fleet.step(PERIOD_NS / 1e9)
+    assert started is not None and not started[1]  # it began between two samples
+    assert p._closed_loop  # noqa: SLF001
+    assert off_at is not None and fleet.pos_m[0, 2] < 0.05
+    took_s = (off_at - started[0]) / 1e9
+    # 1 m at 0.3 m/s, slowing near the floor; open loop would take about 1.2 s (too fast)
+    assert 1.0 / MAX_DESCENT_MPS < took_s < 1.0 / DESCENT_MPS + 3.0, took_s
+
+
 def test_policy_open_loop_descent_from_the_last_known_altitude() -> None:
     """No altitude while landing: the open-loop profile, then motors off by time."""
     p = SilencePolicy()

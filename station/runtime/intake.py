@@ -325,7 +325,7 @@ class StateIntake:
 
         The tick grid sits ~1 ms after the sources' bursts (``phase_shift``): a burst a few
         ms late would otherwise be taken a whole source period (10 ms) later, at the next
-        tick. Measured at 1,000 drones: 2 % of the ticks waited, 2.2 ms on average."""
+        tick. Measured at 1,000 drones: 7 % of the ticks waited, 0.9 ms on average, 2.2 at most."""
         start = now = self.clock_ns()
         while now < limit_ns:
             dues = [u for u in (p.due_until(now, tick_ns) for p in list(self.phases.values()))

@@ -421,6 +421,24 @@ class SteppingClock(SimClock):
                 self.on_ms()
 
 
+class TickWatch:
+    """A tick hook: the newest state's age (ms) and the clock at each step; ``work_s`` of the
+    stepping clock passes after it (the tick's work, frames coming meanwhile)."""
+
+    def __init__(self, clock: SteppingClock, ages_ms: list[float], starts: list[int],
+                 work_s: float = 0.0) -> None:  # fmt: skip
+        self.clock, self.ages_ms, self.starts, self.work_s = clock, ages_ms, starts, work_s
+
+    def before_step(self, r, t_s, states, wall_ns):
+        self.ages_ms.append((wall_ns - int(r.intake.states.stamp_ns.max())) / 1e6)
+        self.starts.append(self.clock.ns)
+        return []
+
+    def after_step(self, r, result, wall_ns):
+        if self.work_s:
+            self.clock.sleep(self.work_s)
+
+
 @pytest.mark.parametrize("align", [True, False])
 def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
     """A simulator's frames at 100 Hz, 3 ms after the station's ticks: aligned, the tick
@@ -443,18 +461,9 @@ def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
         console=Console(io.StringIO(), live=False), clock_ns=clock.monotonic,
         wall_ns=clock.wall, sleep=clock.sleep, align_ticks=align,
     )  # fmt: skip
-    ages_ms, starts = [], []
-
-    class Watch:
-        def before_step(self, r, t_s, states, wall_ns):
-            ages_ms.append((wall_ns - int(r.intake.states.stamp_ns.max())) / 1e6)
-            starts.append(clock.ns)
-            return []
-
-        def after_step(self, r, result, wall_ns):
-            pass
-
-    runner.hooks.append(Watch())
+    ages_ms: list[float] = []
+    starts: list[int] = []
+    runner.hooks.append(TickWatch(clock, ages_ms, starts))
     clock.sleep(0.05)  # 5 frames before the loop starts (on a tick grid at phase 0)
     runner.run(handle_signals=False, max_ticks=40)
     late = ages_ms[20:]
@@ -506,17 +515,7 @@ def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before
         wall_ns=clock.wall, sleep=clock.sleep,
     )  # fmt: skip
     ages_ms: list[float] = []
-
-    class Watch:
-        def before_step(self, r, t_s, states, wall_ns):
-            ages_ms.append((wall_ns - int(r.intake.states.stamp_ns.max())) / 1e6)
-            starts.append(clock.ns)
-            return []
-
-        def after_step(self, r, result, wall_ns):
-            clock.sleep(work_ms / 1e3)  # the tick's work, frames coming meanwhile
-
-    runner.hooks.append(Watch())
+    runner.hooks.append(TickWatch(clock, ages_ms, starts, work_s=work_ms / 1e3))
     clock.sleep(0.05)
     runner.run(handle_signals=False, max_ticks=40)
     assert len(starts) >= 20, out.getvalue()  # the two drones land after ~2 s

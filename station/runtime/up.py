@@ -120,7 +120,8 @@ class UpOptions:
     operator_timeout_s: float = 5.0
     """Interactive: how long the fleet holds after its operator is lost before it lands (s)."""
     settle_heap: bool = False
-    """Freeze the set-up's objects before the loop (``station.io.heap.settle_heap``): set by
+    """Freeze the set-up's objects before the wait for the first states, so before the loop
+    (``station.io.heap.settle_heap``): set by
     the ``station up`` command, whose process is the run's; not by a caller that goes on
     after ``up`` returns (a test process would keep its objects)."""
 
@@ -328,6 +329,10 @@ def _fly(
                         f"spawned {w.name} ({names(w.drone_ids)}) pid {proc.pid}, "
                         f"log {log_dir / f'{stem}-{w.name}.log'}"
                     )
+            if options.settle_heap:  # the set-up (mission, laws) is done: no full collection
+                # re-scans it mid-flight; before the wait for states, not at take-off (frames
+                # were noted up to 85 ms late while it ran, just before the first tick)
+                settle_heap()
             runner.wait_for_states(options.state_timeout_s, children if options.spawn else None)
             console.line(
                 f"all {plan.n} drones reported; "
@@ -344,8 +349,6 @@ def _fly(
                 forward_stdin(options.stdin, FleetCommands(bus, fleet, watch=False), console)  # type: ignore[arg-type]
             elif stdin_usable(options.stdin):
                 runner.read_commands(options.stdin)  # type: ignore[arg-type]
-            if options.settle_heap:  # the set-up (mission, laws) is done: no full
-                settle_heap()  # collection re-scans it mid-flight
             summary = runner.run(duration_s=options.duration_s, wait_start=wait_start)
             if shard is not None:
                 shard_token.undeclare()

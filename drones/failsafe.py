@@ -201,10 +201,9 @@ class SilencePolicy:
         self.landings += 1
         self._land_start_ns = self._prev_ns = now_ns
         self._land_z0_m = self.last_z_m if self.last_z_m is not None else ASSUMED_ALTITUDE_M
-        fresh = (
+        self._closed_loop = (
             self._altitude_ns is not None and now_ns - self._altitude_ns <= ALTITUDE_FRESH_S * 1e9
         )
-        self._closed_loop = fresh
         # the station's last thrust is its best hover estimate: start the integral there
         bias = self.last.thrust_mps2 - G_MPS2
         self._integral = min(DESCENT_I_MAX_MPS2, max(-DESCENT_I_MAX_MPS2, bias))

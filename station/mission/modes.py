@@ -460,10 +460,9 @@ def _apply(
         b.set_many(fly, LANDING, label)
     elif cmd.drone is not None:  # start one drone (an operator's take-off: one per drone)
         i = int(cmd.drone)
-        why = "" if b.mode[i] != WAITING else _start_refused(i, faults, pos, init, params)
         if b.mode[i] != WAITING:
             notices.append(f"drone {i}: start ignored, it is {MODES[b.mode[i]]}")
-        elif why:
+        elif why := _start_refused(i, faults, pos, init, params):
             notices.append(f"drone {i}: start refused: {why}")
         else:
             b.mission_t0_s[i] = t_s

@@ -121,9 +121,9 @@ class UpOptions:
     """Interactive: how long the fleet holds after its operator is lost before it lands (s)."""
     settle_heap: bool = False
     """Freeze the set-up's objects before the wait for the first states, so before the loop
-    (``station.io.heap.settle_heap``): set by
-    the ``station up`` command, whose process is the run's; not by a caller that goes on
-    after ``up`` returns (a test process would keep its objects)."""
+    (``station.io.heap.settle_heap``): set by the ``station up`` command, whose process is the
+    run's; not by a caller that goes on after ``up`` returns (a test process would keep its
+    objects)."""
 
 
 def log_stem(fleet_name: str, log_dir: Path, now: datetime | None = None) -> str:

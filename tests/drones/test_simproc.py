@@ -359,10 +359,14 @@ def _run_with_slow_steps(w: SimWorker, slow_s: float, late_periods: int, frames_
 
 
 def test_a_late_period_delays_the_next_frame_and_drops_none():
-    """A period that ends late (here 1.5 periods) is followed at once by the next: its
-    frame is late, no deadline goes without one (before: the next deadline was skipped)."""
+    """A period that ends late (here 1.2 periods) is followed at once by the next: its
+    frame is late, no deadline goes without one (before: the next deadline was skipped).
+
+    1.2, not 1.5: the catch-up period must end before the next deadline, and at 1.5 it had
+    only ~3 ms for a 17 ms physics step and its frame, which a slower machine overran (late
+    twice in a row: a skip, as it should be; 0-8 skips in 25 runs here)."""
     w = worker()
-    frames = _run_with_slow_steps(w, 0.015, 8, 100)
+    frames = _run_with_slow_steps(w, 0.012, 8, 100)
     assert w.overruns >= 8
     assert all(b > a for a, b in zip(frames, frames[1:], strict=False))  # time moves on
     # 8 if a late period dropped the next deadline (a few allowed for a machine that stalls

@@ -313,6 +313,8 @@ def test_four_drone_processes_fly_the_circle_and_land(run):
     st = run.start()
     obs = Observer(run.fleet_path, run.creds)
     try:
+        for d in DRONES:  # the spawn lines come after the router's line, one per process
+            st.wait_line(rf"spawned sim-{d} ", 20.0)
         pids = run.child_pids()
         sims = {k: v for k, v in pids.items() if k.startswith("sim-")}
         assert sorted(sims) == [f"sim-{d}" for d in DRONES] and len(set(sims.values())) == 4

@@ -161,6 +161,18 @@ def test_loading_a_fleet_file_imports_neither_zenoh_nor_cflib() -> None:
     assert heavy == []
 
 
+def test_a_drone_worker_does_not_load_the_synthesis_stack() -> None:
+    """The simulator, radio and motion-capture workers use the flatness map, not the laws'
+    synthesis: ``station.control`` loads its names on first use, so a worker process does not
+    import scipy's optimizers (with them a simulator process took ~1.1 s to import, ~0.45 s
+    without, on this machine)."""
+    loaded = _loaded_after("import drones.simproc, drones.radio, drones.mocap")
+    assert "station.control.flat" in loaded
+    heavy = [m for m in loaded if m in ("station.control.synthesis", "station.control.mpc",
+                                        "scipy.optimize", "scipy.spatial", "daqp")]  # fmt: skip
+    assert heavy == []
+
+
 def test_offline_analysis_never_loads_the_runtime() -> None:
     loaded = _loaded_after(
         "import station.analysis.logs, station.analysis.summary, station.analysis.check\n"

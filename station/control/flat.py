@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import ConvexHull
 
 Array = npt.NDArray[np.float64]
 
@@ -178,6 +177,8 @@ def vc_tilde_halfspaces(limits: InputLimits, l1: int = 5, l2: int = 2) -> tuple[
     -------
     A : (m, 3) unit outward normals.  b : (m,) offsets (m/s^2).
     """
+    from scipy.spatial import ConvexHull  # here: a drone worker imports this module, not it
+
     hull = ConvexHull(vc_tilde_vertices(limits, l1, l2))
     eq = hull.equations  # rows [n, d] with n . x + d <= 0 inside, n unit length
     eq = np.unique(np.round(eq, 10), axis=0)

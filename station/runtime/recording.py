@@ -17,14 +17,16 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from station.errors import StationError
 from station.io import recorder as rec
 from station.messages import drone_of_key, worker_of_key
-from station.mission.step import StepResult
+
+if TYPE_CHECKING:  # the recording process imports this module: not the mission and its laws
+    from station.mission.step import StepResult
 
 logger = logging.getLogger(__name__)
 

@@ -10,7 +10,10 @@ frames), runs ``station up --duration D`` as a child process, and joins the run 
 ``monitor`` client (read-only credentials) to time the setpoint batches as the workers receive
 them. It prints:
 
-- missed deadlines: ticks whose work ended after the next deadline (``/station/tick``);
+- missed deadlines / ticks: ticks whose work ended after the next deadline, from the station's
+  running count (``overruns_total`` of ``/station/tick``), and the ticks run, from their
+  numbers (``seq``): a recorder that falls behind drops whole ticks' records, and those ticks
+  count too (``ticks_logged`` in the JSON: the tick records in the log);
 - tick work p50 / p99 / max (ms), from the same records;
 - pose-to-setpoint latency p50 / p99 (ms): from the stamp of the state a tick used (the
   ``/<drone>/input`` record's ``state_stamp_ns``) to the arrival at the monitor client of the
@@ -258,7 +261,7 @@ def run_one(n: int, duration_s: float, state_rate_hz: float, decimation: int,
 
 
 def analyse(log: Path, n: int, clock: BatchClock) -> dict:
-    tick_ms, overrun = [], []
+    tick_ms, overrun, tick_seq, overruns_total = [], [], [], 0
     sections: dict[str, list[float]] = {}
     frame_states, seq_first, seq_last = 0, {}, {}
     per_frame: dict[str, int] = {}
@@ -269,6 +272,8 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
         if topic == "/station/tick":
             tick_ms.append(msg["compute_ms"])
             overrun.append(bool(msg["overrun"]))
+            tick_seq.append(msg["seq"])
+            overruns_total = max(overruns_total, msg["overruns_total"])
             for k, v in (msg.get("sections_ms") or {}).items():
                 sections.setdefault(k, []).append(v)
         elif topic.startswith("/@frames/"):
@@ -298,9 +303,14 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
     sent = sum(per_frame[w] * ((seq_last[w] - seq_first[w]) // n_chunks + 1) for w in per_frame)
     t = np.asarray(tick_ms) if tick_ms else np.zeros(1)
     lat = np.asarray(lat_ms) if lat_ms else np.full(1, np.nan)
+    # a recorder that falls behind drops whole ticks' records: the ticks run and the missed
+    # deadlines come from the tick numbers and the station's own running count, not the
+    # records kept
+    ticks_run = max(tick_seq) - min(tick_seq) + 1 if tick_seq else 0
     return {
-        "ticks": len(tick_ms),
-        "missed": int(np.sum(overrun)),
+        "ticks": ticks_run,
+        "ticks_logged": len(tick_ms),
+        "missed": max(int(np.sum(overrun)), overruns_total),
         "tick_ms": {
             "p50": float(np.percentile(t, 50)),
             "p99": float(np.percentile(t, 99)),

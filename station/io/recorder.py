@@ -43,10 +43,9 @@ import os
 import threading
 import time
 from collections.abc import Iterable, Mapping
-from typing import IO, Any, Self
+from typing import Any, Self
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ConfigDict
 
 from station import messages
@@ -361,8 +360,39 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+class _SinkErrors(logging.Filter):
+    """The Foxglove SDK reports a failed MCAP write only by logging it (``Channel.log`` never
+    raises), once per message: this filter, on its logger, keeps the first text and a count
+    and drops the records (at 1,000 drones a full disk would log ~40,000 lines a second)."""
+
+    LOGGER = "foxglove.log_sink_set"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+        self.first = ""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if "error logging message" not in text:
+            return True
+        if not self.count:
+            self.first = text
+        self.count += 1
+        return False
+
+
+_SINK_ERRORS = _SinkErrors()
+logging.getLogger(_SinkErrors.LOGGER).addFilter(_SINK_ERRORS)
+
+
 class Recorder:
     """Writes one MCAP file; a context manager whose exit always finishes the file.
+
+    The writer is the Foxglove SDK's (compiled: ~2 us a message, where mcap's pure-Python
+    writer took ~7-14 us on this project's machines), in a ``foxglove.Context`` of its own, so
+    nothing else in the process (the live view) sees its channels. A message's publish time
+    is its log time (the SDK's); the states' and setpoints' own stamps are in their payloads.
 
     Parameters
     ----------
@@ -378,7 +408,9 @@ class Recorder:
     compression
         ``"zstd"``, ``"lz4"`` or ``"none"``.
 
-    ``write`` may be called from several threads.
+    ``write`` may be called from several threads. A write the file system refuses raises
+    ``OSError`` from the ``write`` that made it (or from the next flush), and every later
+    ``write`` raises too.
     """
 
     def __init__(
@@ -390,34 +422,52 @@ class Recorder:
         flush_interval_s: float = FLUSH_INTERVAL_S,
         compression: str = "zstd",
     ) -> None:
-        if not hasattr(Writer, "flush"):
-            raise StationError("mcap >= 1.6 is needed (Writer.flush bounds the crash loss)")
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
         if flush_interval_s <= 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
-        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
-        kinds["none"] = CompressionType.NONE
+        kinds = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
         if compression not in kinds:
             raise ValueError(f"compression must be one of {sorted(kinds)}, got {compression!r}")
         self.path = os.fspath(path)
         self._flush_interval_ns = int(flush_interval_s * 1e9)
         self._lock = threading.Lock()
-        self._schema_ids: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
+        self._schemas: dict[str, Any] = {}
+        self._channels: dict[str, tuple[Any, str]] = {}  # topic -> (channel, schema name)
         self._pending_since_ns: int | None = None  # monotonic time of oldest unflushed message
         self._closed = False
+        self._failed: str | None = None
         self.messages_written = 0
-        self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._foxglove = foxglove
+        self._context = foxglove.Context()
+        options = MCAPWriteOptions(
+            compression=kinds[compression],
+            chunk_size=chunk_size,
+            compression_threads=0,  # the station's cores are the loop's and the simulator's
+            profile=PROFILE,
+        )
+        # the file system's own refusal (ENOSPC, EACCES, ...) first: the SDK's errors say only
+        # "I/O error" (its writer overwrites this probe)
+        with open(self.path, "wb") as probe:
+            probe.write(MCAP_MAGIC)
+        errors_before = _SINK_ERRORS.count
         try:
-            self._writer = Writer(
-                self._stream, chunk_size=chunk_size, compression=kinds[compression]
+            self._writer = foxglove.open_mcap(
+                self.path, allow_overwrite=True, context=self._context, writer_options=options
             )
-            self._writer.start(profile=PROFILE, library=f"swarm-station/{library_version()}")
+        except Exception as exc:
+            raise OSError(f"cannot open {self.path}: {exc}") from exc
+        try:
             for name, data in (metadata or {}).items():
-                self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+                self._writer.write_metadata(name, {str(k): str(v) for k, v in data.items()})
             self._writer.flush()  # header and metadata on disk before the first message
-        except BaseException:
-            self._stream.close()
-            raise
+        except Exception as exc:
+            self._abandon()
+            raise OSError(f"cannot write {self.path}: {exc}") from exc
+        if _SINK_ERRORS.count != errors_before:
+            self._abandon()
+            raise OSError(f"cannot write {self.path}: {_SINK_ERRORS.first}")
         self._stop = threading.Event()
         self._flusher = threading.Thread(
             target=self._flush_periodically, name=f"recorder-flush:{self.path}", daemon=True
@@ -443,6 +493,8 @@ class Recorder:
         ``msg_json`` is a JSON-able dict or already-encoded JSON bytes (e.g. a wire payload,
         stored verbatim). ``schema_name`` is a key of ``SCHEMAS``; a topic keeps the schema it
         was first written with. Non-finite floats in a dict are stored as ``null`` (logged).
+        ``publish_time_ns`` is accepted for the record sinks' common signature; the file's
+        publish time is the log time.
         """
         if isinstance(msg_json, (bytes, bytearray, memoryview)):
             data = bytes(msg_json)
@@ -452,13 +504,13 @@ class Recorder:
         with self._lock:
             if self._closed:
                 raise StationError(f"recorder {self.path} is closed")
-            channel_id = self._channel(topic, schema_name)
-            self._writer.add_message(
-                channel_id=channel_id,
-                log_time=int(log_time_ns),
-                publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
-                data=data,
-            )
+            if self._failed is not None:
+                raise OSError(self._failed)
+            channel = self._channel(topic, schema_name)
+            errors_before = _SINK_ERRORS.count
+            channel.log(data, log_time=int(log_time_ns))
+            if _SINK_ERRORS.count != errors_before:
+                self._fail(_SINK_ERRORS.first)
             self.messages_written += 1
             if self._pending_since_ns is None:
                 self._pending_since_ns = now
@@ -483,36 +535,43 @@ class Recorder:
             logger.warning("non-finite number in a %s message: stored as null", topic)
             return json.dumps(_finite(obj), separators=(",", ":"), default=_json_default).encode()
 
-    def _channel(self, topic: str, schema_name: str) -> int:
+    def _channel(self, topic: str, schema_name: str) -> Any:
         known = self._channels.get(topic)
         if known is not None:
             if known[1] != schema_name:
                 raise ValueError(f"topic {topic!r} has schema {known[1]!r}, not {schema_name!r}")
             return known[0]
-        schema_id = self._schema_ids.get(schema_name)
-        if schema_id is None:
+        schema = self._schemas.get(schema_name)
+        if schema is None:
             if schema_name not in SCHEMAS:
                 raise ValueError(f"unknown schema {schema_name!r}; known: {sorted(SCHEMAS)}")
-            schema_id = self._writer.register_schema(
+            schema = self._foxglove.Schema(
                 name=schema_name,
                 encoding="jsonschema",
                 data=json.dumps(SCHEMAS[schema_name]).encode(),
             )
-            self._schema_ids[schema_name] = schema_id
-        channel_id = self._writer.register_channel(
-            topic=topic, message_encoding="json", schema_id=schema_id
+            self._schemas[schema_name] = schema
+        channel = self._foxglove.Channel(
+            topic, message_encoding="json", schema=schema, context=self._context
         )
-        self._channels[topic] = (channel_id, schema_name)
-        return channel_id
+        self._channels[topic] = (channel, schema_name)
+        return channel
+
+    def _fail(self, why: str) -> None:
+        self._failed = f"cannot write {self.path}: {why}"
+        raise OSError(self._failed)
 
     def flush(self) -> None:
         """Write out the chunk in progress now (it costs compression ratio, not data)."""
         with self._lock:
-            if not self._closed:
+            if not self._closed and self._failed is None:
                 self._flush_locked()
 
     def _flush_locked(self) -> None:
-        self._writer.flush()
+        try:
+            self._writer.flush()
+        except RuntimeError as exc:  # the SDK's error for a failed write (a logged one says why)
+            self._fail(f"{exc} ({_SINK_ERRORS.first})" if _SINK_ERRORS.count else str(exc))
         self._pending_since_ns = None
 
     def _flush_periodically(self) -> None:
@@ -520,7 +579,7 @@ class Recorder:
         while not self._stop.wait(period_s):
             with self._lock:
                 since = self._pending_since_ns
-                if self._closed:
+                if self._closed or self._failed is not None:
                     return
                 if since is not None and time.monotonic_ns() - since >= self._flush_interval_ns:
                     try:
@@ -529,18 +588,28 @@ class Recorder:
                         logger.exception("periodic flush of %s failed", self.path)
                         return
 
+    def _abandon(self) -> None:
+        try:
+            self._writer.close()
+        except Exception:  # already failed: the file is what it is
+            logger.debug("closing a failed %s", self.path, exc_info=True)
+
     def close(self) -> None:
-        """Finish the file (last chunk, indexes, summary, footer) and close it. Idempotent."""
+        """Finish the file (last chunk, indexes, summary, footer) and close it. Idempotent.
+        Raises ``OSError`` when the file system refuses the end of the file."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
         self._stop.set()
         self._flusher.join()
+        if self._failed is not None:
+            self._abandon()
+            return
         try:
-            self._writer.finish()
-        finally:
-            self._stream.close()
+            self._writer.close()
+        except RuntimeError as exc:
+            raise OSError(f"cannot finish {self.path}: {exc}") from exc
 
 
 def library_version() -> str:

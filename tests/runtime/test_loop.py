@@ -728,8 +728,8 @@ def test_step_rows_written_by_the_recording_child_match_the_in_process_records(t
     assert len(written) == 3 * n + 3  # and the poses of the 3 drones with a new state
     assert messages_of(tmp_path / "child.mcap") == written
     (batch,) = collect.batches  # the sink without rows got the records themselves
-    assert [(t, p, lt, lt if pt is None else pt)  # the log's publish time defaults to log time
-            for t, p, lt, _, pt in batch if isinstance(p, bytes)] == \
+    assert [(t, p, lt, lt)  # the log's publish time is its log time (the SDK's writer)
+            for t, p, lt, _, _ in batch if isinstance(p, bytes)] == \
         [w for w in written if b"null" not in w[1]]  # fmt: skip
     assert sum(isinstance(p, dict) for _, p, *_ in batch) == 2  # the two non-finite rows
     assert {t for t, *_ in written} >= {"/d1/reference", "/d3/input", "/d4/setpoint", "/d2/pose"}

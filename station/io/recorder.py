@@ -363,7 +363,10 @@ def _finite(obj: Any) -> Any:
 class _SinkErrors(logging.Filter):
     """The Foxglove SDK reports a failed MCAP write only by logging it (``Channel.log`` never
     raises), once per message: this filter, on its logger, keeps the first text and a count
-    and drops the records (at 1,000 drones a full disk would log ~40,000 lines a second)."""
+    and drops the records (at 1,000 drones a full disk would log ~40,000 lines a second).
+    The logger is the process's: a ``Recorder`` counts every Foxglove sink's failure as its
+    own, so a process records with one (the recording child does; the live view runs in the
+    station's process)."""
 
     LOGGER = "foxglove.log_sink_set"
 

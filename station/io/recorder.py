@@ -36,6 +36,7 @@ a new file and finishes it with a summary. The original is never modified.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -373,20 +374,34 @@ class _SinkErrors(logging.Filter):
     def __init__(self) -> None:
         super().__init__()
         self.count = 0
-        self.first = ""
+        self.last = ""
+        self.installed = False
 
     def filter(self, record: logging.LogRecord) -> bool:
         text = record.getMessage()
         if "error logging message" not in text:
             return True
-        if not self.count:
-            self.first = text
+        self.last = text
         self.count += 1
         return False
 
+    def install(self) -> None:
+        """On the SDK's logger, once, by the first ``Recorder`` of the process (the station's
+        process imports this module, the live view's sink errors there stay logged)."""
+        if not self.installed:
+            logging.getLogger(self.LOGGER).addFilter(self)
+            self.installed = True
+
 
 _SINK_ERRORS = _SinkErrors()
-logging.getLogger(_SinkErrors.LOGGER).addFilter(_SINK_ERRORS)
+
+
+def _no_free_block(path: str) -> bool:
+    """The file system of ``path`` has no block left for it (``statvfs``; False if unknown)."""
+    try:
+        return os.statvfs(os.path.dirname(os.path.abspath(path)) or ".").f_bavail == 0
+    except OSError:
+        return False
 
 
 class Recorder:
@@ -454,6 +469,7 @@ class Recorder:
         # "I/O error" (its writer overwrites this probe)
         with open(self.path, "wb") as probe:
             probe.write(MCAP_MAGIC)
+        _SINK_ERRORS.install()
         errors_before = _SINK_ERRORS.count
         try:
             self._writer = foxglove.open_mcap(
@@ -470,7 +486,8 @@ class Recorder:
             raise OSError(f"cannot write {self.path}: {exc}") from exc
         if _SINK_ERRORS.count != errors_before:
             self._abandon()
-            raise OSError(f"cannot write {self.path}: {_SINK_ERRORS.first}")
+            raise OSError(f"cannot write {self.path}: {_SINK_ERRORS.last}")
+        self._errors_seen = _SINK_ERRORS.count  # sink errors logged before this recorder's
         self._stop = threading.Event()
         self._flusher = threading.Thread(
             target=self._flush_periodically, name=f"recorder-flush:{self.path}", daemon=True
@@ -513,7 +530,7 @@ class Recorder:
             errors_before = _SINK_ERRORS.count
             channel.log(data, log_time=int(log_time_ns))
             if _SINK_ERRORS.count != errors_before:
-                self._fail(_SINK_ERRORS.first)
+                self._fail(_SINK_ERRORS.last)
             self.messages_written += 1
             if self._pending_since_ns is None:
                 self._pending_since_ns = now
@@ -574,7 +591,12 @@ class Recorder:
         try:
             self._writer.flush()
         except RuntimeError as exc:  # the SDK's error for a failed write (a logged one says why)
-            self._fail(f"{exc} ({_SINK_ERRORS.first})" if _SINK_ERRORS.count else str(exc))
+            why = str(exc)
+            if _SINK_ERRORS.count > self._errors_seen:  # a logged one says why
+                why += f" ({_SINK_ERRORS.last})"
+            elif _no_free_block(self.path):  # the SDK's own error says only "I/O error"
+                why += f" ({os.strerror(errno.ENOSPC)})"
+            self._fail(why)
         self._pending_since_ns = None
 
     def _flush_periodically(self) -> None:
@@ -599,16 +621,17 @@ class Recorder:
 
     def close(self) -> None:
         """Finish the file (last chunk, indexes, summary, footer) and close it. Idempotent.
-        Raises ``OSError`` when the file system refuses the end of the file."""
+        Raises ``OSError`` when the file system refused the end of the file, or refused an
+        earlier write that no ``write`` reported (one the background flush found)."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
         self._stop.set()
         self._flusher.join()
-        if self._failed is not None:
+        if self._failed is not None:  # the file ends where the disk refused it
             self._abandon()
-            return
+            raise OSError(self._failed)
         try:
             self._writer.close()
         except RuntimeError as exc:

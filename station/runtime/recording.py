@@ -115,10 +115,11 @@ simulator's periods over 15 ms 10-13 % against 15-32 %, every state recorded in 
 class RecorderProcess:
     """A ``station.io.recorder.Recorder`` in a child process, fed one batch of records per tick.
 
-    Why: mcap's Python writer costs ~5 us per message and a fleet of 1000 drones writes
-    ~4000 messages per tick; in the station's process that work competes with the loop for
-    the GIL. Here a tick only queues its batch (``write_batch``: never blocks); a sender
-    thread pickles it down a pipe; the child writes it. A child that falls behind by more
+    Why: a fleet of 1000 drones writes ~4000 messages per tick, ~70 us of formatting and
+    writing per drone on a slow host (JSON in Python, then the compiled MCAP writer); in the
+    station's process that work would compete with the loop for the GIL. Here a tick only
+    queues its batch (``write_batch``: never blocks); a sender thread pickles it down a pipe;
+    the child writes it. A child that falls behind by more
     than ``MAX_PENDING_BATCHES`` ticks costs whole batches (counted in ``dropped_batches``,
     logged), never a deadline.
 

@@ -3,6 +3,7 @@ in-memory bus on a simulated clock (no Zenoh, no processes, no waiting)."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -668,6 +669,27 @@ def test_a_disk_that_fills_stops_the_recording_not_the_run(small_disk):
         rp.write_batch([("/a/mode", payload, 0, "Mode", None)])  # ignored, never blocks
     finally:
         rp.close(timeout_s=10.0)
+
+
+def test_a_disk_refusal_found_by_the_background_flush_is_reported(small_disk):
+    """Writes that fit in one chunk, then none: only the recorder's background flush meets
+    the full disk. Every later write and the close say so (the recording child stops on
+    that OSError, with the disk's reason)."""
+    from station.io.recorder import Recorder
+
+    r = Recorder(small_disk / "run.mcap", flush_interval_s=0.05)  # header on the disk
+    with open(small_disk / "filler", "wb", buffering=0) as f, contextlib.suppress(OSError):
+        while f.write(b"\0" * 4096):  # then the disk fills up
+            pass
+    reason = os.urandom(20_000).hex()  # ~20 kB compressed, more than the pages left
+    r.write("/a/mode", {"stamp_ns": 0, "mode": "hold", "reason": reason}, 0, "Mode")  # buffered
+    assert r._failed is None
+    assert _wait_until(lambda: r._failed is not None, 10.0)  # the flusher met the full disk
+    with pytest.raises(OSError, match="No space left"):
+        r.write("/a/mode", {"stamp_ns": 0, "mode": "hold", "reason": ""}, 0, "Mode")
+    with pytest.raises(OSError, match="No space left"):
+        r.close()
+    r.close()  # once is enough
 
 
 def test_step_rows_written_by_the_recording_child_match_the_in_process_records(tmp_path):

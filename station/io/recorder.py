@@ -363,7 +363,7 @@ def _finite(obj: Any) -> Any:
 
 class _SinkErrors(logging.Filter):
     """The Foxglove SDK reports a failed MCAP write only by logging it (``Channel.log`` never
-    raises), once per message: this filter, on its logger, keeps the first text and a count
+    raises), once per message: this filter, on its logger, keeps the latest text and a count
     and drops the records (at 1,000 drones a full disk would log ~40,000 lines a second).
     The logger is the process's: a ``Recorder`` counts every Foxglove sink's failure as its
     own, so a process records with one (the recording child does; the live view runs in the
@@ -590,7 +590,7 @@ class Recorder:
     def _flush_locked(self) -> None:
         try:
             self._writer.flush()
-        except RuntimeError as exc:  # the SDK's error for a failed write (a logged one says why)
+        except RuntimeError as exc:  # the SDK's error for a failed write
             why = str(exc)
             if _SINK_ERRORS.count > self._errors_seen:  # a logged one says why
                 why += f" ({_SINK_ERRORS.last})"

@@ -20,6 +20,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+from pydantic_core import to_json
 
 from station.errors import StationError
 from station.io import recorder as rec
@@ -308,20 +309,35 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
 
 
 # --- record payloads --------------------------------------------------------------------------
-# ``Recorder.write`` of a dict costs json.dumps (~5 us); a fleet of 1000 drones writes two such
+# ``Recorder.write`` of a dict costs json.dumps (~5 us); a fleet of 1000 drones writes four
 # records per drone per tick. These build the same JSON as ``station.io.recorder.pose_record`` /
-# ``reference_record`` with one format string (``%r`` of a finite float is its shortest exact
-# repr, valid JSON); a non-finite number falls back to the dict (stored as null, logged).
+# ``reference_record`` / ``input_record`` and ``encode(Setpoint)`` with one format string per
+# record, the numbers formatted by ``_cells`` (a non-finite row falls back to the dict, stored
+# as null and logged by the recorder).
 
 _POSE = (
     '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":'
-    '{"x":%r,"y":%r,"z":%r},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}'
+    '{"x":%s,"y":%s,"z":%s},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}}'
 )
-_REFERENCE = '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"acc_mps2":[%r,%r,%r]}'
+_REFERENCE = '{"stamp_ns":%d,"pos_m":[%s,%s,%s],"vel_mps":[%s,%s,%s],"acc_mps2":[%s,%s,%s]}'
 _INPUT = (
-    '{"stamp_ns":%d,"pos_m":[%r,%r,%r],"vel_mps":[%r,%r,%r],"yaw_rad":%r,"dead_reckoned":%s,'
-    '"state_stamp_ns":%d,"dist_mps2":[%r,%r,%r]}'
+    '{"stamp_ns":%d,"pos_m":[%s,%s,%s],"vel_mps":[%s,%s,%s],"yaw_rad":%s,"dead_reckoned":%s,'
+    '"state_stamp_ns":%d,"dist_mps2":[%s,%s,%s]}'
 )
+
+
+def _cells(a: Any) -> list[list[str]]:
+    """The numbers of the 2-D float array ``a`` as JSON text, row by row (``[["1.0", "-2.5"],
+    ...]``): each the shortest text that reads back as the same float, as ``repr`` gives.
+
+    pydantic-core's serializer formats them (compiled): at 1000 drones x 31 numbers per tick
+    that is ~6 us per drone against ~30 us for ``repr`` on a slow host. A non-finite number
+    comes out as ``NaN`` / ``Infinity``: not JSON, so callers format only finite rows.
+    """
+    rows = np.asarray(a, dtype=float).tolist()
+    if not rows:
+        return []
+    return [row.split(",") for row in to_json(rows).decode()[2:-2].split("],[")]
 
 
 class _Pickled:
@@ -339,8 +355,8 @@ class _Pickled:
 
 
 _SETPOINT = (
-    '{"v":1,"seq":%d,"stamp_ns":%d,"sender":"%s","drone":"%s","thrust_mps2":%r,"roll_rad":%r,'
-    '"pitch_rad":%r,"yawrate_rad_s":%r,"v_mps2":[%r,%r,%r],"mode":"%s"}'
+    '{"v":1,"seq":%d,"stamp_ns":%d,"sender":"%s","drone":"%s","thrust_mps2":%s,"roll_rad":%s,'
+    '"pitch_rad":%s,"yawrate_rad_s":%s,"v_mps2":[%s,%s,%s],"mode":"%s"}'
 )
 """``encode(Setpoint(...))``: the same fields in the same order (finite values only)."""
 
@@ -372,23 +388,23 @@ class SentSetpoints(_Pickled, Sequence[bytes]):
     def __len__(self) -> int:
         return len(self.ids)
 
-    def _one(self, i: int, row: Sequence[float]) -> bytes:
+    def _one(self, i: int, cells: Sequence[str]) -> bytes:
         got = self.published.get(i)
         if got is not None:
             return got
-        return (_SETPOINT % (self.seq, self.stamp_ns, self.sender, self.ids[i], *row,
+        return (_SETPOINT % (self.seq, self.stamp_ns, self.sender, self.ids[i], *cells,
                              self.modes[i])).encode()  # fmt: skip
 
     def __getitem__(self, i: int) -> bytes:  # type: ignore[override]
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         i %= len(self)
-        return self._one(i, np.asarray(self.rows)[i].tolist())
+        return self._one(i, _cells(np.asarray(self.rows)[i : i + 1])[0])
 
     def __iter__(self) -> Iterator[bytes]:
-        rows = np.asarray(self.rows).tolist()
+        cells = _cells(self.rows)
         for i in range(len(self.ids)):
-            yield self._one(i, rows[i])
+            yield self._one(i, cells[i])
 
 
 class StepRows(_Pickled):
@@ -421,25 +437,30 @@ class StepRows(_Pickled):
         # the fleet is a batch: finiteness once per array, then one format per record (a
         # non-finite row falls back to the dict, stored as null and logged by the recorder)
         ref_ok: list[bool] = np.isfinite(self.refs).all(axis=1).tolist()  # type: ignore[assignment]
-        ref_rows: list[list[float]] = self.refs.tolist()
+        ref_cells = _cells(self.refs)
         in_ok: list[bool] = np.isfinite(self.ins).all(axis=1).tolist()  # type: ignore[assignment]
-        in_rows: list[list[float]] = self.ins.tolist()
+        in_cells = _cells(self.ins)
         dead = np.asarray(self.dead).tolist()
         state_stamps = np.asarray(self.state_stamp_ns).tolist()
         schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
         stamp = stamp_ns
         for i, payload in enumerate(self.sent):
-            q = ref_rows[i]
-            ref = (_REFERENCE % (stamp, *q)).encode() if ref_ok[i] else rec.reference_record(
-                stamp, q[:3], q[3:6], q[6:])  # fmt: skip
+            if ref_ok[i]:
+                ref: bytes | dict[str, Any] = (_REFERENCE % (stamp, *ref_cells[i])).encode()
+            else:
+                q = self.refs[i].tolist()
+                ref = rec.reference_record(stamp, q[:3], q[3:6], q[6:])
             b((t_ref[i], ref, wall_ns, "Reference", None))
             b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
-            x, st = in_rows[i], int(state_stamps[i])
-            inp = (
-                (_INPUT % (stamp, *x[:7], "true" if dead[i] else "false", st, *x[7:])).encode()
-                if in_ok[i]
-                else rec.input_record(stamp, x[:3], x[3:6], x[6], dead[i], st, x[7:])
-            )
+            st = int(state_stamps[i])
+            if in_ok[i]:
+                c = in_cells[i]
+                inp: bytes | dict[str, Any] = (
+                    _INPUT % (stamp, *c[:7], "true" if dead[i] else "false", st, *c[7:])
+                ).encode()
+            else:
+                x = self.ins[i].tolist()
+                inp = rec.input_record(stamp, x[:3], x[3:6], x[6], dead[i], st, x[7:])
             b((t_in[i], inp, wall_ns, schema_in, None))
         return out
 
@@ -458,7 +479,7 @@ class PoseRows(_Pickled):
     def records(self) -> list[Record]:
         half = 0.5 * np.asarray(self.yaw_rad, dtype=float)
         vals = np.column_stack([np.asarray(self.pos_m, dtype=float), np.sin(half), np.cos(half)])
-        ok, rows = np.isfinite(vals).all(axis=1).tolist(), vals.tolist()
+        ok, cells = np.isfinite(vals).all(axis=1).tolist(), _cells(vals)
         stamps = np.asarray(self.stamp_ns).tolist()
         wall_ns = self.wall_ns
         out: list[Record] = []
@@ -466,7 +487,7 @@ class PoseRows(_Pickled):
             st = int(stamps[k])
             if ok[k]:
                 sec, nsec = divmod(st, 1_000_000_000)
-                pose: bytes | dict[str, Any] = (_POSE % (sec, nsec, *rows[k])).encode()
+                pose: bytes | dict[str, Any] = (_POSE % (sec, nsec, *cells[k])).encode()
             else:
                 pose = rec.pose_record(st, self.pos_m[k], float(self.yaw_rad[k]))
             out.append((topic, pose, wall_ns, "foxglove.PoseInFrame", st))

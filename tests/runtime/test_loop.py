@@ -532,7 +532,7 @@ def test_record_payloads_are_the_recorder_builders_json():
 
     stamp = 1_700_000_000_123_456_789
     pos, yaw = (0.1, -2.5e-7, 1.0000000000000002), 2.9
-    # the same numbers: %r is the shortest repr that reads back to the same double
+    # the same numbers: each the shortest text that reads back to the same double
     ((_, pose, _, _, _),) = PoseRows(["/a/pose"], [stamp], [pos], [yaw], 3).records()
     assert json.loads(pose) == rec.pose_record(stamp, pos, yaw)
     p, v, a = (1.0, 2.0, 3.0), (0.1, 0.2, 0.3), (-1e-300, 0.0, 9.81)

@@ -502,6 +502,9 @@ class SimWorker:
 
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop`` is set; always withdraws the token and reports ``closed``."""
+        # every key this worker will publish on, declared before it says it is up: in flight,
+        # a first Status of each of 1,000 drones would declare 1,000 publishers at take-off
+        self.bus.prepare([*self._status_keys, *([self.frame_key] if self.frames else self._keys)])
         token = self.bus.declare_token(worker_alive_key(self.fleet, self.worker))
         latest = self.bus.subscribe_latest(setpoint_key(self.fleet, "*"))
         batches = self.bus.subscribe(self.batch_key, lambda _k, p: self._batches.append(p))

@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, Protocol, Self
 
 import zenoh
@@ -134,6 +134,10 @@ class Bus(Protocol):
     """Publish bytes on a key; receive them by key expression; liveliness tokens."""
 
     def publish(self, key: str, payload: bytes) -> None: ...
+
+    def prepare(self, keys: Iterable[str]) -> None:
+        """Make ready to publish on ``keys`` now (a worker does at start-up, not in flight)."""
+        ...
 
     def has_subscribers(self, key: str) -> bool:
         """Whether a subscription anywhere matches ``key`` now (work for nobody is skipped)."""
@@ -285,6 +289,14 @@ class ZenohBus(_BusBase):
             pub.put(payload)
         except zenoh.ZError as exc:
             raise BusError(f"publish on {key!r} failed: {exc}") from None
+
+    def prepare(self, keys: Iterable[str]) -> None:
+        """Declare the publishers of ``keys`` now. Declaring one costs this session, the router
+        and every session whose subscription matches it (~0.4 ms in this process alone): a
+        simulator of 1,000 drones that declared its Status keys at their first message did
+        most of them in the 0.2 s of its fleet's take-off."""
+        for key in keys:
+            self._publisher(key)
 
     def has_subscribers(self, key: str) -> bool:
         """Zenoh's matching status of this key's publisher: a subscriber anywhere in the
@@ -480,12 +492,17 @@ class MemoryBus(_BusBase):
         self._oversized = _Oversized()
         self._closed = False
         self.published: dict[str, int] = {}  # messages published per key (for tests)
+        self.prepared: list[str] = []  # keys given to prepare, in order (for tests)
 
     def _new_id(self) -> int:
         if self._closed:
             raise BusError("the bus is closed")
         self._next_id += 1
         return self._next_id
+
+    def prepare(self, keys: Iterable[str]) -> None:
+        for key in keys:
+            self.prepared.append(_check_key(key))
 
     def publish(self, key: str, payload: bytes) -> None:
         _check_key(key)

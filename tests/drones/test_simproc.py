@@ -387,6 +387,33 @@ def test_an_overloaded_simulator_skips_deadlines_and_still_sleeps():
     assert closed.link == "closed" and f"skipped={w.skipped}" in closed.detail
 
 
+@pytest.mark.parametrize("frames", [True, False])
+def test_every_key_the_worker_publishes_on_is_prepared_before_it_says_it_is_up(frames):
+    """Its publishers are declared before its token (``Bus.prepare``): a simulator of 1,000
+    drones that declared each Status key at its first message declared most of them in its
+    fleet's take-off, and stalled the station's first ticks."""
+    fleet = parse_fleet(fleet_doc(7447))
+    bus = MemoryBus()
+    w = SimWorker("simtest", "sim", fleet.drones, bus, state_rate_hz=100, frames=frames)
+    at_token: list[set[str]] = []
+    bus.watch_liveliness(worker_alive_key("simtest", "sim"),
+                         lambda k, alive: alive and at_token.append(set(bus.prepared)))  # fmt: skip
+    stop = threading.Event()
+    t = threading.Thread(target=w.run, args=(stop,), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 10.0
+    status = {status_key("simtest", d) for d in ("a", "b")}
+    while not status <= set(bus.published) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    t.join(5.0)
+    assert status <= set(bus.published), bus.published  # both drones' Status went out
+    assert at_token and set(bus.published) <= at_token[0], (bus.published, at_token)
+    states = {worker_states_key("simtest", "sim")} if frames else {
+        state_key("simtest", d) for d in ("a", "b")}  # fmt: skip
+    assert states <= set(bus.published)
+
+
 @pytest.mark.parametrize("n", [1, 3, 1000])
 def test_status_goes_out_a_few_drones_per_period_every_drone_every_half_second(n):
     from drones.simproc import STATUS_PERIOD_S, status_due

@@ -175,6 +175,7 @@ def test_pubsub_both_ways(trio: tuple[Bus, Bus, Bus]) -> None:
     a.subscribe(m.setpoint_key(FLEET, "cf1"), rec(at_a, ev_a))
 
     payload = state_payload("cf1", 1)
+    a.prepare([m.state_key(FLEET, "cf1")])  # declared ahead: the publish takes that publisher
     publish_until(a, m.state_key(FLEET, "cf1"), payload, ev_b)  # worker -> worker, via router
     assert ev_station.wait(TIMEOUT_S)  # worker -> station
     assert at_b[0] == ("swarm/t/cf1/state", payload)
@@ -342,6 +343,8 @@ def test_bad_keys_raise_bus_error(trio: tuple[Bus, Bus, Bus]) -> None:
             station.publish(bad, b"x")
         with pytest.raises(BusError):
             station.declare_token(bad)
+        with pytest.raises(BusError):
+            station.prepare([m.state_key(FLEET, "cf1"), bad])
     with pytest.raises(BusError):
         station.subscribe("a//b", lambda k, p: None)
     with pytest.raises(BusError):

@@ -225,13 +225,22 @@ def _estimate(stamps: tuple[int, ...], ends: tuple[int, ...]) -> tuple[int, int]
     return round(carried[len(carried) // 2]), round(period)
 
 
-def locks_to(period_ns: int, tick_ns: int) -> bool:
+def locks_to(period_ns: int, tick_ns: int, within: float = 0.02) -> bool:
     """Whether a source of this period can set the ticks' phase: at least 4 times as fast as
-    the ticks, and its period divides theirs (within 2 %)."""
+    the ticks, and its period divides theirs (within 2 %, or ``within``)."""
     if period_ns <= 0:
         return False
     ratio = tick_ns / period_ns
-    return ratio >= 4.0 and abs(ratio - round(ratio)) <= 0.02 * ratio
+    return ratio >= 4.0 and abs(ratio - round(ratio)) <= within * ratio
+
+
+SHIFT_LOCK = 0.005
+"""A source moves the tick grid only while its period estimate divides the ticks within this
+(0.5 %; a steady 100 Hz simulator's estimates stayed within 0.3 % at 1,000 drones). A
+simulator late by 6-8 ms in many periods of its last 0.64 s (the end of a 1,000-drone take-off
+on 2 cores) read as 10.1-10.2 ms: within ``locks_to``'s 2 %, but carried over the history and
+the ~9 periods to the next tick, that put the grid 5 ms after the bursts for the 10 ticks
+until the next shift."""
 
 
 def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
@@ -241,11 +250,16 @@ def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
     as can be (the largest age over the sources, smallest), moving by at most half a period.
 
     ``sources``: ``(burst end, period)`` (ns, ``ArrivalPhase.estimate``). Only sources at
-    least 4 times as fast as the ticks (``tick_ns``) whose period divides it (within 2 %)
-    count: their phase against the ticks stays put, so one shift holds. 0 when no shift
-    gains ``min_gain_ns`` of age.
+    least 4 times as fast as the ticks (``tick_ns``) whose period divides it (within
+    ``SHIFT_LOCK``) count: their phase against the ticks stays put, so one shift holds, and
+    it is carried to ``next_ns`` by the divisor of the tick they lock to (exact), not by the
+    estimate. 0 when no shift gains ``min_gain_ns`` of age.
     """
-    useful = [(last, period) for last, period in sources if locks_to(period, tick_ns)]
+    useful = [
+        (last, tick_ns // round(tick_ns / period))
+        for last, period in sources
+        if locks_to(period, tick_ns, SHIFT_LOCK)
+    ]
     if not useful:
         return 0
 

@@ -105,3 +105,20 @@ def test_phase_shift_lands_the_tick_just_after_every_source():
     assert phase_shift_ns(1000 * MS, [(953 * MS, 100 * MS)], tick) == 0
     assert phase_shift_ns(1000 * MS, [(953 * MS, 50 * MS)], tick) == 0  # a poll, not a stream
     assert phase_shift_ns(1000 * MS, [(993 * MS, 30 * MS)], tick) == 0
+
+
+def test_only_a_period_estimate_that_divides_the_ticks_closely_moves_them():
+    """A 100 Hz source whose estimate reads 10.2 ms for a while (a simulator late in many
+    periods) is within ``locks_to``'s 2 %, but moves no tick; one off by 0.2 % does, carried to
+    the tick by the 10 ms it locks to, not by its estimate."""
+    from station.io.clock import SHIFT_LOCK, locks_to
+
+    tick = 100 * MS
+    assert locks_to(10_200_000, tick) and not locks_to(10_200_000, tick, SHIFT_LOCK)
+    assert phase_shift_ns(1000 * MS, [(993 * MS, 10_200_000)], tick) == 0
+    # burst at 993 ms: the tick goes 1 ms after a burst, to 994 + 10 k ms, here 1004 ms (carried
+    # by the estimate, 1004.02)
+    assert phase_shift_ns(1000 * MS, [(993 * MS, 10_020_000)], tick) == 4 * MS
+    # 120 Hz locks to 100 ms ticks (12 periods of 8.333 ms): from 1000 ms to 996 ms, 1 ms after
+    # the burst at 995 ms (4.33 ms later would be over half a period)
+    assert phase_shift_ns(1000 * MS, [(995 * MS, 8_340_000)], tick) == -4 * MS

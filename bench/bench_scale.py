@@ -238,6 +238,10 @@ def run_one(n: int, duration_s: float, state_rate_hz: float, decimation: int,
     load_after = loadavg()
     (log,) = (tmp / "logs").glob("*.mcap")
     out = analyse(log, n, clock)
+    if keep is not None:  # per tick and per 0.2 s, for a look at the tail
+        timing = {"batch_arrival_ns": {"first": clock.first_arrival, "last": clock.last_arrival},
+                  "cpu_samples": cpu.samples}  # fmt: skip
+        (tmp / "timing.json").write_text(json.dumps(timing))
     out.update(n=n, exit=code, load_before=load_before, load_after=load_after,
                cpu_s_total=totals, state_rate_hz=state_rate_hz, decimation=decimation)  # fmt: skip
     # CPU in flight only (start-up: imports, planning, spawning, is not per tick): from the
@@ -340,7 +344,9 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=60.0, help="seconds of flight per size")
     p.add_argument("--state-rate", type=float, default=100.0, help="sim states per s per drone")
     p.add_argument("--decimation", type=int, default=1, help="recording.state_decimation")
-    p.add_argument("--keep", action="store_true", help="keep each run's directory (logs)")
+    p.add_argument("--keep", action="store_true",
+                   help="keep each run's directory (logs; timing.json: each batch's arrival, CPU "
+                        "samples)")  # fmt: skip
     args = p.parse_args()
     rows = []
     for n in [int(s) for s in args.sizes.split(",")]:

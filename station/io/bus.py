@@ -313,11 +313,14 @@ class ZenohBus(_BusBase):
                 pub = self._publishers.get(key)
                 if pub is None:
                     session = self._alive()
-                    pub = session.declare_publisher(
-                        _check_key(key),
-                        encoding=zenoh.Encoding.APPLICATION_JSON,
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                    )
+                    try:
+                        pub = session.declare_publisher(
+                            _check_key(key),
+                            encoding=zenoh.Encoding.APPLICATION_JSON,
+                            congestion_control=zenoh.CongestionControl.BLOCK,
+                        )
+                    except zenoh.ZError as exc:
+                        raise BusError(f"declaring a publisher on {key!r} failed: {exc}") from None
                     self._publishers[key] = pub
         return pub
 
@@ -502,7 +505,11 @@ class MemoryBus(_BusBase):
 
     def prepare(self, keys: Iterable[str]) -> None:
         for key in keys:
-            self.prepared.append(_check_key(key))
+            _check_key(key)
+            with self._lock:
+                if self._closed:
+                    raise BusError("the bus is closed")
+                self.prepared.append(key)
 
     def publish(self, key: str, payload: bytes) -> None:
         _check_key(key)

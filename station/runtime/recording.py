@@ -328,13 +328,17 @@ _INPUT = (
 
 def _cells(a: Any) -> list[list[str]]:
     """The numbers of the 2-D float array ``a`` as JSON text, row by row (``[["1.0", "-2.5"],
-    ...]``): each the shortest text that reads back as the same float, as ``repr`` gives.
+    ...]``): each the shortest text that reads back as the same float (as ``repr``'s, though
+    not always in the same form: ``1e-7`` for ``1e-07``, ``0.00001`` for ``1e-05``).
 
     pydantic-core's serializer formats them (compiled): at 1000 drones x 31 numbers per tick
     that is ~6 us per drone against ~30 us for ``repr`` on a slow host. A non-finite number
     comes out as ``NaN`` / ``Infinity``: not JSON, so callers format only finite rows.
     """
-    rows = np.asarray(a, dtype=float).tolist()
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[1] == 0:
+        raise ValueError(f"_cells needs a 2-D array with columns, got shape {a.shape}")
+    rows = a.tolist()
     if not rows:
         return []
     return [row.split(",") for row in to_json(rows).decode()[2:-2].split("],[")]

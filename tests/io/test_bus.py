@@ -358,6 +358,8 @@ def test_closed_bus_refuses_work(router_settings: ZenohSettings) -> None:
         bus.close()  # idempotent
         with pytest.raises(BusError, match="closed"):
             bus.publish("a/b", b"x")
+        with pytest.raises(BusError, match="closed"):
+            bus.prepare(["a/c"])
 
 
 # --- MemoryBus specifics ----------------------------------------------------------------------

@@ -119,6 +119,7 @@ def test_only_a_period_estimate_that_divides_the_ticks_closely_moves_them():
     # burst at 993 ms: the tick goes 1 ms after a burst, to 994 + 10 k ms, here 1004 ms (carried
     # by the estimate, 1004.02)
     assert phase_shift_ns(1000 * MS, [(993 * MS, 10_020_000)], tick) == 4 * MS
-    # 120 Hz locks to 100 ms ticks (12 periods of 8.333 ms): from 1000 ms to 996 ms, 1 ms after
-    # the burst at 995 ms (4.33 ms later would be over half a period)
-    assert phase_shift_ns(1000 * MS, [(995 * MS, 8_340_000)], tick) == -4 * MS
+    # 120 Hz locks to 100 ms ticks (12 periods of 8.333 ms): a burst at 960 ms, carried 5
+    # periods to 1 ms after the one before 1000 ms (by the estimate 8.34 ms: 2.70, not 2.67)
+    p120 = tick // 12
+    assert phase_shift_ns(1000 * MS, [(960 * MS, 8_340_000)], tick) == (-39 * MS) % p120

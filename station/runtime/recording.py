@@ -406,8 +406,10 @@ class SentSetpoints(_Pickled, Sequence[bytes]):
         return self._one(i, _cells(np.asarray(self.rows)[i : i + 1])[0])
 
     def __iter__(self) -> Iterator[bytes]:
-        cells = _cells(self.rows)
-        for i in range(len(self.ids)):
+        n = len(self.ids)
+        # a fleet of per-drone workers published every payload: nothing to format
+        cells: list[list[str]] = _cells(self.rows) if len(self.published) < n else [[]] * n
+        for i in range(n):
             yield self._one(i, cells[i])
 
 

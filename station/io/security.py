@@ -713,7 +713,14 @@ def join_instructions(fleet: Fleet, creds: RunCredentials) -> list[str]:
             continue
         path = creds.directory / f"{user}.json5"
         if not path.exists():
-            write_client_config(path, fleet.zenoh, client_security(creds.files[user], user, tls))
+            try:
+                write_client_config(path, fleet.zenoh,
+                                    client_security(creds.files[user], user, tls))  # fmt: skip
+            except FileExistsError:
+                # the shards of one `station up` share the directory: another one wrote it
+                # between the check and the write (a symlink planted there is still refused)
+                if path.is_symlink() or not path.is_file():
+                    raise
         lines.append(
             f"join as {user} ({role}): zenoh.open(zenoh.Config.from_file('{path}')), or "
             f"credentials {creds.files[user]} (user:password)"

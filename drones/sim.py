@@ -36,7 +36,10 @@ any substep), then the acceleration is evaluated once with the new attitude and 
 position and velocity advance with the exact solution for constant acceleration
 (``p += v h + a h^2 / 2``, ``v += a h``). With 1 ms substeps against 50 ms lags the splitting
 error is far below any measurement noise; a constant setpoint reproduces eq. (2) exactly
-once the lags have settled.
+once the lags have settled. A step in which no drone's failsafe state or ground contact can
+change (most steps of a flight) advances its substeps together: the lags in closed form, the
+accelerations for all substeps in one pass, the same result to rounding at half the cost at
+1,000 drones (``SimFleet._steady_step``).
 
 Measurements (:meth:`SimFleet.measure`) are what a motion-capture system would report: the
 true position, velocity and yaw delayed by ``latency_s`` (resolution ``record_dt_s``, from a
@@ -164,6 +167,9 @@ class SimFleet:
     max_substep_s : longest integration substep (s).
     record_dt_s : period of the state history used for latency (s); the latency resolution.
     seed : seed of the measurement-noise generator.
+    batch_substeps : advance the substeps of a steady step together (see
+        :meth:`_steady_step`); False: always one substep at a time, the reference the batched
+        step is tested against.
     """
 
     def __init__(
@@ -182,6 +188,7 @@ class SimFleet:
         max_substep_s: float = 1e-3,
         record_dt_s: float = 1e-3,
         seed: int | None = None,
+        batch_substeps: bool = True,
     ) -> None:
         pos = np.array(np.atleast_2d(np.asarray(initial_pos_m, dtype=float)))
         if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
@@ -218,6 +225,8 @@ class SimFleet:
         if not (max_substep_s > 0.0 and record_dt_s > 0.0):
             raise ValueError("SimFleet: max_substep_s and record_dt_s must be > 0")
         self.max_substep_s = float(max_substep_s)
+        self.batch_substeps = bool(batch_substeps)
+        self.steady_steps = 0  # steps advanced by _steady_step
 
         # Held setpoint [thrust, roll, pitch, yawrate] and its age; a new fleet has none.
         self.cmd = np.zeros((n, 4))
@@ -276,6 +285,8 @@ class SimFleet:
         h = dt_s / nsub
         a_att = _lag_gain(h, self.attitude_tau_s)
         a_thr = _lag_gain(h, self.thrust_tau_s)
+        if self.batch_substeps and self._steady_step(nsub, h, a_att, a_thr):
+            return
         for _ in range(nsub):
             self._substep(h, a_att, a_thr)
 
@@ -351,7 +362,122 @@ class SimFleet:
 
         self.t_s += h
         if self._hist is not None and self.t_s >= self._next_record_t - 1e-12:
-            self._record()
+            self._record(self._snapshot())
+
+    def _steady_step(self, k: int, h: float, a_att: Array, a_thr: Array) -> bool:
+        """Advance ``k`` substeps of ``h`` at once, as :meth:`_substep` would one at a time,
+        when no discrete state can change in them for any drone; False, having changed
+        nothing, when one could.
+
+        Held commands and unchanged failsafe states (level-out, Locked, crashed; checked
+        before, conservatively) make the commanded attitude and thrust constant, so the lags'
+        k values follow in closed form and the accelerations in one call over (k, n); position
+        and velocity then advance substep by substep, as in :meth:`_substep`. Ground contact
+        is checked on that trajectory: a drone at rest that stays at rest, one that lifts off
+        from the first substep, or one that stays above the ground is steady; one that touches
+        down, or whose push on the ground changes sign in the step, is not.
+        The result equals the substep loop's to rounding (tests/drones/test_sim.py).
+        """
+        age_end = self.setpoint_age_s + k * h
+        off = self.locked | self.supervisor_locked
+        thrust_c = np.where(
+            off, 0.0, np.minimum(np.maximum(self.cmd[:, 0], 0.0), self.thrust_max_mps2)
+        )
+        thr0 = self.thrust_mps2
+        # no drone flies in any substep: motors off, and off for longer than the hysteresis
+        grounded = (thrust_c == 0.0) & (self.motors_off_s >= FLYING_HYSTERESIS_S)
+        unwatched = grounded & ~self.level_out
+        margin = 1e-9  # the loop sums h k times: never decide on a rounding-close age
+        level_fixed = self.level_out | grounded | (age_end + margin < LEVEL_AFTER_S)
+        cut_fixed = self.supervisor_locked | unwatched | (age_end + margin < CUT_AFTER_S)
+        # the thrust the tumble check sees moves from thr0 to thrust_c: never in [0.1, 0.5) g
+        lo_g = np.minimum(thr0, thrust_c) / G_MPS2
+        hi_g = np.maximum(thr0, thrust_c) / G_MPS2
+        no_tumble = (lo_g >= CRASH_ACC_G) | (hi_g < FREE_FALL_G)
+        if not (level_fixed & cut_fixed & no_tumble).all():
+            return False
+
+        # the k substeps' attitude and thrust, (k, n) each: a lag leaves (1 - a)^j of its gap
+        n = self.n
+        rpy_c = np.where(self.level_out[:, None], 0.0, self.cmd[:, 1:4])
+        att0 = self.att_rad
+        roll = _lag_path(k, att0[:, 0], rpy_c[:, 0], 1.0 - a_att)
+        pitch = _lag_path(k, att0[:, 1], rpy_c[:, 1], 1.0 - a_att)
+        thrust = _lag_path(k, thr0, thrust_c, 1.0 - a_thr)
+        # spec eq. (2)'s h(u, yaw), as input_map_columns, with fewer sines (a sine costs ~10 ns
+        # here, most of the step): the yaw turns by a constant angle per substep, a rotation
+        # repeated; a tilt within +-pi/2 (it lies between its start and its command) has a
+        # cosine >= 0
+        turn = h * rpy_c[:, 2]
+        c_turn, s_turn = np.cos(turn), np.sin(turn)
+        c_psi, s_psi = np.empty((k, n)), np.empty((k, n))
+        c, s = np.cos(att0[:, 2]), np.sin(att0[:, 2])
+        for j in range(k):
+            c, s = c * c_turn - s * s_turn, s * c_turn + c * s_turn
+            c_psi[j], s_psi[j] = c, s
+        s_phi, s_theta = np.sin(roll), np.sin(pitch)
+        if max(np.abs(att0[:, :2]).max(), np.abs(rpy_c[:, :2]).max()) < 0.5 * np.pi:
+            c_phi, c_theta = np.sqrt(1.0 - s_phi * s_phi), np.sqrt(1.0 - s_theta * s_theta)
+        else:
+            c_phi, c_theta = np.cos(roll), np.cos(pitch)
+        c_phi *= thrust  # from here on: the thrust times cos(roll)
+        tc_s_theta, t_s_phi = c_phi * s_theta, thrust * s_phi
+        force = np.stack(
+            [
+                tc_s_theta * c_psi + t_s_phi * s_psi,
+                tc_s_theta * s_psi - t_s_phi * c_psi,
+                c_phi * c_theta - G_MPS2,
+            ],
+            axis=-1,
+        )
+        force += self.wind_mps2[None]
+
+        pos, vel = self.pos_m.copy(), self.vel_mps.copy()
+        # on the ground (at rest: the loop zeroes velocity there): a drone never pushed up in
+        # the step rests in every substep; the others move, and must stay above the ground
+        down = pos[:, 2] <= 0.0
+        if down.any():
+            if np.any(vel[down] != 0.0):
+                return False
+            resting = np.flatnonzero(down)[~(force[:, down, 2] > 0.0).any(axis=0)]
+            force[:, resting] = 0.0
+        else:
+            resting = None
+        drag = self.drag_per_s[:, None] if np.any(self.drag_per_s > 0.0) else None
+        lowest = np.full(self.n, np.inf)
+        half_h2 = 0.5 * h * h
+        t_s, next_record_t = self.t_s, self._next_record_t if self._hist is not None else np.inf
+        records = []  # (t, snapshot) for the latency history, kept once the step is steady
+        for j in range(k):
+            acc = force[j] if drag is None else force[j] - drag * vel
+            pos += vel * h + half_h2 * acc
+            vel += acc * h
+            np.minimum(lowest, pos[:, 2], out=lowest)
+            t_s += h
+            if t_s >= next_record_t - 1e-12:
+                yaw = _wrap(att0[:, 2] + turn * (j + 1))
+                records.append((t_s, np.column_stack([pos, vel, yaw])))
+                next_record_t = self._next_record_after(next_record_t, t_s)
+        if resting is not None:
+            lowest[resting] = np.inf
+        if not (lowest > 0.0).all():  # touched the ground in the step: the loop decides
+            return False
+
+        self.pos_m[:], self.vel_mps[:] = pos, vel
+        self.att_rad[:, 0], self.att_rad[:, 1] = roll[-1], pitch[-1]
+        self.att_rad[:, 2] = _wrap(att0[:, 2] + turn * k)
+        self.thrust_mps2[:] = thrust[-1]
+        motors_off = self.motors_off_s
+        for _ in range(k):  # the loop's sums, not k * h: the same thresholds in later steps
+            self.setpoint_age_s += h
+            motors_off = motors_off + h
+        self.motors_off_s = np.where(thrust_c > 0.0, 0.0, motors_off)
+        self.low_acc_s[:] = 0.0  # no substep saw a tumble
+        self.t_s = t_s
+        for t_rec, snap in records:
+            self._record(snap, t_rec)
+        self.steady_steps += 1
+        return True
 
     # -- measurement ---------------------------------------------------------------------
 
@@ -359,15 +485,22 @@ class SimFleet:
         """(n, 7) true [pos (3), vel (3), yaw] now."""
         return np.column_stack([self.pos_m, self.vel_mps, self.att_rad[:, 2]])
 
-    def _record(self) -> None:
+    def _record(self, snapshot: Array, t_s: float | None = None) -> None:
+        """Keep ``snapshot`` (n, 7), the true state at ``t_s`` (default now), in the history."""
         if self._hist is None:
             return
-        self._hist[self._hist_head] = self._snapshot()
-        self._hist_t[self._hist_head] = self.t_s
+        t_s = self.t_s if t_s is None else t_s
+        self._hist[self._hist_head] = snapshot
+        self._hist_t[self._hist_head] = t_s
         self._hist_head = (self._hist_head + 1) % self._hist.shape[0]
-        self._next_record_t += self._record_dt_s
-        if self._next_record_t <= self.t_s:  # one step spanned several record periods
-            self._next_record_t = self.t_s + self._record_dt_s
+        self._next_record_t = self._next_record_after(self._next_record_t, t_s)
+
+    def _next_record_after(self, due_t_s: float, t_s: float) -> float:
+        """The history's next due time after one recorded at ``t_s`` for ``due_t_s``."""
+        due_t_s += self._record_dt_s
+        if due_t_s <= t_s:  # one step spanned several record periods
+            due_t_s = t_s + self._record_dt_s
+        return due_t_s
 
     def measure(self) -> Measurement:
         """The fleet's measurement now: delayed by latency_s, position noise added.
@@ -388,6 +521,17 @@ class SimFleet:
         return Measurement(
             t_s=self.t_s, pos_m=pos, vel_mps=snap[:, 3:6].copy(), yaw_rad=snap[:, 6].copy()
         )
+
+
+def _lag_path(k: int, start: Array, target: Array, keep: Array) -> Array:
+    """(k, n) values of first-order lags from ``start`` to ``target`` after 1..k substeps,
+    each keeping the fraction ``keep`` (1 - ``_lag_gain``) of its gap per substep."""
+    gap = np.empty((k, start.shape[0]))
+    np.multiply(start - target, keep, out=gap[0])
+    for j in range(1, k):
+        np.multiply(gap[j - 1], keep, out=gap[j])
+    gap += target
+    return gap
 
 
 def _lag_gain(h_s: float, tau_s: Array) -> Array:

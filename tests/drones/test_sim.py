@@ -217,3 +217,90 @@ def test_invalid_inputs_are_rejected():
         fleet.step(0.0)
     with pytest.raises(ValueError, match="finite"):
         fleet.step(DT, Commands.every(2, np.nan))
+
+
+def test_steady_steps_advance_the_fleet_as_the_substep_loop_does():
+    """The batched step (SimFleet._steady_step) against the substep loop, through a flight with
+    every discrete event: boot lock, unlock, take-off from the ground, drones left on it, the
+    watchdog's level-out and cut, a fall and touchdown, a crash, a landing; with wind, drag,
+    zero time constants, latency and noise. Steps of 10 ms, with some odd lengths."""
+    n = 12
+    rng = np.random.default_rng(11)
+    start = np.column_stack([rng.uniform(-2, 2, (n, 2)), np.zeros(n)])
+    start[6:10, 2] = 1.5  # four start in the air
+    kw = dict(
+        initial_yaw_rad=rng.uniform(-np.pi, np.pi, n),
+        attitude_tau_s=np.r_[0.0, rng.uniform(0.03, 0.08, n - 1)],
+        thrust_tau_s=np.r_[rng.uniform(0.01, 0.03, n - 1), 0.0],
+        wind_mps2=rng.normal(0.0, 0.2, (n, 3)),
+        drag_per_s=np.r_[np.zeros(6), rng.uniform(0.1, 0.5, n - 6)],
+        latency_s=np.r_[np.zeros(n // 2), np.full(n - n // 2, 0.02)],
+        noise_pos_m=0.002,
+        seed=5,
+    )
+    batched = SimFleet(start, **kw)
+    loop = SimFleet(start, batch_substeps=False, **kw)
+
+    def cmd(fresh, thrust, tilt=0.05):
+        c = Commands.every(n, thrust, rng.uniform(-tilt, tilt, n), rng.uniform(-tilt, tilt, n),
+                           rng.uniform(-0.5, 0.5, n))  # fmt: skip
+        c.fresh[:] = fresh
+        return c
+
+    every = np.ones(n, dtype=bool)
+    flyers = np.arange(n) < 10  # drones 10 and 11 stay on the ground, motors off
+    silent = flyers & (np.arange(n) >= 3)  # 0-2 go silent in flight: level-out, cut, fall
+    hover = np.where(flyers, 1.02 * G_MPS2, 0.0)
+    script = (
+        [(DT, cmd(every, 1.3 * G_MPS2))] * 5  # boot lock: ignored
+        + [(DT, cmd(every, 0.0))] * 20  # unlock, on the ground
+        + [(DT, cmd(every, np.where(flyers, 1.3 * G_MPS2, 0.0)))] * 60  # take-off
+        + [(DT, cmd(every, hover))] * 60
+        + [(0.0137, cmd(silent, hover))] * 40
+        + [(0.25, cmd(silent, hover))] * 2  # long steps: several history records each
+        + [(DT, cmd(silent, hover))] * 150  # drones 0-2: levelled at 0.5 s, cut at 2 s
+        + [(DT, cmd(silent, np.where(np.arange(n) == 3, 0.3 * G_MPS2, hover)))] * 130  # crash
+        + [(DT, cmd(silent, 0.9 * G_MPS2))] * 100  # the rest descend
+        + [(DT, cmd(silent, 0.0))] * 300  # motors off: they fall and touch down
+        + [(0.0004, None)] * 5  # shorter than a substep
+    )
+    for k, (dt, c) in enumerate(script):
+        batched.step(dt, c)
+        loop.step(dt, c)
+        where = f"step {k}"
+        # closed-form lags against iterated ones differ by rounding (~1e-16 per substep);
+        # integrated twice over ~8,000 substeps that stays far under 1e-9 m
+        np.testing.assert_allclose(batched.pos_m, loop.pos_m, rtol=0, atol=1e-9, err_msg=where)
+        np.testing.assert_allclose(batched.vel_mps, loop.vel_mps, rtol=0, atol=1e-9, err_msg=where)
+        yaw_gap = np.angle(np.exp(1j * (batched.att_rad[:, 2] - loop.att_rad[:, 2])))
+        np.testing.assert_allclose(yaw_gap, 0.0, atol=1e-9, err_msg=where)
+        np.testing.assert_allclose(batched.att_rad[:, :2], loop.att_rad[:, :2], atol=1e-12)
+        np.testing.assert_allclose(batched.thrust_mps2, loop.thrust_mps2, atol=1e-12)
+        for flag in ("cut", "leveling", "crashed", "locked", "flying"):
+            np.testing.assert_array_equal(getattr(batched, flag), getattr(loop, flag), where)
+        np.testing.assert_array_equal(batched.setpoint_age_s, loop.setpoint_age_s, where)
+        np.testing.assert_allclose(batched.low_acc_s, loop.low_acc_s, atol=1e-12)
+        m_b, m_l = batched.measure(), loop.measure()  # same seed: the same noise draws
+        np.testing.assert_allclose(m_b.pos_m, m_l.pos_m, rtol=0, atol=1e-9, err_msg=where)
+        np.testing.assert_allclose(m_b.vel_mps, m_l.vel_mps, rtol=0, atol=1e-9, err_msg=where)
+    # the flight had every event, and the batched step did most of it
+    assert loop.cut[:3].all() and not loop.crashed[:3].any() and (loop.pos_m[:3, 2] == 0).all()
+    assert loop.crashed[3]
+    assert (loop.pos_m[:, 2] == 0.0).all() and (loop.pos_m[10:, :2] == start[10:, :2]).all()
+    assert loop.steady_steps == 0
+    assert batched.steady_steps > 0.6 * len(script)
+
+
+def test_steady_steps_handle_tilts_past_ninety_degrees():
+    """A tilt beyond +-pi/2 has a negative cosine: the batched step must not take it from the
+    sine (it computes the cosine then)."""
+    start = [[0.0, 0.0, 50.0], [1.0, 0.0, 50.0]]
+    kw = dict(initial_thrust_mps2=G_MPS2, attitude_tau_s=0.02)
+    batched, loop = SimFleet(start, **kw), SimFleet(start, batch_substeps=False, **kw)
+    cmd = Commands.every(2, G_MPS2, [2.0, 0.1], [-1.8, 0.0], [0.3, -0.3])
+    for f in (batched, loop):
+        unlocked(f)
+        fly(f, 0.4, cmd)
+    assert batched.att_rad[0, 0] > 0.5 * np.pi and batched.steady_steps > 30
+    np.testing.assert_allclose(batched.pos_m, loop.pos_m, rtol=0, atol=1e-9)  # as above
+    np.testing.assert_allclose(batched.vel_mps, loop.vel_mps, rtol=0, atol=1e-9)

@@ -289,17 +289,16 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
                     data = conn.recv_bytes()
                 except (EOFError, OSError):
                     break
-                for record in expand(pickle.loads(data)):
-                    try:
-                        recorder.write(*record)
-                    except OSError as exc:  # the disk: nothing more can be written
-                        disk_error = exc
-                        break
-                    except Exception:  # one bad record costs itself, not the rest of the log
-                        failures += 1
-                        if failures & (failures - 1) == 0:
-                            logger.exception("record on %s not written (%d so far)", record[0],
-                                             failures)  # fmt: skip
+                try:
+                    skipped = recorder.write_many(expand(pickle.loads(data)))
+                except OSError as exc:  # the disk: nothing more can be written
+                    disk_error = exc
+                    break
+                for topic, why in skipped:  # one bad record costs itself, not the rest of the log
+                    failures += 1
+                    if failures & (failures - 1) == 0:
+                        logger.error("record on %s not written (%d so far)", topic, failures,
+                                     exc_info=why)  # fmt: skip
     except OSError as exc:  # finishing the file failed too
         disk_error = disk_error or exc
     if disk_error is not None:

@@ -160,6 +160,39 @@ def test_misuse_is_reported(tmp_path: Path) -> None:
         rec.Recorder(tmp_path / "y.mcap", compression="brotli")
 
 
+def test_write_many_writes_the_good_records_and_returns_the_bad(tmp_path: Path) -> None:
+    """The recording process's batch write: each bad record costs itself only."""
+    path = tmp_path / "many.mcap"
+    mode = rec.mode_record(5, "hold", "r")
+    state = m.encode(_state(1))
+    with rec.Recorder(path) as r:
+        skipped = r.write_many(
+            [
+                ("/cf1/mode", mode, 10, "Mode", None),
+                ("/cf1/x", mode, 11, "NoSuchSchema", None),  # unknown schema
+                ("/cf1/state", state, 12, "State", 3),  # bytes, stored verbatim
+                ("/cf1/mode", state, 13, "State", None),  # the topic has another schema
+                ("/cf1/mode", {"stamp_ns": {1, 2}}, 14, "Mode", None),  # not JSON (a set)
+                ("/cf1/state", bytearray(state), 15, "State", None),
+                ("/cf1/mode", mode, 16, "Mode", None),
+            ]
+        )
+        assert [(t, type(e)) for t, e in skipped] == [
+            ("/cf1/x", ValueError), ("/cf1/mode", ValueError), ("/cf1/mode", TypeError)
+        ]  # fmt: skip
+        assert r.messages_written == 4
+        with pytest.raises(ValueError, match="has schema 'Mode'"):  # write raises what it skips
+            r.write("/cf1/mode", state, 17, "State")
+        assert r.messages_written == 4
+    got = [(t, lt, msg) for t, lt, msg in mcap_read.read_messages(path)]
+    assert [(t, lt) for t, lt, _ in got] == [
+        ("/cf1/mode", 10), ("/cf1/state", 12), ("/cf1/state", 15), ("/cf1/mode", 16)
+    ]  # fmt: skip
+    assert got[0][2] == mode and got[1][2] == json.loads(state) == got[2][2]
+    with pytest.raises(StationError, match="closed"):
+        r.write_many([("/cf1/mode", mode, 18, "Mode", None)])
+
+
 def test_non_finite_values_are_stored_as_null(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -78,7 +78,7 @@ from station.messages import (
     Setpoint,
     SetpointBatch,
     State,
-    StateFrame,
+    StateFrameEncoder,
     Status,
     decode,
     drone_of_key,
@@ -262,6 +262,10 @@ class SimWorker:
         self._status_keys = [status_key(fleet, i) for i in self.ids]
         self._seq = 0
         self.sender = new_sender_id()
+        self._frame_encoders = [
+            StateFrameEncoder(sender=self.sender, worker=self.worker, drones=ids)
+            for _, ids in self._chunks
+        ]
         self.follower = StationFollower()
         self.stations_key = stations_key or station_alive_key(fleet)
         """The tokens of the stations this worker may follow: the fleet's, or its shard's."""
@@ -446,13 +450,11 @@ class SimWorker:
         stamp = time.time_ns()
         if self.frames:
             rows = np.column_stack([m.pos_m, m.vel_mps, m.yaw_rad])
-            for start, ids in self._chunks:
+            for (start, ids), frame in zip(self._chunks, self._frame_encoders, strict=True):
                 self._frame_seq += 1
-                frame = StateFrame.of_rows(
-                    rows[start : start + len(ids)], seq=self._frame_seq, stamp_ns=stamp,
-                    sender=self.sender, worker=self.worker, drones=ids,
-                )  # fmt: skip
-                self.bus.publish(self.frame_key, encode(frame))
+                payload = frame.encode(rows[start : start + len(ids)], seq=self._frame_seq,
+                                       stamp_ns=stamp)  # fmt: skip
+                self.bus.publish(self.frame_key, payload)
             return
         pos, vel, yaw = m.pos_m.tolist(), m.vel_mps.tolist(), m.yaw_rad.tolist()
         for i, drone in enumerate(self.ids):

@@ -61,6 +61,7 @@ import binascii
 import json
 import re
 import secrets
+from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, get_args
 
 import numpy as np
@@ -298,6 +299,42 @@ class StateFrame(_Frame):
                   pos_m=(r[0], r[1], r[2]), vel_mps=(r[3], r[4], r[5]), yaw_rad=r[6])
             for d, r in zip(self.drones, self.rows().tolist(), strict=True)
         ]  # fmt: skip
+
+
+class StateFrameEncoder:
+    """The wire bytes of one worker's ``StateFrame`` of fixed drones, period after period: the
+    same bytes as ``encode(StateFrame.of_rows(rows, seq=..., stamp_ns=..., **fixed))``, with
+    the fixed fields (up to ``MAX_FRAME_DRONES`` names) validated and serialized once, here,
+    and the rows checked as ``of_rows`` checks them (shape, finite) on every ``encode``.
+
+    A simulator of 1,000 drones sends 300 frames a second: validating and serializing 334
+    names each time was a fifth of its work.
+    """
+
+    def __init__(self, *, sender: str, worker: str, drones: Sequence[str]) -> None:
+        self.shape = (len(drones), len(FRAME_COLUMNS))
+        zeros = np.zeros(self.shape)
+        probe = encode(StateFrame.of_rows(zeros, seq=0, stamp_ns=0, sender=sender, worker=worker,
+                                          drones=tuple(drones)))  # fmt: skip
+        head = b'{"v":%d,"seq":0,"stamp_ns":0,' % SCHEMA_VERSION
+        tail = b'"data":"%s"}' % pack_rows(zeros).encode("ascii")
+        if not (probe.startswith(head) and probe.endswith(tail)):  # the serializer changed
+            raise MessageError(f"StateFrame no longer serializes as {head!r}...{tail[:9]!r}")
+        self._fixed = probe[len(head) : len(probe) - len(tail)]
+
+    def encode(self, rows: FloatRows, *, seq: int, stamp_ns: int) -> bytes:
+        """The frame of ``rows`` (n, 7); ValueError for rows of another shape or not finite,
+        or a ``seq`` / ``stamp_ns`` out of the wire's range, as the message would refuse."""
+        a = np.asarray(rows, dtype=np.float64)
+        if a.shape != self.shape:
+            raise ValueError(f"rows of shape {a.shape} for a frame of {self.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("data holds a NaN or an infinity")
+        if not (0 <= seq <= MAX_INT and 0 <= stamp_ns <= MAX_INT):
+            raise ValueError(f"seq {seq} or stamp_ns {stamp_ns} out of 0..{MAX_INT}")
+        return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s"}' % (
+            SCHEMA_VERSION, seq, stamp_ns, self._fixed, pack_rows(a).encode("ascii"),
+        )  # fmt: skip
 
 
 class SetpointBatch(_Frame):

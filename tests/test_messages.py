@@ -469,6 +469,29 @@ def test_a_frame_built_from_its_rows_is_the_frame_of_their_text() -> None:
     assert m.decode(m.SetpointBatch, m.encode(b)) == b
 
 
+def test_a_frame_encoder_writes_the_bytes_of_the_validated_frame() -> None:
+    rng = np.random.default_rng(4)
+    ids = tuple(f"d{i}" for i in range(m.MAX_FRAME_DRONES))
+    fixed = {"sender": m.new_sender_id(), "worker": "sim-a", "drones": ids}
+    enc = m.StateFrameEncoder(**fixed)
+    for seq, stamp in ((0, 0), (1, 1_798_189_531_807_010_223), (m.MAX_INT, m.MAX_INT)):
+        rows = rng.normal(size=(len(ids), 7)) * 10.0 ** rng.integers(-300, 300, (len(ids), 7))
+        got = enc.encode(rows, seq=seq, stamp_ns=stamp)
+        assert got == m.encode(m.StateFrame.of_rows(rows, seq=seq, stamp_ns=stamp, **fixed))
+        back = m.decode(m.StateFrame, got)
+        assert back.rows().tobytes() == rows.tobytes() and back.seq == seq
+    bad = rows.copy()
+    bad[7, 2] = np.inf
+    with pytest.raises(ValueError, match="NaN or an infinity"):
+        enc.encode(bad, seq=1, stamp_ns=1)
+    with pytest.raises(ValueError, match="shape"):
+        enc.encode(rows[:-1], seq=1, stamp_ns=1)
+    with pytest.raises(ValueError, match="out of"):
+        enc.encode(rows, seq=-1, stamp_ns=1)
+    with pytest.raises(pydantic.ValidationError):  # the fixed fields are validated, once
+        m.StateFrameEncoder(**{**fixed, "drones": ("a", "a")})
+
+
 def test_a_frames_rows_follow_its_text_through_copies() -> None:
     rows = np.random.default_rng(2).normal(size=(3, 7))
     kw = {"seq": 2, "stamp_ns": 9, "worker": "sim", "drones": ("a", "b", "c")}

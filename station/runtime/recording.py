@@ -105,12 +105,15 @@ DISK_FAILED_EXIT = 3
 MAX_PENDING_BATCHES = 100
 """Ticks of records the recording process may fall behind before batches are dropped (at
 1,000 drones a tick's batch is ~1 MB: 100 MB at most)."""
-RECORDER_NICE = 5
+RECORDER_NICE = 15
 """The recording process runs this much nicer than the station (``os.nice``): when the
 machine is busy the loop and the simulator get the CPU first and the recorder catches up in
 between, up to ``MAX_PENDING_BATCHES`` ticks behind. At 1,000 drones on 2 cores (4 x 30 s,
-alternated): pose-to-setpoint p99 37-40 ms against 63-82 ms at the same priority, the
-simulator's periods over 15 ms 10-13 % against 15-32 %, every state recorded in all four."""
+alternated): pose-to-setpoint p99 37-40 ms at nice 5 against 63-82 ms at the same priority,
+the simulator's periods over 15 ms 10-13 % against 15-32 %; nice 15 against nice 5 (3
+alternated pairs of 30 s, a slow host): 17.4-26.9 against 23.2-38.5 ms, two pairs of three in
+its favour. Every state recorded in all. Not ``SCHED_IDLE``: that class gets no CPU at all
+while other work keeps both cores busy; nice 15 still gets a share (weight 36 against 1024)."""
 
 
 class RecorderProcess:

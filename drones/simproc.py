@@ -101,7 +101,8 @@ FloatArray = npt.NDArray[np.float64]
 
 STATUS_PERIOD_S = 0.5
 """A drone's Status heartbeat (s), in a process of up to ``STATUS_HEARTBEATS_PER_S / 2``
-drones; on a change of its watchdog or failsafe phase it goes out at once."""
+drones; on a change of its watchdog or failsafe phase it goes out at once, unless the change
+is into the normal state of flight (``status_changes``)."""
 STATUS_HEARTBEATS_PER_S = 200
 """Heartbeat Status messages per second a simulator process sends at most: above 100 drones
 each drone's heartbeat slows (1,000 drones: every 5 s; 10,000 drones at 2 Hz each were 20,000
@@ -544,7 +545,7 @@ class SimWorker:
                     self.sim.step(dt_s)
                 self.publish_states()
                 now_shown = self.status_shown()
-                changed = shown.changed(now_shown)[:STATUS_CHANGES_PER_PERIOD]  # rest: next period
+                changed = status_changes(shown, now_shown, STATUS_CHANGES_PER_PERIOD)
                 if changed:
                     self.publish_status(drones=changed, shown=now_shown)
                     shown.update(now_shown, changed)
@@ -575,6 +576,26 @@ class SimWorker:
             except StationError:
                 logger.warning("could not publish the final status", exc_info=True)
             token.undeclare()
+
+
+def status_changes(shown: StatusShown, now: StatusShown, cap: int) -> list[int]:
+    """The drones whose Status goes out now for a change of what it shows (at most ``cap``
+    in index order, the rest in the next periods); ``shown`` is what was last sent.
+
+    A change into the normal state of a fed drone (watchdog ``ok``, failsafe ``station``),
+    which every drone of a fleet makes at its first setpoint, sends nothing: it is taken into
+    ``shown`` here and the drone's heartbeat shows it. A fleet of 1,000 drones sent 1,000
+    Status messages in the 0.2 s of its take-off, and the station decoded them while it took
+    off. Every other change (levelled, cut, riding, landing, landed) goes out at once.
+    """
+    changed = shown.changed(now)
+    if not changed:
+        return changed
+    normal = [i for i in changed if now.watchdog[i] == 0 and now.phases[i] == "station"]
+    if normal:
+        shown.update(now, normal)
+        changed = sorted(set(changed).difference(normal))
+    return changed[:cap]
 
 
 def status_due(

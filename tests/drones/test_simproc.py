@@ -165,6 +165,31 @@ def test_a_change_of_watchdog_or_failsafe_phase_is_seen():
     assert before.changed(now) == [0]
 
 
+def test_only_changes_out_of_the_normal_state_send_a_status_at_once():
+    from drones.simproc import StatusShown, status_changes
+
+    n = 6
+    shown = StatusShown(np.full(n, 2, dtype=np.int8), ["idle"] * n)  # boot-locked, never fed
+    fed = StatusShown(np.zeros(n, dtype=np.int8), ["station"] * n)  # the first setpoints
+    assert status_changes(shown, fed, cap=50) == []  # the heartbeats show it
+    assert shown[0] == ("ok", "station")  # taken as shown: later changes are seen against it
+    now = StatusShown(
+        np.array([0, 1, 0, 2, 0, 0], dtype=np.int8),
+        ["station", "station", "riding", "station", "landing", "landed"],
+    )
+    assert status_changes(shown, now, cap=50) == [1, 2, 3, 4, 5]
+    assert status_changes(shown, now, cap=2) == [1, 2]  # the rest in the next periods
+    shown.update(now, [1, 2, 3, 4, 5])
+    back = StatusShown(
+        np.zeros(n, dtype=np.int8), ["station", "station", "station"] + now.phases[3:]
+    )
+    assert status_changes(shown, back, cap=50) == []  # riding -> station: the heartbeat's
+    again = StatusShown(
+        np.zeros(n, dtype=np.int8), ["station", "station", "riding"] + now.phases[3:]
+    )
+    assert status_changes(shown, again, cap=50) == [2]  # a second ride-through is sent
+
+
 def test_selecting_drones():
     fleet = parse_fleet(fleet_doc(7447))
     assert [d.id for d in select_sim_drones(fleet, ["b"])] == ["b"]

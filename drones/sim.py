@@ -71,6 +71,9 @@ CRASH_ACC_G = 0.5
 CRASH_AFTER_S = 1.0
 """... for longer than this is a crash: motors cut for good."""
 FREE_FALL_G = 0.1
+STEADY_GROUP = 10
+"""Most substeps ``SimFleet._steady_step`` advances at once (a 100 Hz period at 1 kHz): its
+arrays are (k, n), and a step of seconds (a stalled process catching up) stays in groups."""
 
 
 def _per_drone(value: npt.ArrayLike, n: int, name: str, width: int | None = None) -> Array:
@@ -226,7 +229,7 @@ class SimFleet:
             raise ValueError("SimFleet: max_substep_s and record_dt_s must be > 0")
         self.max_substep_s = float(max_substep_s)
         self.batch_substeps = bool(batch_substeps)
-        self.steady_steps = 0  # steps advanced by _steady_step
+        self.steady_steps = 0  # groups of substeps advanced by _steady_step
 
         # Held setpoint [thrust, roll, pitch, yawrate] and its age; a new fleet has none.
         self.cmd = np.zeros((n, 4))
@@ -285,10 +288,13 @@ class SimFleet:
         h = dt_s / nsub
         a_att = _lag_gain(h, self.attitude_tau_s)
         a_thr = _lag_gain(h, self.thrust_tau_s)
-        if self.batch_substeps and self._steady_step(nsub, h, a_att, a_thr):
-            return
-        for _ in range(nsub):
-            self._substep(h, a_att, a_thr)
+        done = 0
+        while done < nsub:  # in groups: a long step's arrays stay small (k * n each)
+            k = min(STEADY_GROUP, nsub - done)
+            if not (self.batch_substeps and self._steady_step(k, h, a_att, a_thr)):
+                for _ in range(k):
+                    self._substep(h, a_att, a_thr)
+            done += k
 
     def deliver(self, c: Commands) -> None:
         """Setpoints arriving now, without advancing time (several packets in a row).

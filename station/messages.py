@@ -330,6 +330,8 @@ class StateFrameEncoder:
             raise ValueError(f"rows of shape {a.shape} for a frame of {self.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError("data holds a NaN or an infinity")
+        if type(seq) is not int or type(stamp_ns) is not int:  # strict, as the message
+            raise ValueError(f"seq and stamp_ns must be int, got {seq!r}, {stamp_ns!r}")
         if not (0 <= seq <= MAX_INT and 0 <= stamp_ns <= MAX_INT):
             raise ValueError(f"seq {seq} or stamp_ns {stamp_ns} out of 0..{MAX_INT}")
         return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s"}' % (

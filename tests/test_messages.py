@@ -488,6 +488,11 @@ def test_a_frame_encoder_writes_the_bytes_of_the_validated_frame() -> None:
         enc.encode(rows[:-1], seq=1, stamp_ns=1)
     with pytest.raises(ValueError, match="out of"):
         enc.encode(rows, seq=-1, stamp_ns=1)
+    for seq in (True, 1.5, np.int64(3)):  # refused by the message's strict validation too
+        with pytest.raises(ValueError, match="must be int"):
+            enc.encode(rows, seq=seq, stamp_ns=1)  # type: ignore[arg-type]
+        with pytest.raises(pydantic.ValidationError):
+            m.StateFrame.of_rows(rows, seq=seq, stamp_ns=1, **fixed)
     with pytest.raises(pydantic.ValidationError):  # the fixed fields are validated, once
         m.StateFrameEncoder(**{**fixed, "drones": ("a", "a")})
 

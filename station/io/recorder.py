@@ -530,7 +530,9 @@ class Recorder:
         A record that cannot be written (a topic with another schema, an unknown schema, a
         payload that is not JSON) is skipped, and returned with its error as
         ``(topic, exception)``; the others are written. ``OSError`` (the file system refused
-        a write) and ``StationError`` (closed) raise, as from ``write``.
+        a write) and ``StationError`` (closed) raise, as from ``write``; the SDK's sink errors
+        are checked once per call, so a failure raises after the rest of the batch went to
+        the failed writer (the file ends where it failed, as before).
         """
         now = time.monotonic_ns()
         skipped: list[tuple[str, Exception]] = []
@@ -556,6 +558,8 @@ class Recorder:
                     else:
                         channel = self._channel(topic, schema_name)  # raises on a mismatch
                     channel.log(data, log_time=int(log_time_ns))
+                except OSError:  # the file system: never one record's fault
+                    raise
                 except Exception as exc:  # this record only
                     skipped.append((topic, exc))
                     continue

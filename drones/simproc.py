@@ -18,7 +18,8 @@ the next deadline ahead, counted in ``skipped``):
    ``swarm/<fleet>/@worker/<worker>/states`` (one frame per ``MAX_FRAME_DRONES`` drones;
    position noise and ``latency_s`` applied by the SimFleet; ``frames=False``: one ``State``
    per drone on its own key instead) and a ``Status`` per drone when its watchdog or failsafe
-   phase changes and as a heartbeat every 0.5 s (slower above 100 drones:
+   phase changes (not at its first setpoint: ``status_changes``) and as a heartbeat every
+   0.5 s (slower above 100 drones:
    ``status_heartbeat_s``), a few drones per period, never all at once (link ``up``;
    ``detail`` names the watchdog state).
 
@@ -101,8 +102,8 @@ FloatArray = npt.NDArray[np.float64]
 
 STATUS_PERIOD_S = 0.5
 """A drone's Status heartbeat (s), in a process of up to ``STATUS_HEARTBEATS_PER_S / 2``
-drones; on a change of its watchdog or failsafe phase it goes out at once, unless the change
-is into the normal state of flight (``status_changes``)."""
+drones; on a change of its watchdog or failsafe phase it goes out at once, except the first
+setpoint's (``status_changes``)."""
 STATUS_HEARTBEATS_PER_S = 200
 """Heartbeat Status messages per second a simulator process sends at most: above 100 drones
 each drone's heartbeat slows (1,000 drones: every 5 s; 10,000 drones at 2 Hz each were 20,000
@@ -110,8 +111,8 @@ messages per second for the stations and routers to decode)."""
 
 
 STATUS_CHANGES_PER_PERIOD = 50
-"""Status messages of changed drones sent per loop period at most (a fleet taking off changes
-every drone's failsafe phase at once: they go out over a few periods)."""
+"""Status messages of changed drones sent per loop period at most (a fleet that lands, or is
+levelled by a pause, changes every drone at once: they go out over a few periods)."""
 
 
 def status_heartbeat_s(n: int) -> float:
@@ -582,16 +583,18 @@ def status_changes(shown: StatusShown, now: StatusShown, cap: int) -> list[int]:
     """The drones whose Status goes out now for a change of what it shows (at most ``cap``
     in index order, the rest in the next periods); ``shown`` is what was last sent.
 
-    A change into the normal state of a fed drone (watchdog ``ok``, failsafe ``station``),
-    which every drone of a fleet makes at its first setpoint, sends nothing: it is taken into
+    A drone's first setpoint, which takes it from the boot state (failsafe ``idle``) into the
+    normal one (watchdog ``ok``, failsafe ``station``), sends nothing: it is taken into
     ``shown`` here and the drone's heartbeat shows it. A fleet of 1,000 drones sent 1,000
     Status messages in the 0.2 s of its take-off, and the station decoded them while it took
-    off. Every other change (levelled, cut, riding, landing, landed) goes out at once.
+    off. Every other change (levelled, cut, riding, landing, landed, and the way back from
+    them) goes out at once.
     """
     changed = shown.changed(now)
     if not changed:
         return changed
-    normal = [i for i in changed if now.watchdog[i] == 0 and now.phases[i] == "station"]
+    normal = [i for i in changed if shown.phases[i] == "idle" and now.watchdog[i] == 0
+              and now.phases[i] == "station"]  # fmt: skip
     if normal:
         shown.update(now, normal)
         changed = sorted(set(changed).difference(normal))

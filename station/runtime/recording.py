@@ -112,8 +112,8 @@ between, up to ``MAX_PENDING_BATCHES`` ticks behind. At 1,000 drones on 2 cores 
 alternated): pose-to-setpoint p99 37-40 ms at nice 5 against 63-82 ms at the same priority,
 the simulator's periods over 15 ms 10-13 % against 15-32 %; nice 15 against nice 5 (3
 alternated pairs of 30 s, a slow host): 17.4-26.9 against 23.2-38.5 ms, two pairs of three in
-its favour. Every state recorded in all. Not ``SCHED_IDLE``: that class gets no CPU at all
-while other work keeps both cores busy; nice 15 still gets a share (weight 36 against 1024)."""
+its favour. Every state recorded in all. Not ``SCHED_IDLE`` (weight 3): it gets next to no
+CPU while other work keeps both cores busy; nice 15 keeps a share (weight 36 against 1024)."""
 
 
 class RecorderProcess:

@@ -165,29 +165,27 @@ def test_a_change_of_watchdog_or_failsafe_phase_is_seen():
     assert before.changed(now) == [0]
 
 
-def test_only_changes_out_of_the_normal_state_send_a_status_at_once():
+def test_a_drones_first_setpoint_sends_no_status_every_other_change_does():
     from drones.simproc import StatusShown, status_changes
 
+    def shown_as(watchdog: list[int], phases: list[str]) -> StatusShown:
+        return StatusShown(np.array(watchdog, dtype=np.int8), phases)
+
     n = 6
-    shown = StatusShown(np.full(n, 2, dtype=np.int8), ["idle"] * n)  # boot-locked, never fed
-    fed = StatusShown(np.zeros(n, dtype=np.int8), ["station"] * n)  # the first setpoints
-    assert status_changes(shown, fed, cap=50) == []  # the heartbeats show it
-    assert shown[0] == ("ok", "station")  # taken as shown: later changes are seen against it
-    now = StatusShown(
-        np.array([0, 1, 0, 2, 0, 0], dtype=np.int8),
-        ["station", "station", "riding", "station", "landing", "landed"],
-    )
+    shown = shown_as([2] * n, ["idle"] * n)  # boot-locked, never fed
+    assert status_changes(shown, shown_as([0] * n, ["station"] * n), cap=50) == []
+    assert shown[0] == ("ok", "station")  # taken as shown: the heartbeats show it
+    now = shown_as([0, 1, 0, 2, 0, 0], ["station", "station", "riding", "station", "landing",
+                                        "landed"])  # fmt: skip
     assert status_changes(shown, now, cap=50) == [1, 2, 3, 4, 5]
     assert status_changes(shown, now, cap=2) == [1, 2]  # the rest in the next periods
     shown.update(now, [1, 2, 3, 4, 5])
-    back = StatusShown(
-        np.zeros(n, dtype=np.int8), ["station", "station", "station"] + now.phases[3:]
-    )
-    assert status_changes(shown, back, cap=50) == []  # riding -> station: the heartbeat's
-    again = StatusShown(
-        np.zeros(n, dtype=np.int8), ["station", "station", "riding"] + now.phases[3:]
-    )
-    assert status_changes(shown, again, cap=50) == [2]  # a second ride-through is sent
+    back = shown_as([0] * n, ["station"] * 4 + now.phases[4:])  # level, riding, cut: over
+    assert status_changes(shown, back, cap=50) == [1, 2, 3]  # the way back goes out too
+    # a drone fed while another is still on the ground, never fed: only the fed one is quiet
+    late = shown_as([2, 0], ["idle", "idle"])
+    assert status_changes(late, shown_as([2, 0], ["idle", "station"]), cap=50) == []
+    assert status_changes(late, shown_as([1, 0], ["riding", "station"]), cap=50) == [0]
 
 
 def test_selecting_drones():

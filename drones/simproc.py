@@ -264,10 +264,11 @@ class SimWorker:
         self._status_keys = [status_key(fleet, i) for i in self.ids]
         self._seq = 0
         self.sender = new_sender_id()
-        self._frame_encoders = [
-            StateFrameEncoder(sender=self.sender, worker=self.worker, drones=ids)
-            for _, ids in self._chunks
-        ]
+        self._frames = [  # (first row, end row, its encoder) per chunk of drones
+            (start, start + len(ids), StateFrameEncoder(sender=self.sender, worker=self.worker,
+                                                        drones=ids))
+            for start, ids in self._chunks
+        ]  # fmt: skip
         self.follower = StationFollower()
         self.stations_key = stations_key or station_alive_key(fleet)
         """The tokens of the stations this worker may follow: the fleet's, or its shard's."""
@@ -452,10 +453,9 @@ class SimWorker:
         stamp = time.time_ns()
         if self.frames:
             rows = np.column_stack([m.pos_m, m.vel_mps, m.yaw_rad])
-            for (start, ids), frame in zip(self._chunks, self._frame_encoders, strict=True):
+            for start, end, frame in self._frames:
                 self._frame_seq += 1
-                payload = frame.encode(rows[start : start + len(ids)], seq=self._frame_seq,
-                                       stamp_ns=stamp)  # fmt: skip
+                payload = frame.encode(rows[start:end], seq=self._frame_seq, stamp_ns=stamp)
                 self.bus.publish(self.frame_key, payload)
             return
         pos, vel, yaw = m.pos_m.tolist(), m.vel_mps.tolist(), m.yaw_rad.tolist()
@@ -590,15 +590,13 @@ def status_changes(shown: StatusShown, now: StatusShown, cap: int) -> list[int]:
     off. Every other change (levelled, cut, riding, landing, landed, and the way back from
     them) goes out at once.
     """
-    changed = shown.changed(now)
-    if not changed:
-        return changed
-    normal = [i for i in changed if shown.phases[i] == "idle" and now.watchdog[i] == 0
-              and now.phases[i] == "station"]  # fmt: skip
-    if normal:
-        shown.update(now, normal)
-        changed = sorted(set(changed).difference(normal))
-    return changed[:cap]
+    send: list[int] = []
+    first: list[int] = []  # first setpoints: taken as shown, the heartbeat shows them
+    for i in shown.changed(now):
+        fed = shown.phases[i] == "idle" and now.watchdog[i] == 0 and now.phases[i] == "station"
+        (first if fed else send).append(i)
+    shown.update(now, first)
+    return send[:cap]
 
 
 def status_due(

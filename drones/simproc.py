@@ -76,10 +76,11 @@ from station.messages import (
     MAX_FRAME_DRONES,
     MODES,
     MOTORS_OFF_MODES,
+    FrameEncoder,
     Setpoint,
     SetpointBatch,
     State,
-    StateFrameEncoder,
+    StateFrame,
     Status,
     decode,
     drone_of_key,
@@ -265,8 +266,8 @@ class SimWorker:
         self._seq = 0
         self.sender = new_sender_id()
         self._frames = [  # (first row, end row, its encoder) per chunk of drones
-            (start, start + len(ids), StateFrameEncoder(sender=self.sender, worker=self.worker,
-                                                        drones=ids))
+            (start, start + len(ids),
+             FrameEncoder(StateFrame, sender=self.sender, worker=self.worker, drones=ids))
             for start, ids in self._chunks
         ]  # fmt: skip
         self.follower = StationFollower()

@@ -301,44 +301,6 @@ class StateFrame(_Frame):
         ]  # fmt: skip
 
 
-class StateFrameEncoder:
-    """The wire bytes of one worker's ``StateFrame`` of fixed drones, period after period: the
-    same bytes as ``encode(StateFrame.of_rows(rows, seq=..., stamp_ns=..., **fixed))``, with
-    the fixed fields (up to ``MAX_FRAME_DRONES`` names) validated and serialized once, here,
-    and the rows checked as ``of_rows`` checks them (shape, finite) on every ``encode``.
-
-    A simulator of 1,000 drones sends 300 frames a second: validating and serializing 334
-    names each time was a fifth of its work.
-    """
-
-    def __init__(self, *, sender: str, worker: str, drones: Sequence[str]) -> None:
-        self.shape = (len(drones), len(FRAME_COLUMNS))
-        zeros = np.zeros(self.shape)
-        probe = encode(StateFrame.of_rows(zeros, seq=0, stamp_ns=0, sender=sender, worker=worker,
-                                          drones=tuple(drones)))  # fmt: skip
-        head = b'{"v":%d,"seq":0,"stamp_ns":0,' % SCHEMA_VERSION
-        tail = b'"data":"%s"}' % pack_rows(zeros).encode("ascii")
-        if not (probe.startswith(head) and probe.endswith(tail)):  # the serializer changed
-            raise MessageError(f"StateFrame no longer serializes as {head!r}...{tail[:9]!r}")
-        self._fixed = probe[len(head) : len(probe) - len(tail)]
-
-    def encode(self, rows: FloatRows, *, seq: int, stamp_ns: int) -> bytes:
-        """The frame of ``rows`` (n, 7); ValueError for rows of another shape or not finite,
-        or a ``seq`` / ``stamp_ns`` out of the wire's range, as the message would refuse."""
-        a = np.asarray(rows, dtype=np.float64)
-        if a.shape != self.shape:
-            raise ValueError(f"rows of shape {a.shape} for a frame of {self.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("data holds a NaN or an infinity")
-        if type(seq) is not int or type(stamp_ns) is not int:  # strict, as the message
-            raise ValueError(f"seq and stamp_ns must be int, got {seq!r}, {stamp_ns!r}")
-        if not (0 <= seq <= MAX_INT and 0 <= stamp_ns <= MAX_INT):
-            raise ValueError(f"seq {seq} or stamp_ns {stamp_ns} out of 0..{MAX_INT}")
-        return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s"}' % (
-            SCHEMA_VERSION, seq, stamp_ns, self._fixed, pack_rows(a).encode("ascii"),
-        )  # fmt: skip
-
-
 class SetpointBatch(_Frame):
     """The setpoints of one tick for several drones of one worker.
 
@@ -367,6 +329,69 @@ class SetpointBatch(_Frame):
                      v_mps2=(r[4], r[5], r[6]), mode=m)
             for d, r, m in zip(self.drones, self.rows().tolist(), self.mode_names(), strict=True)
         ]  # fmt: skip
+
+
+class FrameEncoder:
+    """The wire bytes of one worker's frames of fixed drones (``StateFrame`` or
+    ``SetpointBatch``), period after period: the same bytes as ``encode(kind.of_rows(rows,
+    seq=..., stamp_ns=..., **fixed))`` (and ``modes=...`` for a batch), with the fixed fields
+    (up to ``MAX_FRAME_DRONES`` names) validated and serialized once, here, and what varies
+    checked as the message checks it on every ``encode``: the rows (shape, finite), seq and
+    stamp, a batch's modes.
+
+    A simulator of 1,000 drones sends 300 frames a second, and the station 30 batches: validating
+    and serializing 334 names each time was a fifth of the simulator's work, and 0.13 ms of
+    each batch's 0.17 ms.
+    """
+
+    def __init__(
+        self, kind: type[StateFrame | SetpointBatch], *, sender: str, worker: str,
+        drones: Sequence[str],
+    ) -> None:  # fmt: skip
+        n = len(drones)
+        self.kind = kind
+        self.shape = (n, len(kind.COLUMNS))
+        zeros = np.zeros(self.shape)
+        modes = {"modes": "0" * n} if kind is SetpointBatch else {}
+        probe = encode(kind.of_rows(zeros, seq=0, stamp_ns=0, sender=sender, worker=worker,
+                                    drones=tuple(drones), **modes))  # fmt: skip
+        head = b'{"v":%d,"seq":0,"stamp_ns":0,' % SCHEMA_VERSION
+        tail = b'"data":"%s"' % pack_rows(zeros).encode("ascii")
+        tail += b',"modes":"%s"}' % (b"0" * n) if modes else b"}"
+        if not (probe.startswith(head) and probe.endswith(tail)):  # the serializer changed
+            raise MessageError(f"{kind.__name__} no longer serializes as "
+                               f"{head!r}...{tail[:9]!r}")  # fmt: skip
+        self._fixed = probe[len(head) : len(probe) - len(tail)]
+
+    def encode(self, rows: FloatRows, *, seq: int, stamp_ns: int, modes: bytes = b"") -> bytes:
+        """The frame of ``rows`` (n, 7) (and, for a batch, ``modes``: one ASCII digit 0-6 per
+        drone); ValueError for rows of another shape or not finite, a ``seq`` / ``stamp_ns``
+        out of the wire's range, or modes a batch would refuse, as the message would."""
+        a = np.asarray(rows, dtype=np.float64)
+        if a.shape != self.shape:
+            raise ValueError(f"rows of shape {a.shape} for a frame of {self.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("data holds a NaN or an infinity")
+        if type(seq) is not int or type(stamp_ns) is not int:  # strict, as the message
+            raise ValueError(f"seq and stamp_ns must be int, got {seq!r}, {stamp_ns!r}")
+        if not (0 <= seq <= MAX_INT and 0 <= stamp_ns <= MAX_INT):
+            raise ValueError(f"seq {seq} or stamp_ns {stamp_ns} out of 0..{MAX_INT}")
+        data = pack_rows(a).encode("ascii")
+        if self.kind is not SetpointBatch:
+            if modes:
+                raise ValueError(f"a {self.kind.__name__} has no modes")
+            return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s"}' % (
+                SCHEMA_VERSION, seq, stamp_ns, self._fixed, data,
+            )  # fmt: skip
+        if (
+            type(modes) is not bytes
+            or len(modes) != self.shape[0]
+            or modes.translate(None, b"0123456")
+        ):
+            raise ValueError(f"modes must be {self.shape[0]} ASCII digits 0-6, got {modes!r:.40}")
+        return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s","modes":"%s"}' % (
+            SCHEMA_VERSION, seq, stamp_ns, self._fixed, data, modes,
+        )  # fmt: skip
 
 
 MESSAGE_TYPES: tuple[type[_Message], ...] = (

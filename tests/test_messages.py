@@ -473,7 +473,7 @@ def test_a_frame_encoder_writes_the_bytes_of_the_validated_frame() -> None:
     rng = np.random.default_rng(4)
     ids = tuple(f"d{i}" for i in range(m.MAX_FRAME_DRONES))
     fixed = {"sender": m.new_sender_id(), "worker": "sim-a", "drones": ids}
-    enc = m.StateFrameEncoder(**fixed)
+    enc = m.FrameEncoder(m.StateFrame, **fixed)
     for seq, stamp in ((0, 0), (1, 1_798_189_531_807_010_223), (m.MAX_INT, m.MAX_INT)):
         rows = rng.normal(size=(len(ids), 7)) * 10.0 ** rng.integers(-300, 300, (len(ids), 7))
         got = enc.encode(rows, seq=seq, stamp_ns=stamp)
@@ -488,13 +488,38 @@ def test_a_frame_encoder_writes_the_bytes_of_the_validated_frame() -> None:
         enc.encode(rows[:-1], seq=1, stamp_ns=1)
     with pytest.raises(ValueError, match="out of"):
         enc.encode(rows, seq=-1, stamp_ns=1)
+    with pytest.raises(ValueError, match="no modes"):
+        enc.encode(rows, seq=1, stamp_ns=1, modes=b"2" * len(ids))
     for seq in (True, 1.5, np.int64(3)):  # refused by the message's strict validation too
         with pytest.raises(ValueError, match="must be int"):
             enc.encode(rows, seq=seq, stamp_ns=1)  # type: ignore[arg-type]
         with pytest.raises(pydantic.ValidationError):
             m.StateFrame.of_rows(rows, seq=seq, stamp_ns=1, **fixed)
     with pytest.raises(pydantic.ValidationError):  # the fixed fields are validated, once
-        m.StateFrameEncoder(**{**fixed, "drones": ("a", "a")})
+        m.FrameEncoder(m.StateFrame, **{**fixed, "drones": ("a", "a")})
+
+
+def test_a_batch_encoder_writes_the_bytes_of_the_validated_batch() -> None:
+    rng = np.random.default_rng(5)
+    ids = tuple(f"cf{i}" for i in range(m.MAX_FRAME_DRONES))
+    fixed = {"sender": m.new_sender_id(), "worker": "radio0", "drones": ids}
+    enc = m.FrameEncoder(m.SetpointBatch, **fixed)
+    for seq in (0, 7, m.MAX_INT):
+        rows = rng.normal(size=(len(ids), 7)) * 10.0 ** rng.integers(-300, 300, (len(ids), 7))
+        modes = "".join(rng.choice(list("0123456"), len(ids)))
+        got = enc.encode(rows, seq=seq, stamp_ns=seq, modes=modes.encode("ascii"))
+        want = m.SetpointBatch.of_rows(rows, seq=seq, stamp_ns=seq, modes=modes, **fixed)
+        assert got == m.encode(want)
+        assert m.decode(m.SetpointBatch, got).setpoints() == want.setpoints()
+    for modes in ("2" * (len(ids) - 1), "7" + "2" * (len(ids) - 1), ""):  # refused by both
+        with pytest.raises(ValueError, match="ASCII digits"):
+            enc.encode(rows, seq=1, stamp_ns=1, modes=modes.encode("ascii"))
+        with pytest.raises(pydantic.ValidationError):
+            m.SetpointBatch.of_rows(rows, seq=1, stamp_ns=1, modes=modes, **fixed)
+    with pytest.raises(ValueError, match="ASCII digits"):  # bytes only: no str to encode
+        enc.encode(rows, seq=1, stamp_ns=1, modes="2" * len(ids))  # type: ignore[arg-type]
+    with pytest.raises(pydantic.ValidationError):
+        m.FrameEncoder(m.SetpointBatch, **{**fixed, "worker": "bad worker"})
 
 
 def test_a_frames_rows_follow_its_text_through_copies() -> None:

@@ -59,6 +59,7 @@ from station.io.console import Console
 from station.messages import (
     MAX_FRAME_DRONES,
     MODES,
+    FrameEncoder,
     Setpoint,
     SetpointBatch,
     encode,
@@ -143,7 +144,7 @@ class SetpointSender:
         self.keys = [setpoint_key(fleet, d) for d in self.ids]
         self.wall_ns = wall_ns
         self._routes: dict[str, dict[str, int]] = {}
-        self._batches: list[tuple[str, str, tuple[str, ...], np.ndarray]] = []
+        self._batches: list[tuple[str, FrameEncoder, np.ndarray]] = []
         self._single = list(range(len(self.ids)))
 
     def route(self, routes: dict[str, dict[str, int]]) -> None:
@@ -157,7 +158,9 @@ class SetpointSender:
             for k in range(0, len(ids), MAX_FRAME_DRONES):
                 chunk = tuple(ids[k : k + MAX_FRAME_DRONES])
                 idx = np.array([routes[worker][d] for d in chunk], dtype=np.intp)
-                batches.append((worker_setpoints_key(self.fleet, worker), worker, chunk, idx))
+                enc = FrameEncoder(SetpointBatch, sender=self.sender_id, worker=worker,
+                                   drones=chunk)  # fmt: skip
+                batches.append((worker_setpoints_key(self.fleet, worker), enc, idx))
                 routed.update(idx.tolist())
         self._batches = batches
         self._single = [i for i in range(len(self.ids)) if i not in routed]
@@ -167,13 +170,11 @@ class SetpointSender:
         rows = np.column_stack([r.thrust_mps2, r.roll_rad, r.pitch_rad, r.yawrate_rad_s, r.v_mps2])
         modes = [MODES[m] for m in r.mode.tolist()]
         if self._batches:
-            codes = (np.asarray(r.mode, dtype=np.uint8) + ord("0")).tobytes().decode("ascii")
-            for key, worker, chunk, idx in self._batches:
-                batch = SetpointBatch.of_rows(
-                    rows[idx], seq=seq, stamp_ns=stamp, sender=self.sender_id, worker=worker,
-                    drones=chunk, modes="".join(codes[i] for i in idx.tolist()),
-                )  # fmt: skip
-                self.bus.publish(key, encode(batch))
+            codes = np.asarray(r.mode, dtype=np.uint8) + ord("0")  # one ASCII digit per drone
+            for key, enc, idx in self._batches:
+                payload = enc.encode(rows[idx], seq=seq, stamp_ns=stamp,
+                                     modes=codes[idx].tobytes())  # fmt: skip
+                self.bus.publish(key, payload)
         published: dict[int, bytes] = {}
         if self._single:
             values = rows.tolist()

@@ -224,8 +224,11 @@ class Reference:
         out = np.zeros((4, t.size, self.n_drones, 3))
         idx = self.segment_index(t)
         starts = self._starts
-        out[0, idx < 0] = self.start_pos_m
-        out[0, idx >= n_seg] = self.end_pos_m
+        before, after = idx < 0, idx >= n_seg
+        if np.any(before):  # (the end points are spline evaluations: only when needed)
+            out[0, before] = self.start_pos_m
+        if np.any(after):
+            out[0, after] = self.end_pos_m
         for j, seg in enumerate(self.segments):
             mask = idx == j
             if not np.any(mask):

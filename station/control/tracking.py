@@ -356,7 +356,11 @@ class TrackingController:
         vv = np.atleast_2d(np.asarray(v, dtype=float))
         av = vv @ self.vc_a.T  # (n, m)
         clipped = np.any(av > self.vc_b, axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(av > 0.0, (1.0 - _CLIP_MARGIN) * self.vc_b / av, np.inf)
-        s = np.where(clipped, np.minimum(1.0, np.min(ratio, axis=1)), 1.0)
-        return vv * s[:, None], clipped
+        out = vv.copy()
+        rows = np.flatnonzero(clipped)  # few or none: the scale only for those
+        if rows.size:
+            a = av[rows]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(a > 0.0, (1.0 - _CLIP_MARGIN) * self.vc_b / a, np.inf)
+            out[rows] *= np.minimum(1.0, np.min(ratio, axis=1))[:, None]
+        return out, clipped

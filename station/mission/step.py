@@ -348,7 +348,11 @@ def references(
     ref_acc = np.zeros((n, 3))
     rows = np.flatnonzero(fly & ~modes.own)
     if rows.size:
-        tm, inv = np.unique(t_s - modes.mission_t0_s[rows], return_inverse=True)
+        clock = t_s - modes.mission_t0_s[rows]
+        if np.all(clock == clock[0]):  # one mission clock (the usual case): no sort
+            tm, inv = clock[:1], np.zeros(rows.size, dtype=np.intp)
+        else:
+            tm, inv = np.unique(clock, return_inverse=True)
         rs = plan.reference.evaluate(tm)  # (n_drones, k, 3)
         ref_pos[rows], ref_vel[rows], ref_acc[rows] = (
             rs.pos_m[rows, inv],

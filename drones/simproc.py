@@ -55,6 +55,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import logging
+import os
 import signal
 import sys
 import threading
@@ -704,9 +705,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="connect to this router of the fleet file's routers "
         "(this machine's); default: the station's, or the drones' shard's",
     )
+    parser.add_argument(
+        "--nice", type=int, default=0, metavar="N",
+        help="run N nicer than it was started (os.nice; station up passes 5: its ticks first)",
+    )  # fmt: skip
     parser.add_argument("--log-level", default="WARNING")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(message)s")
+    if args.nice > 0:  # before any thread starts: on Linux a thread's niceness is its own
+        try:
+            os.nice(args.nice)
+        except OSError:
+            logger.warning("could not lower this process's priority", exc_info=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -27,10 +27,23 @@ WORKER_MODULES = {"sim": "drones.simproc", "radio": "drones.radio", "mocap": "dr
 """The module each kind of worker runs (``python -m``)."""
 
 
+SIM_NICE = 5
+"""The simulator processes run this much nicer than the station (``simproc --nice``): on the
+cores they share, a tick's work comes first. The simulator stands in for the drones' own
+hardware, and when it runs late its states' stamps say so (the latency counts from them).
+Radio workers and the motion-capture bridge keep the station's priority: they talk to real
+drones. At 1,000 drones on 2 cores the station's loop thread waited for a core (runnable,
+not running) 2.8-4.5 ms at the 99th percentile of its ticks at nice 5, against 4.4-6.0 ms at
+nice 0 (two alternated pairs of 60 s runs)."""
+
+
 def worker_argv(spec: WorkerSpec, fleet_path: str, credentials: Path | None = None) -> list[str]:
-    """The command line of a worker process (``credentials``: its own 0600 credentials file)."""
+    """The command line of a worker process (``credentials``: its own 0600 credentials file;
+    a simulator also gets ``--nice SIM_NICE``)."""
     argv = [sys.executable, "-m", WORKER_MODULES[spec.kind], "--fleet", fleet_path,
             "--drones", ",".join(spec.drone_ids), "--worker", spec.name]  # fmt: skip
+    if spec.kind == "sim":
+        argv += ["--nice", str(SIM_NICE)]
     return argv if credentials is None else [*argv, "--credentials", str(credentials)]
 
 

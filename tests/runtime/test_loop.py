@@ -519,7 +519,7 @@ def test_worker_plan(tmp_path):
     path.write_text(yaml.safe_dump(doc))
     argv = worker_argv(plan[0], str(path))
     assert argv[1:] == ["-m", "drones.simproc", "--fleet", str(path), "--drones", "a,b",
-                        "--worker", "sim-a"]  # fmt: skip
+                        "--worker", "sim-a", "--nice", "5"]  # fmt: skip
 
 
 # --- recording ----------------------------------------------------------------------------------

@@ -243,8 +243,17 @@ the ~9 periods to the next tick, that put the grid 5 ms after the bursts for the
 until the next shift."""
 
 
+PHASE_MARGIN_NS = 500_000
+"""How long after a periodic source's typical burst end the tick grid is put (``phase_shift_ns``).
+A burst later than that is waited for (``ArrivalPhase.due_until``): a smaller margin only costs
+those ticks a wait, a larger one costs every tick its states' age (it was 1 ms)."""
+PHASE_MIN_GAIN_NS = 500_000
+"""The least gain in the states' age for which the grid moves (``phase_shift_ns``)."""
+
+
 def phase_shift_ns(next_ns: int, sources: list[tuple[int, int]], tick_ns: int,
-                   margin_ns: int = 1_000_000, min_gain_ns: int = 1_000_000) -> int:  # fmt: skip
+                   margin_ns: int = PHASE_MARGIN_NS,
+                   min_gain_ns: int = PHASE_MIN_GAIN_NS) -> int:  # fmt: skip
     """How far to move the next deadline ``next_ns`` so that it falls just after the sources'
     bursts: ``margin_ns`` after the predicted end of a burst of every source at once as far
     as can be (the largest age over the sources, smallest), moving by at most half a period.

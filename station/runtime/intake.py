@@ -312,7 +312,7 @@ class StateIntake:
     def phase_shift(self, next_ns: int, tick_ns: int) -> int:
         """How far to move the next tick (ns) so that it starts just after the periodic
         sources' newest states arrive (``station.io.clock.phase_shift_ns``): a 100 Hz
-        simulator's frames are then ~1 ms old when the tick takes them, not 0-10 ms."""
+        simulator's frames are then ~0.5 ms old when they arrive on time, not 0-10 ms."""
         heard = self.clock_ns() - PHASE_RESET_NS  # a source silent for 1 s steers nothing
         phases = [p for p in list(self.phases.values()) if p.last_arrival_ns >= heard]
         sources = [e for e in (p.estimate() for p in phases) if e]
@@ -323,9 +323,10 @@ class StateIntake:
         burst is late or incomplete (``ArrivalPhase.due_until``), and at most until
         ``limit_ns`` (clock ns); returns the time waited (ns).
 
-        The tick grid sits ~1 ms after the sources' bursts (``phase_shift``): a burst a few
-        ms late would otherwise be taken a whole source period (10 ms) later, at the next
-        tick. Measured at 1,000 drones: 7 % of the ticks waited, 0.9 ms on average, 2.2 at most."""
+        The tick grid sits ~0.5 ms after the sources' typical burst end (``phase_shift``): a
+        burst later than that would otherwise be taken a whole source period (10 ms) later, at
+        the next tick. Measured at 1,000 drones with a 1 ms margin: 7 % of the ticks waited,
+        0.9 ms on average, 2.2 at most."""
         start = now = self.clock_ns()
         while now < limit_ns:
             dues = [u for u in (p.due_until(now, tick_ns) for p in list(self.phases.values()))

@@ -26,13 +26,14 @@ down, at most ``LAND_GRACE_S`` more, after which the motors of any drone still u
 ``wait_start`` waits for a start command instead of taking off at once.
 
 Phase. The deadlines lie on one grid, but every ``ALIGN_EVERY_TICKS`` ticks the grid may move
-(by at most half a state period) so that a tick starts ~1 ms after the periodic state
-sources' newest frames arrive (``StateIntake.phase_shift``): a 100 Hz simulator's states are
-then ~1 ms old when taken instead of 0-10 ms; the period does not change. A tick whose
-source's burst is late (one to two source periods after the typical end of the one before)
-or still coming waits for it, at most a tenth of the tick period and never into the time its
-work needs (``StateIntake.await_due``, ``_wait_limit``): its states would otherwise be a whole
-source period older. The wait is not tick work (``/station/tick``'s ``sections_ms.wait``).
+(by at most half a state period) so that a tick starts ~0.5 ms after the periodic state
+sources' newest frames typically arrive (``StateIntake.phase_shift``, ``PHASE_MARGIN_NS``): a
+100 Hz simulator's frames are then taken ~0.5 ms after their arrival instead of 0-10 ms; the
+period does not change. A tick whose source's burst is late (one to two source periods after
+the typical end of the one before) or still coming waits for it, at most a tenth of the tick
+period and never into the time its work needs (``StateIntake.await_due``, ``_wait_limit``):
+its states would otherwise be a whole source period older. The wait is not tick work
+(``/station/tick``'s ``sections_ms.wait``).
 
 Hooks (``TickHook``, in ``hooks``) run on the loop's thread just before the step (they may
 replace the plan and add mode commands to the step: ``station.runtime.interactive``) and

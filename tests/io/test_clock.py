@@ -92,19 +92,28 @@ def test_a_sender_whose_stamps_jump_or_go_back_starts_a_new_history():
 
 
 def test_phase_shift_lands_the_tick_just_after_every_source():
+    # with a margin and a least gain of 1 ms, then the defaults
     tick = 100 * MS
     # one source at 10 ms, its newest burst ended 3 ms after a tick grid point
-    assert phase_shift_ns(1000 * MS, [(993 * MS, 10 * MS)], tick) == 4 * MS  # not -6: nearer
+    assert (
+        phase_shift_ns(1000 * MS, [(993 * MS, 10 * MS)], tick, MS, MS) == 4 * MS
+    )  # not -6: nearer
     # already there: no move
-    assert phase_shift_ns(1000 * MS, [(999 * MS, 10 * MS)], tick) == 0
+    assert phase_shift_ns(1000 * MS, [(999 * MS, 10 * MS)], tick, MS, MS) == 0
     # two sources at 10 ms, bursts at phases 2 and 5 ms: after the later one (worst age 1 ms
     # for it, 4 ms for the other), not after the first (then the second is 7 ms old)
-    shift = phase_shift_ns(1000 * MS, [(992 * MS, 10 * MS), (995 * MS, 10 * MS)], tick)
+    shift = phase_shift_ns(1000 * MS, [(992 * MS, 10 * MS), (995 * MS, 10 * MS)], tick, MS, MS)
     assert (1000 * MS + shift) % (10 * MS) == 6 * MS
     # a source as slow as the ticks, or whose period does not divide them: left alone
-    assert phase_shift_ns(1000 * MS, [(953 * MS, 100 * MS)], tick) == 0
-    assert phase_shift_ns(1000 * MS, [(953 * MS, 50 * MS)], tick) == 0  # a poll, not a stream
-    assert phase_shift_ns(1000 * MS, [(993 * MS, 30 * MS)], tick) == 0
+    assert phase_shift_ns(1000 * MS, [(953 * MS, 100 * MS)], tick, MS, MS) == 0
+    assert (
+        phase_shift_ns(1000 * MS, [(953 * MS, 50 * MS)], tick, MS, MS) == 0
+    )  # a poll, not a stream
+    assert phase_shift_ns(1000 * MS, [(993 * MS, 30 * MS)], tick, MS, MS) == 0
+    # the defaults: 0.5 ms after the burst (a later burst is waited for), moving for a gain
+    # of 0.5 ms or more
+    assert phase_shift_ns(1000 * MS, [(993 * MS, 10 * MS)], tick) == 3 * MS + MS // 2
+    assert phase_shift_ns(1000 * MS, [(999 * MS + MS // 10, 10 * MS)], tick) == 0  # gains 0.4
 
 
 def test_only_a_period_estimate_that_divides_the_ticks_closely_moves_them():
@@ -115,11 +124,11 @@ def test_only_a_period_estimate_that_divides_the_ticks_closely_moves_them():
 
     tick = 100 * MS
     assert locks_to(10_200_000, tick) and not locks_to(10_200_000, tick, SHIFT_LOCK)
-    assert phase_shift_ns(1000 * MS, [(993 * MS, 10_200_000)], tick) == 0
+    assert phase_shift_ns(1000 * MS, [(993 * MS, 10_200_000)], tick, MS, MS) == 0
     # burst at 993 ms: the tick goes 1 ms after a burst, to 994 + 10 k ms, here 1004 ms (carried
     # by the estimate, 1004.02)
-    assert phase_shift_ns(1000 * MS, [(993 * MS, 10_020_000)], tick) == 4 * MS
+    assert phase_shift_ns(1000 * MS, [(993 * MS, 10_020_000)], tick, MS, MS) == 4 * MS
     # 120 Hz locks to 100 ms ticks (12 periods of 8.333 ms): a burst at 960 ms, carried 5
     # periods to 1 ms after the one before 1000 ms (by the estimate 8.34 ms: 2.70, not 2.67)
     p120 = tick // 12
-    assert phase_shift_ns(1000 * MS, [(960 * MS, 8_340_000)], tick) == (-39 * MS) % p120
+    assert phase_shift_ns(1000 * MS, [(960 * MS, 8_340_000)], tick, MS, MS) == (-39 * MS) % p120

@@ -23,6 +23,7 @@ from drones.simproc import SimWorker
 from station.analysis.logs import load_log
 from station.config import load_fleet, parse_fleet
 from station.io.bus import MemoryBus
+from station.io.clock import PHASE_MARGIN_NS
 from station.io.console import Console
 from station.io.mcap_read import read_messages
 from station.io.recorder import Recorder, run_metadata
@@ -407,7 +408,8 @@ def test_six_sim_drones_fly_on_frames_every_state_recorded_and_replay_checks(
 
 
 class SteppingClock(SimClock):
-    """A SimClock whose sleeps pass in 1 ms steps, calling ``on_ms`` at each."""
+    """A SimClock whose sleeps pass every whole ms on their way, calling ``on_ms`` at each
+    (and at the end of the sleep)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -416,7 +418,7 @@ class SteppingClock(SimClock):
     def sleep(self, s: float) -> None:
         end = self.ns + round(s * 1e9)
         while self.ns < end:
-            self.ns = min(end, self.ns + 1_000_000)
+            self.ns = min(end, (self.ns // 1_000_000 + 1) * 1_000_000)
             if self.on_ms is not None:
                 self.on_ms()
 
@@ -442,7 +444,7 @@ class TickWatch:
 @pytest.mark.parametrize("align", [True, False])
 def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
     """A simulator's frames at 100 Hz, 3 ms after the station's ticks: aligned, the tick
-    starts ~1 ms after a frame (the newest state 1 ms old instead of 7); the period stays
+    starts ~0.5 ms after a frame (the newest state 0.5 ms old instead of 7); the period stays
     100 ms."""
     fleet = parse_fleet(fleet_doc())
     bus, clock = MemoryBus(), SteppingClock()
@@ -469,7 +471,7 @@ def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
     late = ages_ms[20:]
     if align:
         assert runner.times.shifts_ms, "the grid never moved"
-        assert max(late) <= 1.0  # the margin: 1 ms after the frame's arrival
+        assert max(late) <= PHASE_MARGIN_NS / 1e6  # the margin after the frame's arrival
     else:
         assert not runner.times.shifts_ms and min(late) >= 7.0
     assert set(np.diff(starts[20:])) == {100_000_000}  # the period: unchanged
@@ -477,8 +479,8 @@ def test_the_tick_grid_moves_onto_the_frames_arrivals(align):
 
 @pytest.mark.parametrize("work_ms", [0, 98])
 def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before(work_ms):
-    """Frames at 100 Hz, phase 3 ms; once the grid is aligned (ticks ~1 ms after a frame),
-    the frame just before every second tick comes 3 ms late. The tick waits for it (~2 ms,
+    """Frames at 100 Hz, phase 3 ms; once the grid is aligned (ticks ~0.5 ms after a frame),
+    the frame just before every second tick comes 3 ms late. The tick waits for it (~2.5 ms,
     recorded as its ``wait``) and takes it fresh; without the wait its state would be the
     previous frame's, 10 ms older. The deadlines keep their 100 ms grid. A tick whose work
     takes 98 ms of its 100 does not wait: the wait would make it overrun."""
@@ -524,7 +526,7 @@ def test_an_aligned_tick_waits_for_a_late_frame_instead_of_taking_the_one_before
     if work_ms:
         assert runner.overruns == 0 and not waits.any(), (runner.overruns, waits)
         return
-    assert np.all((waits[held] > 1.0) & (waits[held] <= 3.0)), waits  # ~2 ms
+    assert np.all((waits[held] > 1.0) & (waits[held] <= 3.0)), waits  # ~2.5 ms
     assert max(np.array(ages_ms)[held]) <= 1.0, ages_ms  # not the frame before: 10 ms older
     others = np.ones(len(waits), dtype=bool)
     others[held] = False

@@ -24,6 +24,9 @@ them. It prints:
 - states recorded vs sent: the states in the log's frames, and the states of the frames the
   simulator numbered (``seq``) between the first and the last one logged; equal when none
   was lost;
+- simulator periods late / skipped: its running counts of periods that ended after the next
+  deadline, and of deadlines that got no frame (late twice in a row), from its Status
+  messages in the log (the highest of any of its drones: every Status carries the counts);
 - the 1-minute load average before and after each run: the machine may be shared.
 
 Fleets above ``station.config.MAX_DRONES`` are refused by the fleet file's validation.
@@ -56,6 +59,7 @@ from station.messages import worker_setpoints_key  # noqa: E402
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 _SEQ = re.compile(rb'"seq":(\d+)')
+_SIM_LATE = re.compile(r"overruns=(\d+) skipped=(\d+)")
 
 
 def fleet_text(n: int, port: int, state_rate_hz: float, decimation: int, hold_s: float) -> str:
@@ -268,6 +272,7 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
     tick_ms, overrun, tick_seq, overruns_total = [], [], [], 0
     sections: dict[str, list[float]] = {}
     frame_states, seq_first, seq_last = 0, {}, {}
+    sim_late = sim_skipped = 0  # simulator periods late, deadlines without a frame
     per_frame: dict[str, int] = {}
     lat_ms: list[float] = []
     inputs: dict[int, list[int]] = {}  # setpoint stamp -> state stamps used
@@ -292,6 +297,11 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
                 inputs.setdefault(msg["stamp_ns"], []).append(msg["state_stamp_ns"])
         elif topic == "/d0/setpoint":
             sp_seq[msg["stamp_ns"]] = msg["seq"]
+        elif topic.endswith("/status"):  # the simulator's running counts, in every Status
+            m = _SIM_LATE.search(msg.get("detail") or "")
+            if m:
+                sim_late = max(sim_late, int(m.group(1)))
+                sim_skipped = max(sim_skipped, int(m.group(2)))
     age_ms: list[float] = []  # state stamp -> the tick's setpoint stamp (before the publish)
     delivery_ms: list[float] = []  # setpoint stamp -> the batch's arrival
     for stamp, states in inputs.items():
@@ -333,6 +343,8 @@ def analyse(log: Path, n: int, clock: BatchClock) -> dict:
             k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
             for k, v in sections.items()
         },  # fmt: skip
+        "sim_periods_late": sim_late,
+        "sim_periods_skipped": sim_skipped,
         "states_recorded": frame_states,
         "states_sent": sent,
     }
@@ -357,14 +369,15 @@ def main() -> None:
     print()
     print(f"{'drones':>6} {'load':>9} {'ticks':>6} {'missed':>6} {'tick p50/p99/max ms':>21} "
           f"{'lat p50/p99 ms':>15} {'cpu us/drone/tick st/sim/rec':>29} "
-          f"{'recorded/sent':>17}")  # fmt: skip
+          f"{'recorded/sent':>17} {'sim late/skipped':>16}")  # fmt: skip
     for r in rows:
         c = r["cpu_us_per_drone_tick"]
         print(f"{r['n']:>6} {r['load_before']:>4.1f}-{r['load_after']:<4.1f} {r['ticks']:>6} "
               f"{r['missed']:>6} {r['tick_ms']['p50']:>6.1f}/{r['tick_ms']['p99']:>6.1f}/"
               f"{r['tick_ms']['max']:>6.1f} {r['latency_ms']['p50']:>7.1f}/"
               f"{r['latency_ms']['p99']:>6.1f} {c['station']:>9.1f}/{c['simulator']:>8.1f}/"
-              f"{c['recorder']:>8.1f} {r['states_recorded']:>8}/{r['states_sent']:<8}")  # fmt: skip
+              f"{c['recorder']:>8.1f} {r['states_recorded']:>8}/{r['states_sent']:<8} "
+              f"{r['sim_periods_late']:>8}/{r['sim_periods_skipped']:<7}")  # fmt: skip
 
 
 if __name__ == "__main__":

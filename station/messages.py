@@ -235,6 +235,16 @@ _ROWS_CONTEXT = object()
 array ``data`` was packed from."""
 
 
+def _check_rows_shape(rows: FloatRows, shape: tuple[int, int]) -> None:
+    """ValueError unless ``rows`` has ``shape`` (drones, columns) and only finite numbers: the
+    check of a frame's rows where its sender made them (``of_rows``, ``FrameEncoder``)."""
+    if rows.shape != shape:
+        raise ValueError(f"rows of shape {rows.shape} for {shape[0]} drones of "
+                         f"{shape[1]} columns")  # fmt: skip
+    if not np.all(np.isfinite(rows)):
+        raise ValueError("data holds a NaN or an infinity")
+
+
 class _Frame(_Message):
     worker: Name
     drones: tuple[Name, ...] = Field(min_length=1, max_length=MAX_FRAME_DRONES)
@@ -253,11 +263,7 @@ class _Frame(_Message):
             rows = unpack_rows(self.data, *shape)
         else:  # built by of_rows from these very rows: check them, not their text
             rows = given
-            if rows.shape != shape:
-                raise ValueError(f"rows of shape {rows.shape} for {shape[0]} drones of "
-                                 f"{shape[1]} columns")  # fmt: skip
-            if not np.all(np.isfinite(rows)):
-                raise ValueError("data holds a NaN or an infinity")
+            _check_rows_shape(rows, shape)
         rows.setflags(write=False)
         self._decoded = _Decoded(rows, self.data)
         return self
@@ -368,10 +374,7 @@ class FrameEncoder:
         drone); ValueError for rows of another shape or not finite, a ``seq`` / ``stamp_ns``
         out of the wire's range, or modes a batch would refuse, as the message would."""
         a = np.asarray(rows, dtype=np.float64)
-        if a.shape != self.shape:
-            raise ValueError(f"rows of shape {a.shape} for a frame of {self.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("data holds a NaN or an infinity")
+        _check_rows_shape(a, self.shape)
         if type(seq) is not int or type(stamp_ns) is not int:  # strict, as the message
             raise ValueError(f"seq and stamp_ns must be int, got {seq!r}, {stamp_ns!r}")
         if not (0 <= seq <= MAX_INT and 0 <= stamp_ns <= MAX_INT):

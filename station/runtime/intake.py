@@ -312,7 +312,7 @@ class StateIntake:
     def phase_shift(self, next_ns: int, tick_ns: int) -> int:
         """How far to move the next tick (ns) so that it starts just after the periodic
         sources' newest states arrive (``station.io.clock.phase_shift_ns``): a 100 Hz
-        simulator's frames are then ~0.5 ms old when they arrive on time, not 0-10 ms."""
+        simulator's frames are then taken ~0.5 ms after they typically arrive, not 0-10 ms after."""
         heard = self.clock_ns() - PHASE_RESET_NS  # a source silent for 1 s steers nothing
         phases = [p for p in list(self.phases.values()) if p.last_arrival_ns >= heard]
         sources = [e for e in (p.estimate() for p in phases) if e]

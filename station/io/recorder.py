@@ -452,7 +452,10 @@ class Recorder:
         self._flush_interval_ns = int(flush_interval_s * 1e9)
         self._lock = threading.Lock()
         self._schemas: dict[str, Any] = {}
-        self._channels: dict[str, tuple[Any, str]] = {}  # topic -> (channel, schema name)
+        # topic -> (its channel's compiled ``log``, schema name): ``Channel.log`` is a Python
+        # wrapper (an encoding check, isinstance tests) that costs ~1-2 us of the ~4 us a
+        # message costs, 4-8 ms a tick at 1,000 drones; every payload here is already bytes
+        self._channels: dict[str, tuple[Any, str]] = {}
         self._pending_since_ns: int | None = None  # monotonic time of oldest unflushed message
         self._closed = False
         self._failed: str | None = None
@@ -554,10 +557,10 @@ class Recorder:
                         data = self._encode(topic, msg_json)
                     known = channels.get(topic)
                     if known is not None and known[1] == schema_name:
-                        channel = known[0]
+                        log = known[0]
                     else:
-                        channel = self._channel(topic, schema_name)  # raises on a mismatch
-                    channel.log(data, log_time=int(log_time_ns))
+                        log = self._channel(topic, schema_name)  # raises on a mismatch
+                    log(data, int(log_time_ns), None)
                 except OSError:  # the file system: never one record's fault
                     raise
                 except Exception as exc:  # this record only
@@ -593,6 +596,8 @@ class Recorder:
             return json.dumps(_finite(obj), separators=(",", ":"), default=_json_default).encode()
 
     def _channel(self, topic: str, schema_name: str) -> Any:
+        """The compiled ``log(data, log_time, sink_id)`` of ``topic``'s channel (made on its
+        first message); ValueError for an unknown schema or another than the topic's."""
         known = self._channels.get(topic)
         if known is not None:
             if known[1] != schema_name:
@@ -611,8 +616,8 @@ class Recorder:
         channel = self._foxglove.Channel(
             topic, message_encoding="json", schema=schema, context=self._context
         )
-        self._channels[topic] = (channel, schema_name)
-        return channel
+        self._channels[topic] = (channel.base.log, schema_name)
+        return channel.base.log
 
     def _fail(self, why: str) -> None:
         self._failed = f"cannot write {self.path}: {why}"

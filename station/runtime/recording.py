@@ -24,7 +24,7 @@ from pydantic_core import to_json
 
 from station.errors import StationError
 from station.io import recorder as rec
-from station.messages import drone_of_key, worker_of_key
+from station.messages import SCHEMA_VERSION, drone_of_key, worker_of_key
 
 if TYPE_CHECKING:  # the recording process imports this module: not the mission and its laws
     from station.mission.step import StepResult
@@ -313,18 +313,34 @@ def _recorder_main(path: str, metadata: dict[str, dict[str, str]], conn: Any, ac
 # --- record payloads --------------------------------------------------------------------------
 # ``Recorder.write`` of a dict costs json.dumps (~5 us); a fleet of 1000 drones writes four
 # records per drone per tick. These build the same JSON as ``station.io.recorder.pose_record`` /
-# ``reference_record`` / ``input_record`` and ``encode(Setpoint)`` with one format string per
-# record, the numbers formatted by ``_cells`` (a non-finite row falls back to the dict, stored
-# as null and logged by the recorder).
+# ``reference_record`` / ``input_record`` and ``encode(Setpoint)``: the references', inputs' and
+# setpoints' as dicts of the same keys in the same order, serialized together by
+# ``_json_objects``; the poses' with one format string per record, the numbers formatted by
+# ``_cells``. A non-finite row falls back to the builder's dict, stored as null and logged by
+# the recorder.
+
+
+def _json_objects(objs: list[dict[str, Any]]) -> list[bytes]:
+    """The JSON of each dict of ``objs`` (every one with the same first key, as dicts built by
+    one literal are), from one compiled ``to_json`` of the list cut at each ``,{"<first key>":``.
+
+    At 1,000 drones a tick that is ~0.9 ms less per kind of record than a format string per
+    record. A value that holds the cut (no number, name or mode can) would cut one object in
+    two: then the count is off, and each dict is serialized alone. Non-finite floats come out
+    as ``NaN``: not JSON, so callers serialize only finite rows.
+    """
+    if not objs:
+        return []
+    head = b'{"' + next(iter(objs[0])).encode() + b'":'
+    parts = to_json(objs)[1:-1].split(b"," + head)
+    if len(parts) != len(objs):
+        return [to_json(o) for o in objs]
+    return [parts[0], *[head + p for p in parts[1:]]]
+
 
 _POSE = (
     '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","pose":{"position":'
     '{"x":%s,"y":%s,"z":%s},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}}'
-)
-_REFERENCE = '{"stamp_ns":%d,"pos_m":[%s,%s,%s],"vel_mps":[%s,%s,%s],"acc_mps2":[%s,%s,%s]}'
-_INPUT = (
-    '{"stamp_ns":%d,"pos_m":[%s,%s,%s],"vel_mps":[%s,%s,%s],"yaw_rad":%s,"dead_reckoned":%s,'
-    '"state_stamp_ns":%d,"dist_mps2":[%s,%s,%s]}'
 )
 
 
@@ -360,19 +376,12 @@ class _Pickled:
             setattr(self, k, v)
 
 
-_SETPOINT = (
-    '{"v":1,"seq":%d,"stamp_ns":%d,"sender":"%s","drone":"%s","thrust_mps2":%s,"roll_rad":%s,'
-    '"pitch_rad":%s,"yawrate_rad_s":%s,"v_mps2":[%s,%s,%s],"mode":"%s"}'
-)
-"""``encode(Setpoint(...))``: the same fields in the same order (finite values only)."""
-
-
 class SentSetpoints(_Pickled, Sequence[bytes]):
     """The ``Setpoint`` payloads of one tick in drone order, as the log keeps them: the
     payload published for a drone on its own key, and for a drone served by a batch the
     Setpoint the batch carried (same seq, stamp, sender and values), built only when read.
 
-    At 1,000 drones building those costs ~5 ms; the tick hands this object (a few arrays) to
+    At 1,000 drones building those costs ~3 ms; the tick hands this object (a few arrays) to
     the recorder child, which builds them there. Picklable.
 
     Parameters
@@ -394,25 +403,32 @@ class SentSetpoints(_Pickled, Sequence[bytes]):
     def __len__(self) -> int:
         return len(self.ids)
 
-    def _one(self, i: int, cells: Sequence[str]) -> bytes:
-        got = self.published.get(i)
-        if got is not None:
-            return got
-        return (_SETPOINT % (self.seq, self.stamp_ns, self.sender, self.ids[i], *cells,
-                             self.modes[i])).encode()  # fmt: skip
+    def _payloads(self, idx: Sequence[int]) -> list[bytes]:
+        """The payloads of drones ``idx`` (indices in ``range(len(self))``), in that order."""
+        got = self.published
+        todo = [i for i in idx if i not in got]
+        # a fleet of per-drone workers published every payload: nothing to build
+        built = iter(self._built(todo)) if todo else iter(())
+        return [got[i] if i in got else next(built) for i in idx]
+
+    def _built(self, idx: list[int]) -> list[bytes]:
+        """``encode(Setpoint(...))`` of drones ``idx``: the same fields in the same order."""
+        seq, stamp, sender, ids, modes = self.seq, self.stamp_ns, self.sender, self.ids, self.modes
+        rows = np.asarray(self.rows, dtype=float)[idx].tolist()
+        return _json_objects([
+            {"v": SCHEMA_VERSION, "seq": seq, "stamp_ns": stamp, "sender": sender,
+             "drone": ids[i], "thrust_mps2": q[0], "roll_rad": q[1], "pitch_rad": q[2],
+             "yawrate_rad_s": q[3], "v_mps2": q[4:], "mode": modes[i]}
+            for i, q in zip(idx, rows, strict=True)
+        ])  # fmt: skip
 
     def __getitem__(self, i: int) -> bytes:  # type: ignore[override]
         if not -len(self) <= i < len(self):
             raise IndexError(i)
-        i %= len(self)
-        return self._one(i, _cells(np.asarray(self.rows)[i : i + 1])[0])
+        return self._payloads([i % len(self)])[0]
 
     def __iter__(self) -> Iterator[bytes]:
-        n = len(self.ids)
-        # a fleet of per-drone workers published every payload: nothing to format
-        cells: list[list[str]] = _cells(self.rows) if len(self.published) < n else [[]] * n
-        for i in range(n):
-            yield self._one(i, cells[i])
+        return iter(self._payloads(range(len(self.ids))))
 
 
 class StepRows(_Pickled):
@@ -442,33 +458,39 @@ class StepRows(_Pickled):
         b = out.append
         t_ref, t_sp, t_in = self.topics
         wall_ns, stamp_ns = self.wall_ns, self.stamp_ns
-        # the fleet is a batch: finiteness once per array, then one format per record (a
-        # non-finite row falls back to the dict, stored as null and logged by the recorder)
-        ref_ok: list[bool] = np.isfinite(self.refs).all(axis=1).tolist()  # type: ignore[assignment]
-        ref_cells = _cells(self.refs)
-        in_ok: list[bool] = np.isfinite(self.ins).all(axis=1).tolist()  # type: ignore[assignment]
-        in_cells = _cells(self.ins)
-        dead = np.asarray(self.dead).tolist()
-        state_stamps = np.asarray(self.state_stamp_ns).tolist()
+        # the fleet is a batch: finiteness once per array, the JSON of each kind in one call
+        # (a non-finite row falls back to the dict, stored as null and logged by the recorder)
+        refs = np.asarray(self.refs, dtype=float)
+        ins = np.asarray(self.ins, dtype=float)
+        ref_ok: list[bool] = np.isfinite(refs).all(axis=1).tolist()  # type: ignore[assignment]
+        in_ok: list[bool] = np.isfinite(ins).all(axis=1).tolist()  # type: ignore[assignment]
+        dead: list[bool] = np.asarray(self.dead, dtype=bool).tolist()  # type: ignore[assignment]
+        state_stamps = np.asarray(self.state_stamp_ns, dtype=np.int64).tolist()
+        p, v, a = refs[:, 0:3].tolist(), refs[:, 3:6].tolist(), refs[:, 6:9].tolist()
+        ref_json = _json_objects([
+            {"stamp_ns": stamp_ns, "pos_m": x, "vel_mps": y, "acc_mps2": z}
+            for x, y, z in zip(p, v, a, strict=True)
+        ])  # fmt: skip
+        p, v, d = ins[:, 0:3].tolist(), ins[:, 3:6].tolist(), ins[:, 7:10].tolist()
+        yaw = ins[:, 6].tolist()
+        in_json = _json_objects([
+            {"stamp_ns": stamp_ns, "pos_m": x, "vel_mps": y, "yaw_rad": r, "dead_reckoned": k,
+             "state_stamp_ns": s, "dist_mps2": z}
+            for x, y, r, k, s, z in zip(p, v, yaw, dead, state_stamps, d, strict=True)
+        ])  # fmt: skip
         schema_in = rec.DRONE_TOPIC_SCHEMAS["input"]
-        stamp = stamp_ns
         for i, payload in enumerate(self.sent):
-            if ref_ok[i]:
-                ref: bytes | dict[str, Any] = (_REFERENCE % (stamp, *ref_cells[i])).encode()
-            else:
-                q = self.refs[i].tolist()
-                ref = rec.reference_record(stamp, q[:3], q[3:6], q[6:])
+            ref: bytes | dict[str, Any] = ref_json[i]
+            if not ref_ok[i]:
+                q = refs[i].tolist()
+                ref = rec.reference_record(stamp_ns, q[:3], q[3:6], q[6:])
             b((t_ref[i], ref, wall_ns, "Reference", None))
             b((t_sp[i], payload, wall_ns, "Setpoint", stamp_ns))
-            st = int(state_stamps[i])
-            if in_ok[i]:
-                c = in_cells[i]
-                inp: bytes | dict[str, Any] = (
-                    _INPUT % (stamp, *c[:7], "true" if dead[i] else "false", st, *c[7:])
-                ).encode()
-            else:
-                x = self.ins[i].tolist()
-                inp = rec.input_record(stamp, x[:3], x[3:6], x[6], dead[i], st, x[7:])
+            inp: bytes | dict[str, Any] = in_json[i]
+            if not in_ok[i]:
+                x = ins[i].tolist()
+                inp = rec.input_record(stamp_ns, x[:3], x[3:6], x[6], dead[i], state_stamps[i],
+                                       x[7:])  # fmt: skip
             b((t_in[i], inp, wall_ns, schema_in, None))
         return out
 

@@ -17,6 +17,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import yaml
+from pydantic_core import to_json
 
 from station.config import load_fleet, parse_fleet
 from station.control.flat import G_MPS2, inverse_map
@@ -543,11 +544,27 @@ def test_record_payloads_are_the_recorder_builders_json():
               ["/a/input", "/b/input"])  # fmt: skip
     rows = StepRows(topics, refs, np.array([x, x]), [False, True], sent, stamp, [5, 6], 3)
     out = rows.records()
-    assert json.loads(out[0][1]) == rec.reference_record(stamp, p, v, a)
-    assert json.loads(out[2][1]) == rec.input_record(stamp, x[:3], x[3:6], yaw, False, 5, x[7:])
-    assert json.loads(out[5][1]) == rec.input_record(stamp, x[:3], x[3:6], yaw, True, 6, x[7:])
+    # the builders' keys in the builders' order: the same bytes as their dicts serialized
+    assert out[0][1] == to_json(rec.reference_record(stamp, p, v, a))
+    assert out[2][1] == to_json(rec.input_record(stamp, x[:3], x[3:6], yaw, False, 5, x[7:]))
+    assert out[5][1] == to_json(rec.input_record(stamp, x[:3], x[3:6], yaw, True, 6, x[7:]))
+    assert json.loads(out[5][1])["dead_reckoned"] is True
     # non-finite: the recorder's dicts, which it stores with null
     assert isinstance(out[3][1], dict)
+
+
+def test_json_objects_cuts_one_serialization_into_each_objects_json():
+    """``_json_objects`` gives each dict's own JSON, also when a value holds the cut (then
+    one call per dict), and for nested dicts."""
+    from station.runtime.recording import _json_objects
+
+    objs = [{"stamp_ns": k, "pos_m": [0.1 * k, -2.5e-7, 1e300], "name": f"d{k}",
+             "inner": {"stamp_ns": k, "x": [k]}, "ok": k % 2 == 0} for k in range(5)]  # fmt: skip
+    assert _json_objects(objs) == [to_json(o) for o in objs]
+    tricky = [*objs[:2], {**objs[2], "name": 'a,{"stamp_ns":1'}, *objs[3:]]
+    assert _json_objects(tricky) == [to_json(o) for o in tricky]
+    assert json.loads(_json_objects(tricky)[2])["name"] == 'a,{"stamp_ns":1'
+    assert _json_objects([]) == []
 
 
 _DYING_STATION = """

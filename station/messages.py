@@ -379,21 +379,20 @@ class FrameEncoder:
             raise ValueError(f"seq and stamp_ns must be int, got {seq!r}, {stamp_ns!r}")
         if not (0 <= seq <= MAX_INT and 0 <= stamp_ns <= MAX_INT):
             raise ValueError(f"seq {seq} or stamp_ns {stamp_ns} out of 0..{MAX_INT}")
-        data = pack_rows(a).encode("ascii")
         if self.kind is not SetpointBatch:
             if modes:
                 raise ValueError(f"a {self.kind.__name__} has no modes")
-            return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s"}' % (
-                SCHEMA_VERSION, seq, stamp_ns, self._fixed, data,
-            )  # fmt: skip
-        if (
+            after = b""
+        elif (
             type(modes) is not bytes
             or len(modes) != self.shape[0]
             or modes.translate(None, b"0123456")
         ):
             raise ValueError(f"modes must be {self.shape[0]} ASCII digits 0-6, got {modes!r:.40}")
-        return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s","modes":"%s"}' % (
-            SCHEMA_VERSION, seq, stamp_ns, self._fixed, data, modes,
+        else:
+            after = b',"modes":"%s"' % modes
+        return b'{"v":%d,"seq":%d,"stamp_ns":%d,%s"data":"%s"%s}' % (
+            SCHEMA_VERSION, seq, stamp_ns, self._fixed, pack_rows(a).encode("ascii"), after,
         )  # fmt: skip
 
 

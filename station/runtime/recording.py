@@ -406,9 +406,8 @@ class SentSetpoints(_Pickled, Sequence[bytes]):
     def _payloads(self, idx: Sequence[int]) -> list[bytes]:
         """The payloads of drones ``idx`` (indices in ``range(len(self))``), in that order."""
         got = self.published
-        todo = [i for i in idx if i not in got]
         # a fleet of per-drone workers published every payload: nothing to build
-        built = iter(self._built(todo)) if todo else iter(())
+        built = iter(self._built([i for i in idx if i not in got]))
         return [got[i] if i in got else next(built) for i in idx]
 
     def _built(self, idx: list[int]) -> list[bytes]:
